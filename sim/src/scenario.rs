@@ -1,0 +1,527 @@
+//! Scenarios are data: a TOML file describes the road, the demand, the mix of
+//! driver styles and the rates of rare behaviours. This module parses it,
+//! validates it and builds the [`Road`] and [`Demand`] the simulation runs.
+//!
+//! Every error names the file, the key and the problem, e.g.
+//! `scenario "my.toml": lanes[2] ("ramp").to: must be greater than from (900 >= 300)`.
+//! Two scenarios are built in: `merge` (the training segment) and `offramp`
+//! (the test segment); see `sim/scenarios/`.
+
+use crate::road::{
+    Lane, LaneKind, LineColour, LineSpan, LineStyle, MAX_LANES, Piece, ReferenceLine, Road, Sign, SignClass, Signal,
+    Zone, ZoneKind,
+};
+use serde::Deserialize;
+use std::path::Path;
+
+/// The built-in scenarios: (name, TOML source).
+pub const BUILTIN: [(&str, &str); 2] =
+    [("merge", include_str!("../scenarios/merge.toml")), ("offramp", include_str!("../scenarios/offramp.toml"))];
+
+#[derive(Debug, thiserror::Error)]
+#[error("scenario {origin}: {message}")]
+pub struct ScenarioError {
+    /// The file or built-in name the problem is in.
+    pub origin: String,
+    pub message: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ScenarioFile {
+    name: String,
+    #[serde(default)]
+    description: String,
+    speed_limit: f64,
+    reference: Vec<PieceSpec>,
+    lanes: Vec<LaneSpec>,
+    #[serde(default)]
+    speed_limits: Vec<SpeedLimitSpec>,
+    #[serde(default)]
+    signs: Vec<SignSpec>,
+    #[serde(default)]
+    signals: Vec<SignalSpec>,
+    #[serde(default)]
+    zones: Vec<ZoneSpec>,
+    entries: Vec<EntrySpec>,
+    #[serde(default)]
+    styles: StyleMix,
+    #[serde(default)]
+    behaviours: BehaviourRates,
+    #[serde(default)]
+    vehicles: VehicleSizes,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PieceSpec {
+    length: f64,
+    /// Arc radius in metres, positive turning left; absent for a straight.
+    radius: Option<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LaneSpec {
+    id: String,
+    kind: LaneKind,
+    center: f64,
+    #[serde(default = "default_lane_width")]
+    width: f64,
+    #[serde(default)]
+    from: f64,
+    to: Option<f64>,
+    speed_limit: Option<f64>,
+    #[serde(default)]
+    left_line: Vec<LineSpec>,
+    #[serde(default)]
+    right_line: Vec<LineSpec>,
+}
+
+fn default_lane_width() -> f64 {
+    3.75
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LineSpec {
+    from: Option<f64>,
+    to: Option<f64>,
+    style: LineStyle,
+    #[serde(default = "default_colour")]
+    colour: LineColour,
+}
+
+fn default_colour() -> LineColour {
+    LineColour::White
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SpeedLimitSpec {
+    from: f64,
+    to: f64,
+    limit: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SignSpec {
+    s: f64,
+    class: SignClass,
+    name: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SignalSpec {
+    s: f64,
+    green: f64,
+    yellow: f64,
+    red: f64,
+    #[serde(default)]
+    offset: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ZoneSpec {
+    kind: ZoneKind,
+    from: f64,
+    to: f64,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EntrySpec {
+    lane: String,
+    /// Vehicles per hour, Poisson arrivals.
+    flow: f64,
+    /// Share of this entry's vehicles that leave by `exit_lane`.
+    #[serde(default)]
+    exit_share: f64,
+    exit_lane: Option<String>,
+}
+
+/// Shares of the three driver styles and the per-vehicle parameter spread.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StyleMix {
+    pub conservative: f64,
+    pub normal: f64,
+    pub aggressive: f64,
+    /// Log-normal spread of each driver parameter around its style's value.
+    pub variation: f64,
+}
+
+impl Default for StyleMix {
+    fn default() -> Self {
+        Self { conservative: 0.25, normal: 0.55, aggressive: 0.20, variation: 0.08 }
+    }
+}
+
+/// Probability that a new vehicle carries each rare behaviour. The overall
+/// rate is as given; within it aggressive drivers are the likeliest (see
+/// `driver::rare_behaviour_weight`).
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct BehaviourRates {
+    pub overtaking: f64,
+    pub cutting_in: f64,
+    pub restricted_area: f64,
+    pub red_light: f64,
+    /// Vehicles that enter at the far end of a restricted lane (a shoulder),
+    /// driving against the traffic.
+    pub wrong_way: f64,
+}
+
+impl Default for BehaviourRates {
+    fn default() -> Self {
+        Self { overtaking: 0.03, cutting_in: 0.04, restricted_area: 0.015, red_light: 0.0, wrong_way: 0.0 }
+    }
+}
+
+/// Uniform ranges of vehicle length and width (m).
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleSizes {
+    pub length: [f64; 2],
+    pub width: [f64; 2],
+}
+
+impl Default for VehicleSizes {
+    fn default() -> Self {
+        Self { length: [4.0, 5.2], width: [1.7, 2.0] }
+    }
+}
+
+/// One traffic entry: arrivals into a lane at the lane's start.
+#[derive(Clone, Debug)]
+pub struct Entry {
+    pub lane: usize,
+    /// Arrival rate in vehicles per second.
+    pub rate: f64,
+    pub exit_lane: Option<usize>,
+    pub exit_share: f64,
+}
+
+/// Everything that decides who enters the road and how they drive.
+#[derive(Clone, Debug)]
+pub struct Demand {
+    pub entries: Vec<Entry>,
+    pub styles: StyleMix,
+    pub behaviours: BehaviourRates,
+    pub vehicles: VehicleSizes,
+    /// Restricted lanes where wrong-way vehicles enter (at their far end).
+    pub wrong_way_lanes: Vec<usize>,
+}
+
+/// A validated scenario.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub road: Road,
+    pub demand: Demand,
+    /// The TOML it was built from, kept so data files can carry it.
+    pub source: String,
+}
+
+impl Scenario {
+    /// A built-in scenario by name, or a TOML file by path.
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+            return Self::from_toml(text, &format!("built-in \"{name}\""));
+        }
+        let path = Path::new(name_or_path);
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+            origin: format!("{:?}", path.display().to_string()),
+            message: format!(
+                "cannot read it ({e}); built-in scenarios are: {}",
+                BUILTIN.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+            ),
+        })?;
+        Self::from_toml(&text, &format!("{:?}", path.display().to_string()))
+    }
+
+    /// Parses and validates TOML; `origin` names the source in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ScenarioError> {
+        let fail = |message: String| ScenarioError { origin: origin.to_string(), message };
+        let file: ScenarioFile = toml::from_str(text).map_err(|e| fail(e.to_string().trim_end().to_string()))?;
+        build(file, text).map_err(fail)
+    }
+
+    /// Stable 64-bit FNV-1a hash of the scenario source, for data provenance.
+    pub fn source_hash(&self) -> u64 {
+        self.source.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    }
+}
+
+fn check(ok: bool, key: impl FnOnce() -> String, problem: impl FnOnce() -> String) -> Result<(), String> {
+    if ok { Ok(()) } else { Err(format!("{}: {}", key(), problem())) }
+}
+
+fn finite_positive(value: f64, key: &str) -> Result<(), String> {
+    check(value.is_finite() && value > 0.0, || key.to_string(), || format!("must be a positive number, got {value}"))
+}
+
+fn share(value: f64, key: &str) -> Result<(), String> {
+    check((0.0..=1.0).contains(&value), || key.to_string(), || format!("must be between 0 and 1, got {value}"))
+}
+
+fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
+    check(!file.name.trim().is_empty(), || "name".into(), || "must not be empty".into())?;
+    finite_positive(file.speed_limit, "speed_limit")?;
+    check(!file.reference.is_empty(), || "reference".into(), || "needs at least one piece".into())?;
+    let mut pieces = Vec::with_capacity(file.reference.len());
+    for (i, p) in file.reference.iter().enumerate() {
+        finite_positive(p.length, &format!("reference[{i}].length"))?;
+        let curvature = match p.radius {
+            None => 0.0,
+            Some(r) => {
+                check(r.is_finite() && r.abs() >= 10.0, || format!("reference[{i}].radius"), || {
+                    format!("must be at least 10 m in magnitude (positive turns left), got {r}")
+                })?;
+                1.0 / r
+            }
+        };
+        pieces.push(Piece { length: p.length, curvature });
+    }
+    let reference = ReferenceLine::new(&pieces);
+    let length = reference.length();
+    let within = |s: f64| s.is_finite() && (0.0..=length).contains(&s);
+
+    check(!file.lanes.is_empty(), || "lanes".into(), || "needs at least one lane".into())?;
+    check(file.lanes.len() <= MAX_LANES, || "lanes".into(), || format!("at most {MAX_LANES} lanes are supported"))?;
+    let mut lanes = Vec::with_capacity(file.lanes.len());
+    for (i, l) in file.lanes.iter().enumerate() {
+        let key = |field: &str| format!("lanes[{i}] ({:?}).{field}", l.id);
+        check(!l.id.is_empty(), || format!("lanes[{i}].id"), || "must not be empty".into())?;
+        check(file.lanes[..i].iter().all(|o| o.id != l.id), || key("id"), || "is used by an earlier lane".into())?;
+        check(l.center.is_finite(), || key("center"), || "must be a number".into())?;
+        finite_positive(l.width, &key("width"))?;
+        let to = l.to.unwrap_or(length);
+        check(within(l.from), || key("from"), || format!("must lie on the road, 0..={length}, got {}", l.from))?;
+        check(within(to), || key("to"), || format!("must lie on the road, 0..={length}, got {to}"))?;
+        check(to > l.from, || key("to"), || format!("must be greater than from ({to} <= {})", l.from))?;
+        if let Some(v) = l.speed_limit {
+            finite_positive(v, &key("speed_limit"))?;
+        }
+        let spans = |specs: &[LineSpec], side: &str| -> Result<Vec<LineSpan>, String> {
+            specs
+                .iter()
+                .enumerate()
+                .map(|(j, sp)| {
+                    let (a, b) = (sp.from.unwrap_or(l.from), sp.to.unwrap_or(to));
+                    check(b > a, || key(&format!("{side}[{j}]")), || format!("to must be greater than from ({b} <= {a})"))?;
+                    Ok(LineSpan { from: a, to: b, style: sp.style, colour: sp.colour })
+                })
+                .collect()
+        };
+        lanes.push(Lane {
+            id: l.id.clone(),
+            kind: l.kind,
+            center: l.center,
+            width: l.width,
+            from: l.from,
+            to,
+            speed_limit: l.speed_limit,
+            left_line: spans(&l.left_line, "left_line")?,
+            right_line: spans(&l.right_line, "right_line")?,
+        });
+    }
+    for (i, a) in lanes.iter().enumerate() {
+        for b in &lanes[i + 1..] {
+            let overlap_s = a.from < b.to && b.from < a.to;
+            let overlap_d = (a.center - b.center).abs() < 0.5 * (a.width + b.width) - 0.01;
+            check(!(overlap_s && overlap_d), || format!("lanes ({:?}, {:?})", a.id, b.id), || {
+                "overlap on the road: give them different centers or disjoint from..to".into()
+            })?;
+        }
+    }
+    lanes.sort_by(|a, b| a.center.total_cmp(&b.center));
+    let lane_index = |id: &str, key: String| -> Result<usize, String> {
+        lanes.iter().position(|l| l.id == id).ok_or_else(|| {
+            format!("{key}: no lane {id:?}; lanes are {}", lanes.iter().map(|l| l.id.as_str()).collect::<Vec<_>>().join(", "))
+        })
+    };
+
+    let mut speed_limits = Vec::new();
+    for (i, p) in file.speed_limits.iter().enumerate() {
+        finite_positive(p.limit, &format!("speed_limits[{i}].limit"))?;
+        check(within(p.from) && within(p.to) && p.to > p.from, || format!("speed_limits[{i}]"), || {
+            format!("from..to must be an interval on the road 0..={length}, got {}..{}", p.from, p.to)
+        })?;
+        speed_limits.push((p.from, p.to, p.limit));
+    }
+    let mut signs = Vec::new();
+    for (i, g) in file.signs.iter().enumerate() {
+        check(within(g.s), || format!("signs[{i}].s"), || format!("must lie on the road, 0..={length}, got {}", g.s))?;
+        signs.push(Sign { s: g.s, class: g.class, name: g.name.clone() });
+    }
+    let mut signals = Vec::new();
+    for (i, g) in file.signals.iter().enumerate() {
+        check(within(g.s), || format!("signals[{i}].s"), || format!("must lie on the road, 0..={length}, got {}", g.s))?;
+        for (field, v) in [("green", g.green), ("yellow", g.yellow), ("red", g.red)] {
+            finite_positive(v, &format!("signals[{i}].{field}"))?;
+        }
+        check(g.offset.is_finite(), || format!("signals[{i}].offset"), || "must be a number".into())?;
+        signals.push(Signal { s: g.s, green: g.green, yellow: g.yellow, red: g.red, offset: g.offset });
+    }
+    let mut zones = Vec::new();
+    for (i, z) in file.zones.iter().enumerate() {
+        check(within(z.from) && within(z.to) && z.to > z.from, || format!("zones[{i}]"), || {
+            format!("from..to must be an interval on the road 0..={length}, got {}..{}", z.from, z.to)
+        })?;
+        zones.push(Zone { kind: z.kind, from: z.from, to: z.to });
+    }
+    check(!file.entries.is_empty(), || "entries".into(), || "needs at least one traffic entry".into())?;
+    let mut entries = Vec::new();
+    for (i, e) in file.entries.iter().enumerate() {
+        let lane = lane_index(&e.lane, format!("entries[{i}].lane"))?;
+        check(lanes[lane].kind != LaneKind::Restricted, || format!("entries[{i}].lane"), || {
+            "traffic cannot enter on a restricted lane".into()
+        })?;
+        check(e.flow.is_finite() && e.flow >= 0.0 && e.flow <= 3600.0, || format!("entries[{i}].flow"), || {
+            format!("must be vehicles per hour in 0..=3600 for one lane, got {}", e.flow)
+        })?;
+        share(e.exit_share, &format!("entries[{i}].exit_share"))?;
+        let exit_lane = match &e.exit_lane {
+            Some(id) => {
+                let x = lane_index(id, format!("entries[{i}].exit_lane"))?;
+                check(lanes[x].kind == LaneKind::Exit, || format!("entries[{i}].exit_lane"), || {
+                    format!("lane {id:?} is not of kind \"exit\"")
+                })?;
+                Some(x)
+            }
+            None => {
+                check(e.exit_share == 0.0, || format!("entries[{i}].exit_share"), || "needs an exit_lane".into())?;
+                None
+            }
+        };
+        entries.push(Entry { lane, rate: e.flow / 3600.0, exit_lane, exit_share: e.exit_share });
+    }
+
+    let st = &file.styles;
+    for (field, v) in [("conservative", st.conservative), ("normal", st.normal), ("aggressive", st.aggressive)] {
+        share(v, &format!("styles.{field}"))?;
+    }
+    let total = st.conservative + st.normal + st.aggressive;
+    check((total - 1.0).abs() < 1e-6, || "styles".into(), || format!("conservative + normal + aggressive must be 1, got {total}"))?;
+    check((0.0..=0.5).contains(&st.variation), || "styles.variation".into(), || {
+        format!("must be between 0 and 0.5, got {}", st.variation)
+    })?;
+    let b = &file.behaviours;
+    for (field, v) in [
+        ("overtaking", b.overtaking),
+        ("cutting_in", b.cutting_in),
+        ("restricted_area", b.restricted_area),
+        ("red_light", b.red_light),
+        ("wrong_way", b.wrong_way),
+    ] {
+        check((0.0..=0.5).contains(&v), || format!("behaviours.{field}"), || {
+            format!("rare behaviours are rates between 0 and 0.5, got {v}")
+        })?;
+    }
+    let wrong_way_lanes: Vec<usize> = (0..lanes.len()).filter(|&i| lanes[i].kind == LaneKind::Restricted).collect();
+    check(b.wrong_way == 0.0 || !wrong_way_lanes.is_empty(), || "behaviours.wrong_way".into(), || {
+        "needs a lane of kind \"restricted\" (a shoulder) where wrong-way vehicles can enter".into()
+    })?;
+    let v = &file.vehicles;
+    for (field, [lo, hi]) in [("length", v.length), ("width", v.width)] {
+        check(lo.is_finite() && lo > 0.5 && hi >= lo && hi < 30.0, || format!("vehicles.{field}"), || {
+            format!("must be [min, max] metres with 0.5 < min <= max < 30, got [{lo}, {hi}]")
+        })?;
+    }
+
+    Ok(Scenario {
+        name: file.name,
+        description: file.description,
+        road: Road { reference, lanes, default_speed_limit: file.speed_limit, speed_limits, signs, signals, zones },
+        demand: Demand {
+            entries,
+            styles: file.styles,
+            behaviours: file.behaviours,
+            vehicles: file.vehicles,
+            wrong_way_lanes,
+        },
+        source: source.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtins_load_and_differ() {
+        let merge = Scenario::load("merge").unwrap();
+        let offramp = Scenario::load("offramp").unwrap();
+        assert!((merge.road.length() - 2000.0).abs() < 1e-9);
+        assert!(merge.road.lanes.iter().any(|l| l.kind == LaneKind::Acceleration));
+        assert!(merge.road.lanes.iter().any(|l| l.kind == LaneKind::Restricted));
+        assert!(offramp.road.lanes.iter().any(|l| l.kind == LaneKind::Exit));
+        assert!(!offramp.road.signals.is_empty());
+        assert_ne!(merge.source_hash(), offramp.source_hash());
+    }
+
+    fn error_of(text: &str) -> String {
+        Scenario::from_toml(text, "\"t.toml\"").unwrap_err().to_string()
+    }
+
+    const MINIMAL: &str = r#"
+name = "t"
+speed_limit = 30.0
+[[reference]]
+length = 500.0
+[[lanes]]
+id = "a"
+kind = "driving"
+center = 1.875
+[[entries]]
+lane = "a"
+flow = 1000.0
+"#;
+
+    #[test]
+    fn minimal_scenario_is_valid() {
+        let s = Scenario::from_toml(MINIMAL, "t").unwrap();
+        assert_eq!(s.road.lanes[0].to, 500.0);
+        assert_eq!(s.demand.entries[0].rate, 1000.0 / 3600.0);
+    }
+
+    #[test]
+    fn errors_name_the_file_key_and_problem() {
+        let e = error_of(&MINIMAL.replace("flow = 1000.0", "flow = 1000.0\nspeed = 3"));
+        assert!(e.contains("t.toml") && e.contains("unknown field `speed`"), "{e}");
+        let e = error_of(&MINIMAL.replace("lane = \"a\"", "lane = \"b\""));
+        assert!(e.contains("entries[0].lane: no lane \"b\"; lanes are a"), "{e}");
+        let e = error_of(&MINIMAL.replace("center = 1.875", "center = 1.875\nfrom = 400.0\nto = 100.0"));
+        assert!(e.contains("lanes[0] (\"a\").to: must be greater than from"), "{e}");
+        let e = error_of(&MINIMAL.replace("length = 500.0", "length = -5.0"));
+        assert!(e.contains("reference[0].length: must be a positive number, got -5"), "{e}");
+        let e = error_of(&format!("{MINIMAL}\n[styles]\nconservative = 0.9\n"));
+        assert!(e.contains("styles: conservative + normal + aggressive must be 1"), "{e}");
+        let e = error_of(&format!("{MINIMAL}\n[behaviours]\nwrong_way = 0.01\n"));
+        assert!(e.contains("behaviours.wrong_way: needs a lane of kind \"restricted\""), "{e}");
+        let e = error_of(&MINIMAL.replace("kind = \"driving\"", "kind = \"bus\""));
+        assert!(e.contains("unknown variant `bus`"), "{e}");
+        let e = error_of("name = ");
+        assert!(e.contains("t.toml"), "{e}");
+    }
+
+    #[test]
+    fn overlapping_lanes_are_refused() {
+        let text = MINIMAL.replace(
+            "[[entries]]",
+            "[[lanes]]\nid = \"b\"\nkind = \"driving\"\ncenter = 3.0\n[[entries]]",
+        );
+        assert!(error_of(&text).contains("lanes (\"a\", \"b\"): overlap"));
+    }
+
+    #[test]
+    fn missing_file_lists_builtins() {
+        let e = Scenario::load("/nonexistent/x.toml").unwrap_err().to_string();
+        assert!(e.contains("cannot read it") && e.contains("merge, offramp"), "{e}");
+    }
+}

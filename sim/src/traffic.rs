@@ -1,0 +1,871 @@
+//! The simulation: vehicles on a [`Road`], stepped at 10 Hz by expert drivers.
+//!
+//! One [`Simulation::step`] is: every driver decides an action from the state
+//! at the start of the step (IDM, MOBIL every second, lateral control), all
+//! vehicles move, vehicles that reached the end, took an exit, left the road
+//! or collided depart, and new vehicles enter by Poisson arrivals per entry.
+//!
+//! Neighbours come from per-lane occupancy lists sorted by `s` and rebuilt
+//! once per step; a vehicle is listed in every lane its footprint touches, so
+//! leaders, lane-change gaps, collisions and observations all read the same
+//! lists. Nothing allocates in the step
+//! once the buffers have grown.
+//!
+//! Determinism: all randomness comes from [`Rng`] streams seeded from the run
+//! seed; iteration orders are fixed, so a seed gives a bit-identical run.
+
+use crate::driver::{DriverParams, Manoeuvre, RareBehaviours, Style};
+use crate::rng::Rng;
+use crate::road::{LaneKind, Road, SignalState, LOOKAHEAD_M};
+use crate::scenario::{Demand, Scenario};
+use crate::vehicle::{Action, Motion, OrientedBox, VehicleId};
+use std::f64::consts::PI;
+
+/// Simulation step, s (design §3: 10 Hz).
+pub const DT: f64 = 0.1;
+/// Drivers reconsider lanes once a second, staggered over the steps.
+const DECISION_PERIOD_STEPS: u64 = 10;
+/// Keep-right bias of MOBIL, m/s².
+const KEEP_RIGHT_BIAS: f64 = 0.3;
+/// A lane that ends within this distance is not chosen discretionarily, m.
+const AVOID_ENDING_LANE_M: f64 = 200.0;
+/// Mandatory lane changes grow urgent over this distance before a lane end, m.
+const MANDATORY_HORIZON_M: f64 = 300.0;
+
+/// Counts of the manoeuvres a vehicle performed (ground-truth labels).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BehaviourEvents {
+    pub lane_changes: u16,
+    pub overtakes: u16,
+    pub cut_ins: u16,
+    pub restricted_entries: u16,
+    pub red_light_runs: u16,
+}
+
+#[derive(Clone, Debug)]
+pub struct Vehicle {
+    pub id: VehicleId,
+    pub style: Style,
+    pub params: DriverParams,
+    pub rare: RareBehaviours,
+    pub length: f64,
+    pub width: f64,
+    pub motion: Motion,
+    /// Lane that holds the vehicle's centre, if any.
+    pub lane: Option<usize>,
+    /// Lane being changed into.
+    pub target_lane: Option<usize>,
+    /// What it is doing this frame.
+    pub manoeuvre: Manoeuvre,
+    /// The exit lane this vehicle is routed to, if it leaves by a ramp.
+    pub exit_lane: Option<usize>,
+    pub wrong_way: bool,
+    pub entered_at: f64,
+    pub events: BehaviourEvents,
+    /// The vehicle being overtaken, until this one is back in its lane.
+    overtaking: Option<VehicleId>,
+    /// Label of the lane change in progress.
+    change_label: Manoeuvre,
+}
+
+impl Vehicle {
+    pub fn oriented_box(&self) -> OrientedBox {
+        OrientedBox {
+            s: self.motion.s,
+            d: self.motion.d,
+            heading: self.motion.heading,
+            half_length: 0.5 * self.length,
+            half_width: 0.5 * self.width,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepartureReason {
+    /// Reached the end of its route (the road end, or the start of a
+    /// restricted lane for a wrong-way vehicle).
+    ReachedEnd,
+    TookExit,
+    Collision,
+    OffRoad,
+}
+
+#[derive(Clone, Debug)]
+pub struct Departure {
+    pub vehicle: Vehicle,
+    pub time: f64,
+    pub reason: DepartureReason,
+}
+
+/// One vehicle's place in a lane's occupancy list.
+#[derive(Clone, Copy, Debug)]
+pub struct Occupant {
+    pub s: f64,
+    pub index: u32,
+}
+
+/// The nearest vehicle ahead and the bumper-to-bumper gap to it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Leader {
+    pub index: u32,
+    pub gap: f64,
+}
+
+#[derive(Clone, Debug)]
+struct EntryState {
+    lane: usize,
+    rate: f64,
+    exit_lane: Option<usize>,
+    exit_share: f64,
+    next_arrival: f64,
+    queued: u32,
+    /// The next vehicle to enter, drawn once so that waiting for space does
+    /// not re-roll it (which would bias the sizes that get in).
+    pending: Option<Vehicle>,
+    rng: Rng,
+}
+
+/// What one driver decided this step.
+#[derive(Clone, Copy, Debug)]
+struct Decision {
+    action: Action,
+    lane_change: Option<(usize, Manoeuvre)>,
+}
+
+pub struct Simulation {
+    road: Road,
+    demand: Demand,
+    time: f64,
+    steps: u64,
+    vehicles: Vec<Vehicle>,
+    occupancy: Vec<Vec<Occupant>>,
+    /// Per lane, vehicles changing into it whose footprint has not reached it
+    /// yet: a gap others may not take at the same time.
+    claims: Vec<Vec<Occupant>>,
+    leaders: Vec<Option<Leader>>,
+    decisions: Vec<Decision>,
+    departing: Vec<Option<DepartureReason>>,
+    entries: Vec<EntryState>,
+    departures: Vec<Departure>,
+    next_id: VehicleId,
+    /// Reused buffer for removing departed vehicles without reallocating.
+    spare: Vec<Vehicle>,
+}
+
+impl Simulation {
+    /// An empty road at time 0; traffic enters as the simulation steps.
+    pub fn new(scenario: &Scenario, seed: u64) -> Self {
+        let mut rng = Rng::new(seed);
+        let entries = scenario
+            .demand
+            .entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let mut entry_rng = rng.fork(i as u64);
+                let next_arrival = if e.rate > 0.0 { entry_rng.exponential(e.rate) } else { f64::INFINITY };
+                EntryState {
+                    lane: e.lane,
+                    rate: e.rate,
+                    exit_lane: e.exit_lane,
+                    exit_share: e.exit_share,
+                    next_arrival,
+                    queued: 0,
+                    pending: None,
+                    rng: entry_rng,
+                }
+            })
+            .collect();
+        Self {
+            occupancy: vec![Vec::new(); scenario.road.lanes.len()],
+            claims: vec![Vec::new(); scenario.road.lanes.len()],
+            road: scenario.road.clone(),
+            demand: scenario.demand.clone(),
+            time: 0.0,
+            steps: 0,
+            vehicles: Vec::new(),
+            leaders: Vec::new(),
+            decisions: Vec::new(),
+            departing: Vec::new(),
+            entries,
+            departures: Vec::new(),
+            next_id: 1,
+            spare: Vec::new(),
+        }
+    }
+
+    pub fn road(&self) -> &Road {
+        &self.road
+    }
+
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Vehicles on the road, in order of entry.
+    pub fn vehicles(&self) -> &[Vehicle] {
+        &self.vehicles
+    }
+
+    /// Occupancy list of a lane, sorted by `s`.
+    pub fn occupants(&self, lane: usize) -> &[Occupant] {
+        &self.occupancy[lane]
+    }
+
+    /// Leader of the vehicle at `index` in [`Self::vehicles`].
+    pub fn leader(&self, index: usize) -> Option<Leader> {
+        self.leaders[index]
+    }
+
+    /// Vehicles waiting to enter, per entry (a demand the road cannot take shows here).
+    pub fn queued(&self) -> Vec<u32> {
+        self.entries.iter().map(|e| e.queued).collect()
+    }
+
+    /// Vehicles that departed since the last call.
+    pub fn drain_departures(&mut self) -> std::vec::Drain<'_, Departure> {
+        self.departures.drain(..)
+    }
+
+    /// Advances the simulation by [`DT`].
+    pub fn step(&mut self) {
+        self.decisions.clear();
+        for i in 0..self.vehicles.len() {
+            let decision = self.decide(i);
+            self.decisions.push(decision);
+        }
+        self.departing.clear();
+        self.departing.resize(self.vehicles.len(), None);
+        for i in 0..self.vehicles.len() {
+            let Decision { action, lane_change } = self.decisions[i];
+            let leader_id = self.leaders[i].map(|l| self.vehicles[l.index as usize].id);
+            let v = &mut self.vehicles[i];
+            if let Some((target, label)) = lane_change {
+                begin_lane_change(v, target, label, leader_id);
+            }
+            let s_before = v.motion.s;
+            let curvature = self.road.reference.curvature_at(s_before);
+            v.motion.advance(action, curvature, DT);
+            self.departing[i] = settle(v, &self.road, s_before, self.time + DT);
+        }
+        self.time += DT;
+        self.steps += 1;
+        self.remove_departed();
+        self.rebuild_occupancy();
+        if self.detect_collisions() {
+            self.remove_departed();
+            self.rebuild_occupancy();
+        }
+        self.spawn_arrivals();
+        self.find_leaders();
+    }
+
+    fn decide(&self, i: usize) -> Decision {
+        let v = &self.vehicles[i];
+        let desired_speed = self.desired_speed(v);
+        let acceleration = self.car_following(i, desired_speed);
+        let decides_now = v.target_lane.is_none()
+            && !v.wrong_way
+            && self.time - v.entered_at >= ENTRY_SETTLE_S
+            && (self.steps + v.id as u64).is_multiple_of(DECISION_PERIOD_STEPS);
+        let lane_change = if decides_now { self.choose_lane(i, desired_speed, acceleration) } else { None };
+        let steer_to = lane_change.map(|(t, _)| t).or(v.target_lane).or(v.lane);
+        let yaw_rate = match steer_to {
+            Some(l) => {
+                let lane = &self.road.lanes[l];
+                steer(v, lane.center, lane.width, self.road.reference.curvature_at(v.motion.s))
+            }
+            None => steer(v, v.motion.d, 3.75, self.road.reference.curvature_at(v.motion.s)),
+        };
+        Decision { action: Action { acceleration, yaw_rate }, lane_change }
+    }
+
+    fn desired_speed(&self, v: &Vehicle) -> f64 {
+        let limit = match v.target_lane.or(v.lane) {
+            Some(l) => self.road.speed_limit(l, v.motion.s),
+            None => self.road.default_speed_limit,
+        };
+        if v.wrong_way { WRONG_WAY_SPEED_FACTOR * limit } else { limit * v.params.speed_factor }
+    }
+
+    /// IDM behind the leader, a lane end, and a red or yellow signal.
+    fn car_following(&self, i: usize, desired_speed: f64) -> f64 {
+        let v = &self.vehicles[i];
+        let (p, m) = (&v.params, &v.motion);
+        let mut a = match self.leaders[i] {
+            Some(l) => {
+                let lead = &self.vehicles[l.index as usize];
+                let direction = if v.wrong_way { -1.0 } else { 1.0 };
+                p.idm(m.speed, desired_speed, l.gap, direction * (m.speed_along() - lead.motion.speed_along()))
+            }
+            None => p.idm(m.speed, desired_speed, f64::INFINITY, 0.0),
+        };
+        if v.wrong_way {
+            return a.max(-crate::vehicle::MAX_DECELERATION);
+        }
+        let front = m.s + 0.5 * v.length;
+        let mut stop_at = |line: f64| {
+            let gap = line - front;
+            if gap > -0.5 {
+                a = a.min(p.idm(m.speed, desired_speed, gap.max(0.1), m.speed));
+            }
+        };
+        if let Some(lane) = v.lane.map(|l| &self.road.lanes[l])
+            && lane.to < self.road.length()
+            && lane.kind != LaneKind::Exit
+        {
+            // Wait short of the end, so that once a gap opens there is room
+            // to creep forward while steering out (a kinematic vehicle cannot
+            // move sideways on the spot).
+            let changing_out = v.target_lane.is_some_and(|t| self.road.lanes[t].to > lane.to);
+            stop_at(if changing_out { lane.to } else { lane.to - LANE_END_CREEP_ROOM_M });
+        }
+        if !v.rare.has(RareBehaviours::RED_LIGHT)
+            && let Some(signal) = self.road.signal_ahead(front, LOOKAHEAD_M)
+        {
+            let gap = signal.s - front;
+            match signal.state_at(self.time) {
+                SignalState::Red => stop_at(signal.s),
+                SignalState::Yellow if gap > m.speed * m.speed / (2.0 * p.comfort_decel) => stop_at(signal.s),
+                _ => {}
+            }
+        }
+        a.max(-crate::vehicle::MAX_DECELERATION)
+    }
+
+    /// Nearest vehicles ahead of and behind `s` in `lane`, with bumper gaps
+    /// measured from the vehicle at `me`, which is skipped if listed.
+    fn around_in_lane(&self, lane: usize, me: usize) -> (Option<Leader>, Option<Leader>) {
+        let v = &self.vehicles[me];
+        let list = &self.occupancy[lane];
+        let split = list.partition_point(|o| o.s < v.motion.s);
+        let gap = |o: &Occupant| {
+            let other = &self.vehicles[o.index as usize];
+            Leader { index: o.index, gap: (o.s - v.motion.s).abs() - 0.5 * (other.length + v.length) }
+        };
+        let ahead = list[split..].iter().find(|o| o.index as usize != me).map(gap);
+        let behind = list[..split].iter().rev().find(|o| o.index as usize != me).map(gap);
+        (ahead, behind)
+    }
+
+    fn idm_behind(&self, follower: usize, leader: Option<Leader>) -> f64 {
+        let f = &self.vehicles[follower];
+        let desired = self.desired_speed(f);
+        match leader {
+            Some(l) => {
+                let lead = &self.vehicles[l.index as usize];
+                f.params.idm(f.motion.speed, desired, l.gap, f.motion.speed_along() - lead.motion.speed_along())
+            }
+            None => f.params.idm(f.motion.speed, desired, f64::INFINITY, 0.0),
+        }
+    }
+
+    /// MOBIL over the lanes to the left and right, with the routing, lane-end
+    /// and rare-behaviour terms; returns the best lane and its label.
+    fn choose_lane(&self, i: usize, desired_speed: f64, acceleration: f64) -> Option<(usize, Manoeuvre)> {
+        let v = &self.vehicles[i];
+        let lane_index = v.lane?;
+        let lane = &self.road.lanes[lane_index];
+        let (s, speed) = (v.motion.s, v.motion.speed);
+        let (own_leader, own_follower) = self.around_in_lane(lane_index, i);
+        let leader_speed = own_leader.map(|l| self.vehicles[l.index as usize].motion.speed_along());
+        // A kinematic vehicle needs forward room to move sideways.
+        if speed < LANE_CHANGE_MIN_SPEED && own_leader.is_some_and(|l| l.gap < LANE_END_CREEP_ROOM_M) {
+            return None;
+        }
+        let blocked_by_slower = matches!((own_leader, leader_speed), (Some(l), Some(u)) if l.gap < 60.0 && u < speed.min(desired_speed) - 1.5);
+        let cutting_in = v.rare.has(RareBehaviours::CUTTING_IN);
+        let (min_gap, safe_decel) = if cutting_in { (0.5, 6.0) } else { (2.0, v.params.safe_decel) };
+        let mut best: Option<(f64, usize, Manoeuvre)> = None;
+        for left in [true, false] {
+            let Some(c) = self.road.neighbour(lane_index, left, s) else { continue };
+            if !self.lane_allowed(v, lane_index, c, left) {
+                continue;
+            }
+            let target = &self.road.lanes[c];
+            let claimed = self.claims[c].iter().any(|o| (o.s - s).abs() < CLAIM_CLEARANCE_M + speed);
+            if claimed {
+                continue;
+            }
+            let (new_leader, new_follower) = self.around_in_lane(c, i);
+            if new_leader.is_some_and(|l| l.gap < min_gap) || new_follower.is_some_and(|f| f.gap < min_gap) {
+                continue;
+            }
+            // The new follower's braking if we pull in front of it: the safety criterion.
+            let (new_follower_after, new_follower_before) = match new_follower {
+                Some(f) => {
+                    let fi = f.index as usize;
+                    let me_as_leader = Some(Leader { index: i as u32, gap: f.gap });
+                    let after = self.idm_behind(fi, me_as_leader);
+                    let before_gap = new_leader.map(|l| Leader { index: l.index, gap: f.gap + v.length + l.gap });
+                    (after, self.idm_behind(fi, before_gap))
+                }
+                None => (0.0, 0.0),
+            };
+            if new_follower_after < -safe_decel {
+                continue;
+            }
+            let mut own_after = self.idm_behind(i, new_leader);
+            if target.to < self.road.length() && target.kind != LaneKind::Exit {
+                own_after = own_after.min(v.params.idm(speed, desired_speed, (target.to - s).max(0.1), speed));
+            }
+            let (old_follower_after, old_follower_before) = match own_follower {
+                Some(f) => {
+                    let fi = f.index as usize;
+                    let after_gap = own_leader.map(|l| Leader { index: l.index, gap: f.gap + v.length + l.gap });
+                    (self.idm_behind(fi, after_gap), self.idm_behind(fi, Some(Leader { index: i as u32, gap: f.gap })))
+                }
+                None => (0.0, 0.0),
+            };
+            let mut incentive = own_after - acceleration
+                + v.params.politeness
+                    * ((new_follower_after - new_follower_before) + (old_follower_after - old_follower_before));
+            let threshold = v.params.change_threshold + if left { KEEP_RIGHT_BIAS } else { -KEEP_RIGHT_BIAS };
+            incentive += self.route_incentive(v, lane_index, c);
+            let mut label = if left { Manoeuvre::LaneChangeLeft } else { Manoeuvre::LaneChangeRight };
+            if target.kind == LaneKind::Restricted {
+                if !blocked_by_slower {
+                    continue;
+                }
+                incentive += 0.5;
+                label = Manoeuvre::RestrictedArea;
+            } else if lane.kind == LaneKind::Restricted {
+                incentive += 0.8;
+            } else if v.rare.has(RareBehaviours::OVERTAKING) && (v.overtaking.is_some() || (left && blocked_by_slower)) {
+                incentive += 0.7;
+                label = Manoeuvre::Overtaking;
+            } else if cutting_in && new_follower.is_some_and(|f| f.gap < 1.2 * self.vehicles[f.index as usize].motion.speed) {
+                label = Manoeuvre::CuttingIn;
+            }
+            let score = incentive - threshold;
+            if score > 0.0 && best.is_none_or(|b| score > b.0) {
+                best = Some((score, c, label));
+            }
+        }
+        best.map(|(_, c, label)| (c, label))
+    }
+
+    /// May this driver move from lane `from` into the neighbouring lane `to`?
+    fn lane_allowed(&self, v: &Vehicle, from: usize, to: usize, left: bool) -> bool {
+        let (source, target) = (&self.road.lanes[from], &self.road.lanes[to]);
+        let s = v.motion.s;
+        let kind_ok = match target.kind {
+            LaneKind::Acceleration => false,
+            LaneKind::Exit => v.exit_lane == Some(to),
+            LaneKind::Restricted => v.rare.has(RareBehaviours::RESTRICTED_AREA),
+            LaneKind::Driving => target.to >= self.road.length() || target.to - s > AVOID_ENDING_LANE_M,
+        };
+        let rule_breaking = v.rare.has(RareBehaviours::RESTRICTED_AREA)
+            && (source.kind == LaneKind::Restricted || target.kind == LaneKind::Restricted);
+        let markings_ok = source.may_cross(left, s) || rule_breaking;
+        let passed_overtaken = left
+            || match v.overtaking {
+                None => true,
+                Some(id) => self.vehicles.iter().find(|o| o.id == id).is_none_or(|o| o.motion.s < s - v.length - 10.0),
+            };
+        kind_ok && markings_ok && passed_overtaken
+    }
+
+    /// Lane-change incentive (m/s²) from the route: leave a lane that ends,
+    /// head for the exit one is routed to, leave an exit one is not.
+    fn route_incentive(&self, v: &Vehicle, from: usize, to: usize) -> f64 {
+        let (source, target) = (&self.road.lanes[from], &self.road.lanes[to]);
+        let s = v.motion.s;
+        let mut incentive = 0.0;
+        let source_ends = source.to < self.road.length() && source.kind != LaneKind::Exit;
+        if source_ends && target.to > source.to {
+            let urgency = (1.0 - (source.to - s) / MANDATORY_HORIZON_M).clamp(0.0, 1.0);
+            incentive += 1.0 + 6.0 * urgency;
+        }
+        if source.kind == LaneKind::Exit && v.exit_lane != Some(from) {
+            incentive += 2.0;
+        }
+        if let Some(exit) = v.exit_lane.map(|e| &self.road.lanes[e])
+            && exit.from - s < 600.0
+            && s < exit.to
+        {
+            let closer = (target.center - exit.center).abs() < (source.center - exit.center).abs();
+            incentive += if std::ptr::eq(target, exit) {
+                3.0
+            } else if closer {
+                1.0
+            } else {
+                -1.0
+            };
+        }
+        incentive
+    }
+
+    fn remove_departed(&mut self) {
+        if self.departing.iter().all(Option::is_none) {
+            return;
+        }
+        self.spare.clear();
+        for (v, reason) in self.vehicles.drain(..).zip(self.departing.drain(..)) {
+            match reason {
+                Some(reason) => self.departures.push(Departure { vehicle: v, time: self.time, reason }),
+                None => self.spare.push(v),
+            }
+        }
+        std::mem::swap(&mut self.vehicles, &mut self.spare);
+        self.departing.resize(self.vehicles.len(), None);
+    }
+
+    fn rebuild_occupancy(&mut self) {
+        for list in self.occupancy.iter_mut().chain(self.claims.iter_mut()) {
+            list.clear();
+        }
+        for (index, v) in self.vehicles.iter().enumerate() {
+            let (s, d) = (v.motion.s, v.motion.d);
+            let half = v.oriented_box().lateral_half_extent();
+            let occupant = Occupant { s, index: index as u32 };
+            for (l, lane) in self.road.lanes.iter().enumerate() {
+                if lane.exists_at(s) && (d - lane.center).abs() < half + 0.5 * lane.width {
+                    self.occupancy[l].push(occupant);
+                } else if v.target_lane == Some(l) {
+                    self.claims[l].push(occupant);
+                }
+            }
+        }
+        // Vehicles keep their order from step to step, so the lists are
+        // nearly sorted and the adaptive stable sort runs in about linear time.
+        for list in &mut self.occupancy {
+            list.sort_by(|a, b| a.s.total_cmp(&b.s));
+        }
+    }
+
+    /// Marks every pair of nearby vehicles whose boxes overlap; true if any.
+    fn detect_collisions(&mut self) -> bool {
+        let mut any = false;
+        for list in &self.occupancy {
+            for (j, a) in list.iter().enumerate() {
+                let va = &self.vehicles[a.index as usize];
+                for b in &list[j + 1..] {
+                    let vb = &self.vehicles[b.index as usize];
+                    if b.s - a.s > 0.5 * (va.length + vb.length) {
+                        break;
+                    }
+                    if va.oriented_box().overlaps(&vb.oriented_box()) {
+                        self.departing[a.index as usize] = Some(DepartureReason::Collision);
+                        self.departing[b.index as usize] = Some(DepartureReason::Collision);
+                        any = true;
+                    }
+                }
+            }
+        }
+        any
+    }
+
+    /// Each vehicle's leader: the nearest vehicle ahead in the lanes it
+    /// touches whose footprint overlaps its own across the road (a car merely
+    /// beside the path, e.g. in the lane one is leaving, is not followed).
+    fn find_leaders(&mut self) {
+        const LOOK_PAST: usize = 4;
+        self.leaders.clear();
+        self.leaders.resize(self.vehicles.len(), None);
+        let closer = |slot: &mut Option<Leader>, candidate: Leader| {
+            if slot.is_none_or(|l| candidate.gap < l.gap) {
+                *slot = Some(candidate);
+            }
+        };
+        let vehicles = &self.vehicles;
+        let in_path = |a: &Vehicle, b: &Vehicle| {
+            let reach = a.oriented_box().lateral_half_extent() + b.oriented_box().lateral_half_extent();
+            (a.motion.d - b.motion.d).abs() < reach + PATH_MARGIN_M
+        };
+        for list in &self.occupancy {
+            for (j, a) in list.iter().enumerate() {
+                let va = &vehicles[a.index as usize];
+                let gap = |b: &Occupant| (b.s - a.s).abs() - 0.5 * (va.length + vehicles[b.index as usize].length);
+                let (ahead, behind) = (&list[j + 1..], &list[..j]);
+                let leader = if va.wrong_way {
+                    behind.iter().rev().take(LOOK_PAST).find(|b| in_path(va, &vehicles[b.index as usize]))
+                } else {
+                    ahead.iter().take(LOOK_PAST).find(|b| in_path(va, &vehicles[b.index as usize]))
+                };
+                if let Some(b) = leader {
+                    closer(&mut self.leaders[a.index as usize], Leader { index: b.index, gap: gap(b) });
+                }
+            }
+        }
+    }
+
+    fn spawn_arrivals(&mut self) {
+        for e in 0..self.entries.len() {
+            let entry = &mut self.entries[e];
+            while entry.next_arrival <= self.time {
+                entry.queued += 1;
+                entry.next_arrival += entry.rng.exponential(entry.rate);
+            }
+            if entry.queued == 0 {
+                continue;
+            }
+            let vehicle = match entry.pending.take() {
+                Some(v) => v,
+                None => {
+                    let id = self.next_id;
+                    self.next_id += 1;
+                    sample_vehicle(&self.demand, entry, id, self.time)
+                }
+            };
+            match self.try_insert(vehicle, e) {
+                Ok(()) => self.entries[e].queued -= 1,
+                Err(vehicle) => self.entries[e].pending = Some(vehicle),
+            }
+        }
+    }
+
+    /// Places a new vehicle at its entry (or, driving the wrong way, at the
+    /// far end of a restricted lane) if there is room; gives it back if not.
+    fn try_insert(&mut self, mut v: Vehicle, entry: usize) -> Result<(), Vehicle> {
+        let lane_index = if v.wrong_way {
+            let lanes = &self.demand.wrong_way_lanes;
+            lanes[v.id as usize % lanes.len()]
+        } else {
+            self.entries[entry].lane
+        };
+        let lane = &self.road.lanes[lane_index];
+        let limit = self.road.speed_limit(lane_index, if v.wrong_way { lane.to } else { lane.from });
+        let list = &self.occupancy[lane_index];
+        let (s, heading, speed) = if v.wrong_way {
+            let s = lane.to - 0.5 * v.length - 1.0;
+            if list.last().is_some_and(|o| o.s > s - WRONG_WAY_CLEARANCE_M) {
+                return Err(v);
+            }
+            (s, PI, WRONG_WAY_SPEED_FACTOR * limit)
+        } else {
+            let s = lane.from + 0.5 * v.length;
+            let desired = limit * v.params.speed_factor;
+            let split = list.partition_point(|o| o.s < s);
+            if list[..split].last().is_some_and(|o| s - o.s - 0.5 * (v.length + self.vehicles[o.index as usize].length) < 1.0) {
+                return Err(v);
+            }
+            // Enter at the speed the gap allows (IDM equilibrium at a shortened
+            // time gap), and never slower than the vehicle ahead: a slow insertion
+            // would start a platoon of ever slower entries at a busy entry.
+            let speed = match list.get(split) {
+                None => desired,
+                Some(o) => {
+                    let ahead = &self.vehicles[o.index as usize];
+                    let gap = o.s - s - 0.5 * (v.length + ahead.length);
+                    let allowed = (gap - v.params.min_gap) / (INSERTION_TIME_GAP_SHARE * v.params.time_gap);
+                    let speed = desired.min(allowed);
+                    if gap < v.params.min_gap || speed < desired.min(ahead.motion.speed_along()) - 1.0 {
+                        return Err(v);
+                    }
+                    speed
+                }
+            };
+            (s, 0.0, speed)
+        };
+        v.motion = Motion { s, d: lane.center, heading, speed, acceleration: 0.0, yaw_rate: 0.0 };
+        v.lane = Some(lane_index);
+        v.entered_at = self.time;
+        v.manoeuvre = if v.wrong_way { Manoeuvre::WrongWay } else { Manoeuvre::LaneKeeping };
+        let index = self.vehicles.len() as u32;
+        let list = &mut self.occupancy[lane_index];
+        let at = list.partition_point(|o| o.s < s);
+        list.insert(at, Occupant { s, index });
+        self.vehicles.push(v);
+        Ok(())
+    }
+}
+
+/// Wrong-way drivers crawl at this share of the limit.
+const WRONG_WAY_SPEED_FACTOR: f64 = 0.4;
+/// A wrong-way vehicle enters only if its lane's far end is clear this far, m.
+const WRONG_WAY_CLEARANCE_M: f64 = 80.0;
+/// New vehicles enter with this share of their desired time gap (1: the IDM
+/// equilibrium, so they do not brake on entry).
+const INSERTION_TIME_GAP_SHARE: f64 = 1.0;
+/// Time constant of the heading controller, s.
+const HEADING_TIME_CONSTANT: f64 = 0.4;
+/// Largest heading a driver takes relative to the lane, as its sine.
+const MAX_LANE_CHANGE_HEADING_SIN: f64 = 0.35;
+/// A lane change is not begun toward a gap that another vehicle is already
+/// changing into within this distance plus one second of travel, m.
+const CLAIM_CLEARANCE_M: f64 = 15.0;
+/// Drivers wait this far before the end of a lane they must leave, m: the
+/// forward distance a lane change needs at the largest lane-change heading.
+const LANE_END_CREEP_ROOM_M: f64 = 12.0;
+/// Lateral clearance below which a vehicle ahead counts as in one's path, m.
+const PATH_MARGIN_M: f64 = 0.3;
+/// Below this speed (m/s) a lane change is neither begun without forward
+/// room nor continued while the vehicle is still in its old lane.
+const LANE_CHANGE_MIN_SPEED: f64 = 1.0;
+/// New vehicles drive this long before they consider changing lanes, s: the
+/// entry is a boundary of the modelled road, where traffic arrives sorted.
+const ENTRY_SETTLE_S: f64 = 4.0;
+/// A lane change is complete this close to the target lane's centre, m.
+const LANE_CHANGE_DONE_M: f64 = 0.15;
+
+fn begin_lane_change(v: &mut Vehicle, target: usize, label: Manoeuvre, leader: Option<VehicleId>) {
+    v.target_lane = Some(target);
+    v.change_label = label;
+    v.events.lane_changes += 1;
+    match label {
+        Manoeuvre::CuttingIn => v.events.cut_ins += 1,
+        Manoeuvre::RestrictedArea => v.events.restricted_entries += 1,
+        Manoeuvre::Overtaking if v.overtaking.is_none() => v.overtaking = leader,
+        _ => {}
+    }
+}
+
+/// Yaw rate that steers toward lateral position `target_d`: a lateral speed
+/// proportional to the error, bounded by the driver's lane-change time, turned
+/// into a heading and tracked with a first-order heading controller.
+fn steer(v: &Vehicle, target_d: f64, lane_width: f64, curvature: f64) -> f64 {
+    let m = &v.motion;
+    let change_time = v.params.lane_change_time;
+    let max_lateral_speed = 1.6 * lane_width / change_time;
+    let lateral_speed = ((target_d - m.d) / (0.25 * change_time)).clamp(-max_lateral_speed, max_lateral_speed);
+    let sine = if m.speed > 0.5 {
+        (lateral_speed / m.speed).clamp(-MAX_LANE_CHANGE_HEADING_SIN, MAX_LANE_CHANGE_HEADING_SIN)
+    } else {
+        0.0
+    };
+    let target_heading = if v.wrong_way { PI - sine.asin() } else { sine.asin() };
+    let error = (target_heading - m.heading + PI).rem_euclid(2.0 * PI) - PI;
+    let s_dot = m.speed * m.heading.cos() / (1.0 - curvature * m.d);
+    curvature * s_dot + error / HEADING_TIME_CONSTANT
+}
+
+/// After a vehicle moved: lane bookkeeping, labels, and whether it departs.
+fn settle(v: &mut Vehicle, road: &Road, s_before: f64, time: f64) -> Option<DepartureReason> {
+    let (s, d) = (v.motion.s, v.motion.d);
+    let half_length = 0.5 * v.length;
+    let mut ran_red = false;
+    if !v.wrong_way {
+        let crossed = road.signals.iter().find(|g| s_before + half_length < g.s && s + half_length >= g.s);
+        if crossed.is_some_and(|g| g.state_at(time) == SignalState::Red) {
+            v.events.red_light_runs += 1;
+            ran_red = true;
+        }
+    }
+    let previous_lane = v.lane.map(|l| &road.lanes[l]);
+    let reason = if !v.wrong_way && s > road.length() {
+        Some(DepartureReason::ReachedEnd)
+    } else if previous_lane.is_some_and(|l| l.kind == LaneKind::Exit && s >= l.to) {
+        Some(DepartureReason::TookExit)
+    } else if v.wrong_way && previous_lane.is_some_and(|l| s < l.from) {
+        Some(DepartureReason::ReachedEnd)
+    } else if is_off_road(road, v) {
+        Some(DepartureReason::OffRoad)
+    } else {
+        None
+    };
+    if reason.is_some() {
+        return reason;
+    }
+    v.lane = road.lane_at(s, d).or(v.lane);
+    // Give up a lane change that stalled before reaching the new lane, so a
+    // stopped vehicle never blocks two lanes.
+    if v.target_lane.is_some_and(|t| v.lane != Some(t)) && v.motion.speed < LANE_CHANGE_MIN_SPEED {
+        v.target_lane = None;
+    }
+    if let Some(t) = v.target_lane
+        && (d - road.lanes[t].center).abs() < LANE_CHANGE_DONE_M
+    {
+        v.lane = Some(t);
+        v.target_lane = None;
+        let returning = v.change_label == Manoeuvre::Overtaking && road.lanes[t].center < v.motion.d + 1e-9 && v.overtaking.is_some();
+        if returning && v.events.lane_changes >= 2 {
+            v.overtaking = None;
+            v.events.overtakes += 1;
+        }
+    }
+    let in_restricted = v.lane.is_some_and(|l| road.lanes[l].kind == LaneKind::Restricted);
+    v.manoeuvre = if v.wrong_way {
+        Manoeuvre::WrongWay
+    } else if ran_red {
+        Manoeuvre::RunningRedLight
+    } else if in_restricted {
+        Manoeuvre::RestrictedArea
+    } else if v.target_lane.is_some() {
+        v.change_label
+    } else if v.overtaking.is_some() {
+        Manoeuvre::Overtaking
+    } else {
+        Manoeuvre::LaneKeeping
+    };
+    None
+}
+
+/// Has the vehicle's footprint left the drivable area (beyond a tolerance
+/// of wheels over the edge line)?
+fn is_off_road(road: &Road, v: &Vehicle) -> bool {
+    const TOLERANCE_M: f64 = 0.5;
+    let (s, d) = (v.motion.s, v.motion.d);
+    let half = v.oriented_box().lateral_half_extent();
+    if let Some(lane) = v.lane.map(|l| &road.lanes[l])
+        && lane.exists_at(s)
+        && (d - lane.center).abs() + half <= 0.5 * lane.width
+    {
+        return false;
+    }
+    match road.drivable_interval(s, d) {
+        None => true,
+        Some((lo, hi)) => d - half < lo - TOLERANCE_M || d + half > hi + TOLERANCE_M,
+    }
+}
+
+fn sample_vehicle(demand: &Demand, entry: &mut EntryState, id: VehicleId, time: f64) -> Vehicle {
+    let rng = &mut entry.rng;
+    let mix = &demand.styles;
+    let u = rng.uniform();
+    let style = if u < mix.conservative {
+        Style::Conservative
+    } else if u < mix.conservative + mix.normal {
+        Style::Normal
+    } else {
+        Style::Aggressive
+    };
+    let params = DriverParams::sample(style, mix.variation, rng);
+    let size = &demand.vehicles;
+    let length = size.length[0] + (size.length[1] - size.length[0]) * rng.uniform();
+    let width = size.width[0] + (size.width[1] - size.width[0]) * rng.uniform();
+    // Rare behaviours keep their configured overall rate while leaning toward aggressive styles.
+    let mean_weight = Style::ALL
+        .iter()
+        .zip([mix.conservative, mix.normal, mix.aggressive])
+        .map(|(s, share)| s.rare_behaviour_weight() * share)
+        .sum::<f64>();
+    let lean = style.rare_behaviour_weight() / mean_weight;
+    let b = &demand.behaviours;
+    let mut rare = 0u8;
+    for (bit, rate) in [
+        (RareBehaviours::OVERTAKING, b.overtaking),
+        (RareBehaviours::CUTTING_IN, b.cutting_in),
+        (RareBehaviours::RESTRICTED_AREA, b.restricted_area),
+        (RareBehaviours::RED_LIGHT, b.red_light),
+        (RareBehaviours::WRONG_WAY, b.wrong_way),
+    ] {
+        if rng.chance((rate * lean).min(1.0)) {
+            rare |= bit;
+        }
+    }
+    let rare = RareBehaviours(rare);
+    let exit_lane = entry.exit_lane.filter(|_| rng.chance(entry.exit_share));
+    Vehicle {
+        id,
+        style,
+        params,
+        rare,
+        length,
+        width,
+        motion: Motion::default(),
+        lane: None,
+        target_lane: None,
+        manoeuvre: Manoeuvre::LaneKeeping,
+        exit_lane,
+        wrong_way: rare.has(RareBehaviours::WRONG_WAY),
+        entered_at: time,
+        events: BehaviourEvents::default(),
+        overtaking: None,
+        change_label: Manoeuvre::LaneKeeping,
+    }
+}

@@ -42,8 +42,9 @@ ACCEL_LANE_TO_M = 900.0  # the acceleration lane ends here (forced merge)
 RAMP_LENGTH_M = 150.0
 RAMP_SPEED_MPS = 22.22
 # The restricted emergency shoulder (s = 1000..2000) carries no traffic: not modelled.
-MAIN_FLOW_VPH = 4800.0  # spread evenly over the main lanes
-RAMP_FLOW_VPH = 800.0
+# Demand defaults; `cusgail bench sim` passes the scenario's own flows.
+MAIN_FLOW_VPH = 4200.0  # spread evenly over the main lanes
+RAMP_FLOW_VPH = 600.0
 VEHICLE = {"length": "4.5", "width": "1.8", "maxSpeed": "40", "decel": "3", "sigma": "0"}
 ACCEL_VALUES = (1.5, 1.625, 1.75, 1.875, 2.0)  # accel spread 1.5..2.0 m/s^2
 STEP_LENGTH_S = 0.1
@@ -142,7 +143,7 @@ def build_network(workdir, netconvert):
     return net
 
 
-def write_routes(workdir, end_s):
+def write_routes(workdir, end_s, main_flow_vph, ramp_flow_vph):
     """Write the vehicle types and the Poisson main/ramp flows; return the file path."""
     types = [("vType", {"id": f"car{i}", "accel": f"{a}", "carFollowModel": "IDM", **VEHICLE}, [])
              for i, a in enumerate(ACCEL_VALUES)]
@@ -154,10 +155,10 @@ def write_routes(workdir, end_s):
     # vehicles); "avg" inserts at the lane's current mean speed and meets the demand.
     common = {"type": "car", "begin": "0", "end": f"{end_s}", "departSpeed": "avg"}
     flows = [("flow", {"id": f"main{lane}", "route": "main", "departLane": str(lane),
-                       "period": f"exp({MAIN_FLOW_VPH / MAIN_LANES / 3600:.6f})", **common}, [])
+                       "period": f"exp({main_flow_vph / MAIN_LANES / 3600:.6f})", **common}, [])
              for lane in range(MAIN_LANES)]
     flows.append(("flow", {"id": "ramp", "route": "onramp", "departLane": "0",
-                           "period": f"exp({RAMP_FLOW_VPH / 3600:.6f})", **common}, []))
+                           "period": f"exp({ramp_flow_vph / 3600:.6f})", **common}, []))
     path = workdir / "merge.rou.xml"
     write_xml(path, "routes", types + [distribution] + routes + flows)
     return path
@@ -201,7 +202,7 @@ def run(args, workdir):
         fail(f"sumo/netconvert not found in {bin_dir}")
     end_s = args.warmup_s + args.measure_s
     net = build_network(workdir, str(netconvert))
-    routes = write_routes(workdir, end_s)
+    routes = write_routes(workdir, end_s, args.main_flow_vph, args.ramp_flow_vph)
     summary = workdir / "summary.xml"
     result = subprocess.run([str(sumo_bin), "--net-file", net.name, "--route-files", routes.name,
                              "--begin", "0", "--end", f"{end_s}", "--step-length", f"{STEP_LENGTH_S}",
@@ -231,6 +232,8 @@ def main():
     parser.add_argument("--warmup-s", type=float, default=120.0, help="simulated warm-up seconds")
     parser.add_argument("--measure-s", type=float, default=300.0, help="simulated measured seconds")
     parser.add_argument("--seed", type=int, default=1, help="SUMO random seed")
+    parser.add_argument("--main-flow-vph", type=float, default=MAIN_FLOW_VPH, help="main-road demand, all lanes")
+    parser.add_argument("--ramp-flow-vph", type=float, default=RAMP_FLOW_VPH, help="on-ramp demand")
     parser.add_argument("--workdir", type=Path,
                         help="work directory, never deleted (default: a temporary one)")
     parser.add_argument("--keep", action="store_true", help="keep the temporary work directory")

@@ -1,1 +1,55 @@
-pub fn placeholder() {}
+//! `cusgail-dataset`: expert trajectory data sets as MCAP files.
+//!
+//! A data set is one MCAP file with protobuf channels whose schemas are the
+//! messages of `proto/` (embedded, so any MCAP reader decodes them):
+//!
+//! | topic | message | when |
+//! |---|---|---|
+//! | [`topics::DATASET`] | `cusgail.v1.DatasetInfo` | once, first |
+//! | [`topics::FRAMES`] | `cusgail.v1.Frame` | every step (10 Hz) |
+//! | [`topics::VEHICLES`] | `cusgail.v1.VehicleInfo` | when a vehicle leaves, or at the end |
+//! | [`topics::SCENE`] | `foxglove.SceneUpdate` | the road once, then the traffic every step |
+//!
+//! [`generate()`] records the built-in expert drivers on a scenario;
+//! [`read()`] loads and checks a file; [`Summary`] describes one.
+//! Writes are atomic (temporary file, then rename), so an existing file is
+//! never left half-written.
+
+mod generate;
+mod read;
+mod scene;
+mod summary;
+mod write;
+
+pub use generate::{GenerateOptions, generate};
+pub use read::{Dataset, read};
+pub use summary::{Distribution, Summary};
+
+/// MCAP topics of a data set.
+pub mod topics {
+    pub const DATASET: &str = "/cusgail/dataset";
+    pub const FRAMES: &str = "/cusgail/frames";
+    pub const VEHICLES: &str = "/cusgail/vehicles";
+    pub const SCENE: &str = "/foxglove/scene";
+}
+
+/// Version of the layout above; readers refuse other versions.
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error("{path}: not a readable MCAP data set: {message}")]
+    Format { path: String, message: String },
+}
+
+impl DatasetError {
+    fn io(path: &std::path::Path, e: impl std::fmt::Display) -> Self {
+        Self::Io { path: path.display().to_string(), message: e.to_string() }
+    }
+
+    fn format(path: &std::path::Path, e: impl std::fmt::Display) -> Self {
+        Self::Format { path: path.display().to_string(), message: e.to_string() }
+    }
+}

@@ -1,1 +1,55 @@
-pub fn placeholder() {}
+//! `cusgail-proto`: the one wire contract of Cusgail.
+//!
+//! Everything that crosses a process boundary or lands in a file is a message
+//! defined in `proto/**/*.proto` and generated here at build time (pure Rust,
+//! no `protoc`). No other crate defines a wire or file format of its own.
+//!
+//! [`DESCRIPTORS`] is the encoded `FileDescriptorSet` of all files: MCAP
+//! writers embed it as the schema of their protobuf channels, so any reader
+//! (Foxglove, the Python `mcap-protobuf-support` decoder) can decode them.
+
+/// Cusgail's own messages, version 1.
+pub mod cusgail {
+    pub mod v1 {
+        include!(concat!(env!("OUT_DIR"), "/cusgail.v1.rs"));
+    }
+}
+
+/// The subset of Foxglove's scene schema used for recordings.
+pub mod foxglove {
+    include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+}
+
+pub use prost;
+pub use prost_types;
+
+/// Encoded `google.protobuf.FileDescriptorSet` of every `.proto` above
+/// (including the well-known types they import).
+pub const DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptors.bin"));
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    #[test]
+    fn descriptor_set_names_every_message_we_write() {
+        let set = prost_types::FileDescriptorSet::decode(DESCRIPTORS).unwrap();
+        let names: Vec<String> = set
+            .file
+            .iter()
+            .flat_map(|f| f.message_type.iter().map(move |m| format!("{}.{}", f.package(), m.name())))
+            .collect();
+        for wanted in ["cusgail.v1.Frame", "cusgail.v1.DatasetInfo", "cusgail.v1.VehicleInfo", "foxglove.SceneUpdate"] {
+            assert!(names.iter().any(|n| n == wanted), "{wanted} missing from {names:?}");
+        }
+        assert!(set.file.iter().any(|f| f.name() == "google/protobuf/timestamp.proto"));
+    }
+
+    #[test]
+    fn frames_round_trip() {
+        let frame = cusgail::v1::Frame { index: 3, time: 0.3, vehicle_id: vec![1, 2], s: vec![1.0, 2.0], ..Default::default() };
+        let back = cusgail::v1::Frame::decode(frame.encode_to_vec().as_slice()).unwrap();
+        assert_eq!(back, frame);
+    }
+}

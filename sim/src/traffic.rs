@@ -132,6 +132,7 @@ struct Decision {
     lane_change: Option<(usize, Manoeuvre)>,
 }
 
+#[derive(Clone)]
 pub struct Simulation {
     road: Road,
     demand: Demand,

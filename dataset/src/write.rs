@@ -1,0 +1,97 @@
+//! Atomic MCAP writing with the data-set channels.
+
+use crate::{DatasetError, topics};
+use cusgail_proto::DESCRIPTORS;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// Channel ids of the data-set topics.
+pub(crate) struct Channels {
+    pub dataset: u16,
+    pub frames: u16,
+    pub vehicles: u16,
+    pub scene: u16,
+}
+
+/// Writes into `<dest>.tmp` and renames onto `dest` only in [`Self::finish`];
+/// dropped unfinished, it removes the temporary file.
+pub(crate) struct DatasetWriter {
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    temporary: PathBuf,
+    destination: PathBuf,
+    pub channels: Channels,
+    sequence: u32,
+    buffer: Vec<u8>,
+}
+
+impl DatasetWriter {
+    pub fn create(destination: &Path) -> Result<Self, DatasetError> {
+        let mut name = destination.file_name().ok_or_else(|| DatasetError::io(destination, "is not a file path"))?.to_owned();
+        name.push(".tmp");
+        let temporary = destination.with_file_name(name);
+        let file = File::create(&temporary).map_err(|e| DatasetError::io(&temporary, format!("cannot create: {e}")))?;
+        // Single-threaded compression and a fixed library string: the same
+        // seed must give the same bytes on every machine.
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .profile("cusgail")
+            .library(concat!("cusgail-dataset ", env!("CARGO_PKG_VERSION")));
+        let mut writer = options.create(BufWriter::new(file)).map_err(|e| DatasetError::io(&temporary, e))?;
+        let no_metadata = BTreeMap::new();
+        let mut channel = |topic: &str, message: &str| -> Result<u16, mcap::McapError> {
+            let schema = writer.add_schema(message, "protobuf", DESCRIPTORS)?;
+            writer.add_channel(schema, topic, "protobuf", &no_metadata)
+        };
+        let channels = (|| {
+            Ok::<_, mcap::McapError>(Channels {
+                dataset: channel(topics::DATASET, "cusgail.v1.DatasetInfo")?,
+                frames: channel(topics::FRAMES, "cusgail.v1.Frame")?,
+                vehicles: channel(topics::VEHICLES, "cusgail.v1.VehicleInfo")?,
+                scene: channel(topics::SCENE, "foxglove.SceneUpdate")?,
+            })
+        })()
+        .map_err(|e| DatasetError::io(&temporary, e))?;
+        Ok(Self {
+            writer: Some(writer),
+            temporary,
+            destination: destination.to_path_buf(),
+            channels,
+            sequence: 0,
+            buffer: Vec::new(),
+        })
+    }
+
+    /// Writes one message stamped with simulation time `time` (s).
+    pub fn write(&mut self, channel: u16, time: f64, message: &impl prost::Message) -> Result<(), DatasetError> {
+        self.buffer.clear();
+        message.encode(&mut self.buffer).expect("a Vec grows as needed");
+        let nanos = (time * 1e9).round() as u64;
+        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: nanos, publish_time: nanos };
+        self.sequence += 1;
+        let writer = self.writer.as_mut().expect("writer is open until finish");
+        writer.write_to_known_channel(&header, &self.buffer).map_err(|e| DatasetError::io(&self.temporary, e))
+    }
+
+    /// Completes the file and moves it into place.
+    pub fn finish(mut self) -> Result<(), DatasetError> {
+        let mut writer = self.writer.take().expect("finish is called once");
+        writer.finish().map_err(|e| DatasetError::io(&self.temporary, e))?;
+        let file = writer.into_inner().into_inner().map_err(|e| DatasetError::io(&self.temporary, e.error()))?;
+        file.sync_all().map_err(|e| DatasetError::io(&self.temporary, e))?;
+        std::fs::rename(&self.temporary, &self.destination)
+            .map_err(|e| DatasetError::io(&self.destination, format!("cannot move the finished file into place: {e}")))
+    }
+}
+
+impl Drop for DatasetWriter {
+    fn drop(&mut self) {
+        if let Some(writer) = self.writer.take() {
+            // Unfinished: never leave a partial file behind (the destination is untouched).
+            drop(writer);
+            let _ = std::fs::remove_file(&self.temporary);
+        }
+    }
+}

@@ -1,0 +1,19 @@
+//! Compiles `proto/**/*.proto` in pure Rust (protox: no protoc needed) and
+//! keeps the descriptor set, which MCAP files embed as their schemas.
+
+use prost::Message;
+use std::path::PathBuf;
+
+const PROTOS: &[&str] = &["cusgail/v1/observation.proto", "cusgail/v1/dataset.proto", "foxglove/scene.proto"];
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?);
+    for proto in PROTOS {
+        println!("cargo:rerun-if-changed={}", root.join(proto).display());
+    }
+    let descriptors = protox::compile(PROTOS, [&root])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(out.join("descriptors.bin"), descriptors.encode_to_vec())?;
+    tonic_prost_build::configure().build_client(false).build_server(false).compile_fds(descriptors)?;
+    Ok(())
+}

@@ -75,16 +75,17 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
 
     let speed: Vec<f64> = (0..n).map(|t| segment_speed[t.saturating_sub(1)]).collect();
     let heading: Vec<f64> = (0..n).map(|t| heading_of_segment[t.min(n - 2)]).collect();
+    // Interior differences exist for 3+ samples; the ends repeat their neighbour.
     let acceleration: Vec<f64> = (0..n)
         .map(|t| {
-            let t = t.clamp(1, n - 2).min(segment_speed.len() - 1);
-            if t == 0 { 0.0 } else { (segment_speed[t] - segment_speed[t - 1]) / dt }
+            let t = t.clamp(1, n.saturating_sub(2).max(1));
+            if n < 3 { 0.0 } else { (segment_speed[t] - segment_speed[t - 1]) / dt }
         })
         .collect();
     let yaw_rate: Vec<f64> = (0..n)
         .map(|t| {
-            let t = t.min(heading_of_segment.len().saturating_sub(2));
-            if heading_of_segment.len() < 2 { 0.0 } else { (heading_of_segment[t + 1] - heading_of_segment[t]) / dt }
+            let t = t.min(n.saturating_sub(3));
+            if n < 3 { 0.0 } else { (heading_of_segment[t + 1] - heading_of_segment[t]) / dt }
         })
         .collect();
     DerivedMotion { speed, heading, acceleration, yaw_rate }
@@ -185,5 +186,10 @@ mod tests {
         assert!(m.heading.iter().all(|h| (h - std::f64::consts::FRAC_PI_2).abs() < 1e-12));
         assert!(m.yaw_rate.iter().all(|w| w.abs() < 1e-12));
         assert_eq!(derive(&[[1.0, 2.0]], 0.1, 1), DerivedMotion { speed: vec![0.0], heading: vec![0.0], acceleration: vec![0.0], yaw_rate: vec![0.0] });
+        // Two samples: a speed but no second difference; three: one of each.
+        let two = derive(&[[0.0, 0.0], [1.0, 0.0]], 0.1, 0);
+        assert_eq!((two.speed, two.acceleration), (vec![10.0, 10.0], vec![0.0, 0.0]));
+        let three = derive(&[[0.0, 0.0], [1.0, 0.0], [3.0, 0.0]], 0.1, 0);
+        assert_eq!(three.acceleration, vec![100.0, 100.0, 100.0]); // (20 − 10 m/s) / 0.1 s
     }
 }

@@ -1,0 +1,135 @@
+//! Process-level tests of the `cusgail` binary: data generation, its
+//! determinism, the official Python MCAP readers, and clear errors on bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn cusgail(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cusgail")).args(args).output().expect("the cusgail binary runs")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Generates `minutes` of a scenario with a short warm-up; panics with the
+/// command's stderr if it fails.
+fn generate(dir: &Path, name: &str, scenario: &str, seed: u64, minutes: f64) -> PathBuf {
+    let out = dir.join(name);
+    let output = cusgail(&[
+        "data", "generate", "--scenario", scenario, "--minutes", &minutes.to_string(), "--seed", &seed.to_string(),
+        "--warmup-s", "30", "--out", out.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "generate failed: {}", stderr(&output));
+    out
+}
+
+fn info_json(file: &Path) -> serde_json::Value {
+    let output = cusgail(&["data", "info", "--json", file.to_str().unwrap()]);
+    assert!(output.status.success(), "info failed: {}", stderr(&output));
+    serde_json::from_slice(&output.stdout).expect("info --json prints JSON")
+}
+
+#[test]
+fn same_seed_gives_identical_bytes_and_another_seed_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = std::fs::read(generate(dir.path(), "a.mcap", "merge", 11, 1.0)).unwrap();
+    let b = std::fs::read(generate(dir.path(), "b.mcap", "merge", 11, 1.0)).unwrap();
+    let c = std::fs::read(generate(dir.path(), "c.mcap", "merge", 12, 1.0)).unwrap();
+    assert!(a == b, "same seed, different bytes ({} vs {} bytes)", a.len(), b.len());
+    assert!(a != c, "different seeds gave the same bytes");
+}
+
+#[test]
+fn info_describes_a_generated_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = generate(dir.path(), "offramp.mcap", "offramp", 3, 2.0);
+    let info = info_json(&file);
+    assert_eq!(info["scenario"], "offramp");
+    assert_eq!(info["frames"], 1200);
+    assert!((info["minutes"].as_f64().unwrap() - 2.0).abs() < 1e-6);
+    let vehicles = info["vehicles"].as_u64().unwrap();
+    assert!(vehicles > 50, "two minutes of traffic: {vehicles} vehicles");
+    let styles: u64 = info["styles"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(styles, vehicles);
+    let speed = &info["speed"];
+    assert!(speed["mean"].as_f64().unwrap() > 5.0 && speed["p95"].as_f64().unwrap() < 40.0, "{speed}");
+    assert!(info["time_headway"]["count"].as_u64().unwrap() > 1000);
+    assert!(info["departures"]["took_exit"].as_u64().unwrap() > 0, "the off-ramp is used");
+    let table = cusgail(&["data", "info", file.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&table.stdout).contains("time headway (s)"));
+}
+
+/// The official readers from PyPI (`mcap`, `mcap-protobuf-support`,
+/// `foxglove-schemas-protobuf`) decode what we write. They come with the
+/// project's Python environment (`scripts/setup.sh`).
+#[test]
+fn official_python_readers_decode_the_file() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let python = std::env::var_os("CUSGAIL_PYTHON").map(PathBuf::from).unwrap_or_else(|| repo.join(".venv/bin/python"));
+    assert!(python.exists(), "{} is missing: run scripts/setup.sh (it installs python/requirements.txt)", python.display());
+    let dir = tempfile::tempdir().unwrap();
+    let file = generate(dir.path(), "m.mcap", "merge", 2, 0.5);
+    let output = Command::new(&python).arg(repo.join("python/check_dataset.py")).arg(&file).output().unwrap();
+    assert!(output.status.success(), "python reader failed: {}", stderr(&output));
+    let read: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let info = info_json(&file);
+    assert_eq!(read["topics"]["/cusgail/frames"], 300);
+    assert_eq!(read["topics"]["/cusgail/vehicles"], info["vehicles"]);
+    assert_eq!(read["vehicle_frames"], info["vehicle_frames"]);
+    assert_eq!(read["scene_cubes"], info["vehicle_frames"], "one box per vehicle per frame");
+    assert!(read["scene_lines"].as_u64().unwrap() > 5, "the road is drawn");
+    assert_eq!(read["info"]["features"].as_u64().unwrap() as usize, cusgail_sim::observation::OBSERVATION_LEN);
+}
+
+fn assert_clean_failure(output: &Output, expected: &str) {
+    let err = stderr(output);
+    assert!(!output.status.success(), "should fail, stderr: {err}");
+    assert!(!err.contains("panicked"), "panicked instead of a clear error: {err}");
+    assert!(err.contains(expected), "stderr should mention {expected:?}: {err}");
+}
+
+#[test]
+fn bad_arguments_and_scenarios_give_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.mcap");
+    let out = out.to_str().unwrap();
+    assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "0", "--out", out]), "--minutes must be more than 0");
+    assert_clean_failure(&cusgail(&["data", "generate", "--minutes=-1", "--out", out]), "--minutes must be more than 0");
+    assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "ten", "--out", out]), "invalid value 'ten'");
+    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", "nowhere", "--out", out]), "built-in scenarios are: merge, offramp");
+    let bad = dir.path().join("bad.toml");
+    let text = cusgail_sim::scenario::BUILTIN[0].1.replace("flow = 1400.0", "flow = 99999.0");
+    std::fs::write(&bad, text).unwrap();
+    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]), "entries[0].flow");
+    std::fs::write(&bad, "name = \"x\"\nspeed_limit = \"fast\"\n").unwrap();
+    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]), "speed_limit");
+    let missing_dir = dir.path().join("no/such/dir/x.mcap");
+    assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "0.1", "--out", missing_dir.to_str().unwrap()]), "cannot create");
+    assert_clean_failure(&cusgail(&["data", "frobnicate"]), "unrecognized subcommand");
+}
+
+#[test]
+fn unreadable_truncated_or_foreign_files_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    assert_clean_failure(&cusgail(&["data", "info", "/nonexistent/file.mcap"]), "cannot read");
+    let garbage = dir.path().join("garbage.mcap");
+    std::fs::write(&garbage, b"this is not an mcap file at all").unwrap();
+    assert_clean_failure(&cusgail(&["data", "info", garbage.to_str().unwrap()]), "not a readable MCAP data set");
+    let good = std::fs::read(generate(dir.path(), "good.mcap", "merge", 1, 0.5)).unwrap();
+    let truncated = dir.path().join("truncated.mcap");
+    std::fs::write(&truncated, &good[..good.len() / 2]).unwrap();
+    assert_clean_failure(&cusgail(&["data", "info", truncated.to_str().unwrap()]), "truncated.mcap");
+}
+
+#[test]
+fn a_failed_generation_leaves_an_existing_file_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = generate(dir.path(), "keep.mcap", "merge", 1, 0.2);
+    let before = std::fs::read(&file).unwrap();
+    let output = cusgail(&["data", "generate", "--scenario", "nowhere", "--out", file.to_str().unwrap()]);
+    assert!(!output.status.success());
+    assert_eq!(std::fs::read(&file).unwrap(), before);
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(leftovers.len(), 1, "no temporary files left: {leftovers:?}");
+}

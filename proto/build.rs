@@ -4,7 +4,13 @@
 use prost::Message;
 use std::path::PathBuf;
 
-const PROTOS: &[&str] = &["cusgail/v1/observation.proto", "cusgail/v1/dataset.proto", "foxglove/scene.proto"];
+const PROTOS: &[&str] = &[
+    "cusgail/v1/observation.proto",
+    "cusgail/v1/dataset.proto",
+    "cusgail/v1/samples.proto",
+    "cusgail/v1/weights.proto",
+    "foxglove/scene.proto",
+];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let root = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?);

@@ -1,0 +1,279 @@
+//! Columnar sample storage with a fixed capacity (a ring: the oldest samples
+//! go first), and the checks every incoming chunk must pass.
+
+use cusgail_proto::cusgail::v1::TrajectoryChunk;
+
+/// Why a chunk was refused; nothing of a refused chunk is stored.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ChunkError {
+    #[error("column `{column}` has {got} values, expected {expected} for {samples} samples")]
+    Shape { column: &'static str, got: usize, expected: usize, samples: u32 },
+    #[error("column `{column}` holds a non-finite value ({value}) at sample {sample}")]
+    NotFinite { column: &'static str, sample: usize, value: f32 },
+    #[error("chunk of {samples} samples exceeds the limit of {limit}")]
+    TooLarge { samples: u32, limit: u32 },
+}
+
+/// Layout of one table's samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// Floats per observation (history frames × features).
+    pub observation_len: usize,
+    pub action_width: usize,
+}
+
+/// Largest chunk accepted in one message.
+pub const MAX_CHUNK_SAMPLES: u32 = 65_536;
+
+/// Checks shapes and values: observation and action blocks are required;
+/// every per-sample column is either absent (empty) or one value per sample.
+pub fn validate(chunk: &TrajectoryChunk, layout: Layout) -> Result<(), ChunkError> {
+    let n = chunk.samples;
+    if n > MAX_CHUNK_SAMPLES {
+        return Err(ChunkError::TooLarge { samples: n, limit: MAX_CHUNK_SAMPLES });
+    }
+    let samples = n as usize;
+    let exact = |column, got: usize, expected| {
+        if got == expected { Ok(()) } else { Err(ChunkError::Shape { column, got, expected, samples: n }) }
+    };
+    exact("observation", chunk.observation.len(), samples * layout.observation_len)?;
+    exact("action", chunk.action.len(), samples * layout.action_width)?;
+    let optional = [
+        ("behaviour_log_prob", chunk.behaviour_log_prob.len()),
+        ("reward", chunk.reward.len()),
+        ("done", chunk.done.len()),
+        ("truncated", chunk.truncated.len()),
+        ("agent_id", chunk.agent_id.len()),
+        ("episode_id", chunk.episode_id.len()),
+        ("style", chunk.style.len()),
+        ("command", chunk.command.len()),
+        ("policy_version", chunk.policy_version.len()),
+        ("actor_id", chunk.actor_id.len()),
+    ];
+    for (column, got) in optional {
+        if got != 0 {
+            exact(column, got, samples)?;
+        }
+    }
+    let floats: [(&'static str, &[f32], usize); 4] = [
+        ("observation", &chunk.observation, layout.observation_len.max(1)),
+        ("action", &chunk.action, layout.action_width.max(1)),
+        ("behaviour_log_prob", &chunk.behaviour_log_prob, 1),
+        ("reward", &chunk.reward, 1),
+    ];
+    for (column, values, width) in floats {
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(ChunkError::NotFinite { column, sample: i / width, value: values[i] });
+        }
+    }
+    Ok(())
+}
+
+/// A ring of samples, column by column. Absent optional columns read as 0.
+#[derive(Clone, Debug)]
+pub struct Store {
+    layout: Layout,
+    capacity: usize,
+    /// Index of the oldest sample.
+    head: usize,
+    len: usize,
+    observation: Vec<f32>,
+    action: Vec<f32>,
+    behaviour_log_prob: Vec<f32>,
+    reward: Vec<f32>,
+    done: Vec<bool>,
+    truncated: Vec<bool>,
+    agent_id: Vec<u32>,
+    episode_id: Vec<u64>,
+    style: Vec<u32>,
+    command: Vec<u32>,
+    policy_version: Vec<u64>,
+    actor_id: Vec<u32>,
+}
+
+impl Store {
+    pub fn new(layout: Layout, capacity: usize) -> Self {
+        assert!(capacity > 0, "a store holds at least one sample");
+        Self {
+            layout,
+            capacity,
+            head: 0,
+            len: 0,
+            observation: vec![0.0; capacity * layout.observation_len],
+            action: vec![0.0; capacity * layout.action_width],
+            behaviour_log_prob: vec![0.0; capacity],
+            reward: vec![0.0; capacity],
+            done: vec![false; capacity],
+            truncated: vec![false; capacity],
+            agent_id: vec![0; capacity],
+            episode_id: vec![0; capacity],
+            style: vec![0; capacity],
+            command: vec![0; capacity],
+            policy_version: vec![0; capacity],
+            actor_id: vec![0; capacity],
+        }
+    }
+
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Physical slot of the `i`-th oldest sample.
+    fn slot(&self, i: usize) -> usize {
+        (self.head + i) % self.capacity
+    }
+
+    /// Appends a validated chunk; when full, the oldest samples make room.
+    /// Returns how many old samples were overwritten.
+    pub fn push(&mut self, chunk: &TrajectoryChunk) -> usize {
+        let (o, a) = (self.layout.observation_len, self.layout.action_width);
+        let mut evicted = 0;
+        for k in 0..chunk.samples as usize {
+            let slot = if self.len < self.capacity {
+                self.len += 1;
+                self.slot(self.len - 1)
+            } else {
+                let slot = self.head;
+                self.head = (self.head + 1) % self.capacity;
+                evicted += 1;
+                slot
+            };
+            self.observation[slot * o..(slot + 1) * o].copy_from_slice(&chunk.observation[k * o..(k + 1) * o]);
+            self.action[slot * a..(slot + 1) * a].copy_from_slice(&chunk.action[k * a..(k + 1) * a]);
+            let or_zero = |v: &[f32]| v.get(k).copied().unwrap_or(0.0);
+            self.behaviour_log_prob[slot] = or_zero(&chunk.behaviour_log_prob);
+            self.reward[slot] = or_zero(&chunk.reward);
+            self.done[slot] = chunk.done.get(k).copied().unwrap_or(false);
+            self.truncated[slot] = chunk.truncated.get(k).copied().unwrap_or(false);
+            self.agent_id[slot] = chunk.agent_id.get(k).copied().unwrap_or(0);
+            self.episode_id[slot] = chunk.episode_id.get(k).copied().unwrap_or(0);
+            self.style[slot] = chunk.style.get(k).copied().unwrap_or(0);
+            self.command[slot] = chunk.command.get(k).copied().unwrap_or(0);
+            self.policy_version[slot] = chunk.policy_version.get(k).copied().unwrap_or(0);
+            self.actor_id[slot] = chunk.actor_id.get(k).copied().unwrap_or(0);
+        }
+        evicted
+    }
+
+    /// Drops the `n` oldest samples.
+    pub fn pop_front(&mut self, n: usize) {
+        let n = n.min(self.len);
+        self.head = (self.head + n) % self.capacity;
+        self.len -= n;
+    }
+
+    /// Policy version of the `i`-th oldest sample.
+    pub fn policy_version(&self, i: usize) -> u64 {
+        self.policy_version[self.slot(i)]
+    }
+
+    pub fn style(&self, i: usize) -> u32 {
+        self.style[self.slot(i)]
+    }
+
+    pub fn command(&self, i: usize) -> u32 {
+        self.command[self.slot(i)]
+    }
+
+    /// The samples at logical positions `indices` (0 = oldest) as one chunk.
+    pub fn gather(&self, indices: &[usize]) -> TrajectoryChunk {
+        let (o, a) = (self.layout.observation_len, self.layout.action_width);
+        let slots: Vec<usize> = indices.iter().map(|&i| self.slot(i)).collect();
+        let column = |values: &[f32], width: usize| -> Vec<f32> {
+            let mut out = Vec::with_capacity(slots.len() * width);
+            for &s in &slots {
+                out.extend_from_slice(&values[s * width..(s + 1) * width]);
+            }
+            out
+        };
+        fn pick<T: Copy>(values: &[T], slots: &[usize]) -> Vec<T> {
+            slots.iter().map(|&s| values[s]).collect()
+        }
+        TrajectoryChunk {
+            samples: slots.len() as u32,
+            observation: column(&self.observation, o),
+            action: column(&self.action, a),
+            behaviour_log_prob: pick(&self.behaviour_log_prob, &slots),
+            reward: pick(&self.reward, &slots),
+            done: pick(&self.done, &slots),
+            truncated: pick(&self.truncated, &slots),
+            agent_id: pick(&self.agent_id, &slots),
+            episode_id: pick(&self.episode_id, &slots),
+            style: pick(&self.style, &slots),
+            command: pick(&self.command, &slots),
+            policy_version: pick(&self.policy_version, &slots),
+            actor_id: pick(&self.actor_id, &slots),
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    pub const LAYOUT: Layout = Layout { observation_len: 3, action_width: 2 };
+
+    /// A chunk whose sample k carries the value `first + k` everywhere.
+    pub fn chunk(first: u32, n: u32, version: u64) -> TrajectoryChunk {
+        let values = |width: usize| (0..n).flat_map(|k| std::iter::repeat_n((first + k) as f32, width)).collect();
+        TrajectoryChunk {
+            samples: n,
+            observation: values(3),
+            action: values(2),
+            behaviour_log_prob: values(1),
+            agent_id: (first..first + n).collect(),
+            style: (first..first + n).map(|k| k % 4).collect(),
+            command: (first..first + n).map(|k| k % 5).collect(),
+            policy_version: vec![version; n as usize],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn validation_names_the_column_and_sample() {
+        assert_eq!(validate(&chunk(0, 4, 1), LAYOUT), Ok(()));
+        let mut bad = chunk(0, 4, 1);
+        bad.action.pop();
+        assert_eq!(validate(&bad, LAYOUT), Err(ChunkError::Shape { column: "action", got: 7, expected: 8, samples: 4 }));
+        let mut bad = chunk(0, 4, 1);
+        bad.observation[7] = f32::NAN;
+        assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::NotFinite { column: "observation", sample: 2, .. })));
+        let mut bad = chunk(0, 4, 1);
+        bad.reward = vec![0.0, 1.0, f32::INFINITY, 0.0];
+        assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::NotFinite { column: "reward", sample: 2, .. })));
+        let mut bad = chunk(0, 4, 1);
+        bad.episode_id = vec![1];
+        assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::Shape { column: "episode_id", .. })));
+        let huge = TrajectoryChunk { samples: MAX_CHUNK_SAMPLES + 1, ..Default::default() };
+        assert!(matches!(validate(&huge, LAYOUT), Err(ChunkError::TooLarge { .. })));
+    }
+
+    #[test]
+    fn ring_keeps_the_newest_and_gathers_them_in_order() {
+        let mut store = Store::new(LAYOUT, 5);
+        assert_eq!(store.push(&chunk(0, 3, 1)), 0);
+        assert_eq!(store.push(&chunk(3, 4, 2)), 2); // 7 pushed into 5 slots: 0 and 1 go
+        assert_eq!(store.len(), 5);
+        let all = store.gather(&[0, 1, 2, 3, 4]);
+        assert_eq!(all.agent_id, vec![2, 3, 4, 5, 6]);
+        assert_eq!(all.observation[..3], [2.0, 2.0, 2.0]);
+        assert_eq!(all.action[8..], [6.0, 6.0]);
+        assert_eq!(all.policy_version, vec![1, 2, 2, 2, 2]);
+        store.pop_front(2);
+        assert_eq!(store.gather(&[0]).agent_id, vec![4]);
+        assert_eq!(store.len(), 3);
+        assert!(store.gather(&[0]).reward == vec![0.0], "absent columns read as zero");
+    }
+}

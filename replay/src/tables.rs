@@ -1,0 +1,310 @@
+//! The three tables of design §2: `expert` (static, uniform or stratified),
+//! `rollout` (on-policy FIFO with a maximum policy lag, each sample served
+//! once) and `generated` (recent generated pairs, uniform with replacement).
+//!
+//! Tables are plain data structures; waiting, deadlines and transports live
+//! in the service around them.
+
+use crate::rate_limiter::RateLimiter;
+use crate::store::{ChunkError, Layout, Store, validate};
+use cusgail_proto::cusgail::v1::TrajectoryChunk;
+
+/// A small deterministic generator for sampling indices (splitmix64).
+#[derive(Clone, Debug)]
+pub struct IndexRng(u64);
+
+impl IndexRng {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    /// Uniform in `0..n` (n > 0), by Lemire's multiply-shift.
+    pub fn below(&mut self, n: usize) -> usize {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ((z as u128 * n as u128) >> 64) as usize
+    }
+}
+
+/// How the expert table draws samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExpertSampling {
+    Uniform,
+    /// Each (driver style, CIL command) stratum present is equally likely,
+    /// then uniform within it: rare styles and branches are not drowned out.
+    Stratified,
+}
+
+/// Static expert samples.
+#[derive(Clone, Debug)]
+pub struct ExpertTable {
+    store: Store,
+    sampling: ExpertSampling,
+    /// Sample positions of each (style, command) stratum, in key order.
+    strata: Vec<((u32, u32), Vec<usize>)>,
+}
+
+impl ExpertTable {
+    /// Builds the table from validated chunks (all of them, or an error).
+    pub fn new(layout: Layout, chunks: &[TrajectoryChunk], sampling: ExpertSampling) -> Result<Self, ChunkError> {
+        for chunk in chunks {
+            validate(chunk, layout)?;
+        }
+        let total: usize = chunks.iter().map(|c| c.samples as usize).sum();
+        let mut store = Store::new(layout, total.max(1));
+        for chunk in chunks {
+            store.push(chunk);
+        }
+        let mut strata: Vec<((u32, u32), Vec<usize>)> = Vec::new();
+        for i in 0..store.len() {
+            let key = (store.style(i), store.command(i));
+            match strata.binary_search_by(|(k, _)| k.cmp(&key)) {
+                Ok(at) => strata[at].1.push(i),
+                Err(at) => strata.insert(at, (key, vec![i])),
+            }
+        }
+        Ok(Self { store, sampling, strata })
+    }
+
+    pub fn len(&self) -> usize {
+        self.store.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.store.is_empty()
+    }
+
+    /// The (style, command) strata and their sizes.
+    pub fn strata(&self) -> impl Iterator<Item = ((u32, u32), usize)> + '_ {
+        self.strata.iter().map(|(k, v)| (*k, v.len()))
+    }
+
+    /// `n` samples with replacement; None if the table is empty.
+    pub fn sample(&self, n: usize, rng: &mut IndexRng) -> Option<TrajectoryChunk> {
+        if self.is_empty() {
+            return None;
+        }
+        let indices: Vec<usize> = (0..n)
+            .map(|_| match self.sampling {
+                ExpertSampling::Uniform => rng.below(self.store.len()),
+                ExpertSampling::Stratified => {
+                    let stratum = &self.strata[rng.below(self.strata.len())].1;
+                    stratum[rng.below(stratum.len())]
+                }
+            })
+            .collect();
+        Some(self.store.gather(&indices))
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+}
+
+/// Policy lag of the samples in one served batch, in weight versions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Lag {
+    pub min: u64,
+    pub max: u64,
+    pub sum: u64,
+    pub samples: u64,
+}
+
+/// On-policy FIFO: samples are served once, oldest first; samples more than
+/// `max_policy_lag` versions behind the learner are dropped unserved.
+#[derive(Clone, Debug)]
+pub struct RolloutTable {
+    store: Store,
+    pub max_policy_lag: u64,
+    pub limiter: RateLimiter,
+    pub inserts: u64,
+    pub samples: u64,
+    pub dropped_stale: u64,
+    pub dropped_full: u64,
+}
+
+impl RolloutTable {
+    pub fn new(layout: Layout, capacity: usize, max_policy_lag: u64, limiter: RateLimiter) -> Self {
+        Self {
+            store: Store::new(layout, capacity),
+            max_policy_lag,
+            limiter,
+            inserts: 0,
+            samples: 0,
+            dropped_stale: 0,
+            dropped_full: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.store.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.store.is_empty()
+    }
+
+    /// May a chunk of `n` samples go in now (rate limiter)?
+    pub fn may_insert(&self, n: u64) -> bool {
+        self.limiter.may_insert(self.inserts, self.samples, n)
+    }
+
+    /// Stores a validated chunk. A full table drops its oldest samples.
+    pub fn insert(&mut self, chunk: &TrajectoryChunk) -> Result<(), ChunkError> {
+        validate(chunk, self.store.layout())?;
+        self.dropped_full += self.store.push(chunk) as u64;
+        self.inserts += chunk.samples as u64;
+        Ok(())
+    }
+
+    /// Drops samples too old for the learner at `current_version`.
+    fn drop_stale(&mut self, current_version: u64) {
+        let oldest_allowed = current_version.saturating_sub(self.max_policy_lag);
+        // FIFO order is insertion order; versions can interleave across
+        // actors, so scan the whole queue front and stop at the first fresh one.
+        let mut stale = 0;
+        while stale < self.store.len() && self.store.policy_version(stale) < oldest_allowed {
+            stale += 1;
+        }
+        self.store.pop_front(stale);
+        self.dropped_stale += stale as u64;
+    }
+
+    /// Takes the `n` oldest fresh samples if there are that many and the rate
+    /// limiter allows; otherwise None (the caller waits and retries).
+    pub fn take(&mut self, n: usize, current_version: u64) -> Option<(TrajectoryChunk, Lag)> {
+        self.drop_stale(current_version);
+        if self.store.len() < n || !self.limiter.may_sample(self.inserts, self.samples, n as u64) {
+            return None;
+        }
+        let indices: Vec<usize> = (0..n).collect();
+        let chunk = self.store.gather(&indices);
+        self.store.pop_front(n);
+        self.samples += n as u64;
+        let lags = chunk.policy_version.iter().map(|v| current_version.saturating_sub(*v));
+        let lag = lags.fold(Lag { min: u64::MAX, max: 0, sum: 0, samples: 0 }, |l, x| Lag {
+            min: l.min.min(x),
+            max: l.max.max(x),
+            sum: l.sum + x,
+            samples: l.samples + 1,
+        });
+        Some((chunk, lag))
+    }
+}
+
+/// Recent generated pairs for the discriminator: a bounded ring, sampled
+/// uniformly with replacement.
+#[derive(Clone, Debug)]
+pub struct GeneratedTable {
+    store: Store,
+    pub inserts: u64,
+    pub samples: u64,
+}
+
+impl GeneratedTable {
+    pub fn new(layout: Layout, capacity: usize) -> Self {
+        Self { store: Store::new(layout, capacity), inserts: 0, samples: 0 }
+    }
+
+    pub fn len(&self) -> usize {
+        self.store.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.store.is_empty()
+    }
+
+    pub fn insert(&mut self, chunk: &TrajectoryChunk) -> Result<(), ChunkError> {
+        validate(chunk, self.store.layout())?;
+        self.store.push(chunk);
+        self.inserts += chunk.samples as u64;
+        Ok(())
+    }
+
+    pub fn sample(&mut self, n: usize, rng: &mut IndexRng) -> Option<TrajectoryChunk> {
+        if self.store.is_empty() {
+            return None;
+        }
+        let indices: Vec<usize> = (0..n).map(|_| rng.below(self.store.len())).collect();
+        self.samples += n as u64;
+        Some(self.store.gather(&indices))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::tests::{LAYOUT, chunk};
+
+    #[test]
+    fn stratified_sampling_balances_rare_strata() {
+        // 100 samples of stratum (0, 0) and 2 of (1, 1).
+        let mut common = chunk(0, 100, 1);
+        common.style = vec![0; 100];
+        common.command = vec![0; 100];
+        let mut rare = chunk(100, 2, 1);
+        rare.style = vec![1; 2];
+        rare.command = vec![1; 2];
+        let chunks = [common, rare];
+        let stratified = ExpertTable::new(LAYOUT, &chunks, ExpertSampling::Stratified).unwrap();
+        let uniform = ExpertTable::new(LAYOUT, &chunks, ExpertSampling::Uniform).unwrap();
+        assert_eq!(stratified.strata().collect::<Vec<_>>(), vec![((0, 0), 100), ((1, 1), 2)]);
+        let mut rng = IndexRng::new(9);
+        let share = |t: &ExpertTable, rng: &mut IndexRng| {
+            let s = t.sample(10_000, rng).unwrap();
+            s.style.iter().filter(|&&x| x == 1).count() as f64 / 10_000.0
+        };
+        let (st, un) = (share(&stratified, &mut rng), share(&uniform, &mut rng));
+        assert!((st - 0.5).abs() < 0.03, "stratified share {st}");
+        assert!((un - 2.0 / 102.0).abs() < 0.01, "uniform share {un}");
+    }
+
+    #[test]
+    fn a_bad_chunk_leaves_the_expert_table_unbuilt() {
+        let mut bad = chunk(0, 3, 1);
+        bad.action[0] = f32::NAN;
+        assert!(ExpertTable::new(LAYOUT, &[chunk(0, 3, 1), bad], ExpertSampling::Uniform).is_err());
+    }
+
+    #[test]
+    fn rollout_serves_each_sample_once_in_order_and_drops_stale_ones() {
+        let mut table = RolloutTable::new(LAYOUT, 100, 2, RateLimiter::min_size(1));
+        table.insert(&chunk(0, 4, 1)).unwrap(); // version 1
+        table.insert(&chunk(4, 4, 5)).unwrap(); // version 5
+        // Learner at version 5 with max lag 2: version 1 is stale.
+        let (batch, lag) = table.take(3, 5).unwrap();
+        assert_eq!(batch.agent_id, vec![4, 5, 6]);
+        assert_eq!((lag.min, lag.max, lag.sum), (0, 0, 0));
+        assert_eq!(table.dropped_stale, 4);
+        assert!(table.take(3, 5).is_none(), "only one sample left");
+        let (batch, lag) = table.take(1, 6).unwrap();
+        assert_eq!((batch.agent_id[0], lag.max), (7, 1));
+        assert!(table.is_empty());
+    }
+
+    #[test]
+    fn rollout_sampling_respects_the_rate_limiter() {
+        let limiter = RateLimiter { samples_per_insert: 1.0, min_size: 4, error_buffer: 2.0 };
+        let mut table = RolloutTable::new(LAYOUT, 100, 10, limiter);
+        table.insert(&chunk(0, 3, 1)).unwrap();
+        assert!(table.take(1, 1).is_none(), "below min size");
+        table.insert(&chunk(3, 3, 1)).unwrap();
+        assert!(table.take(4, 1).is_some()); // 6 − 4 = 2 ≥ 4 − 2
+        assert!(table.take(1, 1).is_none()); // 6 − 5 = 1 < 2
+        // Inserting may run ahead of sampling by at most min_size + buffer = 6.
+        assert!(table.may_insert(4)); // 10 − 4 = 6
+        assert!(!table.may_insert(5)); // 11 − 4 = 7
+    }
+
+    #[test]
+    fn generated_table_is_bounded() {
+        let mut table = GeneratedTable::new(LAYOUT, 5);
+        table.insert(&chunk(0, 8, 1)).unwrap();
+        assert_eq!(table.len(), 5);
+        let s = table.sample(50, &mut IndexRng::new(1)).unwrap();
+        assert!(s.agent_id.iter().all(|&id| (3..8).contains(&id)), "only the newest 5 remain");
+    }
+}

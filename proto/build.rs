@@ -1,5 +1,6 @@
 //! Compiles `proto/**/*.proto` in pure Rust (protox: no protoc needed) and
-//! keeps the descriptor set, which MCAP files embed as their schemas.
+//! keeps the descriptor set, which MCAP files embed as their schemas and gRPC
+//! servers publish through reflection.
 
 use prost::Message;
 use std::path::PathBuf;
@@ -9,6 +10,7 @@ const PROTOS: &[&str] = &[
     "cusgail/v1/dataset.proto",
     "cusgail/v1/samples.proto",
     "cusgail/v1/weights.proto",
+    "cusgail/v1/replay.proto",
     "foxglove/scene.proto",
 ];
 
@@ -20,6 +22,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let descriptors = protox::compile(PROTOS, [&root])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("descriptors.bin"), descriptors.encode_to_vec())?;
-    tonic_prost_build::configure().build_client(false).build_server(false).compile_fds(descriptors)?;
+    tonic_prost_build::configure().compile_fds(descriptors)?;
     Ok(())
 }

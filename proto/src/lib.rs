@@ -6,7 +6,8 @@
 //!
 //! [`DESCRIPTORS`] is the encoded `FileDescriptorSet` of all files: MCAP
 //! writers embed it as the schema of their protobuf channels, so any reader
-//! (Foxglove, the Python `mcap-protobuf-support` decoder) can decode them.
+//! (Foxglove, the Python `mcap-protobuf-support` decoder) can decode them,
+//! and gRPC servers publish it through reflection.
 
 /// Cusgail's own messages, version 1.
 pub mod cusgail {

@@ -2,9 +2,16 @@
 //!
 //! Tables (`expert`, `rollout`, `generated`) hold samples column by column
 //! and serve batches; a samples-per-insert [`rate_limiter`] keeps actors and
-//! learner in step. Replay stores and serves samples: it checks their schema,
-//! shapes and values, and never interprets observations beyond that.
+//! learner in step; [`service`] is the gRPC face (schema handshake, guard
+//! rails, blocking sampling), [`checkpoint`] writes and restores the tables
+//! atomically, and [`auth`] is the bearer-token guard. Replay
+//! stores and serves samples: it checks their schema, shapes and values, and
+//! never interprets observations beyond that.
 
+pub mod auth;
+pub mod checkpoint;
+pub mod config;
 pub mod rate_limiter;
+pub mod service;
 pub mod store;
 pub mod tables;

@@ -147,6 +147,10 @@ impl RolloutTable {
         self.store.is_empty()
     }
 
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
     /// May a chunk of `n` samples go in now (rate limiter)?
     pub fn may_insert(&self, n: u64) -> bool {
         self.limiter.may_insert(self.inserts, self.samples, n)
@@ -222,6 +226,10 @@ impl GeneratedTable {
         self.store.push(chunk);
         self.inserts += chunk.samples as u64;
         Ok(())
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.store
     }
 
     pub fn sample(&mut self, n: usize, rng: &mut IndexRng) -> Option<TrajectoryChunk> {

@@ -1,0 +1,190 @@
+//! Checkpoints of the tables to MCAP, written atomically, and restoring the
+//! newest good one on start.
+//!
+//! A checkpoint is `replay-<millis>.mcap` in the checkpoint directory: the
+//! layout (`/replay/layout`, a `StreamHeader`) and each table's samples in
+//! order (`/replay/<table>`, `TrajectoryChunk`s of up to 4096 samples), then
+//! `/replay/end` with the sample counts, so a file cut short anywhere is
+//! recognised as incomplete. Files are written to `.tmp` and renamed, so a
+//! crash mid-write never hides the previous good checkpoint.
+
+use crate::service::{EXPERT, GENERATED, ROLLOUT, State, layout_of};
+use crate::store::Store;
+use cusgail_proto::cusgail::v1::{CheckpointResponse, StreamHeader, TrajectoryChunk};
+use cusgail_proto::prost::Message;
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+const LAYOUT_TOPIC: &str = "/replay/layout";
+const END_TOPIC: &str = "/replay/end";
+const CHUNK_SAMPLES: usize = 4096;
+/// Checkpoints kept in the directory; older ones are removed.
+const KEEP: usize = 3;
+
+#[derive(Debug, thiserror::Error)]
+#[error("checkpoint {path}: {message}")]
+pub struct CheckpointError {
+    pub path: String,
+    pub message: String,
+}
+
+fn fail(path: &Path, message: impl std::fmt::Display) -> CheckpointError {
+    CheckpointError { path: path.display().to_string(), message: message.to_string() }
+}
+
+/// Chunks of at most [`CHUNK_SAMPLES`] covering a store, oldest first.
+fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
+    (0..store.len()).step_by(CHUNK_SAMPLES).map(move |start| {
+        let indices: Vec<usize> = (start..(start + CHUNK_SAMPLES).min(store.len())).collect();
+        store.gather(&indices)
+    })
+}
+
+/// A copy of the tables taken under the lock, so writing does not hold it.
+pub struct Snapshot {
+    header: Option<StreamHeader>,
+    tables: [(&'static str, Option<Store>); 3],
+}
+
+impl Snapshot {
+    pub fn of(state: &State) -> Self {
+        Self {
+            header: state.header.clone(),
+            tables: [
+                (EXPERT, state.expert.as_ref().map(|t| t.store().clone())),
+                (ROLLOUT, state.rollout.as_ref().map(|t| t.store().clone())),
+                (GENERATED, state.generated.as_ref().map(|t| t.store().clone())),
+            ],
+        }
+    }
+}
+
+/// Writes a snapshot of the tables to a new checkpoint in `dir`.
+pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(|e| fail(dir, format!("cannot create the directory: {e}")))?;
+    let millis = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis());
+    let path = dir.join(format!("replay-{millis:016}.mcap"));
+    let temporary = path.with_extension("mcap.tmp");
+    let result = write_file(state, &temporary).and_then(|samples| {
+        std::fs::rename(&temporary, &path).map_err(|e| fail(&path, format!("cannot move into place: {e}")))?;
+        Ok(samples)
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_file(&temporary);
+    }
+    let samples = result?;
+    prune(dir);
+    Ok(CheckpointResponse { path: path.display().to_string(), samples })
+}
+
+fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
+    let file = std::fs::File::create(path).map_err(|e| fail(path, format!("cannot create: {e}")))?;
+    let mut writer = mcap::WriteOptions::new().compression(Some(mcap::Compression::Lz4)).create(BufWriter::new(file)).map_err(|e| fail(path, e))?;
+    let no_metadata = BTreeMap::new();
+    let mut channel = |topic: &str, message: &str| -> Result<u16, CheckpointError> {
+        let schema = writer.add_schema(message, "protobuf", cusgail_proto::DESCRIPTORS).map_err(|e| fail(path, e))?;
+        writer.add_channel(schema, topic, "protobuf", &no_metadata).map_err(|e| fail(path, e))
+    };
+    let layout = channel(LAYOUT_TOPIC, "cusgail.v1.StreamHeader")?;
+    let end = channel(END_TOPIC, "cusgail.v1.CheckpointResponse")?;
+    let tables = &state.tables;
+    let mut ids = Vec::new();
+    for (name, _) in tables {
+        ids.push(channel(&format!("/replay/{name}"), "cusgail.v1.TrajectoryChunk")?);
+    }
+    let mut sequence = 0u32;
+    let mut put = |channel_id: u16, message: &dyn Fn() -> Vec<u8>| {
+        let header = mcap::records::MessageHeader { channel_id, sequence, log_time: sequence as u64, publish_time: sequence as u64 };
+        sequence += 1;
+        writer.write_to_known_channel(&header, &message()).map_err(|e| fail(path, e))
+    };
+    let Some(header) = &state.header else { return Err(fail(path, "replay holds no data yet")) };
+    put(layout, &|| header.encode_to_vec())?;
+    let mut samples = 0u64;
+    for ((_, store), &id) in tables.iter().zip(&ids) {
+        if let Some(store) = store {
+            for chunk in chunks_of(store) {
+                samples += chunk.samples as u64;
+                put(id, &|| chunk.encode_to_vec())?;
+            }
+        }
+    }
+    put(end, &|| CheckpointResponse { path: String::new(), samples }.encode_to_vec())?;
+    writer.finish().map_err(|e| fail(path, e))?;
+    let file = writer.into_inner().into_inner().map_err(|e| fail(path, e.error()))?;
+    file.sync_all().map_err(|e| fail(path, e))?;
+    Ok(samples)
+}
+
+fn checkpoints(dir: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("replay-") && n.ends_with(".mcap")))
+        .collect();
+    files.sort();
+    files
+}
+
+fn prune(dir: &Path) {
+    let files = checkpoints(dir);
+    for old in &files[..files.len().saturating_sub(KEEP)] {
+        let _ = std::fs::remove_file(old);
+    }
+}
+
+/// What a checkpoint holds.
+pub struct Restored {
+    pub path: PathBuf,
+    pub header: StreamHeader,
+    pub tables: BTreeMap<String, Vec<TrajectoryChunk>>,
+    pub samples: u64,
+}
+
+/// Reads one checkpoint completely, or says what is wrong with it.
+pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| fail(path, format!("not a readable MCAP file: {e}")))?;
+    let (mut header, mut end) = (None, None);
+    let mut tables: BTreeMap<String, Vec<TrajectoryChunk>> = BTreeMap::new();
+    for message in stream {
+        let message = message.map_err(|e| fail(path, format!("truncated or corrupt: {e}")))?;
+        let data = &*message.data;
+        let corrupt = |e: cusgail_proto::prost::DecodeError| fail(path, format!("corrupt message on {}: {e}", message.channel.topic));
+        match message.channel.topic.as_str() {
+            LAYOUT_TOPIC => header = Some(StreamHeader::decode(data).map_err(corrupt)?),
+            END_TOPIC => end = Some(CheckpointResponse::decode(data).map_err(corrupt)?),
+            topic => {
+                let table = topic.trim_start_matches("/replay/").to_string();
+                tables.entry(table).or_default().push(TrajectoryChunk::decode(data).map_err(corrupt)?);
+            }
+        }
+    }
+    let header = header.ok_or_else(|| fail(path, "no layout record"))?;
+    let end = end.ok_or_else(|| fail(path, "incomplete: no end record"))?;
+    let samples: u64 = tables.values().flatten().map(|c| c.samples as u64).sum();
+    if samples != end.samples {
+        return Err(fail(path, format!("incomplete: {samples} samples, the end record says {}", end.samples)));
+    }
+    let layout = layout_of(&header);
+    for chunk in tables.values().flatten() {
+        crate::store::validate(chunk, layout).map_err(|e| fail(path, e))?;
+    }
+    Ok(Restored { path: path.to_path_buf(), header, tables, samples })
+}
+
+/// The newest checkpoint in `dir` that reads completely; the bad ones met
+/// on the way are returned too, so the caller can report them.
+pub fn latest(dir: &Path) -> (Option<Restored>, Vec<CheckpointError>) {
+    let mut errors = Vec::new();
+    for path in checkpoints(dir).iter().rev() {
+        match read(path) {
+            Ok(restored) => return (Some(restored), errors),
+            Err(e) => errors.push(e),
+        }
+    }
+    (None, errors)
+}

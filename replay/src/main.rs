@@ -1,0 +1,118 @@
+//! `cusgail-replay`: the replay service as a process.
+//!
+//! ```text
+//! cusgail-replay [--config replay.toml] [--listen 127.0.0.1:50051] [--token-file FILE]
+//! ```
+//! Binds to loopback unless told otherwise, prints `listening on ADDR` once
+//! it serves, and guards every RPC (replay, health, reflection) with the
+//! bearer token from `--token-file` or `CUSGAIL_TOKEN`.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use cusgail_replay::auth::{BearerToken, load_token};
+use cusgail_replay::checkpoint;
+use cusgail_replay::config::Config;
+use cusgail_replay::service::{ReplayService, State};
+use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
+use std::path::PathBuf;
+use tokio_stream::wrappers::TcpListenerStream;
+
+#[derive(Parser)]
+#[command(name = "cusgail-replay", version, about = "Cusgail's replay service")]
+struct Args {
+    /// TOML configuration (see replay/src/config.rs for keys and defaults).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Address to serve on; overrides the config's `listen`.
+    #[arg(long)]
+    listen: Option<std::net::SocketAddr>,
+    /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    /// Checkpoint directory; overrides the config's `checkpoint_dir`.
+    #[arg(long)]
+    checkpoint_dir: Option<PathBuf>,
+}
+
+#[tokio::main]
+async fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    match serve(Args::parse()).await {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+async fn serve(args: Args) -> Result<()> {
+    let mut config = match &args.config {
+        Some(path) => Config::load(path)?,
+        None => Config::default(),
+    };
+    if let Some(listen) = args.listen {
+        config.listen = listen;
+    }
+    if let Some(dir) = args.checkpoint_dir {
+        config.checkpoint_dir = Some(dir);
+    }
+    let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref()))?;
+    let mut state = State::new(config.tables()?);
+    if let Some(dir) = &config.checkpoint_dir {
+        let (restored, bad) = checkpoint::latest(dir);
+        for error in bad {
+            tracing::warn!(%error, "skipping a bad checkpoint; trying an older one");
+        }
+        if let Some(restored) = restored {
+            state.restore(&restored).with_context(|| format!("restoring {}", restored.path.display()))?;
+            tracing::info!(path = %restored.path.display(), samples = restored.samples, "restored checkpoint");
+        }
+    }
+    let service = ReplayService::new(state, config.checkpoint_dir.as_deref());
+    if config.checkpoint_dir.is_some() && config.checkpoint_every_s > 0.0 {
+        let periodic = service.clone();
+        let every = std::time::Duration::from_secs_f64(config.checkpoint_every_s);
+        tokio::spawn(async move {
+            let mut ticks = tokio::time::interval(every);
+            ticks.tick().await;
+            loop {
+                ticks.tick().await;
+                let has_data = periodic.state().lock().map(|s| s.header.is_some()).unwrap_or(false);
+                if has_data && let Err(error) = periodic.checkpoint_now().await {
+                    tracing::error!(%error, "periodic checkpoint failed");
+                }
+            }
+        });
+    }
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<ReplayServer<ReplayService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(cusgail_proto::DESCRIPTORS)
+        .build_v1()
+        .context("building the reflection service")?;
+    let guard = BearerToken::new(&token);
+    let check = move |r| guard.check(r);
+
+    let listener = tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("cannot bind {}", config.listen))?;
+    let address = listener.local_addr()?;
+    let replay = ReplayServer::new(service)
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+    println!("listening on {address}");
+    tracing::info!(%address, "replay serving");
+    tonic::transport::Server::builder()
+        .add_service(tonic::service::interceptor::InterceptedService::new(replay, check.clone()))
+        .add_service(tonic::service::interceptor::InterceptedService::new(health_service, check.clone()))
+        .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check))
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+        .context("serving")?;
+    Ok(())
+}

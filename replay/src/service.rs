@@ -1,0 +1,371 @@
+//! The gRPC replay service over the tables: schema handshakes, guard rails,
+//! back-pressure from the rate limiter, blocking sampling with deadlines.
+
+use crate::rate_limiter::RateLimiter;
+use crate::store::{ChunkError, Layout};
+use crate::tables::{ExpertSampling, ExpertTable, GeneratedTable, IndexRng, Lag, RolloutTable};
+use cusgail_proto::cusgail::v1::{
+    self as pb, InsertRequest, InsertResponse, SampleBatch, SampleRequest, StreamHeader, TableInfo, TrajectoryChunk,
+    insert_request::Item, replay_server::Replay,
+};
+use std::pin::pin;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{Notify, mpsc};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+pub const EXPERT: &str = "expert";
+pub const ROLLOUT: &str = "rollout";
+pub const GENERATED: &str = "generated";
+
+/// Sizes and policies of the tables.
+#[derive(Clone, Debug)]
+pub struct TablesConfig {
+    pub rollout_capacity: usize,
+    pub max_policy_lag: u64,
+    pub rollout_limiter: RateLimiter,
+    pub generated_capacity: usize,
+    pub expert_sampling: ExpertSampling,
+    pub seed: u64,
+}
+
+/// Everything the service holds, behind one lock (operations are short:
+/// copies of a batch at most).
+pub struct State {
+    /// The layout every stream must match; fixed by the expert data or the
+    /// first stream.
+    pub header: Option<StreamHeader>,
+    pub expert: Option<ExpertTable>,
+    pub rollout: Option<RolloutTable>,
+    pub generated: Option<GeneratedTable>,
+    rng: IndexRng,
+    lag: Option<Lag>,
+    config: TablesConfig,
+}
+
+impl State {
+    pub fn new(config: TablesConfig) -> Self {
+        Self { header: None, expert: None, rollout: None, generated: None, rng: IndexRng::new(config.seed), lag: None, config }
+    }
+
+    /// Fixes the layout and creates the rollout and generated tables for it.
+    pub fn adopt(&mut self, header: &StreamHeader) {
+        let layout = layout_of(header);
+        let c = &self.config;
+        self.rollout = Some(RolloutTable::new(layout, c.rollout_capacity, c.max_policy_lag, c.rollout_limiter));
+        self.generated = Some(GeneratedTable::new(layout, c.generated_capacity));
+        self.header = Some(StreamHeader { sender: 0, table: String::new(), ..header.clone() });
+    }
+
+    /// Rebuilds the tables from a checkpoint.
+    pub fn restore(&mut self, restored: &crate::checkpoint::Restored) -> Result<(), ChunkError> {
+        self.adopt(&restored.header);
+        let none = Vec::new();
+        let chunks = |name: &str| restored.tables.get(name).unwrap_or(&none);
+        if !chunks(EXPERT).is_empty() {
+            self.set_expert(&restored.header, chunks(EXPERT))?;
+        }
+        for chunk in chunks(ROLLOUT) {
+            self.rollout.as_mut().expect("adopted above").insert(chunk)?;
+        }
+        for chunk in chunks(GENERATED) {
+            self.generated.as_mut().expect("adopted above").insert(chunk)?;
+        }
+        Ok(())
+    }
+
+    pub fn set_expert(&mut self, header: &StreamHeader, chunks: &[TrajectoryChunk]) -> Result<usize, ChunkError> {
+        let table = ExpertTable::new(layout_of(header), chunks, self.config.expert_sampling)?;
+        let n = table.len();
+        if self.header.is_none() {
+            self.adopt(header);
+        }
+        self.expert = Some(table);
+        Ok(n)
+    }
+}
+
+pub fn layout_of(header: &StreamHeader) -> Layout {
+    let schema = header.schema.as_ref();
+    let features = schema.map_or(0, |s| s.features.len());
+    let frames = schema.map_or(1, |s| s.history_frames.max(1) as usize);
+    Layout { observation_len: features * frames, action_width: header.action_width as usize }
+}
+
+/// Refuses a stream whose layout differs from the table's.
+fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Status> {
+    let describe = |h: &StreamHeader| {
+        let s = h.schema.clone().unwrap_or_default();
+        format!("schema {:016x} ({} features × {} frames), action width {}", s.hash, s.features.len(), s.history_frames, h.action_width)
+    };
+    let (e, g) = (expected.schema.clone().unwrap_or_default(), got.schema.clone().unwrap_or_default());
+    let same = e.hash == g.hash
+        && e.history_frames == g.history_frames
+        && e.features.len() == g.features.len()
+        && expected.action_width == got.action_width;
+    if same {
+        Ok(())
+    } else {
+        Err(Status::failed_precondition(format!(
+            "layout mismatch: replay holds {}, the stream sends {}",
+            describe(expected),
+            describe(got)
+        )))
+    }
+}
+
+fn chunk_status(index: u64, e: ChunkError) -> Status {
+    let message = format!("chunk {index}: {e}; nothing of it was stored");
+    match e {
+        ChunkError::TooLarge { .. } => Status::resource_exhausted(message),
+        _ => Status::invalid_argument(message),
+    }
+}
+
+/// Inserts/samples counted at the last `Info`, for rates.
+#[derive(Clone, Copy)]
+struct Snapshot {
+    at: Instant,
+    counts: [(u64, u64); 3],
+}
+
+#[derive(Clone)]
+pub struct ReplayService {
+    state: Arc<Mutex<State>>,
+    checkpoint_dir: Option<Arc<std::path::Path>>,
+    inserted: Arc<Notify>,
+    sampled: Arc<Notify>,
+    snapshot: Arc<Mutex<Snapshot>>,
+}
+
+impl ReplayService {
+    pub fn new(state: State, checkpoint_dir: Option<&std::path::Path>) -> Self {
+        Self {
+            state: Arc::new(Mutex::new(state)),
+            checkpoint_dir: checkpoint_dir.map(Into::into),
+            inserted: Arc::new(Notify::new()),
+            sampled: Arc::new(Notify::new()),
+            snapshot: Arc::new(Mutex::new(Snapshot { at: Instant::now(), counts: [(0, 0); 3] })),
+        }
+    }
+
+    pub fn state(&self) -> &Arc<Mutex<State>> {
+        &self.state
+    }
+
+    /// Writes a checkpoint now (the tables are copied under the lock and
+    /// written without it).
+    pub async fn checkpoint_now(&self) -> Result<pb::CheckpointResponse, Status> {
+        let dir = self.checkpoint_dir.clone().ok_or_else(|| Status::failed_precondition("no checkpoint_dir is configured"))?;
+        let snapshot = crate::checkpoint::Snapshot::of(&self.lock());
+        let written = tokio::task::spawn_blocking(move || crate::checkpoint::write(&snapshot, &dir))
+            .await
+            .map_err(|e| Status::internal(format!("checkpoint task failed: {e}")))?;
+        written.map_err(|e| Status::internal(e.to_string()))
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Checks an opening header against (or adopts it as) the layout.
+    fn handshake(&self, header: &StreamHeader) -> Result<(), Status> {
+        let mut state = self.lock();
+        match &state.header {
+            Some(expected) => check_header(expected, header),
+            None => {
+                if header.schema.as_ref().is_none_or(|s| s.features.is_empty()) || header.action_width == 0 {
+                    return Err(Status::invalid_argument("the stream header needs an observation schema and an action width"));
+                }
+                state.adopt(header);
+                Ok(())
+            }
+        }
+    }
+
+    /// Inserts one chunk into `table`, waiting while the rate limiter says so.
+    async fn insert_chunk(&self, table: &str, index: u64, chunk: &TrajectoryChunk) -> Result<(), Status> {
+        loop {
+            let mut wake = pin!(self.sampled.notified());
+            wake.as_mut().enable();
+            {
+                let mut state = self.lock();
+                let result = match table {
+                    ROLLOUT => {
+                        let rollout = state.rollout.as_mut().expect("tables exist after the handshake");
+                        if !rollout.may_insert(chunk.samples as u64) {
+                            None
+                        } else {
+                            Some(rollout.insert(chunk))
+                        }
+                    }
+                    _ => Some(state.generated.as_mut().expect("tables exist after the handshake").insert(chunk)),
+                };
+                if let Some(result) = result {
+                    result.map_err(|e| chunk_status(index, e))?;
+                    self.inserted.notify_waiters();
+                    return Ok(());
+                }
+            }
+            wake.await;
+        }
+    }
+
+    /// One batch from `table`, waiting up to `timeout` for enough samples.
+    async fn next_batch(&self, table: &str, n: usize, version: u64, timeout: Duration) -> Result<SampleBatch, Status> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let mut wake = pin!(self.inserted.notified());
+            wake.as_mut().enable();
+            {
+                let mut state = self.lock();
+                let state = &mut *state;
+                let found = match table {
+                    EXPERT => match &state.expert {
+                        Some(expert) => expert.sample(n, &mut state.rng).map(|s| (s, None)),
+                        None => return Err(Status::failed_precondition("no expert data is loaded")),
+                    },
+                    ROLLOUT => state.rollout.as_mut().and_then(|r| r.take(n, version)).map(|(s, lag)| (s, Some(lag))),
+                    _ => state.generated.as_mut().and_then(|g| g.sample(n, &mut state.rng)).map(|s| (s, None)),
+                };
+                if let Some((samples, lag)) = found {
+                    if let Some(lag) = lag {
+                        state.lag = Some(match state.lag {
+                            None => lag,
+                            Some(l) => Lag { min: l.min.min(lag.min), max: l.max.max(lag.max), sum: l.sum + lag.sum, samples: l.samples + lag.samples },
+                        });
+                    }
+                    self.sampled.notify_waiters();
+                    let lag = lag.unwrap_or(Lag { min: 0, max: 0, sum: 0, samples: 1 });
+                    return Ok(SampleBatch {
+                        samples: Some(samples),
+                        policy_lag_min: lag.min,
+                        policy_lag_max: lag.max,
+                        policy_lag_mean: lag.sum as f64 / lag.samples.max(1) as f64,
+                    });
+                }
+            }
+            if tokio::time::timeout_at(deadline, wake).await.is_err() {
+                return Err(Status::deadline_exceeded(format!("no batch of {n} from `{table}` within {} ms", timeout.as_millis())));
+            }
+        }
+    }
+}
+
+fn table_name(header: &StreamHeader, allowed: &[&str]) -> Result<String, Status> {
+    if allowed.contains(&header.table.as_str()) {
+        Ok(header.table.clone())
+    } else {
+        Err(Status::invalid_argument(format!("unknown table {:?}; this call takes {}", header.table, allowed.join(", "))))
+    }
+}
+
+#[tonic::async_trait]
+impl Replay for ReplayService {
+    async fn insert(&self, request: Request<Streaming<InsertRequest>>) -> Result<Response<InsertResponse>, Status> {
+        let mut stream = request.into_inner();
+        let header = match stream.message().await? {
+            Some(InsertRequest { item: Some(Item::Header(h)) }) => h,
+            _ => return Err(Status::invalid_argument("an insert stream must open with a StreamHeader")),
+        };
+        let table = table_name(&header, &[ROLLOUT, GENERATED])?;
+        self.handshake(&header)?;
+        let mut response = InsertResponse::default();
+        while let Some(message) = stream.message().await? {
+            let chunk = match message.item {
+                Some(Item::Chunk(c)) => c,
+                _ => return Err(Status::invalid_argument(format!("message {} of the stream is not a chunk", response.chunks + 1))),
+            };
+            self.insert_chunk(&table, response.chunks, &chunk).await?;
+            response.chunks += 1;
+            response.samples += chunk.samples as u64;
+        }
+        Ok(Response::new(response))
+    }
+
+    type SampleStream = ReceiverStream<Result<SampleBatch, Status>>;
+
+    async fn sample(&self, request: Request<SampleRequest>) -> Result<Response<Self::SampleStream>, Status> {
+        let request = request.into_inner();
+        let header = request.header.clone().ok_or_else(|| Status::invalid_argument("a sample request needs a StreamHeader"))?;
+        let table = table_name(&header, &[EXPERT, ROLLOUT, GENERATED])?;
+        {
+            let state = self.lock();
+            let expected = state.header.as_ref().ok_or_else(|| Status::failed_precondition("replay holds no data yet"))?;
+            check_header(expected, &header)?;
+        }
+        if request.batch_size == 0 || request.batch_size > crate::store::MAX_CHUNK_SAMPLES {
+            return Err(Status::invalid_argument(format!("batch_size must be 1..={}", crate::store::MAX_CHUNK_SAMPLES)));
+        }
+        let timeout = Duration::from_millis(if request.timeout_ms == 0 { 10_000 } else { request.timeout_ms as u64 });
+        let (tx, rx) = mpsc::channel(2);
+        let service = self.clone();
+        tokio::spawn(async move {
+            let mut sent = 0u32;
+            while request.batches == 0 || sent < request.batches {
+                let batch = service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout).await;
+                let failed = batch.is_err();
+                if tx.send(batch).await.is_err() || failed {
+                    break;
+                }
+                sent += 1;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
+        let state = self.lock();
+        let counts = [
+            state.expert.as_ref().map_or((0, 0), |_| (0, 0)),
+            state.rollout.as_ref().map_or((0, 0), |r| (r.inserts, r.samples)),
+            state.generated.as_ref().map_or((0, 0), |g| (g.inserts, g.samples)),
+        ];
+        let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
+        let elapsed = snapshot.at.elapsed().as_secs_f64().max(1e-9);
+        let rate = |k: usize| {
+            ((counts[k].0 - snapshot.counts[k].0) as f64 / elapsed, (counts[k].1 - snapshot.counts[k].1) as f64 / elapsed)
+        };
+        let lag = state.lag.unwrap_or(Lag { min: 0, max: 0, sum: 0, samples: 0 });
+        let mut tables = Vec::new();
+        if let Some(e) = &state.expert {
+            tables.push(TableInfo { name: EXPERT.into(), size: e.len() as u64, capacity: e.len() as u64, ..Default::default() });
+        }
+        if let Some(r) = &state.rollout {
+            let (ins, smp) = rate(1);
+            tables.push(TableInfo {
+                name: ROLLOUT.into(),
+                size: r.len() as u64,
+                capacity: state.config.rollout_capacity as u64,
+                inserted: r.inserts,
+                sampled: r.samples,
+                inserts_per_second: ins,
+                samples_per_second: smp,
+                policy_lag_min: if lag.samples == 0 { 0 } else { lag.min },
+                policy_lag_max: lag.max,
+                policy_lag_mean: lag.sum as f64 / lag.samples.max(1) as f64,
+                dropped_stale: r.dropped_stale,
+            });
+        }
+        if let Some(g) = &state.generated {
+            let (ins, smp) = rate(2);
+            tables.push(TableInfo {
+                name: GENERATED.into(),
+                size: g.len() as u64,
+                capacity: state.config.generated_capacity as u64,
+                inserted: g.inserts,
+                sampled: g.samples,
+                inserts_per_second: ins,
+                samples_per_second: smp,
+                ..Default::default()
+            });
+        }
+        *snapshot = Snapshot { at: Instant::now(), counts };
+        Ok(Response::new(pb::InfoResponse { layout: state.header.clone(), tables }))
+    }
+
+    async fn checkpoint(&self, _: Request<pb::CheckpointRequest>) -> Result<Response<pb::CheckpointResponse>, Status> {
+        self.checkpoint_now().await.map(Response::new)
+    }
+}

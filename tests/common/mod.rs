@@ -1,0 +1,47 @@
+//! Starting the workspace's real binaries for process-level tests.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+
+/// Path of a workspace binary next to the test executable (`cargo test
+/// --workspace` builds every package's binaries into the same directory).
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>/deps");
+    let path = dir.join(name);
+    assert!(path.exists(), "{} is missing: build the workspace first (cargo test --workspace builds it)", path.display());
+    path
+}
+
+/// A running service process; killed when dropped.
+pub struct Service {
+    pub child: Child,
+    pub address: String,
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `binary` with `args` on 127.0.0.1 port 0 and waits for its
+/// `listening on ADDR` line.
+pub fn start(binary: PathBuf, args: &[&str], token: &str) -> Service {
+    let mut child = Command::new(&binary)
+        .args(args)
+        .args(["--listen", "127.0.0.1:0"])
+        .env("CUSGAIL_TOKEN", token)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {}: {e}", binary.display()));
+    let stdout = child.stdout.take().expect("piped stdout");
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).expect("reading the listening line");
+    let address = line.trim().strip_prefix("listening on ").unwrap_or_else(|| panic!("unexpected first line {line:?}")).to_string();
+    Service { child, address }
+}

@@ -1,0 +1,178 @@
+//! Process-level tests of `cusgail-replay` over gRPC on 127.0.0.1: insert and
+//! sample back, guard rails that store nothing, and the bearer token.
+
+mod common;
+
+use cusgail_proto::cusgail::v1::{
+    InfoRequest, InsertRequest, ObservationFeature, ObservationSchema, SampleRequest, StreamHeader, TrajectoryChunk,
+    insert_request::Item, replay_client::ReplayClient,
+};
+use tonic::Code;
+use tonic::metadata::MetadataValue;
+use tonic::transport::Channel;
+
+const TOKEN: &str = "test-token-123";
+const FEATURES: usize = 4;
+
+fn header(table: &str, hash: u64) -> StreamHeader {
+    let features = (0..FEATURES).map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() }).collect();
+    StreamHeader { schema: Some(ObservationSchema { features, history_frames: 1, hash }), action_width: 2, sender: 7, table: table.into() }
+}
+
+/// Sample k of the chunk carries `first + k` in every observation and action slot.
+fn chunk(first: u32, n: u32, version: u64) -> TrajectoryChunk {
+    let fill = |w: usize| (0..n).flat_map(|k| std::iter::repeat_n((first + k) as f32, w)).collect();
+    TrajectoryChunk {
+        samples: n,
+        observation: fill(FEATURES),
+        action: fill(2),
+        behaviour_log_prob: fill(1),
+        agent_id: (first..first + n).collect(),
+        policy_version: vec![version; n as usize],
+        ..Default::default()
+    }
+}
+
+type Client = ReplayClient<tonic::service::interceptor::InterceptedService<Channel, Box<dyn FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Send>>>;
+
+async fn client(address: &str, token: Option<&str>) -> Client {
+    let channel = Channel::from_shared(format!("http://{address}")).unwrap().connect().await.expect("connect");
+    let value: Option<MetadataValue<_>> = token.map(|t| format!("Bearer {t}").parse().unwrap());
+    let add_token: Box<dyn FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Send> = Box::new(move |mut r| {
+        if let Some(v) = &value {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    });
+    ReplayClient::with_interceptor(channel, add_token)
+}
+
+async fn insert(client: &mut Client, header: StreamHeader, chunks: Vec<TrajectoryChunk>) -> Result<u64, tonic::Status> {
+    let messages: Vec<InsertRequest> = std::iter::once(InsertRequest { item: Some(Item::Header(header)) })
+        .chain(chunks.into_iter().map(|c| InsertRequest { item: Some(Item::Chunk(c)) }))
+        .collect();
+    client.insert(tokio_stream_iter(messages)).await.map(|r| r.into_inner().samples)
+}
+
+fn tokio_stream_iter<T: Send + 'static>(items: Vec<T>) -> impl tonic::codegen::tokio_stream::Stream<Item = T> + Send + 'static {
+    tonic::codegen::tokio_stream::iter(items)
+}
+
+async fn rollout_size(client: &mut Client) -> u64 {
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    info.tables.iter().find(|t| t.name == "rollout").map_or(0, |t| t.size)
+}
+
+fn replay() -> common::Service {
+    common::start(common::binary("cusgail-replay"), &[], TOKEN)
+}
+
+#[tokio::test]
+async fn grpc_insert_then_sample_returns_the_same_samples() {
+    let server = replay();
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    let inserted = insert(&mut c, header("rollout", 42), vec![chunk(0, 5, 3), chunk(5, 5, 3)]).await.unwrap();
+    assert_eq!(inserted, 10);
+    assert_eq!(rollout_size(&mut c).await, 10);
+    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 4, batches: 2, timeout_ms: 2000, policy_version: 4 };
+    let mut stream = c.sample(request).await.unwrap().into_inner();
+    let first = stream.message().await.unwrap().unwrap();
+    let second = stream.message().await.unwrap().unwrap();
+    assert!(stream.message().await.unwrap().is_none(), "two batches were asked for");
+    let samples = first.samples.unwrap();
+    assert_eq!(samples.agent_id, vec![0, 1, 2, 3], "FIFO order");
+    assert_eq!(samples.observation, (0..4).flat_map(|k| [k as f32; FEATURES]).collect::<Vec<_>>());
+    assert_eq!(samples.action[6..], [3.0, 3.0]);
+    assert_eq!((first.policy_lag_min, first.policy_lag_max), (1, 1));
+    assert_eq!(second.samples.unwrap().agent_id, vec![4, 5, 6, 7]);
+    assert_eq!(rollout_size(&mut c).await, 2, "each rollout sample is served once");
+    // Two left: a batch of four waits and times out.
+    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 4, batches: 1, timeout_ms: 300, policy_version: 4 };
+    let err = c.sample(request).await.unwrap().into_inner().message().await.unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded);
+}
+
+#[tokio::test]
+async fn bad_schema_and_bad_tensors_are_refused_and_nothing_is_stored() {
+    let server = replay();
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    insert(&mut c, header("rollout", 42), vec![chunk(0, 3, 1)]).await.unwrap();
+
+    let err = insert(&mut c, header("rollout", 43), vec![chunk(0, 3, 1)]).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+    assert!(err.message().contains("layout mismatch"), "{err}");
+
+    let mut nan = chunk(10, 3, 1);
+    nan.observation[5] = f32::NAN;
+    let err = insert(&mut c, header("rollout", 42), vec![nan]).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("observation") && err.message().contains("sample 1"), "{err}");
+
+    let mut short = chunk(10, 3, 1);
+    short.action.pop();
+    let err = insert(&mut c, header("rollout", 42), vec![short]).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+    assert!(err.message().contains("action"), "{err}");
+
+    let huge = TrajectoryChunk { samples: 70_000, ..Default::default() };
+    let err = insert(&mut c, header("rollout", 42), vec![huge]).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err}");
+
+    let err = insert(&mut c, header("nonsense", 42), vec![chunk(0, 1, 1)]).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument);
+
+    assert_eq!(rollout_size(&mut c).await, 3, "only the first, valid chunk is stored");
+}
+
+#[tokio::test]
+async fn a_missing_or_wrong_token_is_refused_on_every_service() {
+    let server = replay();
+    for token in [None, Some("wrong")] {
+        let mut c = client(&server.address, token).await;
+        let err = c.info(InfoRequest {}).await.unwrap_err();
+        assert_eq!(err.code(), Code::Unauthenticated, "token {token:?}");
+        let err = insert(&mut c, header("rollout", 42), vec![chunk(0, 1, 1)]).await.unwrap_err();
+        assert_eq!(err.code(), Code::Unauthenticated);
+    }
+    let channel = Channel::from_shared(format!("http://{}", server.address)).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let check = tonic_health::pb::HealthCheckRequest { service: String::new() };
+    assert_eq!(health.check(check.clone()).await.unwrap_err().code(), Code::Unauthenticated);
+    let mut request = tonic::Request::new(check);
+    request.metadata_mut().insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+    let status = health.check(request).await.unwrap().into_inner().status;
+    assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+}
+
+#[tokio::test]
+async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoints = dir.path().join("checkpoints");
+    let args = ["--checkpoint-dir", checkpoints.to_str().unwrap()];
+    let mut server = common::start(common::binary("cusgail-replay"), &args, TOKEN);
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    insert(&mut c, header("rollout", 42), vec![chunk(0, 6, 1)]).await.unwrap();
+    insert(&mut c, header("generated", 42), vec![chunk(100, 3, 1)]).await.unwrap();
+    let written = c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap().into_inner();
+    assert_eq!(written.samples, 9);
+    insert(&mut c, header("rollout", 42), vec![chunk(6, 2, 1)]).await.unwrap(); // after the checkpoint: lost
+    server.child.kill().unwrap(); // SIGKILL: no chance to write anything more
+    server.child.wait().unwrap();
+
+    // A newer checkpoint that was cut short must be detected and skipped.
+    let good = std::fs::read(&written.path).unwrap();
+    let newer = checkpoints.join("replay-9999999999999999.mcap");
+    std::fs::write(&newer, &good[..good.len() * 2 / 3]).unwrap();
+
+    let restarted = common::start(common::binary("cusgail-replay"), &args, TOKEN);
+    let mut c = client(&restarted.address, Some(TOKEN)).await;
+    assert_eq!(rollout_size(&mut c).await, 6);
+    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 6, batches: 1, timeout_ms: 2000, policy_version: 1 };
+    let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
+    assert_eq!(batch.samples.unwrap().agent_id, vec![0, 1, 2, 3, 4, 5], "restored in FIFO order");
+    let request = SampleRequest { header: Some(header("generated", 42)), batch_size: 5, batches: 1, timeout_ms: 2000, policy_version: 1 };
+    let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
+    assert!(batch.samples.unwrap().agent_id.iter().all(|id| (100..103).contains(id)));
+    let err = insert(&mut c, header("rollout", 43), vec![chunk(0, 1, 1)]).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "the restored layout still guards the tables");
+}

@@ -8,9 +8,15 @@
 //! writers embed it as the schema of their protobuf channels, so any reader
 //! (Foxglove, the Python `mcap-protobuf-support` decoder) can decode them,
 //! and gRPC servers publish it through reflection.
+//!
+//! [`shm`] is the one format not written in `.proto`: the columnar layout of
+//! samples on the shared-memory ingest path, versioned and documented there.
 
 /// Cusgail's own messages, version 1.
 pub mod cusgail {
+    // Generated: prost keeps a oneof's messages inline (InsertRequest holds
+    // a header or a whole chunk), which is what callers want to match on.
+    #[allow(clippy::large_enum_variant)]
     pub mod v1 {
         include!(concat!(env!("OUT_DIR"), "/cusgail.v1.rs"));
     }
@@ -20,6 +26,8 @@ pub mod cusgail {
 pub mod foxglove {
     include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
 }
+
+pub mod shm;
 
 pub use prost;
 pub use prost_types;

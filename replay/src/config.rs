@@ -26,6 +26,7 @@ pub struct Config {
     pub rollout: RolloutConfig,
     pub generated: GeneratedConfig,
     pub expert: ExpertConfig,
+    pub shm: ShmConfig,
 }
 
 #[derive(Clone, Debug, Deserialize)]
@@ -46,6 +47,15 @@ pub struct RolloutConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct GeneratedConfig {
     pub capacity: usize,
+}
+
+/// Ingest over iceoryx2 shared memory, for actors on this host.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShmConfig {
+    pub enabled: bool,
+    /// Name of the publish–subscribe and event services actors publish on.
+    pub service: String,
 }
 
 #[derive(Clone, Copy, Debug, Deserialize, PartialEq, Eq)]
@@ -73,6 +83,7 @@ impl Default for Config {
             rollout: RolloutConfig::default(),
             generated: GeneratedConfig::default(),
             expert: ExpertConfig::default(),
+            shm: ShmConfig::default(),
         }
     }
 }
@@ -89,6 +100,12 @@ impl Default for GeneratedConfig {
     }
 }
 
+impl Default for ShmConfig {
+    fn default() -> Self {
+        Self { enabled: false, service: cusgail_proto::shm::DEFAULT_SERVICE.into() }
+    }
+}
+
 impl Default for ExpertConfig {
     fn default() -> Self {
         Self { sampling: SamplingName::Stratified }
@@ -100,6 +117,7 @@ impl Config {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
         let config: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
         config.tables().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        crate::shm::service_name(&config.shm.service).map_err(|e| anyhow::anyhow!("{}: shm.service: {e}", path.display()))?;
         Ok(config)
     }
 
@@ -151,6 +169,12 @@ mod tests {
         assert!(Config::load(&path).unwrap_err().to_string().contains("unknown field `size`"));
         std::fs::write(&path, "[rollout]\nsamples_per_insert = -1.0\n").unwrap();
         assert!(Config::load(&path).unwrap_err().to_string().contains("rollout.samples_per_insert"));
+        std::fs::write(&path, "[shm]\nenabled = true\nservice = \"\"\n").unwrap();
+        assert!(Config::load(&path).unwrap_err().to_string().contains("shm.service"));
+        std::fs::write(&path, "[shm]\nenabled = true\n").unwrap();
+        let shm = Config::load(&path).unwrap().shm;
+        assert!(shm.enabled && shm.service == cusgail_proto::shm::DEFAULT_SERVICE);
+        assert!(!Config::default().shm.enabled, "shared memory is off unless configured");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

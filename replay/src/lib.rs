@@ -3,8 +3,9 @@
 //! Tables (`expert`, `rollout`, `generated`) hold samples column by column
 //! and serve batches; a samples-per-insert [`rate_limiter`] keeps actors and
 //! learner in step; [`service`] is the gRPC face (schema handshake, guard
-//! rails, blocking sampling), [`checkpoint`] writes and restores the tables
-//! atomically, and [`auth`] is the bearer-token guard. Replay
+//! rails, blocking sampling), [`shm`] the same ingest over iceoryx2 shared
+//! memory for actors on this host, [`checkpoint`] writes and restores the
+//! tables atomically, and [`auth`] is the bearer-token guard. Replay
 //! stores and serves samples: it checks their schema, shapes and values, and
 //! never interprets observations beyond that.
 
@@ -13,5 +14,6 @@ pub mod checkpoint;
 pub mod config;
 pub mod rate_limiter;
 pub mod service;
+pub mod shm;
 pub mod store;
 pub mod tables;

@@ -5,7 +5,9 @@
 //! ```
 //! Binds to loopback unless told otherwise, prints `listening on ADDR` once
 //! it serves, and guards every RPC (replay, health, reflection) with the
-//! bearer token from `--token-file` or `CUSGAIL_TOKEN`.
+//! bearer token from `--token-file` or `CUSGAIL_TOKEN`. With `[shm] enabled
+//! = true` it also takes samples from actors on this host over shared
+//! memory (the service named by `shm.service`).
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -13,6 +15,7 @@ use cusgail_replay::auth::{BearerToken, load_token};
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
 use cusgail_replay::service::{ReplayService, State};
+use cusgail_replay::shm::ShmIngest;
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use std::path::PathBuf;
 use tokio_stream::wrappers::TcpListenerStream;
@@ -98,6 +101,11 @@ async fn serve(args: Args) -> Result<()> {
     let guard = BearerToken::new(&token);
     let check = move |r| guard.check(r);
 
+    let shm = if config.shm.enabled {
+        Some(ShmIngest::start(service.clone(), &config.shm.service).context("starting the shared-memory ingest")?)
+    } else {
+        None
+    };
     let listener = tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("cannot bind {}", config.listen))?;
     let address = listener.local_addr()?;
     let replay = ReplayServer::new(service)
@@ -114,5 +122,8 @@ async fn serve(args: Args) -> Result<()> {
         })
         .await
         .context("serving")?;
+    if let Some(shm) = shm {
+        shm.stop()?;
+    }
     Ok(())
 }

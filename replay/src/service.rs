@@ -1,5 +1,10 @@
 //! The gRPC replay service over the tables: schema handshakes, guard rails,
 //! back-pressure from the rate limiter, blocking sampling with deadlines.
+//!
+//! Opening a stream ([`ReplayService::open_stream`]) and inserting a chunk
+//! ([`ReplayService::insert_chunk`]) are the one ingest path: the gRPC
+//! `Insert` and the shared-memory subscriber ([`crate::shm`]) both call
+//! them, so both transports check, refuse, count and wait identically.
 
 use crate::rate_limiter::RateLimiter;
 use crate::store::{ChunkError, Layout};
@@ -9,6 +14,7 @@ use cusgail_proto::cusgail::v1::{
     insert_request::Item, replay_server::Replay,
 };
 use std::pin::pin;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{Notify, mpsc};
@@ -137,6 +143,8 @@ pub struct ReplayService {
     inserted: Arc<Notify>,
     sampled: Arc<Notify>,
     snapshot: Arc<Mutex<Snapshot>>,
+    /// Messages refused since start, any transport (`InfoResponse.refused`).
+    refused: Arc<AtomicU64>,
 }
 
 impl ReplayService {
@@ -147,6 +155,7 @@ impl ReplayService {
             inserted: Arc::new(Notify::new()),
             sampled: Arc::new(Notify::new()),
             snapshot: Arc::new(Mutex::new(Snapshot { at: Instant::now(), counts: [(0, 0); 3] })),
+            refused: Arc::new(AtomicU64::new(0)),
         }
     }
 
@@ -169,6 +178,25 @@ impl ReplayService {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
+    /// Counts a message refused (nothing of it stored).
+    pub(crate) fn count_refusal(&self) {
+        self.refused.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Counts a refused message and passes its error on.
+    fn refuse<E>(&self, error: E) -> E {
+        self.count_refusal();
+        error
+    }
+
+    /// Opens an insert stream: checks the table and the header against (or
+    /// adopts it as) the layout, and returns the table to insert into.
+    pub fn open_stream(&self, header: &StreamHeader) -> Result<String, Status> {
+        let table = table_name(header, &[ROLLOUT, GENERATED]).map_err(|e| self.refuse(e))?;
+        self.handshake(header).map_err(|e| self.refuse(e))?;
+        Ok(table)
+    }
+
     /// Checks an opening header against (or adopts it as) the layout.
     fn handshake(&self, header: &StreamHeader) -> Result<(), Status> {
         let mut state = self.lock();
@@ -184,8 +212,9 @@ impl ReplayService {
         }
     }
 
-    /// Inserts one chunk into `table`, waiting while the rate limiter says so.
-    async fn insert_chunk(&self, table: &str, index: u64, chunk: &TrajectoryChunk) -> Result<(), Status> {
+    /// Inserts chunk `index` of a stream into `table` (as returned by
+    /// [`Self::open_stream`]), waiting while the rate limiter says so.
+    pub async fn insert_chunk(&self, table: &str, index: u64, chunk: &TrajectoryChunk) -> Result<(), Status> {
         loop {
             let mut wake = pin!(self.sampled.notified());
             wake.as_mut().enable();
@@ -203,7 +232,7 @@ impl ReplayService {
                     _ => Some(state.generated.as_mut().expect("tables exist after the handshake").insert(chunk)),
                 };
                 if let Some(result) = result {
-                    result.map_err(|e| chunk_status(index, e))?;
+                    result.map_err(|e| self.refuse(chunk_status(index, e)))?;
                     self.inserted.notify_waiters();
                     return Ok(());
                 }
@@ -267,15 +296,17 @@ impl Replay for ReplayService {
         let mut stream = request.into_inner();
         let header = match stream.message().await? {
             Some(InsertRequest { item: Some(Item::Header(h)) }) => h,
-            _ => return Err(Status::invalid_argument("an insert stream must open with a StreamHeader")),
+            _ => return Err(self.refuse(Status::invalid_argument("an insert stream must open with a StreamHeader"))),
         };
-        let table = table_name(&header, &[ROLLOUT, GENERATED])?;
-        self.handshake(&header)?;
+        let table = self.open_stream(&header)?;
         let mut response = InsertResponse::default();
         while let Some(message) = stream.message().await? {
             let chunk = match message.item {
                 Some(Item::Chunk(c)) => c,
-                _ => return Err(Status::invalid_argument(format!("message {} of the stream is not a chunk", response.chunks + 1))),
+                _ => {
+                    let index = response.chunks + 1;
+                    return Err(self.refuse(Status::invalid_argument(format!("message {index} of the stream is not a chunk"))));
+                }
             };
             self.insert_chunk(&table, response.chunks, &chunk).await?;
             response.chunks += 1;
@@ -362,7 +393,8 @@ impl Replay for ReplayService {
             });
         }
         *snapshot = Snapshot { at: Instant::now(), counts };
-        Ok(Response::new(pb::InfoResponse { layout: state.header.clone(), tables }))
+        let refused = self.refused.load(Ordering::Relaxed);
+        Ok(Response::new(pb::InfoResponse { layout: state.header.clone(), tables, refused }))
     }
 
     async fn checkpoint(&self, _: Request<pb::CheckpointRequest>) -> Result<Response<pb::CheckpointResponse>, Status> {

@@ -1,0 +1,105 @@
+//! The gRPC sink: one client-streaming `Replay/Insert` call per stream.
+
+use crate::{SampleSink, Sent, SinkError};
+use cusgail_proto::cusgail::v1::{
+    InsertRequest, InsertResponse, StreamHeader, TrajectoryChunk, insert_request::Item, replay_client::ReplayClient,
+};
+use tokio::runtime::{Handle, RuntimeFlavor};
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+use tonic::{Request, Status};
+
+/// Chunks queued for the call before `send` blocks. A few are enough to keep
+/// the connection busy; more would only hide back-pressure from the actor.
+const QUEUED_CHUNKS: usize = 4;
+
+/// Adds `authorization: Bearer <token>` to every request.
+#[derive(Clone)]
+struct Bearer(MetadataValue<Ascii>);
+
+impl Interceptor for Bearer {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        request.metadata_mut().insert("authorization", self.0.clone());
+        Ok(request)
+    }
+}
+
+/// The open stream: a background task runs the call and reads chunks from
+/// a bounded channel, so `send` blocks when replay (or the network) does.
+struct Call {
+    chunks: mpsc::Sender<InsertRequest>,
+    task: JoinHandle<Result<InsertResponse, Status>>,
+}
+
+/// Streams chunks to replay over gRPC, from any host.
+///
+/// The runtime handed to [`GrpcSink::connect`] runs the connection and the
+/// calls; the sink's methods block the calling thread, so call them from
+/// the actor's step loop, not from inside that runtime's tasks.
+pub struct GrpcSink {
+    runtime: Handle,
+    client: ReplayClient<InterceptedService<Channel, Bearer>>,
+    call: Option<Call>,
+}
+
+impl GrpcSink {
+    /// Connects to replay at `endpoint` (e.g. `http://127.0.0.1:50051`) with
+    /// bearer `token`. `runtime` must be multi-threaded: a current-thread
+    /// runtime would not run the call while the sink blocks on it.
+    pub fn connect(runtime: Handle, endpoint: &str, token: &str) -> Result<Self, SinkError> {
+        let bad = |reason: String| SinkError::Endpoint { endpoint: endpoint.to_string(), reason };
+        if runtime.runtime_flavor() == RuntimeFlavor::CurrentThread {
+            return Err(bad("GrpcSink needs a multi-threaded tokio runtime".into()));
+        }
+        let bearer = format!("Bearer {token}").parse().map_err(|_| bad("the token is not valid in a gRPC header".into()))?;
+        let channel = Channel::from_shared(endpoint.to_string()).map_err(|e| bad(e.to_string()))?;
+        let channel = runtime
+            .block_on(channel.connect())
+            .map_err(|source| SinkError::Connect { endpoint: endpoint.to_string(), source })?;
+        tracing::debug!(endpoint, "connected to replay");
+        Ok(Self { runtime, client: ReplayClient::with_interceptor(channel, Bearer(bearer)), call: None })
+    }
+
+    /// Ends the call: waits for replay's answer.
+    fn end(&mut self, call: Call) -> Result<InsertResponse, SinkError> {
+        drop(call.chunks); // closes the request stream
+        self.runtime.block_on(call.task)?.map_err(SinkError::Refused)
+    }
+}
+
+impl SampleSink for GrpcSink {
+    fn open(&mut self, header: &StreamHeader) -> Result<(), SinkError> {
+        if self.call.is_some() {
+            return Err(SinkError::AlreadyOpen);
+        }
+        let (chunks, queued) = mpsc::channel(QUEUED_CHUNKS);
+        chunks.try_send(InsertRequest { item: Some(Item::Header(header.clone())) }).expect("a new channel has room");
+        let mut client = self.client.clone();
+        let task = self.runtime.spawn(async move { client.insert(ReceiverStream::new(queued)).await.map(|r| r.into_inner()) });
+        self.call = Some(Call { chunks, task });
+        Ok(())
+    }
+
+    fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError> {
+        let call = self.call.as_ref().ok_or(SinkError::NotOpen)?;
+        let request = InsertRequest { item: Some(Item::Chunk(chunk.clone())) };
+        if call.chunks.blocking_send(request).is_ok() {
+            return Ok(());
+        }
+        // The call has ended before its stream did: replay refused something.
+        let call = self.call.take().expect("checked above");
+        self.end(call)?;
+        Err(SinkError::Refused(Status::aborted("replay ended the insert stream before it was finished")))
+    }
+
+    fn finish(&mut self) -> Result<Sent, SinkError> {
+        let call = self.call.take().ok_or(SinkError::NotOpen)?;
+        let response = self.end(call)?;
+        Ok(Sent { chunks: response.chunks, samples: response.samples })
+    }
+}

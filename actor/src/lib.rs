@@ -1,0 +1,82 @@
+//! `cusgail-actor`: the actors' side of the sample path.
+//!
+//! An actor steps its microsimulations and streams what its vehicles did
+//! (observations, actions, log-probabilities, flags, ids, style, command,
+//! policy version) to replay as `TrajectoryChunk`s. For now this crate is the
+//! library that carries them: the [`SampleSink`] trait and its two
+//! transports, which replay treats identically (the same handshake, checks,
+//! refusals and back-pressure):
+//!
+//! - [`GrpcSink`]: client streaming to `Replay/Insert`, from any host.
+//! - [`ShmSink`]: iceoryx2 publish–subscribe in the layout of
+//!   [`cusgail_proto::shm`], from the replay host, without copies through
+//!   the kernel.
+//!
+//! Sinks are synchronous, so the step loop stays plain code; both block when
+//! replay holds inserts back (its rate limiter), which is how actors are
+//! kept in step with the learner.
+//!
+//! What this crate must not do: link libtorch or any other tensor runtime
+//! (policy inference in actors is pure Rust; libtorch belongs to the learner
+//! alone), depend on `cusgail-replay` (actors and replay share only the wire
+//! contract in `cusgail-proto`), or interpret observations: it sends what it
+//! is given.
+
+mod grpc;
+mod shm;
+
+pub use grpc::GrpcSink;
+pub use shm::ShmSink;
+
+use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
+
+/// Where an actor's samples go: one stream at a time, opened with the
+/// layout of the samples and the table they go into.
+pub trait SampleSink {
+    /// Opens a stream into `header.table` with the layout `header`
+    /// describes. Replay checks the layout against its own: a mismatch
+    /// refuses the stream (over gRPC the refusal is returned by the next
+    /// call; over shared memory it is only logged and counted by replay).
+    fn open(&mut self, header: &StreamHeader) -> Result<(), SinkError>;
+
+    /// Sends one chunk on the open stream, waiting while replay holds
+    /// inserts back.
+    fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError>;
+
+    /// Ends the stream and says what was sent on it.
+    fn finish(&mut self) -> Result<Sent, SinkError>;
+}
+
+/// What one stream carried: for [`GrpcSink`] as replay stored it, for
+/// [`ShmSink`] as published (replay's answer cannot come back).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Sent {
+    pub chunks: u64,
+    pub samples: u64,
+}
+
+/// Why a sink could not do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum SinkError {
+    #[error("no stream is open: call open first")]
+    NotOpen,
+    #[error("a stream is already open: finish it first")]
+    AlreadyOpen,
+    #[error("bad replay endpoint {endpoint:?}: {reason}")]
+    Endpoint { endpoint: String, reason: String },
+    #[error("cannot connect to replay at {endpoint}: {source}")]
+    Connect { endpoint: String, source: tonic::transport::Error },
+    /// Replay ended the stream: the status says why (layout mismatch,
+    /// malformed chunk, ...); nothing of the refused message was stored.
+    #[error("replay refused the stream: {0}")]
+    Refused(tonic::Status),
+    #[error("the background insert call failed: {0}")]
+    Task(#[from] tokio::task::JoinError),
+    #[error("this chunk cannot be sent over shared memory: {0}")]
+    Layout(#[from] cusgail_proto::shm::ShmError),
+    /// An iceoryx2 operation failed; the message says which and on what.
+    #[error("shared memory: {0}")]
+    Shm(String),
+    #[error("no replay subscribes to the shared-memory service {service:?}; the message was not delivered")]
+    NoSubscriber { service: String },
+}

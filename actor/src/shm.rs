@@ -1,0 +1,180 @@
+//! The shared-memory sink: an iceoryx2 publisher on replay's ingest service.
+
+use crate::{SampleSink, Sent, SinkError};
+use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
+use cusgail_proto::shm::{self, ShmError};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+
+/// Bytes a publisher's memory is first sized for; larger messages make it
+/// grow (in powers of two), so this only saves early reallocations.
+const INITIAL_MESSAGE_BYTES: usize = 64 << 10;
+
+/// The stream being published: its sender id and what went out on it.
+struct Open {
+    sender: u32,
+    sent: Sent,
+}
+
+/// Publishes chunks to replay over iceoryx2 shared memory, from the replay
+/// host. Each message is written straight into memory loaned from iceoryx2
+/// in the layout of [`cusgail_proto::shm`]; replay reads it from there.
+///
+/// Not `Send` (iceoryx2 ports are not): create it on the thread that uses it.
+/// A full queue at replay (replay waiting on its rate limiter) makes `send`
+/// wait; a message that reaches no subscriber is an error, never a silent loss.
+pub struct ShmSink {
+    service: String,
+    publisher: Publisher<ipc::Service, [u8], ()>,
+    notifier: Notifier<ipc::Service>,
+    open: Option<Open>,
+    // Declared last so that it is dropped after the ports it made.
+    _node: Node<ipc::Service>,
+}
+
+fn failed(what: &str, service: &str, e: impl std::fmt::Display) -> SinkError {
+    SinkError::Shm(format!("{what} on {service:?}: {e}"))
+}
+
+impl ShmSink {
+    /// Opens (or creates) replay's ingest services named `service` (replay's
+    /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher.
+    pub fn new(service: &str) -> Result<Self, SinkError> {
+        let name = ServiceName::new(service).map_err(|e| failed("invalid service name", service, format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            // The actor handles its own signals.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| failed("cannot create an iceoryx2 node", service, e))?;
+        // The same settings as replay's subscriber (replay/src/shm.rs): the
+        // first to open creates the service, and iceoryx2 refuses the other
+        // if they differ.
+        let pubsub = node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .payload_alignment(Alignment::new(shm::ALIGNMENT).expect("a power of two"))
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(shm::SUBSCRIBER_BUFFER)
+            .max_publishers(shm::MAX_PUBLISHERS)
+            .max_subscribers(shm::MAX_SUBSCRIBERS)
+            .max_nodes(shm::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| failed("cannot open the publish-subscribe service", service, e))?;
+        let events = node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(shm::MAX_PUBLISHERS)
+            .max_listeners(shm::MAX_SUBSCRIBERS)
+            .max_nodes(shm::MAX_NODES)
+            .open_or_create()
+            .map_err(|e| failed("cannot open the event service", service, e))?;
+        let publisher = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_MESSAGE_BYTES)
+            // Chunks vary in size; the default (static) strategy would refuse
+            // any larger than the initial slice.
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            // Wait for room in a full queue rather than drop.
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| failed("cannot create a publisher", service, e))?;
+        let notifier = events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
+        Ok(Self { service: service.to_string(), publisher, notifier, open: None, _node: node })
+    }
+
+    /// Publishes one message of `len` bytes that `write` lays out in the
+    /// loaned memory, then wakes replay.
+    fn publish(&self, len: usize, write: impl FnOnce(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
+        let mut sample = self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
+        write(sample.payload_mut())?;
+        let delivered = sample.send().map_err(|e| failed("cannot send a message", &self.service, e))?;
+        if delivered == 0 {
+            return Err(SinkError::NoSubscriber { service: self.service.clone() });
+        }
+        self.notifier.notify().map_err(|e| failed("cannot notify replay", &self.service, e))?;
+        Ok(())
+    }
+}
+
+impl SampleSink for ShmSink {
+    fn open(&mut self, header: &StreamHeader) -> Result<(), SinkError> {
+        if self.open.is_some() {
+            return Err(SinkError::AlreadyOpen);
+        }
+        self.publish(shm::stream_header_len(header), |out| shm::encode_stream_header_into(header, out))?;
+        self.open = Some(Open { sender: header.sender, sent: Sent::default() });
+        Ok(())
+    }
+
+    fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError> {
+        let sender = self.open.as_ref().ok_or(SinkError::NotOpen)?.sender;
+        self.publish(shm::chunk_len(chunk)?, |out| shm::encode_chunk_into(chunk, sender, out))?;
+        let sent = &mut self.open.as_mut().expect("checked above").sent;
+        sent.chunks += 1;
+        sent.samples += chunk.samples as u64;
+        Ok(())
+    }
+
+    /// Ends the stream; the publisher stays, and the next `open` starts a
+    /// new stream on it (replay takes a new header as a new stream).
+    fn finish(&mut self) -> Result<Sent, SinkError> {
+        self.open.take().map(|open| open.sent).ok_or(SinkError::NotOpen)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cusgail_proto::shm::Message;
+
+    /// A service name no other test (or test run) uses.
+    fn unique_service(test: &str) -> String {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+        format!("cusgail/test/actor/{test}/{}-{nanos}", std::process::id())
+    }
+
+    fn header() -> StreamHeader {
+        StreamHeader { action_width: 2, sender: 3, table: "rollout".into(), ..Default::default() }
+    }
+
+    #[test]
+    fn a_message_nobody_subscribes_to_is_an_error() {
+        let mut sink = ShmSink::new(&unique_service("nobody")).unwrap();
+        assert!(matches!(sink.send(&TrajectoryChunk::default()), Err(SinkError::NotOpen)));
+        let err = sink.open(&header()).unwrap_err();
+        assert!(matches!(err, SinkError::NoSubscriber { .. }), "{err}");
+        assert!(err.to_string().contains("no replay subscribes"), "{err}");
+    }
+
+    #[test]
+    fn messages_arrive_in_the_documented_layout_whatever_their_size() {
+        let service = unique_service("layout");
+        let mut sink = ShmSink::new(&service).unwrap();
+        let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+        let pubsub = node.service_builder(&service.as_str().try_into().unwrap()).publish_subscribe::<[u8]>().open().unwrap();
+        let subscriber = pubsub.subscriber_builder().create().unwrap();
+        let received = || shm::decode(subscriber.receive().unwrap().expect("a message").payload()).unwrap();
+
+        sink.open(&header()).unwrap();
+        assert_eq!(received(), Message::StreamHeader(header()));
+        // Far beyond the initial slice: the publisher's memory must grow.
+        let n = 40_000;
+        let big = TrajectoryChunk {
+            samples: n,
+            observation: (0..n * 8).map(|v| v as f32).collect(),
+            action: vec![0.5; 2 * n as usize],
+            done: (0..n).map(|k| k % 7 == 0).collect(),
+            ..Default::default()
+        };
+        assert!(shm::chunk_len(&big).unwrap() > 16 * INITIAL_MESSAGE_BYTES);
+        sink.send(&big).unwrap();
+        assert_eq!(received(), Message::Chunk(big.clone()));
+        assert_eq!(sink.finish().unwrap(), Sent { chunks: 1, samples: n as u64 });
+        assert!(matches!(sink.finish(), Err(SinkError::NotOpen)));
+
+        let mut ragged = big;
+        ragged.done.pop();
+        assert!(matches!(sink.open(&header()).and_then(|()| sink.send(&ragged)), Err(SinkError::Layout(_))));
+    }
+}

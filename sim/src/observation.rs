@@ -8,8 +8,8 @@
 //! normalisation is the learner's job. Absent neighbours read as "far away":
 //! presence 0, longitudinal offset ±[`SENSING_RANGE_M`], zero speeds.
 
-use crate::road::{LOOKAHEAD_M, LaneKind, LineStyle, RoadType, SignalState};
-use crate::traffic::{Occupant, Simulation, Vehicle};
+use crate::road::{LOOKAHEAD_M, LaneKind, LineSpan, LineStyle, RoadType, SignalState, may_cross};
+use crate::traffic::{Occupant, Simulation};
 use crate::vehicle::MAX_DECELERATION;
 
 /// How far drivers see other vehicles, m.
@@ -163,6 +163,8 @@ pub struct Terminal {
 /// (length [`OBSERVATION_LEN`]).
 pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f32]) {
     assert_eq!(out.len(), OBSERVATION_LEN, "observation buffer has the wrong length");
+    // As an array, the bounds checks of the feature indices below go away.
+    let out: &mut [f32; OBSERVATION_LEN] = out.try_into().expect("length checked above");
     let road = sim.road();
     let v = &sim.vehicles()[index];
     let m = &v.motion;
@@ -176,59 +178,54 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
     set(Feature::Length, v.length);
     set(Feature::Width, v.width);
 
+    // The road queries that depend on `s` alone, answered for the section.
+    let section = sim.section_of(index);
     let lane = v.lane.map(|l| &road.lanes[l]);
-    let (right_edge, left_edge) = road.drivable_interval(s, d).unwrap_or((d, d));
+    let (right_edge, left_edge) = section.drivable_interval(d).unwrap_or((d, d));
     set(Feature::LaneOffset, lane.map_or(0.0, |l| d - l.center));
     set(Feature::LeftEdge, left_edge - d);
     set(Feature::RightEdge, d - right_edge);
-    let open = |k: LaneKind| k != LaneKind::Restricted;
-    let lane_count = road.lanes.iter().filter(|l| l.exists_at(s) && open(l.kind)).count();
-    let lane_index = match lane {
-        Some(l) if open(l.kind) => road.lanes.iter().filter(|o| o.exists_at(s) && open(o.kind) && o.center < l.center).count() as f64,
+    let lane_index = match v.lane {
+        Some(l) if road.lanes[l].kind != LaneKind::Restricted => section.lanes[l].open_lanes_to_the_right as f64,
         _ => -1.0,
     };
-    set(Feature::LaneCount, lane_count as f64);
+    set(Feature::LaneCount, section.open_lanes as f64);
     set(Feature::LaneIndex, lane_index);
-    set(Feature::SpeedLimit, v.lane.map_or(road.default_speed_limit, |l| road.speed_limit(l, s)));
+    set(Feature::SpeedLimit, v.lane.map_or(road.default_speed_limit, |l| section.lanes[l].speed_limit));
     set(Feature::LaneEnd, lane.map_or(0.0, |l| if l.to >= road.length() { MAX_LANE_END_M } else { (l.to - s).clamp(0.0, MAX_LANE_END_M) }));
-    set(Feature::Curvature, road.reference.curvature_at(s));
-    let solid = |left: bool| lane.map_or(1.0, |l| if l.may_cross(left, s) { 0.0 } else { 1.0 });
-    set(Feature::LeftLineSolid, solid(true));
-    set(Feature::RightLineSolid, solid(false));
-    let yellow = lane.and_then(|l| l.line_at(true, s)).is_some_and(|l| l.colour == crate::road::LineColour::Yellow && l.style != LineStyle::None);
+    set(Feature::Curvature, section.curvature);
+    let [right_line, left_line] = [0, 1].map(|side| v.lane.map(|l| section.lanes[l].lines[side].as_ref()));
+    let solid = |line: Option<Option<&LineSpan>>| line.map_or(1.0, |line| if may_cross(line) { 0.0 } else { 1.0 });
+    set(Feature::LeftLineSolid, solid(left_line));
+    set(Feature::RightLineSolid, solid(right_line));
+    let yellow = left_line.flatten().is_some_and(|l| l.colour == crate::road::LineColour::Yellow && l.style != LineStyle::None);
     set(Feature::LeftLineYellow, yellow as u8 as f64);
     set(Feature::InRestricted, lane.is_some_and(|l| l.kind == LaneKind::Restricted) as u8 as f64);
 
-    let along = m.speed_along();
-    let mut neighbour = |first: Feature, other: Option<&Vehicle>, behind: bool| {
-        let base = first as usize;
-        match other {
-            Some(o) => {
-                out[base] = 1.0;
-                out[base + 1] = (o.motion.s - s) as f32;
-                out[base + 2] = (o.motion.d - d) as f32;
-                out[base + 3] = (o.motion.speed_along() - along) as f32;
-            }
-            None => {
-                out[base] = 0.0;
-                out[base + 1] = if behind { -SENSING_RANGE_M as f32 } else { SENSING_RANGE_M as f32 };
-                out[base + 2] = 0.0;
-                out[base + 3] = 0.0;
-            }
-        }
-    };
     let vehicles = sim.vehicles();
+    let along = sim.speed_along(index);
+    let mut neighbour = |first: Feature, other: Option<usize>, behind: bool| {
+        let values = match other {
+            Some(o) => {
+                let motion = &vehicles[o].motion;
+                [1.0, (motion.s - s) as f32, (motion.d - d) as f32, (sim.speed_along(o) - along) as f32]
+            }
+            None => [0.0, if behind { -SENSING_RANGE_M as f32 } else { SENSING_RANGE_M as f32 }, 0.0, 0.0],
+        };
+        out[first as usize..first as usize + 4].copy_from_slice(&values);
+    };
     let own = v.lane.map(|l| split_lane(sim, l, index)).unwrap_or_default();
-    neighbour(Feature::FrontPresent, own.ahead.map(|i| &vehicles[i]), false);
-    neighbour(Feature::RearPresent, own.behind.map(|i| &vehicles[i]), true);
+    neighbour(Feature::FrontPresent, own.ahead, false);
+    neighbour(Feature::RearPresent, own.behind, true);
     for (left, [front, side, rear]) in [
         (true, [Feature::FrontLeftPresent, Feature::LeftPresent, Feature::RearLeftPresent]),
         (false, [Feature::FrontRightPresent, Feature::RightPresent, Feature::RearRightPresent]),
     ] {
-        let found = v.lane.and_then(|l| road.neighbour(l, left, s)).map(|n| split_lane(sim, n, index)).unwrap_or_default();
-        neighbour(front, found.ahead.map(|i| &vehicles[i]), false);
-        neighbour(side, found.alongside.map(|i| &vehicles[i]), false);
-        neighbour(rear, found.behind.map(|i| &vehicles[i]), true);
+        let found =
+            v.lane.and_then(|l| section.lanes[l].neighbours[left as usize]).map(|n| split_lane(sim, n, index)).unwrap_or_default();
+        neighbour(front, found.ahead, false);
+        neighbour(side, found.alongside, false);
+        neighbour(rear, found.behind, true);
     }
 
     let mut set = |f: Feature, value: f64| out[f as usize] = value as f32;
@@ -238,19 +235,19 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
     set(Feature::TimeHeadway, if m.speed > 0.1 { (gap / m.speed).min(MAX_HEADWAY_S) } else { MAX_HEADWAY_S });
     let closing = leader.map_or(0.0, |l| {
         let direction = if v.wrong_way { -1.0 } else { 1.0 };
-        direction * (along - vehicles[l.index as usize].motion.speed_along())
+        direction * (along - sim.speed_along(l.index as usize))
     });
     set(Feature::TimeToCollision, if closing > 1e-3 { (gap / closing).min(MAX_TTC_S) } else { MAX_TTC_S });
     set(Feature::StoppingDistance, m.speed * m.speed / (2.0 * MAX_DECELERATION));
 
-    for (i, present) in road.signs_ahead(s).into_iter().enumerate() {
+    for (i, present) in section.signs_ahead.into_iter().enumerate() {
         out[Feature::SignWarning as usize + i] = present as u8 as f32;
     }
-    let road_type = road.road_type(v.lane, s);
+    let road_type = v.lane.map_or(section.road_type_off_lanes, |l| section.lanes[l].road_type);
     for t in RoadType::ALL {
         out[Feature::RoadMain as usize + t as usize] = (t == road_type) as u8 as f32;
     }
-    let signal = road.signal_ahead(s, LOOKAHEAD_M);
+    let signal = section.signal_ahead.map(|g| &road.signals[g]);
     let state = signal.map(|g| g.state_at(sim.time()));
     let mut set = |f: Feature, value: f64| out[f as usize] = value as f32;
     set(Feature::SignalDistance, signal.map_or(LOOKAHEAD_M, |g| g.s - s));
@@ -278,7 +275,7 @@ fn split_lane(sim: &Simulation, lane: usize, me: usize) -> LaneSplit {
     let v = &vehicles[me];
     let s = v.motion.s;
     let list: &[Occupant] = sim.occupants(lane);
-    let at = list.partition_point(|o| o.s < s);
+    let at = sim.split_point(lane, me);
     let mut split = LaneSplit::default();
     let overlaps = |o: &Occupant| (o.s - s).abs() < 0.5 * (v.length + vehicles[o.index as usize].length);
     let mut nearest_alongside = f64::INFINITY;

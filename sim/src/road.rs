@@ -6,9 +6,10 @@
 //! that starts (on-ramp) or ends (lane drop, off-ramp) never shifts its
 //! neighbours sideways. World (x, y) is derived from (s, d) for output only.
 //!
-//! Everything here is immutable after [`crate::scenario`] builds it; queries
-//! are cheap enough for the per-vehicle, per-step hot loop (a handful of lanes
-//! and pieces, linear scans).
+//! Everything here is immutable after [`crate::scenario`] builds it. The
+//! queries are linear scans over a handful of lanes, spans and pieces; for
+//! the per-vehicle, per-step hot loop, [`RoadSections`] answers those that
+//! depend on `s` alone once per stretch of road where they cannot change.
 
 /// One piece of the reference line: a straight (`curvature == 0`) or an arc of
 /// constant curvature (1/m, positive turning left).
@@ -184,8 +185,13 @@ impl Lane {
 
     /// May a driver who obeys the markings cross this lane's line on that side at `s`?
     pub fn may_cross(&self, left: bool, s: f64) -> bool {
-        matches!(self.line_at(left, s).map(|l| l.style), Some(LineStyle::Dashed | LineStyle::None) | None)
+        may_cross(self.line_at(left, s))
     }
+}
+
+/// May a driver who obeys the markings cross this line (`None`: no line)?
+pub fn may_cross(line: Option<&LineSpan>) -> bool {
+    matches!(line.map(|l| l.style), Some(LineStyle::Dashed | LineStyle::None) | None)
 }
 
 /// The four sign classes of the Cus-GAIL paper (seed 000 §3.1.1).
@@ -285,6 +291,38 @@ impl RoadType {
     }
 }
 
+/// Where the test that a sign or signal at `at` lies ahead within
+/// [`LOOKAHEAD_M`] (`at >= s && at - s <= LOOKAHEAD_M`) turns true and false
+/// again as `s` grows: the least `s` with `at - s <= LOOKAHEAD_M` as floating
+/// point rounds it, and the first `s` past `at`. Empty for a non-finite `at`,
+/// where the test never changes.
+fn lookahead_cuts(at: f64) -> Vec<f64> {
+    if !at.is_finite() {
+        return Vec::new();
+    }
+    // `at - s` only falls as `s` grows, so the test is false below some `s`
+    // and true from it on: bisect for it down to neighbouring doubles.
+    let within = |s: f64| at - s <= LOOKAHEAD_M;
+    let (mut below, mut from) = (at - 2.0 * LOOKAHEAD_M, at);
+    assert!(!within(below) && within(from), "a sign or signal at s = {at} lies too far out to place its lookahead");
+    loop {
+        let middle = below + (from - below) / 2.0;
+        if middle == below || middle == from {
+            return vec![from, at.next_up()];
+        }
+        if within(middle) {
+            from = middle;
+        } else {
+            below = middle;
+        }
+    }
+}
+
+/// The first of the drivable `areas` that contains `d`.
+fn first_containing(mut areas: impl Iterator<Item = (f64, f64)>, d: f64) -> Option<(f64, f64)> {
+    areas.find(|&(lo, hi)| lo <= d && d <= hi)
+}
+
 /// Capacity limits that keep per-step queries allocation-free.
 pub const MAX_LANES: usize = 12;
 
@@ -307,6 +345,11 @@ pub struct Road {
 impl Road {
     pub fn length(&self) -> f64 {
         self.reference.length()
+    }
+
+    /// The lanes at `s` that traffic may use (all but restricted ones), right to left.
+    pub fn open_lanes(&self, s: f64) -> impl Iterator<Item = &Lane> {
+        self.lanes.iter().filter(move |l| l.exists_at(s) && l.kind != LaneKind::Restricted)
     }
 
     /// Index of the lane that holds the point (s, d), if any.
@@ -341,19 +384,31 @@ impl Road {
     /// Right and left edges (d) of the drivable area that contains `d` at
     /// `s`, joining lanes that touch; `None` if `d` is off-road.
     pub fn drivable_interval(&self, s: f64, d: f64) -> Option<(f64, f64)> {
+        first_containing(self.drivable_areas(s), d)
+    }
+
+    /// The drivable areas at `s`, right to left, as (right edge, left edge):
+    /// runs of lanes that touch.
+    fn drivable_areas(&self, s: f64) -> impl Iterator<Item = (f64, f64)> + '_ {
         const TOUCH_M: f64 = 0.05;
         // Lanes are sorted by center and cannot overlap where they coexist, so
         // one pass in order merges touching lanes without allocating.
-        let mut current: Option<(f64, f64)> = None;
-        for lane in self.lanes.iter().filter(|l| l.exists_at(s)) {
-            let (a, b) = (lane.center - 0.5 * lane.width, lane.center + 0.5 * lane.width);
-            current = match current {
-                Some((lo, hi)) if a <= hi + TOUCH_M => Some((lo, hi.max(b))),
-                Some((lo, hi)) if lo <= d && d <= hi => return Some((lo, hi)),
-                _ => Some((a, b)),
-            };
-        }
-        current.filter(|&(lo, hi)| lo <= d && d <= hi)
+        let mut lanes = self
+            .lanes
+            .iter()
+            .filter(move |l| l.exists_at(s))
+            .map(|l| (l.center - 0.5 * l.width, l.center + 0.5 * l.width))
+            .peekable();
+        std::iter::from_fn(move || {
+            let (lo, mut hi) = lanes.next()?;
+            while let Some(&(a, b)) = lanes.peek()
+                && a <= hi + TOUCH_M
+            {
+                hi = hi.max(b);
+                lanes.next();
+            }
+            Some((lo, hi))
+        })
     }
 
     /// The nearest signal whose stop line is ahead of `s` within `range`.
@@ -386,5 +441,196 @@ impl Road {
             seen[sign.class as usize] = true;
         }
         seen
+    }
+}
+
+/// The road cut at every `s` where a lane, a lane line, a speed-limit piece,
+/// a zone or a piece of the reference line begins or ends, and where a sign
+/// or a signal comes within [`LOOKAHEAD_M`] or is passed. Between two cuts,
+/// the [`Road`] queries that depend on `s` alone (which lanes exist, their
+/// neighbours, lines, speed limits and road types, the curvature, the
+/// drivable areas, the signs and signal ahead) cannot change, so each section
+/// holds their answers, computed by those very queries at the section's
+/// start: the same values, bit for bit, for an index instead of scans over
+/// lanes, spans, pieces and signs in the per-vehicle hot loop.
+#[derive(Clone, Debug)]
+pub struct RoadSections {
+    /// Where each section starts, ascending; the first is −∞, so that every
+    /// position but NaN lies in one.
+    starts: Vec<f64>,
+    /// One per start, then one with the answers for a NaN position.
+    sections: Vec<Section>,
+}
+
+/// The answers of the [`Road`] queries over one section of road.
+#[derive(Clone, Debug)]
+pub struct Section {
+    /// [`ReferenceLine::curvature_at`].
+    pub curvature: f64,
+    /// Per lane, in the road's lane order.
+    pub lanes: Vec<SectionLane>,
+    /// The lanes that exist here, in order.
+    pub existing_lanes: Vec<usize>,
+    /// [`Road::drivable_interval`]'s areas, right to left.
+    drivable_areas: Vec<(f64, f64)>,
+    /// [`Road::signs_ahead`].
+    pub signs_ahead: [bool; 4],
+    /// [`Road::signal_ahead`] within [`LOOKAHEAD_M`], as an index into [`Road::signals`].
+    pub signal_ahead: Option<usize>,
+    /// [`Road::road_type`] off every lane.
+    pub road_type_off_lanes: RoadType,
+    /// How many [`Road::open_lanes`] there are.
+    pub open_lanes: usize,
+}
+
+/// One lane over a [`Section`].
+#[derive(Clone, Debug)]
+pub struct SectionLane {
+    /// [`Lane::exists_at`].
+    pub exists: bool,
+    /// [`Road::speed_limit`].
+    pub speed_limit: f64,
+    /// [`Road::neighbour`] on the right (`[0]`) and on the left (`[1]`).
+    pub neighbours: [Option<usize>; 2],
+    /// [`Lane::line_at`] on the right (`[0]`) and on the left (`[1]`).
+    pub lines: [Option<LineSpan>; 2],
+    /// [`Road::road_type`] on this lane.
+    pub road_type: RoadType,
+    /// How many [`Road::open_lanes`] lie to the right of this lane.
+    pub open_lanes_to_the_right: usize,
+}
+
+impl RoadSections {
+    /// The sections of `road`, which must not change afterwards.
+    pub fn new(road: &Road) -> Self {
+        let piece_starts = road.reference.pieces.iter().map(|p| p.s0);
+        let spans = road.lanes.iter().flat_map(|l| l.left_line.iter().chain(&l.right_line)).flat_map(|l| [l.from, l.to]);
+        let mut starts: Vec<f64> = [f64::NEG_INFINITY, 0.0, road.length()]
+            .into_iter()
+            .chain(piece_starts)
+            .chain(road.lanes.iter().flat_map(|l| [l.from, l.to]))
+            .chain(spans)
+            .chain(road.speed_limits.iter().flat_map(|&(from, to, _)| [from, to]))
+            .chain(road.zones.iter().flat_map(|z| [z.from, z.to]))
+            .chain(road.signs.iter().map(|g| g.s).chain(road.signals.iter().map(|g| g.s)).flat_map(lookahead_cuts))
+            .filter(|s| !s.is_nan())
+            .collect();
+        starts.sort_by(f64::total_cmp);
+        starts.dedup_by(|a, b| a == b);
+        let sections = starts.iter().chain([&f64::NAN]).map(|&s| Section::at(road, s)).collect();
+        Self { starts, sections }
+    }
+
+    /// Index of the section that holds `s`.
+    pub fn locate(&self, s: f64) -> usize {
+        if s.is_nan() { self.sections.len() - 1 } else { self.starts.partition_point(|&start| start <= s) - 1 }
+    }
+
+    /// [`Self::locate`] by a walk from section `near`: cheaper for a
+    /// position that moved a little, which rarely leaves its section.
+    pub fn locate_from(&self, s: f64, near: usize) -> usize {
+        if s.is_nan() {
+            return self.sections.len() - 1;
+        }
+        let mut at = near.min(self.starts.len() - 1);
+        while at + 1 < self.starts.len() && self.starts[at + 1] <= s {
+            at += 1;
+        }
+        // The first start is −∞, so this stops there at the latest.
+        while self.starts[at] > s {
+            at -= 1;
+        }
+        at
+    }
+
+    /// The section at `index`, from [`Self::locate`].
+    pub fn section(&self, index: usize) -> &Section {
+        &self.sections[index]
+    }
+}
+
+impl Section {
+    fn at(road: &Road, s: f64) -> Self {
+        let lanes = (0..road.lanes.len())
+            .map(|l| {
+                let lane = &road.lanes[l];
+                SectionLane {
+                    exists: lane.exists_at(s),
+                    speed_limit: road.speed_limit(l, s),
+                    neighbours: [road.neighbour(l, false, s), road.neighbour(l, true, s)],
+                    lines: [lane.line_at(false, s).cloned(), lane.line_at(true, s).cloned()],
+                    road_type: road.road_type(Some(l), s),
+                    open_lanes_to_the_right: road.open_lanes(s).filter(|o| o.center < lane.center).count(),
+                }
+            })
+            .collect();
+        Self {
+            curvature: road.reference.curvature_at(s),
+            existing_lanes: (0..road.lanes.len()).filter(|&l| road.lanes[l].exists_at(s)).collect(),
+            lanes,
+            drivable_areas: road.drivable_areas(s).collect(),
+            signs_ahead: road.signs_ahead(s),
+            signal_ahead: road.signal_ahead(s, LOOKAHEAD_M).map(|g| road.signals.iter().position(|o| std::ptr::eq(o, g)).unwrap()),
+            road_type_off_lanes: road.road_type(None, s),
+            open_lanes: road.open_lanes(s).count(),
+        }
+    }
+
+    /// [`Road::drivable_interval`] at a position in this section.
+    pub fn drivable_interval(&self, d: f64) -> Option<(f64, f64)> {
+        first_containing(self.drivable_areas.iter().copied(), d)
+    }
+
+    /// [`Road::lane_at`] at a position in this section.
+    pub fn lane_at(&self, road: &Road, d: f64) -> Option<usize> {
+        self.existing_lanes.iter().copied().find(|&l| road.lanes[l].contains_d(d))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Scenario;
+
+    /// Every section answer equals the direct query, at the cuts, one ulp to
+    /// either side of them, in between, off both ends and at NaN.
+    #[test]
+    fn sections_answer_as_the_queries_do() {
+        for name in ["merge", "offramp"] {
+            let road = Scenario::load(name).unwrap().road;
+            let sections = RoadSections::new(&road);
+            let mut probes = vec![f64::NEG_INFINITY, -1.0, f64::NAN, f64::INFINITY, road.length() + 1.0];
+            for &start in sections.starts.iter().filter(|s| s.is_finite()) {
+                probes.extend([start, start.next_down(), start.next_up()]);
+            }
+            probes.extend((0..=4000).map(|i| i as f64 * road.length() / 4000.0));
+            for s in probes {
+                let at = sections.locate(s);
+                for near in 0..sections.sections.len() {
+                    assert_eq!(sections.locate_from(s, near), at, "{name} s={s} from {near}");
+                }
+                let here = sections.section(at);
+                let same = |a: f64, b: f64| a.to_bits() == b.to_bits();
+                assert!(same(here.curvature, road.reference.curvature_at(s)), "{name} s={s}");
+                for (l, lane) in road.lanes.iter().enumerate() {
+                    let answers = &here.lanes[l];
+                    assert_eq!(answers.exists, lane.exists_at(s), "{name} s={s} lane {l}");
+                    assert!(same(answers.speed_limit, road.speed_limit(l, s)), "{name} s={s} lane {l}");
+                    assert_eq!(answers.neighbours, [road.neighbour(l, false, s), road.neighbour(l, true, s)]);
+                    assert_eq!(answers.lines, [lane.line_at(false, s).cloned(), lane.line_at(true, s).cloned()]);
+                    assert_eq!(answers.road_type, road.road_type(Some(l), s), "{name} s={s} lane {l}");
+                    let to_the_right = road.open_lanes(s).filter(|o| o.center < lane.center).count();
+                    assert_eq!(answers.open_lanes_to_the_right, to_the_right, "{name} s={s} lane {l}");
+                }
+                assert_eq!(here.signs_ahead, road.signs_ahead(s), "{name} s={s}");
+                assert_eq!(here.signal_ahead.map(|g| road.signals[g].s), road.signal_ahead(s, LOOKAHEAD_M).map(|g| g.s));
+                assert_eq!(here.road_type_off_lanes, road.road_type(None, s), "{name} s={s}");
+                assert_eq!(here.open_lanes, road.open_lanes(s).count(), "{name} s={s}");
+                for d in (-80..=80).map(|i| i as f64 * 0.25) {
+                    assert_eq!(here.drivable_interval(d), road.drivable_interval(s, d), "{name} s={s} d={d}");
+                    assert_eq!(here.lane_at(&road, d), road.lane_at(s, d), "{name} s={s} d={d}");
+                }
+            }
+        }
     }
 }

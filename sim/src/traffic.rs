@@ -11,12 +11,18 @@
 //! lists. Nothing allocates in the step
 //! once the buffers have grown.
 //!
+//! What drivers and observations read many times per vehicle is derived once,
+//! when the vehicle moves: the trigonometry of its heading and its road
+//! section ([`RoadSections`], the lane layout answered per stretch of road),
+//! and, with the lists, its place in its own lane's list. Each derived value
+//! is exactly what the direct computation gives, so caching changes no bit.
+//!
 //! Determinism: all randomness comes from [`Rng`] streams seeded from the run
 //! seed; iteration orders are fixed, so a seed gives a bit-identical run.
 
 use crate::driver::{DriverParams, Manoeuvre, RareBehaviours, Style};
 use crate::rng::Rng;
-use crate::road::{LaneKind, Road, SignalState, LOOKAHEAD_M};
+use crate::road::{LaneKind, Road, RoadSections, Section, SignalState, LOOKAHEAD_M};
 use crate::scenario::{Demand, Scenario};
 use crate::vehicle::{Action, Motion, OrientedBox, VehicleId};
 use std::f64::consts::PI;
@@ -132,18 +138,54 @@ struct Decision {
     lane_change: Option<(usize, Manoeuvre)>,
 }
 
+/// What a step and the observations read, many times over, of a vehicle's
+/// current motion, derived once whenever it moves or enters: `sin_cos` of the
+/// heading was the largest single cost of a step (each leader candidate,
+/// occupancy test, IDM speed and observation recomputed it), and the road
+/// section replaces scans over lanes, lines and pieces.
+#[derive(Clone, Copy, Debug)]
+struct MotionTerms {
+    sin_cos: (f64, f64),
+    /// [`OrientedBox::lateral_half_extent`] of the vehicle's box.
+    lateral_half_extent: f64,
+    /// [`Motion::speed_along`].
+    speed_along: f64,
+    /// The [`RoadSections`] index of the section that holds the vehicle.
+    section: usize,
+}
+
+impl MotionTerms {
+    /// The terms of `v`, which lies in road section `section`.
+    fn of(v: &Vehicle, section: usize) -> Self {
+        let sin_cos = v.motion.heading.sin_cos();
+        Self {
+            sin_cos,
+            lateral_half_extent: v.oriented_box().lateral_half_extent_with_heading_sin_cos(sin_cos),
+            speed_along: v.motion.speed * sin_cos.1,
+            section,
+        }
+    }
+}
+
 #[derive(Clone)]
 pub struct Simulation {
     road: Road,
+    sections: RoadSections,
     demand: Demand,
     time: f64,
     steps: u64,
     vehicles: Vec<Vehicle>,
+    /// Per vehicle (index-aligned with `vehicles`), terms of its current motion.
+    terms: Vec<MotionTerms>,
     occupancy: Vec<Vec<Occupant>>,
     /// Per lane, vehicles changing into it whose footprint has not reached it
     /// yet: a gap others may not take at the same time.
     claims: Vec<Vec<Occupant>>,
     leaders: Vec<Option<Leader>>,
+    /// Per vehicle, its place in the occupancy list of its own lane, if it is
+    /// listed there, noted while finding leaders: drivers and observations
+    /// split that list at the vehicle, which otherwise takes a binary search.
+    own_lane_slots: Vec<Option<u32>>,
     decisions: Vec<Decision>,
     departing: Vec<Option<DepartureReason>>,
     entries: Vec<EntryState>,
@@ -181,11 +223,14 @@ impl Simulation {
             occupancy: vec![Vec::new(); scenario.road.lanes.len()],
             claims: vec![Vec::new(); scenario.road.lanes.len()],
             road: scenario.road.clone(),
+            sections: RoadSections::new(&scenario.road),
             demand: scenario.demand.clone(),
             time: 0.0,
             steps: 0,
             vehicles: Vec::new(),
+            terms: Vec::new(),
             leaders: Vec::new(),
+            own_lane_slots: Vec::new(),
             decisions: Vec::new(),
             departing: Vec::new(),
             entries,
@@ -217,9 +262,34 @@ impl Simulation {
         &self.occupancy[lane]
     }
 
+    /// Where the occupancy list of `lane` splits at the vehicle at `index` in
+    /// [`Self::vehicles`]: the number of occupants with a smaller `s`.
+    pub fn split_point(&self, lane: usize, index: usize) -> usize {
+        let list = &self.occupancy[lane];
+        let s = self.vehicles[index].motion.s;
+        match self.own_lane_slots[index] {
+            // Listed at `slot`: only occupants at the same `s` can precede it there.
+            Some(slot) if self.vehicles[index].lane == Some(lane) => {
+                list[..slot as usize].iter().rposition(|o| o.s < s).map_or(0, |before| before + 1)
+            }
+            _ => split_at_s(list, s),
+        }
+    }
+
     /// Leader of the vehicle at `index` in [`Self::vehicles`].
     pub fn leader(&self, index: usize) -> Option<Leader> {
         self.leaders[index]
+    }
+
+    /// Speed along the road of the vehicle at `index` in [`Self::vehicles`]:
+    /// its [`Motion::speed_along`], kept from when it last moved.
+    pub fn speed_along(&self, index: usize) -> f64 {
+        self.terms[index].speed_along
+    }
+
+    /// The road section that holds the vehicle at `index` in [`Self::vehicles`].
+    pub fn section_of(&self, index: usize) -> &Section {
+        self.sections.section(self.terms[index].section)
     }
 
     /// Vehicles waiting to enter, per entry (a demand the road cannot take shows here).
@@ -243,15 +313,19 @@ impl Simulation {
         self.departing.resize(self.vehicles.len(), None);
         for i in 0..self.vehicles.len() {
             let Decision { action, lane_change } = self.decisions[i];
-            let leader_id = self.leaders[i].map(|l| self.vehicles[l.index as usize].id);
-            let v = &mut self.vehicles[i];
             if let Some((target, label)) = lane_change {
-                begin_lane_change(v, target, label, leader_id);
+                let leader_id = self.leaders[i].map(|l| self.vehicles[l.index as usize].id);
+                begin_lane_change(&mut self.vehicles[i], target, label, leader_id);
             }
+            let before = self.terms[i];
+            let v = &mut self.vehicles[i];
             let s_before = v.motion.s;
-            let curvature = self.road.reference.curvature_at(s_before);
-            v.motion.advance(action, curvature, DT);
-            self.departing[i] = settle(v, &self.road, s_before, self.time + DT);
+            let curvature = self.sections.section(before.section).curvature;
+            v.motion.advance_with_heading_sin_cos(action, curvature, DT, before.sin_cos);
+            let after = MotionTerms::of(v, self.sections.locate_from(v.motion.s, before.section));
+            self.terms[i] = after;
+            let time = self.time + DT;
+            self.departing[i] = settle(v, &self.road, self.sections.section(after.section), s_before, time, after.lateral_half_extent);
         }
         self.time += DT;
         self.steps += 1;
@@ -267,7 +341,7 @@ impl Simulation {
 
     fn decide(&self, i: usize) -> Decision {
         let v = &self.vehicles[i];
-        let desired_speed = self.desired_speed(v);
+        let desired_speed = self.desired_speed(i);
         let acceleration = self.car_following(i, desired_speed);
         let decides_now = v.target_lane.is_none()
             && !v.wrong_way
@@ -275,19 +349,22 @@ impl Simulation {
             && (self.steps + v.id as u64).is_multiple_of(DECISION_PERIOD_STEPS);
         let lane_change = if decides_now { self.choose_lane(i, desired_speed, acceleration) } else { None };
         let steer_to = lane_change.map(|(t, _)| t).or(v.target_lane).or(v.lane);
+        let curvature = self.section_of(i).curvature;
+        let heading_cos = self.terms[i].sin_cos.1;
         let yaw_rate = match steer_to {
             Some(l) => {
                 let lane = &self.road.lanes[l];
-                steer(v, lane.center, lane.width, self.road.reference.curvature_at(v.motion.s))
+                steer(v, heading_cos, lane.center, lane.width, curvature)
             }
-            None => steer(v, v.motion.d, 3.75, self.road.reference.curvature_at(v.motion.s)),
+            None => steer(v, heading_cos, v.motion.d, 3.75, curvature),
         };
         Decision { action: Action { acceleration, yaw_rate }, lane_change }
     }
 
-    fn desired_speed(&self, v: &Vehicle) -> f64 {
+    fn desired_speed(&self, i: usize) -> f64 {
+        let v = &self.vehicles[i];
         let limit = match v.target_lane.or(v.lane) {
-            Some(l) => self.road.speed_limit(l, v.motion.s),
+            Some(l) => self.section_of(i).lanes[l].speed_limit,
             None => self.road.default_speed_limit,
         };
         if v.wrong_way { WRONG_WAY_SPEED_FACTOR * limit } else { limit * v.params.speed_factor }
@@ -299,9 +376,8 @@ impl Simulation {
         let (p, m) = (&v.params, &v.motion);
         let mut a = match self.leaders[i] {
             Some(l) => {
-                let lead = &self.vehicles[l.index as usize];
                 let direction = if v.wrong_way { -1.0 } else { 1.0 };
-                p.idm(m.speed, desired_speed, l.gap, direction * (m.speed_along() - lead.motion.speed_along()))
+                p.idm(m.speed, desired_speed, l.gap, direction * (self.speed_along(i) - self.speed_along(l.index as usize)))
             }
             None => p.idm(m.speed, desired_speed, f64::INFINITY, 0.0),
         };
@@ -343,7 +419,7 @@ impl Simulation {
     fn around_in_lane(&self, lane: usize, me: usize) -> (Option<Leader>, Option<Leader>) {
         let v = &self.vehicles[me];
         let list = &self.occupancy[lane];
-        let split = list.partition_point(|o| o.s < v.motion.s);
+        let split = self.split_point(lane, me);
         let gap = |o: &Occupant| {
             let other = &self.vehicles[o.index as usize];
             Leader { index: o.index, gap: (o.s - v.motion.s).abs() - 0.5 * (other.length + v.length) }
@@ -355,11 +431,10 @@ impl Simulation {
 
     fn idm_behind(&self, follower: usize, leader: Option<Leader>) -> f64 {
         let f = &self.vehicles[follower];
-        let desired = self.desired_speed(f);
+        let desired = self.desired_speed(follower);
         match leader {
             Some(l) => {
-                let lead = &self.vehicles[l.index as usize];
-                f.params.idm(f.motion.speed, desired, l.gap, f.motion.speed_along() - lead.motion.speed_along())
+                f.params.idm(f.motion.speed, desired, l.gap, self.speed_along(follower) - self.speed_along(l.index as usize))
             }
             None => f.params.idm(f.motion.speed, desired, f64::INFINITY, 0.0),
         }
@@ -373,7 +448,7 @@ impl Simulation {
         let lane = &self.road.lanes[lane_index];
         let (s, speed) = (v.motion.s, v.motion.speed);
         let (own_leader, own_follower) = self.around_in_lane(lane_index, i);
-        let leader_speed = own_leader.map(|l| self.vehicles[l.index as usize].motion.speed_along());
+        let leader_speed = own_leader.map(|l| self.speed_along(l.index as usize));
         // A kinematic vehicle needs forward room to move sideways.
         if speed < LANE_CHANGE_MIN_SPEED && own_leader.is_some_and(|l| l.gap < LANE_END_CREEP_ROOM_M) {
             return None;
@@ -383,7 +458,7 @@ impl Simulation {
         let (min_gap, safe_decel) = if cutting_in { (0.5, 6.0) } else { (2.0, v.params.safe_decel) };
         let mut best: Option<(f64, usize, Manoeuvre)> = None;
         for left in [true, false] {
-            let Some(c) = self.road.neighbour(lane_index, left, s) else { continue };
+            let Some(c) = self.section_of(i).lanes[lane_index].neighbours[left as usize] else { continue };
             if !self.lane_allowed(v, lane_index, c, left) {
                 continue;
             }
@@ -505,6 +580,8 @@ impl Simulation {
         if self.departing.iter().all(Option::is_none) {
             return;
         }
+        let mut departing = self.departing.iter();
+        self.terms.retain(|_| departing.next().is_some_and(Option::is_none));
         self.spare.clear();
         for (v, reason) in self.vehicles.drain(..).zip(self.departing.drain(..)) {
             match reason {
@@ -520,22 +597,30 @@ impl Simulation {
         for list in self.occupancy.iter_mut().chain(self.claims.iter_mut()) {
             list.clear();
         }
-        for (index, v) in self.vehicles.iter().enumerate() {
+        // Newer vehicles entered behind older ones, so listing from the last
+        // vehicle to the first leaves each list nearly sorted by `s` already.
+        for (index, v) in self.vehicles.iter().enumerate().rev() {
             let (s, d) = (v.motion.s, v.motion.d);
-            let half = v.oriented_box().lateral_half_extent();
+            let terms = &self.terms[index];
+            let (half, section) = (terms.lateral_half_extent, self.sections.section(terms.section));
             let occupant = Occupant { s, index: index as u32 };
-            for (l, lane) in self.road.lanes.iter().enumerate() {
-                if lane.exists_at(s) && (d - lane.center).abs() < half + 0.5 * lane.width {
+            let touches = |l: usize| {
+                let lane = &self.road.lanes[l];
+                (d - lane.center).abs() < half + 0.5 * lane.width
+            };
+            for &l in &section.existing_lanes {
+                if touches(l) {
                     self.occupancy[l].push(occupant);
-                } else if v.target_lane == Some(l) {
-                    self.claims[l].push(occupant);
                 }
             }
+            if let Some(target) = v.target_lane
+                && !(section.lanes[target].exists && touches(target))
+            {
+                self.claims[target].push(occupant);
+            }
         }
-        // Vehicles keep their order from step to step, so the lists are
-        // nearly sorted and the adaptive stable sort runs in about linear time.
         for list in &mut self.occupancy {
-            list.sort_by(|a, b| a.s.total_cmp(&b.s));
+            sort_nearly_sorted(list);
         }
     }
 
@@ -564,29 +649,36 @@ impl Simulation {
     /// Each vehicle's leader: the nearest vehicle ahead in the lanes it
     /// touches whose footprint overlaps its own across the road (a car merely
     /// beside the path, e.g. in the lane one is leaving, is not followed).
+    /// The same pass over the lists notes each vehicle's own-lane slot.
     fn find_leaders(&mut self) {
         const LOOK_PAST: usize = 4;
         self.leaders.clear();
         self.leaders.resize(self.vehicles.len(), None);
+        self.own_lane_slots.clear();
+        self.own_lane_slots.resize(self.vehicles.len(), None);
         let closer = |slot: &mut Option<Leader>, candidate: Leader| {
             if slot.is_none_or(|l| candidate.gap < l.gap) {
                 *slot = Some(candidate);
             }
         };
-        let vehicles = &self.vehicles;
-        let in_path = |a: &Vehicle, b: &Vehicle| {
-            let reach = a.oriented_box().lateral_half_extent() + b.oriented_box().lateral_half_extent();
-            (a.motion.d - b.motion.d).abs() < reach + PATH_MARGIN_M
+        let (vehicles, terms) = (&self.vehicles, &self.terms);
+        let in_path = |a: &Occupant, b: &Occupant| {
+            let (a, b) = (a.index as usize, b.index as usize);
+            let reach = terms[a].lateral_half_extent + terms[b].lateral_half_extent;
+            (vehicles[a].motion.d - vehicles[b].motion.d).abs() < reach + PATH_MARGIN_M
         };
-        for list in &self.occupancy {
+        for (lane, list) in self.occupancy.iter().enumerate() {
             for (j, a) in list.iter().enumerate() {
                 let va = &vehicles[a.index as usize];
+                if va.lane == Some(lane) {
+                    self.own_lane_slots[a.index as usize] = Some(j as u32);
+                }
                 let gap = |b: &Occupant| (b.s - a.s).abs() - 0.5 * (va.length + vehicles[b.index as usize].length);
                 let (ahead, behind) = (&list[j + 1..], &list[..j]);
                 let leader = if va.wrong_way {
-                    behind.iter().rev().take(LOOK_PAST).find(|b| in_path(va, &vehicles[b.index as usize]))
+                    behind.iter().rev().take(LOOK_PAST).find(|b| in_path(a, b))
                 } else {
-                    ahead.iter().take(LOOK_PAST).find(|b| in_path(va, &vehicles[b.index as usize]))
+                    ahead.iter().take(LOOK_PAST).find(|b| in_path(a, b))
                 };
                 if let Some(b) = leader {
                     closer(&mut self.leaders[a.index as usize], Leader { index: b.index, gap: gap(b) });
@@ -622,6 +714,9 @@ impl Simulation {
 
     /// Places a new vehicle at its entry (or, driving the wrong way, at the
     /// far end of a restricted lane) if there is room; gives it back if not.
+    // The vehicle handed back waits for room at its entry; boxing it to make
+    // the error small would allocate in the step each time.
+    #[allow(clippy::result_large_err)]
     fn try_insert(&mut self, mut v: Vehicle, entry: usize) -> Result<(), Vehicle> {
         let lane_index = if v.wrong_way {
             let lanes = &self.demand.wrong_way_lanes;
@@ -655,7 +750,7 @@ impl Simulation {
                     let gap = o.s - s - 0.5 * (v.length + ahead.length);
                     let allowed = (gap - v.params.min_gap) / (INSERTION_TIME_GAP_SHARE * v.params.time_gap);
                     let speed = desired.min(allowed);
-                    if gap < v.params.min_gap || speed < desired.min(ahead.motion.speed_along()) - 1.0 {
+                    if gap < v.params.min_gap || speed < desired.min(self.speed_along(o.index as usize)) - 1.0 {
                         return Err(v);
                     }
                     speed
@@ -671,8 +766,42 @@ impl Simulation {
         let list = &mut self.occupancy[lane_index];
         let at = list.partition_point(|o| o.s < s);
         list.insert(at, Occupant { s, index });
+        self.terms.push(MotionTerms::of(&v, self.sections.locate(s)));
         self.vehicles.push(v);
         Ok(())
+    }
+}
+
+/// `list.partition_point(|o| o.s < s)` for a list sorted by `s`, searching
+/// only down to a short stretch that is then counted without branches: the
+/// chain of dependent loads of a full binary search, not its instructions,
+/// made it a large share of an observation.
+fn split_at_s(list: &[Occupant], s: f64) -> usize {
+    const COUNTED: usize = 16;
+    let (mut base, mut size) = (0, list.len());
+    while size > COUNTED {
+        let half = size / 2;
+        if list[base + half].s < s {
+            base += half;
+        }
+        size -= half;
+    }
+    base + list[base..base + size].iter().filter(|o| o.s < s).count()
+}
+
+/// Sorts an occupancy list by `s`, ties by index (the order a stable sort of
+/// the list in vehicle order gives). Insertion sort: the lists come nearly
+/// sorted, where it does about one comparison per element.
+fn sort_nearly_sorted(list: &mut [Occupant]) {
+    let before = |a: &Occupant, b: &Occupant| a.s.total_cmp(&b.s).then(a.index.cmp(&b.index)).is_lt();
+    for i in 1..list.len() {
+        let item = list[i];
+        let mut j = i;
+        while j > 0 && before(&item, &list[j - 1]) {
+            list[j] = list[j - 1];
+            j -= 1;
+        }
+        list[j] = item;
     }
 }
 
@@ -719,7 +848,7 @@ fn begin_lane_change(v: &mut Vehicle, target: usize, label: Manoeuvre, leader: O
 /// Yaw rate that steers toward lateral position `target_d`: a lateral speed
 /// proportional to the error, bounded by the driver's lane-change time, turned
 /// into a heading and tracked with a first-order heading controller.
-fn steer(v: &Vehicle, target_d: f64, lane_width: f64, curvature: f64) -> f64 {
+fn steer(v: &Vehicle, heading_cos: f64, target_d: f64, lane_width: f64, curvature: f64) -> f64 {
     let m = &v.motion;
     let change_time = v.params.lane_change_time;
     let max_lateral_speed = 1.6 * lane_width / change_time;
@@ -730,13 +859,27 @@ fn steer(v: &Vehicle, target_d: f64, lane_width: f64, curvature: f64) -> f64 {
         0.0
     };
     let target_heading = if v.wrong_way { PI - sine.asin() } else { sine.asin() };
-    let error = (target_heading - m.heading + PI).rem_euclid(2.0 * PI) - PI;
-    let s_dot = m.speed * m.heading.cos() / (1.0 - curvature * m.d);
+    let error = wrap_to_turn(target_heading - m.heading + PI) - PI;
+    let s_dot = m.speed * heading_cos / (1.0 - curvature * m.d);
     curvature * s_dot + error / HEADING_TIME_CONSTANT
 }
 
-/// After a vehicle moved: lane bookkeeping, labels, and whether it departs.
-fn settle(v: &mut Vehicle, road: &Road, s_before: f64, time: f64) -> Option<DepartureReason> {
+/// `angle.rem_euclid(2π)`, without its division (a library call) in the
+/// usual case of an angle already in [0, 2π), which it returns unchanged.
+fn wrap_to_turn(angle: f64) -> f64 {
+    const TURN: f64 = 2.0 * PI;
+    if (0.0..TURN).contains(&angle) { angle } else { angle.rem_euclid(TURN) }
+}
+
+/// After a vehicle moved into `section`: lane bookkeeping, labels, and whether it departs.
+fn settle(
+    v: &mut Vehicle,
+    road: &Road,
+    section: &Section,
+    s_before: f64,
+    time: f64,
+    lateral_half_extent: f64,
+) -> Option<DepartureReason> {
     let (s, d) = (v.motion.s, v.motion.d);
     let half_length = 0.5 * v.length;
     let mut ran_red = false;
@@ -754,7 +897,7 @@ fn settle(v: &mut Vehicle, road: &Road, s_before: f64, time: f64) -> Option<Depa
         Some(DepartureReason::TookExit)
     } else if v.wrong_way && previous_lane.is_some_and(|l| s < l.from) {
         Some(DepartureReason::ReachedEnd)
-    } else if is_off_road(road, v) {
+    } else if is_off_road(road, section, v, lateral_half_extent) {
         Some(DepartureReason::OffRoad)
     } else {
         None
@@ -762,7 +905,7 @@ fn settle(v: &mut Vehicle, road: &Road, s_before: f64, time: f64) -> Option<Depa
     if reason.is_some() {
         return reason;
     }
-    v.lane = road.lane_at(s, d).or(v.lane);
+    v.lane = section.lane_at(road, d).or(v.lane);
     // Give up a lane change that stalled before reaching the new lane, so a
     // stopped vehicle never blocks two lanes.
     if v.target_lane.is_some_and(|t| v.lane != Some(t)) && v.motion.speed < LANE_CHANGE_MIN_SPEED {
@@ -796,19 +939,19 @@ fn settle(v: &mut Vehicle, road: &Road, s_before: f64, time: f64) -> Option<Depa
     None
 }
 
-/// Has the vehicle's footprint left the drivable area (beyond a tolerance
-/// of wheels over the edge line)?
-fn is_off_road(road: &Road, v: &Vehicle) -> bool {
+/// Has the vehicle's footprint, reaching `half` across the road, left the
+/// drivable area (beyond a tolerance of wheels over the edge line)? It lies
+/// in `section`.
+fn is_off_road(road: &Road, section: &Section, v: &Vehicle, half: f64) -> bool {
     const TOLERANCE_M: f64 = 0.5;
-    let (s, d) = (v.motion.s, v.motion.d);
-    let half = v.oriented_box().lateral_half_extent();
-    if let Some(lane) = v.lane.map(|l| &road.lanes[l])
-        && lane.exists_at(s)
-        && (d - lane.center).abs() + half <= 0.5 * lane.width
+    let d = v.motion.d;
+    if let Some(l) = v.lane
+        && section.lanes[l].exists
+        && (d - road.lanes[l].center).abs() + half <= 0.5 * road.lanes[l].width
     {
         return false;
     }
-    match road.drivable_interval(s, d) {
+    match section.drivable_interval(d) {
         None => true,
         Some((lo, hi)) => d - half < lo - TOLERANCE_M || d + half > hi + TOLERANCE_M,
     }

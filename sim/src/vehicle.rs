@@ -56,12 +56,17 @@ impl Motion {
     /// bounds) on a reference line of curvature `curvature` at `s`.
     #[inline]
     pub fn advance(&mut self, action: Action, curvature: f64, dt: f64) {
+        self.advance_with_heading_sin_cos(action, curvature, dt, self.heading.sin_cos());
+    }
+
+    /// [`Self::advance`] for a caller that already holds `self.heading.sin_cos()`.
+    #[inline]
+    pub fn advance_with_heading_sin_cos(&mut self, action: Action, curvature: f64, dt: f64, (sin, cos): (f64, f64)) {
         let action = action.clamped();
         let speed = (self.speed + action.acceleration * dt).max(0.0);
         self.acceleration = (speed - self.speed) / dt;
         self.speed = speed;
         self.yaw_rate = action.yaw_rate;
-        let (sin, cos) = self.heading.sin_cos();
         let s_dot = speed * cos / (1.0 - curvature * self.d);
         self.s += s_dot * dt;
         self.d += speed * sin * dt;
@@ -91,7 +96,12 @@ impl OrientedBox {
     /// Half of the box's extent across the road (in d).
     #[inline]
     pub fn lateral_half_extent(&self) -> f64 {
-        let (sin, cos) = self.heading.sin_cos();
+        self.lateral_half_extent_with_heading_sin_cos(self.heading.sin_cos())
+    }
+
+    /// [`Self::lateral_half_extent`] for a caller that already holds `self.heading.sin_cos()`.
+    #[inline]
+    pub fn lateral_half_extent_with_heading_sin_cos(&self, (sin, cos): (f64, f64)) -> f64 {
         (self.half_length * sin).abs() + (self.half_width * cos).abs()
     }
 

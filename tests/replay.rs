@@ -33,12 +33,14 @@ fn chunk(first: u32, n: u32, version: u64) -> TrajectoryChunk {
     }
 }
 
-type Client = ReplayClient<tonic::service::interceptor::InterceptedService<Channel, Box<dyn FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Send>>>;
+/// Adds the bearer token (if any) to every request.
+type AddToken = Box<dyn FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Send>;
+type Client = ReplayClient<tonic::service::interceptor::InterceptedService<Channel, AddToken>>;
 
 async fn client(address: &str, token: Option<&str>) -> Client {
     let channel = Channel::from_shared(format!("http://{address}")).unwrap().connect().await.expect("connect");
     let value: Option<MetadataValue<_>> = token.map(|t| format!("Bearer {t}").parse().unwrap());
-    let add_token: Box<dyn FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Send> = Box::new(move |mut r| {
+    let add_token: AddToken = Box::new(move |mut r| {
         if let Some(v) = &value {
             r.metadata_mut().insert("authorization", v.clone());
         }
@@ -175,4 +177,52 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
     assert!(batch.samples.unwrap().agent_id.iter().all(|id| (100..103).contains(id)));
     let err = insert(&mut c, header("rollout", 43), vec![chunk(0, 1, 1)]).await.unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition, "the restored layout still guards the tables");
+}
+
+fn expert_header(table: &str) -> StreamHeader {
+    cusgail_dataset::stream_header(1, table)
+}
+
+async fn expert_size(client: &mut Client) -> u64 {
+    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
+    info.tables.iter().find(|t| t.name == "expert").map_or(0, |t| t.size)
+}
+
+#[tokio::test]
+async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("expert.mcap");
+    let generated = std::process::Command::new(common::binary("cusgail"))
+        .args(["data", "generate", "--minutes", "0.3", "--warmup-s", "60", "--no-scene", "--out", data.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(generated.status.success(), "{}", String::from_utf8_lossy(&generated.stderr));
+    let checkpoints = dir.path().join("checkpoints");
+    let mut server = common::start(
+        common::binary("cusgail-replay"),
+        &["--expert", data.to_str().unwrap(), "--checkpoint-dir", checkpoints.to_str().unwrap()],
+        TOKEN,
+    );
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    let size = expert_size(&mut c).await;
+    assert!(size > 1000, "a few thousand vehicle-frames, got {size}");
+    let request = SampleRequest { header: Some(expert_header("expert")), batch_size: 512, batches: 1, timeout_ms: 2000, policy_version: 0 };
+    let batch = c.sample(request.clone()).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
+    assert_eq!(batch.samples, 512);
+    assert_eq!(batch.observation.len(), 512 * cusgail_sim::observation::OBSERVATION_LEN);
+    let styles: std::collections::BTreeSet<u32> = batch.style.iter().copied().collect();
+    assert_eq!(styles.len(), 3, "stratified sampling draws every style: {styles:?}");
+    // Actors must match the expert layout.
+    let err = insert(&mut c, header("rollout", 42), vec![chunk(0, 1, 1)]).await.unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition);
+    c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap();
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+
+    // Restarted without the data set: the checkpoint alone restores the table.
+    let restarted = common::start(common::binary("cusgail-replay"), &["--checkpoint-dir", checkpoints.to_str().unwrap()], TOKEN);
+    let mut c = client(&restarted.address, Some(TOKEN)).await;
+    assert_eq!(expert_size(&mut c).await, size);
+    let again = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
+    assert_eq!(again.samples, 512);
 }

@@ -11,18 +11,22 @@
 //! | [`topics::SCENE`] | `foxglove.SceneUpdate` | the road once, then the traffic every step |
 //!
 //! [`generate()`] records the built-in expert drivers on a scenario;
-//! [`read()`] loads and checks a file; [`Summary`] describes one.
+//! [`read()`] loads and checks a file; [`Summary`] describes one;
+//! [`expert_samples()`] turns one into (observation, action, style, command)
+//! samples by observing every recorded scene.
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
 mod generate;
 mod read;
+mod samples;
 mod scene;
 mod summary;
 mod write;
 
 pub use generate::{GenerateOptions, generate};
 pub use read::{Dataset, read};
+pub use samples::{ACTION_WIDTH, expert_samples, stream_header};
 pub use summary::{Distribution, Summary};
 
 /// MCAP topics of a data set.

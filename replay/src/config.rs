@@ -69,6 +69,11 @@ pub enum SamplingName {
 #[serde(deny_unknown_fields, default)]
 pub struct ExpertConfig {
     pub sampling: SamplingName,
+    /// Data sets (MCAP, `cusgail data generate` or an importer) whose
+    /// samples form the expert table, unless a checkpoint already holds one.
+    pub files: Vec<PathBuf>,
+    /// Frames stacked per observation (1 = no history).
+    pub history_frames: usize,
 }
 
 impl Default for Config {
@@ -108,7 +113,7 @@ impl Default for ShmConfig {
 
 impl Default for ExpertConfig {
     fn default() -> Self {
-        Self { sampling: SamplingName::Stratified }
+        Self { sampling: SamplingName::Stratified, files: Vec::new(), history_frames: 1 }
     }
 }
 
@@ -127,6 +132,7 @@ impl Config {
         anyhow::ensure!(r.capacity > 0, "rollout.capacity: must be at least 1");
         anyhow::ensure!(self.generated.capacity > 0, "generated.capacity: must be at least 1");
         anyhow::ensure!(self.max_message_bytes >= 1 << 16, "max_message_bytes: must be at least 65536");
+        anyhow::ensure!((1..=64).contains(&self.expert.history_frames), "expert.history_frames: must be 1..=64");
         anyhow::ensure!(
             self.checkpoint_every_s.is_finite() && self.checkpoint_every_s >= 0.0,
             "checkpoint_every_s: must be a number of seconds >= 0"

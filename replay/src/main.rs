@@ -35,6 +35,9 @@ struct Args {
     /// Checkpoint directory; overrides the config's `checkpoint_dir`.
     #[arg(long)]
     checkpoint_dir: Option<PathBuf>,
+    /// Expert data set (MCAP); repeatable; adds to the config's `expert.files`.
+    #[arg(long)]
+    expert: Vec<PathBuf>,
 }
 
 #[tokio::main]
@@ -50,6 +53,28 @@ async fn main() -> std::process::ExitCode {
             std::process::ExitCode::FAILURE
         }
     }
+}
+
+/// Builds the expert table from data sets: every recorded vehicle-frame
+/// observed on its recorded scene (the dataset crate computes observations;
+/// replay only stores them).
+fn load_expert(state: &mut State, files: &[PathBuf], history_frames: usize) -> Result<()> {
+    let mut chunks = Vec::new();
+    for file in files {
+        let data = cusgail_dataset::read(file)?;
+        let origin = file.display().to_string();
+        chunks.extend(cusgail_dataset::expert_samples(&data, &origin, history_frames)?);
+    }
+    let header = cusgail_dataset::stream_header(history_frames, "");
+    if let Some(expected) = &state.header {
+        anyhow::ensure!(
+            cusgail_replay::service::layout_of(expected) == cusgail_replay::service::layout_of(&header),
+            "the expert data's layout differs from the checkpoint's"
+        );
+    }
+    let samples = state.set_expert(&header, &chunks).context("building the expert table")?;
+    tracing::info!(samples, files = files.len(), "expert table loaded");
+    Ok(())
 }
 
 async fn serve(args: Args) -> Result<()> {
@@ -74,6 +99,10 @@ async fn serve(args: Args) -> Result<()> {
             state.restore(&restored).with_context(|| format!("restoring {}", restored.path.display()))?;
             tracing::info!(path = %restored.path.display(), samples = restored.samples, "restored checkpoint");
         }
+    }
+    config.expert.files.extend(args.expert);
+    if state.expert.is_none() && !config.expert.files.is_empty() {
+        load_expert(&mut state, &config.expert.files, config.expert.history_frames)?;
     }
     let service = ReplayService::new(state, config.checkpoint_dir.as_deref());
     if config.checkpoint_dir.is_some() && config.checkpoint_every_s > 0.0 {

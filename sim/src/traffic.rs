@@ -86,6 +86,18 @@ impl Vehicle {
     }
 }
 
+/// A vehicle as a recording knows it, for [`Simulation::replace_vehicles`].
+#[derive(Clone, Debug)]
+pub struct RecordedVehicle {
+    pub id: VehicleId,
+    pub style: Style,
+    pub length: f64,
+    pub width: f64,
+    pub wrong_way: bool,
+    pub lane: Option<usize>,
+    pub motion: Motion,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DepartureReason {
     /// Reached the end of its route (the road end, or the start of a
@@ -295,6 +307,43 @@ impl Simulation {
     /// Vehicles waiting to enter, per entry (a demand the road cannot take shows here).
     pub fn queued(&self) -> Vec<u32> {
         self.entries.iter().map(|e| e.queued).collect()
+    }
+
+    /// Replaces every vehicle by recorded ones at `time`, so that
+    /// [`crate::observation::observe`] sees a recorded scene exactly as it
+    /// would see a simulated one (expert samples, episode starts). Drivers of
+    /// recorded vehicles get their style's central parameters.
+    pub fn replace_vehicles(&mut self, time: f64, recorded: impl IntoIterator<Item = RecordedVehicle>) {
+        self.time = time;
+        self.vehicles.clear();
+        self.terms.clear();
+        for r in recorded {
+            let wrong_way = r.wrong_way;
+            let v = Vehicle {
+                id: r.id,
+                style: r.style,
+                params: DriverParams::of_style(r.style),
+                rare: RareBehaviours(if wrong_way { RareBehaviours::WRONG_WAY } else { 0 }),
+                length: r.length,
+                width: r.width,
+                motion: r.motion,
+                lane: r.lane,
+                target_lane: None,
+                manoeuvre: if wrong_way { Manoeuvre::WrongWay } else { Manoeuvre::LaneKeeping },
+                exit_lane: None,
+                wrong_way,
+                entered_at: time,
+                events: BehaviourEvents::default(),
+                overtaking: None,
+                change_label: Manoeuvre::LaneKeeping,
+            };
+            self.terms.push(MotionTerms::of(&v, self.sections.locate(v.motion.s)));
+            self.vehicles.push(v);
+        }
+        self.departing.clear();
+        self.departing.resize(self.vehicles.len(), None);
+        self.rebuild_occupancy();
+        self.find_leaders();
     }
 
     /// Vehicles that departed since the last call.
@@ -1011,5 +1060,69 @@ fn sample_vehicle(demand: &Demand, entry: &mut EntryState, id: VehicleId, time: 
         events: BehaviourEvents::default(),
         overtaking: None,
         change_label: Manoeuvre::LaneKeeping,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::observation::{OBSERVATION_LEN, Terminal, observe};
+
+    fn run(name: &str, seed: u64, steps: usize) -> (Simulation, Vec<Departure>) {
+        let scenario = Scenario::load(name).unwrap();
+        let mut sim = Simulation::new(&scenario, seed);
+        let mut departures = Vec::new();
+        for _ in 0..steps {
+            sim.step();
+            departures.extend(sim.drain_departures());
+        }
+        (sim, departures)
+    }
+
+    #[test]
+    fn same_seed_same_traffic_and_another_seed_differs() {
+        let state = |sim: &Simulation| format!("{:?}", sim.vehicles().iter().map(|v| (v.id, v.motion)).collect::<Vec<_>>());
+        let (a, _) = run("merge", 3, 900);
+        let (b, _) = run("merge", 3, 900);
+        let (c, _) = run("merge", 4, 900);
+        assert_eq!(state(&a), state(&b));
+        assert_ne!(state(&a), state(&c));
+    }
+
+    #[test]
+    fn expert_traffic_flows_with_rare_collisions() {
+        let (_, merge) = run("merge", 1, 3000);
+        let count = |d: &[Departure], r: DepartureReason| d.iter().filter(|x| x.reason == r).count();
+        assert!(count(&merge, DepartureReason::ReachedEnd) > 150, "{} reached the end", count(&merge, DepartureReason::ReachedEnd));
+        assert!(count(&merge, DepartureReason::Collision) * 100 <= merge.len(), "collisions in expert traffic stay rare");
+        assert!(merge.iter().map(|d| d.vehicle.events.lane_changes as usize).sum::<usize>() > 50);
+        let (_, offramp) = run("offramp", 1, 3000);
+        assert!(count(&offramp, DepartureReason::TookExit) > 10, "the off-ramp is used");
+    }
+
+    #[test]
+    fn a_recorded_scene_observes_like_the_simulated_one() {
+        let (sim, _) = run("merge", 2, 1200);
+        let recorded: Vec<RecordedVehicle> = sim
+            .vehicles()
+            .iter()
+            .map(|v| RecordedVehicle {
+                id: v.id,
+                style: v.style,
+                length: v.length,
+                width: v.width,
+                wrong_way: v.wrong_way,
+                lane: v.lane,
+                motion: v.motion,
+            })
+            .collect();
+        let mut replayed = Simulation::new(&Scenario::load("merge").unwrap(), 0);
+        replayed.replace_vehicles(sim.time(), recorded);
+        let (mut a, mut b) = (vec![0.0; OBSERVATION_LEN], vec![0.0; OBSERVATION_LEN]);
+        for i in 0..sim.vehicles().len() {
+            observe(&sim, i, Terminal::default(), &mut a);
+            observe(&replayed, i, Terminal::default(), &mut b);
+            assert_eq!(a, b, "vehicle {i}");
+        }
     }
 }

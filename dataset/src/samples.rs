@@ -1,0 +1,148 @@
+//! Expert samples: every recorded vehicle-frame of a data set as the policy
+//! would see it — the observation computed on the recorded scene, the action
+//! derived by inverse kinematics, the ground-truth style and the CIL command —
+//! for behaviour cloning, the discriminator and replay's expert table.
+
+use crate::read::Dataset;
+use crate::DatasetError;
+use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::driver::Style;
+use cusgail_sim::observation::{FEATURES, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
+use cusgail_sim::scenario::Scenario;
+use cusgail_sim::traffic::{RecordedVehicle, Simulation};
+use cusgail_sim::vehicle::Motion;
+use std::collections::HashMap;
+
+/// Samples per chunk.
+const CHUNK_SAMPLES: usize = 4096;
+/// Width of an action: (acceleration, yaw rate).
+pub const ACTION_WIDTH: u32 = 2;
+
+/// The layout header every stream of these samples opens with.
+pub fn stream_header(history_frames: usize, table: &str) -> pb::StreamHeader {
+    pb::StreamHeader {
+        schema: Some(pb::ObservationSchema {
+            features: FEATURES.iter().map(|f| pb::ObservationFeature { name: f.name.into(), unit: f.unit.into(), group: f.group.into() }).collect(),
+            history_frames: history_frames as u32,
+            hash: schema_hash(),
+        }),
+        action_width: ACTION_WIDTH,
+        sender: 0,
+        table: table.into(),
+    }
+}
+
+/// Expert samples of a data set, with `history_frames` stacked frames per
+/// observation (1 = the current frame only).
+pub fn expert_samples(data: &Dataset, origin: &str, history_frames: usize) -> Result<Vec<pb::TrajectoryChunk>, DatasetError> {
+    let bad = |message: String| DatasetError::Format { path: origin.to_string(), message };
+    if history_frames == 0 {
+        return Err(bad("history_frames must be at least 1".into()));
+    }
+    let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}")).map_err(|e| bad(e.to_string()))?;
+    let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
+    let mut sim = Simulation::new(&scenario, 0);
+    let mut last_action: HashMap<u32, (f64, f64)> = HashMap::new();
+    let mut histories: HashMap<u32, History> = HashMap::new();
+    let width = history_frames * OBSERVATION_LEN;
+    let mut frame_obs = vec![0.0f32; OBSERVATION_LEN];
+    let mut stacked = vec![0.0f32; width];
+    let mut chunks = Vec::new();
+    let mut chunk = pb::TrajectoryChunk::default();
+    let dt = data.info.dt;
+    for frame in &data.frames {
+        let mut recorded = Vec::with_capacity(frame.vehicle_id.len());
+        for k in 0..frame.vehicle_id.len() {
+            let id = frame.vehicle_id[k];
+            let label = labels.get(&id).ok_or_else(|| bad(format!("frame {}: vehicle {id} has no /cusgail/vehicles record", frame.index)))?;
+            let (acceleration, yaw_rate) = last_action.get(&id).copied().unwrap_or((0.0, 0.0));
+            let style = Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal);
+            recorded.push(RecordedVehicle {
+                id,
+                style,
+                length: label.length as f64,
+                width: label.width as f64,
+                wrong_way: frame.heading_to_lane[k].cos() < 0.0,
+                lane: usize::try_from(frame.lane[k]).ok().filter(|&l| l < scenario.road.lanes.len()),
+                motion: Motion {
+                    s: frame.s[k],
+                    d: frame.d[k] as f64,
+                    heading: frame.heading_to_lane[k] as f64,
+                    speed: frame.speed[k] as f64,
+                    acceleration,
+                    yaw_rate,
+                },
+            });
+        }
+        sim.replace_vehicles(frame.time, recorded);
+        for k in 0..frame.vehicle_id.len() {
+            let id = frame.vehicle_id[k];
+            let label = labels[&id];
+            let last = label.departed_at - frame.time < 0.5 * dt;
+            let reason = pb::DepartureReason::try_from(label.departure).unwrap_or(pb::DepartureReason::Unspecified);
+            let terminal = Terminal {
+                collision: last && reason == pb::DepartureReason::Collision,
+                off_road: last && reason == pb::DepartureReason::OffRoad,
+            };
+            observe(&sim, k, terminal, &mut frame_obs);
+            let history = histories.entry(id).or_insert_with(|| History::new(history_frames));
+            history.push(&frame_obs);
+            history.stacked(&mut stacked);
+            chunk.observation.extend_from_slice(&stacked);
+            chunk.action.extend([frame.acceleration[k], frame.yaw_rate[k]]);
+            chunk.done.push(terminal.collision || terminal.off_road);
+            chunk.truncated.push(last && !(terminal.collision || terminal.off_road));
+            chunk.agent_id.push(id);
+            chunk.episode_id.push(id as u64);
+            chunk.style.push(label.style as u32);
+            let v = &sim.vehicles()[k];
+            chunk.command.push(scenario.road.road_type(v.lane, v.motion.s) as u32);
+            chunk.samples += 1;
+            last_action.insert(id, (frame.acceleration[k] as f64, frame.yaw_rate[k] as f64));
+            if last {
+                histories.remove(&id);
+                last_action.remove(&id);
+            }
+            if chunk.samples as usize == CHUNK_SAMPLES {
+                chunks.push(std::mem::take(&mut chunk));
+            }
+        }
+    }
+    if chunk.samples > 0 {
+        chunks.push(chunk);
+    }
+    Ok(chunks)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{GenerateOptions, generate, read};
+
+    #[test]
+    fn every_vehicle_frame_becomes_one_finite_sample_with_its_action_and_labels() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.mcap");
+        let options = GenerateOptions { minutes: 0.5, seed: 3, warmup_s: 60.0, scene: false };
+        let scenario = Scenario::load("offramp").unwrap();
+        generate(&scenario, &options, &path, &mut |_| {}).unwrap();
+        let data = read(&path).unwrap();
+        let history = 3;
+        let chunks = expert_samples(&data, "d.mcap", history).unwrap();
+        let total: usize = chunks.iter().map(|c| c.samples as usize).sum();
+        let rows: usize = data.frames.iter().map(|f| f.vehicle_id.len()).sum();
+        assert_eq!(total, rows);
+        let first = &chunks[0];
+        assert_eq!(first.observation.len(), first.samples as usize * history * OBSERVATION_LEN);
+        assert!(chunks.iter().all(|c| c.observation.iter().all(|x| x.is_finite())));
+        // The first sample is the first vehicle of the first frame.
+        let frame = &data.frames[0];
+        assert_eq!((first.action[0], first.action[1]), (frame.acceleration[0], frame.yaw_rate[0]));
+        assert_eq!(first.agent_id[0], frame.vehicle_id[0]);
+        assert!(chunks.iter().flat_map(|c| &c.style).all(|s| (1..=3).contains(s)));
+        let commands: std::collections::BTreeSet<u32> = chunks.iter().flat_map(|c| c.command.iter().copied()).collect();
+        assert!(commands.len() >= 3, "main, diverge, merge or signal approach all appear: {commands:?}");
+        assert!(chunks.iter().flat_map(|c| &c.truncated).any(|&t| t), "tracks end");
+        assert_eq!(stream_header(history, "expert").schema.unwrap().history_frames, 3);
+    }
+}

@@ -68,10 +68,14 @@ pub struct Vehicle {
     pub wrong_way: bool,
     pub entered_at: f64,
     pub events: BehaviourEvents,
-    /// The vehicle being overtaken, until this one is back in its lane.
-    overtaking: Option<VehicleId>,
+    /// The vehicle being overtaken and since when, until this one is back
+    /// in its lane (or gives up).
+    overtaking: Option<(VehicleId, f64)>,
     /// Label of the lane change in progress.
     change_label: Manoeuvre,
+    /// Whether the lane change in progress goes to the right (an overtaking
+    /// driver's return).
+    changing_right: bool,
 }
 
 impl Vehicle {
@@ -336,6 +340,7 @@ impl Simulation {
                 events: BehaviourEvents::default(),
                 overtaking: None,
                 change_label: Manoeuvre::LaneKeeping,
+                changing_right: false,
             };
             self.terms.push(MotionTerms::of(&v, self.sections.locate(v.motion.s)));
             self.vehicles.push(v);
@@ -364,7 +369,7 @@ impl Simulation {
             let Decision { action, lane_change } = self.decisions[i];
             if let Some((target, label)) = lane_change {
                 let leader_id = self.leaders[i].map(|l| self.vehicles[l.index as usize].id);
-                begin_lane_change(&mut self.vehicles[i], target, label, leader_id);
+                begin_lane_change(&mut self.vehicles[i], target, label, leader_id, self.time);
             }
             let before = self.terms[i];
             let v = &mut self.vehicles[i];
@@ -590,7 +595,7 @@ impl Simulation {
         let passed_overtaken = left
             || match v.overtaking {
                 None => true,
-                Some(id) => self.vehicles.iter().find(|o| o.id == id).is_none_or(|o| o.motion.s < s - v.length - 10.0),
+                Some((id, _)) => self.vehicles.iter().find(|o| o.id == id).is_none_or(|o| o.motion.s < s - v.length - 10.0),
             };
         kind_ok && markings_ok && passed_overtaken
     }
@@ -879,17 +884,21 @@ const LANE_CHANGE_MIN_SPEED: f64 = 1.0;
 /// New vehicles drive this long before they consider changing lanes, s: the
 /// entry is a boundary of the modelled road, where traffic arrives sorted.
 const ENTRY_SETTLE_S: f64 = 4.0;
+/// An overtaking driver who has not passed and returned by then gives up, s.
+const OVERTAKE_GIVE_UP_S: f64 = 30.0;
 /// A lane change is complete this close to the target lane's centre, m.
 const LANE_CHANGE_DONE_M: f64 = 0.15;
 
-fn begin_lane_change(v: &mut Vehicle, target: usize, label: Manoeuvre, leader: Option<VehicleId>) {
+fn begin_lane_change(v: &mut Vehicle, target: usize, label: Manoeuvre, leader: Option<VehicleId>, time: f64) {
     v.target_lane = Some(target);
     v.change_label = label;
+    // Lanes are sorted right to left, so a lower index lies to the right.
+    v.changing_right = v.lane.is_some_and(|from| target < from);
     v.events.lane_changes += 1;
     match label {
         Manoeuvre::CuttingIn => v.events.cut_ins += 1,
         Manoeuvre::RestrictedArea => v.events.restricted_entries += 1,
-        Manoeuvre::Overtaking if v.overtaking.is_none() => v.overtaking = leader,
+        Manoeuvre::Overtaking if v.overtaking.is_none() => v.overtaking = leader.map(|id| (id, time)),
         _ => {}
     }
 }
@@ -965,11 +974,15 @@ fn settle(
     {
         v.lane = Some(t);
         v.target_lane = None;
-        let returning = v.change_label == Manoeuvre::Overtaking && road.lanes[t].center < v.motion.d + 1e-9 && v.overtaking.is_some();
-        if returning && v.events.lane_changes >= 2 {
+        if v.change_label == Manoeuvre::Overtaking && v.changing_right && v.overtaking.is_some() {
             v.overtaking = None;
             v.events.overtakes += 1;
         }
+    }
+    // An overtaking that has not come back within its time is abandoned
+    // (the other lane was no faster): the label says what happened.
+    if v.target_lane.is_none() && v.overtaking.is_some_and(|(_, since)| time - since > OVERTAKE_GIVE_UP_S) {
+        v.overtaking = None;
     }
     let in_restricted = v.lane.is_some_and(|l| road.lanes[l].kind == LaneKind::Restricted);
     v.manoeuvre = if v.wrong_way {
@@ -1060,6 +1073,7 @@ fn sample_vehicle(demand: &Demand, entry: &mut EntryState, id: VehicleId, time: 
         events: BehaviourEvents::default(),
         overtaking: None,
         change_label: Manoeuvre::LaneKeeping,
+        changing_right: false,
     }
 }
 

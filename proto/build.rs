@@ -11,6 +11,7 @@ const PROTOS: &[&str] = &[
     "cusgail/v1/samples.proto",
     "cusgail/v1/weights.proto",
     "cusgail/v1/replay.proto",
+    "cusgail/v1/control.proto",
     "foxglove/scene.proto",
 ];
 

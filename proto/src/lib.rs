@@ -49,10 +49,20 @@ mod tests {
             .iter()
             .flat_map(|f| f.message_type.iter().map(move |m| format!("{}.{}", f.package(), m.name())))
             .collect();
-        for wanted in ["cusgail.v1.Frame", "cusgail.v1.DatasetInfo", "cusgail.v1.VehicleInfo", "foxglove.SceneUpdate"] {
+        for wanted in [
+            "cusgail.v1.Frame",
+            "cusgail.v1.DatasetInfo",
+            "cusgail.v1.VehicleInfo",
+            "cusgail.v1.TrajectoryChunk",
+            "cusgail.v1.PolicyWeights",
+            "cusgail.v1.StartExperimentRequest",
+            "foxglove.SceneUpdate",
+        ] {
             assert!(names.iter().any(|n| n == wanted), "{wanted} missing from {names:?}");
         }
         assert!(set.file.iter().any(|f| f.name() == "google/protobuf/timestamp.proto"));
+        let services: Vec<&str> = set.file.iter().flat_map(|f| f.service.iter().map(|s| s.name())).collect();
+        assert_eq!(services, vec!["Replay", "Control"]);
     }
 
     #[test]

@@ -4,4 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
+# The process-level tests in tests/ start every package's binaries, which
+# `cargo test` builds only for their own package: build them all first
+# (same profile, so nothing is compiled twice).
+cargo build --workspace --release --locked --bins
 cargo test --workspace --release --locked

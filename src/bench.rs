@@ -5,6 +5,12 @@
 //! plus the full observation of every vehicle every step, written into one
 //! batch buffer as an actor would — and runs SUMO (`python/sumo_peer.py`) on
 //! the same road and demand right after, reporting both and the ratios.
+//!
+//! `bench transport` ([`transport`]) measures samples/s and MB/s from actor
+//! processes through replay's rollout table to a learner, over iceoryx2 and
+//! over gRPC on loopback.
+
+mod transport;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
@@ -21,6 +27,11 @@ use std::time::Instant;
 pub enum BenchCommand {
     /// Simulation speed against SUMO on the training segment.
     Sim(SimArgs),
+    /// Sample throughput from actor processes through replay to a learner, iceoryx2 beside gRPC.
+    Transport(transport::TransportArgs),
+    /// One producer process of `bench transport` (started by it).
+    #[command(hide = true)]
+    TransportProducer(transport::ProducerArgs),
 }
 
 #[derive(Args)]
@@ -50,6 +61,8 @@ pub struct SimArgs {
 pub fn run(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Sim(args) => bench_sim(&args),
+        BenchCommand::Transport(args) => transport::run(&args),
+        BenchCommand::TransportProducer(args) => transport::produce(&args),
     }
 }
 
@@ -90,7 +103,7 @@ fn measure(warm: &Simulation, steps: u64, repeat: usize, mut per_step: impl FnMu
 }
 
 fn bench_sim(args: &SimArgs) -> Result<()> {
-    if args.repeat == 0 || !(args.measure_s > 0.0) || !(args.warmup_s >= 0.0) {
+    if args.repeat == 0 || args.measure_s.is_nan() || args.measure_s <= 0.0 || args.warmup_s.is_nan() || args.warmup_s < 0.0 {
         bail!("--repeat must be at least 1 and --measure-s positive");
     }
     let scenario = Scenario::load("merge")?;

@@ -18,7 +18,7 @@ use cusgail_replay::service::{ReplayService, State};
 use cusgail_replay::shm::ShmIngest;
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use std::path::PathBuf;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 
 #[derive(Parser)]
 #[command(name = "cusgail-replay", version, about = "Cusgail's replay service")]
@@ -140,13 +140,17 @@ async fn serve(args: Args) -> Result<()> {
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
+    // Nagle's algorithm off on every connection: left on, it held back
+    // HTTP/2 window updates and the last segment of each message, and gRPC
+    // inserts ran several times slower on loopback.
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     println!("listening on {address}");
     tracing::info!(%address, "replay serving");
     tonic::transport::Server::builder()
         .add_service(tonic::service::interceptor::InterceptedService::new(replay, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(health_service, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+        .serve_with_incoming_shutdown(incoming, async {
             let _ = tokio::signal::ctrl_c().await;
         })
         .await

@@ -15,8 +15,8 @@ mod transport;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use cusgail_sim::observation::{OBSERVATION_LEN, Terminal, observe};
-use cusgail_sim::scenario::{Entry, Scenario};
 use cusgail_sim::road::LaneKind;
+use cusgail_sim::scenario::{Entry, Scenario};
 use cusgail_sim::traffic::{DT, Simulation};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -103,7 +103,12 @@ fn measure(warm: &Simulation, steps: u64, repeat: usize, mut per_step: impl FnMu
 }
 
 fn bench_sim(args: &SimArgs) -> Result<()> {
-    if args.repeat == 0 || args.measure_s.is_nan() || args.measure_s <= 0.0 || args.warmup_s.is_nan() || args.warmup_s < 0.0 {
+    if args.repeat == 0
+        || args.measure_s.is_nan()
+        || args.measure_s <= 0.0
+        || args.warmup_s.is_nan()
+        || args.warmup_s < 0.0
+    {
         bail!("--repeat must be at least 1 and --measure-s positive");
     }
     let scenario = Scenario::load("merge")?;
@@ -139,7 +144,10 @@ fn bench_sim(args: &SimArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    println!("training segment \"{}\", {:.0} vehicles on the road on average, one thread", report.scenario, mean_vehicles);
+    println!(
+        "training segment \"{}\", {:.0} vehicles on the road on average, one thread",
+        report.scenario, mean_vehicles
+    );
     println!("{:<44}{:>16}", "", "vehicle-steps/s");
     println!("{:<44}{:>16.0}", "cusgail: dynamics + expert drivers", dynamics);
     println!("{:<44}{:>16.0}", format!("cusgail: + {OBSERVATION_LEN}-feature observation, all"), observed);
@@ -167,7 +175,9 @@ fn run_sumo(args: &SimArgs, scenario: &Scenario) -> Result<serde_json::Value> {
         .args(["--main-flow-vph", &flow_of(&|e| !on_ramp(e)).to_string()])
         .args(["--ramp-flow-vph", &flow_of(&on_ramp).to_string()])
         .output()
-        .with_context(|| format!("cannot run {} (set --python or CUSGAIL_PYTHON, or pass --no-sumo)", python.display()))?;
+        .with_context(|| {
+            format!("cannot run {} (set --python or CUSGAIL_PYTHON, or pass --no-sumo)", python.display())
+        })?;
     if !output.status.success() {
         bail!("the SUMO peer failed: {}", String::from_utf8_lossy(&output.stderr).trim());
     }

@@ -51,7 +51,9 @@ pub fn run(command: DataCommand) -> Result<()> {
             let scenario = Scenario::load(&scenario)?;
             let options = GenerateOptions { minutes, seed, warmup_s, scene: !no_scene };
             let bar = ProgressBar::new(0).with_style(
-                ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({eta})").expect("valid template").progress_chars("=> "),
+                ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} ({eta})")
+                    .expect("valid template")
+                    .progress_chars("=> "),
             );
             let started = std::time::Instant::now();
             let generated = cusgail_dataset::generate(&scenario, &options, &out, &mut |p| {

@@ -17,8 +17,18 @@ fn stderr(output: &Output) -> String {
 fn generate(dir: &Path, name: &str, scenario: &str, seed: u64, minutes: f64) -> PathBuf {
     let out = dir.join(name);
     let output = cusgail(&[
-        "data", "generate", "--scenario", scenario, "--minutes", &minutes.to_string(), "--seed", &seed.to_string(),
-        "--warmup-s", "30", "--out", out.to_str().unwrap(),
+        "data",
+        "generate",
+        "--scenario",
+        scenario,
+        "--minutes",
+        &minutes.to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--warmup-s",
+        "30",
+        "--out",
+        out.to_str().unwrap(),
     ]);
     assert!(output.status.success(), "generate failed: {}", stderr(&output));
     out
@@ -67,7 +77,11 @@ fn info_describes_a_generated_file() {
 fn official_python_readers_decode_the_file() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let python = std::env::var_os("CUSGAIL_PYTHON").map(PathBuf::from).unwrap_or_else(|| repo.join(".venv/bin/python"));
-    assert!(python.exists(), "{} is missing: run scripts/setup.sh (it installs python/requirements.txt)", python.display());
+    assert!(
+        python.exists(),
+        "{} is missing: run scripts/setup.sh (it installs python/requirements.txt)",
+        python.display()
+    );
     let dir = tempfile::tempdir().unwrap();
     let file = generate(dir.path(), "m.mcap", "merge", 2, 0.5);
     let output = Command::new(&python).arg(repo.join("python/check_dataset.py")).arg(&file).output().unwrap();
@@ -94,18 +108,36 @@ fn bad_arguments_and_scenarios_give_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.mcap");
     let out = out.to_str().unwrap();
-    assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "0", "--out", out]), "--minutes must be more than 0");
-    assert_clean_failure(&cusgail(&["data", "generate", "--minutes=-1", "--out", out]), "--minutes must be more than 0");
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--minutes", "0", "--out", out]),
+        "--minutes must be more than 0",
+    );
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--minutes=-1", "--out", out]),
+        "--minutes must be more than 0",
+    );
     assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "ten", "--out", out]), "invalid value 'ten'");
-    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", "nowhere", "--out", out]), "built-in scenarios are: merge, offramp");
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--scenario", "nowhere", "--out", out]),
+        "built-in scenarios are: merge, offramp",
+    );
     let bad = dir.path().join("bad.toml");
     let text = cusgail_sim::scenario::BUILTIN[0].1.replace("flow = 1400.0", "flow = 99999.0");
     std::fs::write(&bad, text).unwrap();
-    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]), "entries[0].flow");
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]),
+        "entries[0].flow",
+    );
     std::fs::write(&bad, "name = \"x\"\nspeed_limit = \"fast\"\n").unwrap();
-    assert_clean_failure(&cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]), "speed_limit");
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]),
+        "speed_limit",
+    );
     let missing_dir = dir.path().join("no/such/dir/x.mcap");
-    assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "0.1", "--out", missing_dir.to_str().unwrap()]), "cannot create");
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--minutes", "0.1", "--out", missing_dir.to_str().unwrap()]),
+        "cannot create",
+    );
     assert_clean_failure(&cusgail(&["data", "frobnicate"]), "unrecognized subcommand");
 }
 

@@ -15,8 +15,15 @@ const TOKEN: &str = "test-token-123";
 const FEATURES: usize = 4;
 
 fn header(table: &str, hash: u64) -> StreamHeader {
-    let features = (0..FEATURES).map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() }).collect();
-    StreamHeader { schema: Some(ObservationSchema { features, history_frames: 1, hash }), action_width: 2, sender: 7, table: table.into() }
+    let features = (0..FEATURES)
+        .map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() })
+        .collect();
+    StreamHeader {
+        schema: Some(ObservationSchema { features, history_frames: 1, hash }),
+        action_width: 2,
+        sender: 7,
+        table: table.into(),
+    }
 }
 
 /// Sample k of the chunk carries `first + k` in every observation and action slot.
@@ -56,7 +63,9 @@ async fn insert(client: &mut Client, header: StreamHeader, chunks: Vec<Trajector
     client.insert(tokio_stream_iter(messages)).await.map(|r| r.into_inner().samples)
 }
 
-fn tokio_stream_iter<T: Send + 'static>(items: Vec<T>) -> impl tonic::codegen::tokio_stream::Stream<Item = T> + Send + 'static {
+fn tokio_stream_iter<T: Send + 'static>(
+    items: Vec<T>,
+) -> impl tonic::codegen::tokio_stream::Stream<Item = T> + Send + 'static {
     tonic::codegen::tokio_stream::iter(items)
 }
 
@@ -76,7 +85,13 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
     let inserted = insert(&mut c, header("rollout", 42), vec![chunk(0, 5, 3), chunk(5, 5, 3)]).await.unwrap();
     assert_eq!(inserted, 10);
     assert_eq!(rollout_size(&mut c).await, 10);
-    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 4, batches: 2, timeout_ms: 2000, policy_version: 4 };
+    let request = SampleRequest {
+        header: Some(header("rollout", 42)),
+        batch_size: 4,
+        batches: 2,
+        timeout_ms: 2000,
+        policy_version: 4,
+    };
     let mut stream = c.sample(request).await.unwrap().into_inner();
     let first = stream.message().await.unwrap().unwrap();
     let second = stream.message().await.unwrap().unwrap();
@@ -89,7 +104,13 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
     assert_eq!(second.samples.unwrap().agent_id, vec![4, 5, 6, 7]);
     assert_eq!(rollout_size(&mut c).await, 2, "each rollout sample is served once");
     // Two left: a batch of four waits and times out.
-    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 4, batches: 1, timeout_ms: 300, policy_version: 4 };
+    let request = SampleRequest {
+        header: Some(header("rollout", 42)),
+        batch_size: 4,
+        batches: 1,
+        timeout_ms: 300,
+        policy_version: 4,
+    };
     let err = c.sample(request).await.unwrap().into_inner().message().await.unwrap_err();
     assert_eq!(err.code(), Code::DeadlineExceeded);
 }
@@ -169,10 +190,22 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
     let restarted = common::start(common::binary("cusgail-replay"), &args, TOKEN);
     let mut c = client(&restarted.address, Some(TOKEN)).await;
     assert_eq!(rollout_size(&mut c).await, 6);
-    let request = SampleRequest { header: Some(header("rollout", 42)), batch_size: 6, batches: 1, timeout_ms: 2000, policy_version: 1 };
+    let request = SampleRequest {
+        header: Some(header("rollout", 42)),
+        batch_size: 6,
+        batches: 1,
+        timeout_ms: 2000,
+        policy_version: 1,
+    };
     let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
     assert_eq!(batch.samples.unwrap().agent_id, vec![0, 1, 2, 3, 4, 5], "restored in FIFO order");
-    let request = SampleRequest { header: Some(header("generated", 42)), batch_size: 5, batches: 1, timeout_ms: 2000, policy_version: 1 };
+    let request = SampleRequest {
+        header: Some(header("generated", 42)),
+        batch_size: 5,
+        batches: 1,
+        timeout_ms: 2000,
+        policy_version: 1,
+    };
     let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
     assert!(batch.samples.unwrap().agent_id.iter().all(|id| (100..103).contains(id)));
     let err = insert(&mut c, header("rollout", 43), vec![chunk(0, 1, 1)]).await.unwrap_err();
@@ -193,7 +226,17 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("expert.mcap");
     let generated = std::process::Command::new(common::binary("cusgail"))
-        .args(["data", "generate", "--minutes", "0.3", "--warmup-s", "60", "--no-scene", "--out", data.to_str().unwrap()])
+        .args([
+            "data",
+            "generate",
+            "--minutes",
+            "0.3",
+            "--warmup-s",
+            "60",
+            "--no-scene",
+            "--out",
+            data.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(generated.status.success(), "{}", String::from_utf8_lossy(&generated.stderr));
@@ -206,12 +249,22 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
     let mut c = client(&server.address, Some(TOKEN)).await;
     let size = expert_size(&mut c).await;
     assert!(size > 1000, "a few thousand vehicle-frames, got {size}");
-    let request = SampleRequest { header: Some(expert_header("expert")), batch_size: 512, batches: 1, timeout_ms: 2000, policy_version: 0 };
-    let batch = c.sample(request.clone()).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
+    let request = SampleRequest {
+        header: Some(expert_header("expert")),
+        batch_size: 512,
+        batches: 1,
+        timeout_ms: 2000,
+        policy_version: 0,
+    };
+    let batch =
+        c.sample(request.clone()).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
     assert_eq!(batch.samples, 512);
     assert_eq!(batch.observation.len(), 512 * cusgail_sim::observation::OBSERVATION_LEN);
     let styles: std::collections::BTreeSet<u32> = batch.style.iter().copied().collect();
     assert_eq!(styles.len(), 3, "stratified sampling draws every style: {styles:?}");
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    let expert = info.tables.iter().find(|t| t.name == "expert").unwrap();
+    assert_eq!(expert.sampled, 512, "served expert samples are counted");
     // Actors must match the expert layout.
     let err = insert(&mut c, header("rollout", 42), vec![chunk(0, 1, 1)]).await.unwrap_err();
     assert_eq!(err.code(), Code::FailedPrecondition);
@@ -220,7 +273,8 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
     server.child.wait().unwrap();
 
     // Restarted without the data set: the checkpoint alone restores the table.
-    let restarted = common::start(common::binary("cusgail-replay"), &["--checkpoint-dir", checkpoints.to_str().unwrap()], TOKEN);
+    let restarted =
+        common::start(common::binary("cusgail-replay"), &["--checkpoint-dir", checkpoints.to_str().unwrap()], TOKEN);
     let mut c = client(&restarted.address, Some(TOKEN)).await;
     assert_eq!(expert_size(&mut c).await, size);
     let again = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();

@@ -30,8 +30,15 @@ fn replay(dir: &std::path::Path, service: &str) -> common::Service {
 }
 
 fn header(hash: u64) -> StreamHeader {
-    let features = (0..FEATURES).map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() }).collect();
-    StreamHeader { schema: Some(ObservationSchema { features, history_frames: 1, hash }), action_width: 2, sender: 7, table: "rollout".into() }
+    let features = (0..FEATURES)
+        .map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() })
+        .collect();
+    StreamHeader {
+        schema: Some(ObservationSchema { features, history_frames: 1, hash }),
+        action_width: 2,
+        sender: 7,
+        table: "rollout".into(),
+    }
 }
 
 /// Sample k carries `first + k` in every column, so that every column of
@@ -89,8 +96,15 @@ impl Probe {
         Self { runtime, address: address.to_string() }
     }
 
-    fn client(&self) -> ReplayClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, impl tonic::service::Interceptor>> {
-        let channel = self.runtime.block_on(tonic::transport::Channel::from_shared(format!("http://{}", self.address)).unwrap().connect()).unwrap();
+    fn client(
+        &self,
+    ) -> ReplayClient<
+        tonic::service::interceptor::InterceptedService<tonic::transport::Channel, impl tonic::service::Interceptor>,
+    > {
+        let channel = self
+            .runtime
+            .block_on(tonic::transport::Channel::from_shared(format!("http://{}", self.address)).unwrap().connect())
+            .unwrap();
         let token: tonic::metadata::MetadataValue<_> = format!("Bearer {TOKEN}").parse().unwrap();
         ReplayClient::with_interceptor(channel, move |mut r: tonic::Request<()>| {
             r.metadata_mut().insert("authorization", token.clone());
@@ -122,7 +136,13 @@ impl Probe {
 
     /// Takes `n` rollout samples in one batch.
     fn take(&self, n: u32) -> TrajectoryChunk {
-        let request = SampleRequest { header: Some(header(42)), batch_size: n, batches: 1, timeout_ms: 5000, policy_version: VERSION };
+        let request = SampleRequest {
+            header: Some(header(42)),
+            batch_size: n,
+            batches: 1,
+            timeout_ms: 5000,
+            policy_version: VERSION,
+        };
         let mut client = self.client();
         self.runtime.block_on(async {
             let mut batches = client.sample(request).await.unwrap().into_inner();
@@ -169,7 +189,8 @@ fn the_same_chunks_through_shared_memory_and_grpc_come_back_identical() {
     probe.wait_for("the shared-memory samples", |i| i.tables.iter().any(|t| t.name == "rollout" && t.size == total));
     let via_shm = probe.take(total as u32);
 
-    let mut grpc = GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
+    let mut grpc =
+        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
     assert_eq!(send_all(&mut grpc, &chunks), Sent { chunks: 3, samples: total }, "as replay stored them");
     assert_eq!(probe.rollout_size(), total);
     let via_grpc = probe.take(total as u32);
@@ -213,7 +234,8 @@ fn mismatched_streams_and_nan_chunks_over_shared_memory_are_refused_and_store_no
     assert_eq!(probe.take(5).agent_id, vec![0, 1, 2, 3, 4]);
 
     // The same guard rail over gRPC ends the call with the reason.
-    let mut grpc = GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
+    let mut grpc =
+        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
     grpc.open(&header(43)).unwrap();
     let refused = grpc.send(&chunk(0, 1)).and_then(|()| grpc.finish().map(drop)).unwrap_err();
     assert!(refused.to_string().contains("layout mismatch"), "{refused}");

@@ -56,7 +56,8 @@ impl GrpcSink {
         if runtime.runtime_flavor() == RuntimeFlavor::CurrentThread {
             return Err(bad("GrpcSink needs a multi-threaded tokio runtime".into()));
         }
-        let bearer = format!("Bearer {token}").parse().map_err(|_| bad("the token is not valid in a gRPC header".into()))?;
+        let bearer =
+            format!("Bearer {token}").parse().map_err(|_| bad("the token is not valid in a gRPC header".into()))?;
         let channel = Channel::from_shared(endpoint.to_string()).map_err(|e| bad(e.to_string()))?;
         let channel = runtime
             .block_on(channel.connect())
@@ -80,7 +81,8 @@ impl SampleSink for GrpcSink {
         let (chunks, queued) = mpsc::channel(QUEUED_CHUNKS);
         chunks.try_send(InsertRequest { item: Some(Item::Header(header.clone())) }).expect("a new channel has room");
         let mut client = self.client.clone();
-        let task = self.runtime.spawn(async move { client.insert(ReceiverStream::new(queued)).await.map(|r| r.into_inner()) });
+        let task =
+            self.runtime.spawn(async move { client.insert(ReceiverStream::new(queued)).await.map(|r| r.into_inner()) });
         self.call = Some(Call { chunks, task });
         Ok(())
     }

@@ -79,14 +79,16 @@ impl ShmSink {
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .create()
             .map_err(|e| failed("cannot create a publisher", service, e))?;
-        let notifier = events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
+        let notifier =
+            events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
         Ok(Self { service: service.to_string(), publisher, notifier, open: None, _node: node })
     }
 
     /// Publishes one message of `len` bytes that `write` lays out in the
     /// loaned memory, then wakes replay.
     fn publish(&self, len: usize, write: impl FnOnce(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
-        let mut sample = self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
+        let mut sample =
+            self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
         write(sample.payload_mut())?;
         let delivered = sample.send().map_err(|e| failed("cannot send a message", &self.service, e))?;
         if delivered == 0 {
@@ -151,8 +153,10 @@ mod tests {
     fn messages_arrive_in_the_documented_layout_whatever_their_size() {
         let service = unique_service("layout");
         let mut sink = ShmSink::new(&service).unwrap();
-        let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
-        let pubsub = node.service_builder(&service.as_str().try_into().unwrap()).publish_subscribe::<[u8]>().open().unwrap();
+        let node =
+            NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+        let pubsub =
+            node.service_builder(&service.as_str().try_into().unwrap()).publish_subscribe::<[u8]>().open().unwrap();
         let subscriber = pubsub.subscriber_builder().create().unwrap();
         let received = || shm::decode(subscriber.receive().unwrap().expect("a message").payload()).unwrap();
 

@@ -35,7 +35,8 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
         if schema != expected {
             return Err(DatasetError::format(path, format!("topic {topic} has schema {schema}, expected {expected}")));
         }
-        let bad = |e: prost::DecodeError| DatasetError::format(path, format!("message {} on {topic}: {e}", message.sequence));
+        let bad =
+            |e: prost::DecodeError| DatasetError::format(path, format!("message {} on {topic}: {e}", message.sequence));
         match topic {
             topics::DATASET => info = Some(pb::DatasetInfo::decode(&*message.data).map_err(bad)?),
             topics::FRAMES => {
@@ -46,11 +47,15 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
             _ => vehicles.push(pb::VehicleInfo::decode(&*message.data).map_err(bad)?),
         }
     }
-    let info = info.ok_or_else(|| DatasetError::format(path, format!("no {} message: not a Cusgail data set", topics::DATASET)))?;
+    let info = info
+        .ok_or_else(|| DatasetError::format(path, format!("no {} message: not a Cusgail data set", topics::DATASET)))?;
     if info.format_version != FORMAT_VERSION {
         return Err(DatasetError::format(
             path,
-            format!("format version {} is not supported (this build reads version {FORMAT_VERSION})", info.format_version),
+            format!(
+                "format version {} is not supported (this build reads version {FORMAT_VERSION})",
+                info.format_version
+            ),
         ));
     }
     Ok(Dataset { info, frames, vehicles })

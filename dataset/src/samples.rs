@@ -3,8 +3,8 @@
 //! derived by inverse kinematics, the ground-truth style and the CIL command —
 //! for behaviour cloning, the discriminator and replay's expert table.
 
-use crate::read::Dataset;
 use crate::DatasetError;
+use crate::read::Dataset;
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::driver::Style;
 use cusgail_sim::observation::{FEATURES, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
@@ -22,7 +22,10 @@ pub const ACTION_WIDTH: u32 = 2;
 pub fn stream_header(history_frames: usize, table: &str) -> pb::StreamHeader {
     pb::StreamHeader {
         schema: Some(pb::ObservationSchema {
-            features: FEATURES.iter().map(|f| pb::ObservationFeature { name: f.name.into(), unit: f.unit.into(), group: f.group.into() }).collect(),
+            features: FEATURES
+                .iter()
+                .map(|f| pb::ObservationFeature { name: f.name.into(), unit: f.unit.into(), group: f.group.into() })
+                .collect(),
             history_frames: history_frames as u32,
             hash: schema_hash(),
         }),
@@ -34,12 +37,17 @@ pub fn stream_header(history_frames: usize, table: &str) -> pb::StreamHeader {
 
 /// Expert samples of a data set, with `history_frames` stacked frames per
 /// observation (1 = the current frame only).
-pub fn expert_samples(data: &Dataset, origin: &str, history_frames: usize) -> Result<Vec<pb::TrajectoryChunk>, DatasetError> {
+pub fn expert_samples(
+    data: &Dataset,
+    origin: &str,
+    history_frames: usize,
+) -> Result<Vec<pb::TrajectoryChunk>, DatasetError> {
     let bad = |message: String| DatasetError::Format { path: origin.to_string(), message };
     if history_frames == 0 {
         return Err(bad("history_frames must be at least 1".into()));
     }
-    let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}")).map_err(|e| bad(e.to_string()))?;
+    let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
+        .map_err(|e| bad(e.to_string()))?;
     let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
     let mut sim = Simulation::new(&scenario, 0);
     let mut last_action: HashMap<u32, (f64, f64)> = HashMap::new();
@@ -54,7 +62,9 @@ pub fn expert_samples(data: &Dataset, origin: &str, history_frames: usize) -> Re
         let mut recorded = Vec::with_capacity(frame.vehicle_id.len());
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
-            let label = labels.get(&id).ok_or_else(|| bad(format!("frame {}: vehicle {id} has no /cusgail/vehicles record", frame.index)))?;
+            let label = labels
+                .get(&id)
+                .ok_or_else(|| bad(format!("frame {}: vehicle {id} has no /cusgail/vehicles record", frame.index)))?;
             let (acceleration, yaw_rate) = last_action.get(&id).copied().unwrap_or((0.0, 0.0));
             let style = Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal);
             recorded.push(RecordedVehicle {

@@ -3,8 +3,8 @@
 //! departed vehicles vanish without deletions.
 
 use cusgail_proto::foxglove::{
-    Color, CubePrimitive, KeyValuePair, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate, TextPrimitive,
-    Vector3, line_primitive,
+    Color, CubePrimitive, KeyValuePair, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate,
+    TextPrimitive, Vector3, line_primitive,
 };
 use cusgail_proto::prost_types::{Duration, Timestamp};
 use cusgail_sim::driver::Style;
@@ -62,12 +62,23 @@ pub fn road_update(road: &Road, time: f64) -> SceneUpdate {
                     }
                     LineStyle::Solid | LineStyle::DoubleSolid => {
                         let n = ((span.to - span.from) / SAMPLE_STEP_M).ceil().max(1.0) as usize;
-                        let points = (0..=n).map(|k| point(road, span.from + (span.to - span.from) * k as f64 / n as f64, d)).collect();
+                        let points = (0..=n)
+                            .map(|k| point(road, span.from + (span.to - span.from) * k as f64 / n as f64, d))
+                            .collect();
                         (line_primitive::Type::LineStrip, points)
                     }
                 };
                 let thickness = if span.style == LineStyle::DoubleSolid { 0.3 } else { 0.15 };
-                lines.push(LinePrimitive { r#type: kind as i32, pose: None, thickness, scale_invariant: false, points, color, colors: vec![], indices: vec![] });
+                lines.push(LinePrimitive {
+                    r#type: kind as i32,
+                    pose: None,
+                    thickness,
+                    scale_invariant: false,
+                    points,
+                    color,
+                    colors: vec![],
+                    indices: vec![],
+                });
             }
         }
     }

@@ -93,7 +93,8 @@ impl Summary {
         for f in &data.frames {
             vehicle_frames += f.vehicle_id.len();
             for k in 0..f.vehicle_id.len() {
-                let name = u8::try_from(f.manoeuvre[k]).ok().and_then(Manoeuvre::from_u8).map_or("unknown", |m| m.name());
+                let name =
+                    u8::try_from(f.manoeuvre[k]).ok().and_then(Manoeuvre::from_u8).map_or("unknown", |m| m.name());
                 *manoeuvre_frames.entry(name).or_insert(0) += 1;
                 let sample = FrameSample {
                     speed: f.speed[k] as f64,
@@ -129,16 +130,35 @@ impl fmt::Display for Summary {
         writeln!(f, "scenario        {} (seed {})", self.scenario, self.seed)?;
         writeln!(f, "duration        {:.1} min, {} frames at 10 Hz", self.minutes, self.frames)?;
         writeln!(f, "vehicles        {} ({} vehicle-frames)", self.vehicles, self.vehicle_frames)?;
-        let counts = |map: &BTreeMap<&str, usize>| map.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ");
+        let counts =
+            |map: &BTreeMap<&str, usize>| map.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ");
         writeln!(f, "styles          {}", counts(&self.styles))?;
-        writeln!(f, "rare behaviours {}", if self.rare_behaviours.is_empty() { "none".into() } else { counts(&self.rare_behaviours) })?;
-        writeln!(f, "events          {}", self.events.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "))?;
-        writeln!(f, "departures      {}", self.departures.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "))?;
+        writeln!(
+            f,
+            "rare behaviours {}",
+            if self.rare_behaviours.is_empty() { "none".into() } else { counts(&self.rare_behaviours) }
+        )?;
+        writeln!(
+            f,
+            "events          {}",
+            self.events.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        )?;
+        writeln!(
+            f,
+            "departures      {}",
+            self.departures.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        )?;
         writeln!(f, "frames by manoeuvre {}", counts(&self.manoeuvre_frames))?;
         writeln!(f, "{:<22}{:>8}{:>8}{:>8}{:>8}{:>8}", "", "mean", "std", "p5", "p50", "p95")?;
-        for (name, d) in [("speed (m/s)", &self.speed), ("acceleration (m/s²)", &self.acceleration), ("time headway (s)", &self.time_headway)] {
+        for (name, d) in [
+            ("speed (m/s)", &self.speed),
+            ("acceleration (m/s²)", &self.acceleration),
+            ("time headway (s)", &self.time_headway),
+        ] {
             match d {
-                Some(d) => writeln!(f, "{name:<22}{:>8.2}{:>8.2}{:>8.2}{:>8.2}{:>8.2}", d.mean, d.std, d.p5, d.p50, d.p95)?,
+                Some(d) => {
+                    writeln!(f, "{name:<22}{:>8.2}{:>8.2}{:>8.2}{:>8.2}{:>8.2}", d.mean, d.std, d.p5, d.p50, d.p95)?
+                }
                 None => writeln!(f, "{name:<22}{:>8}", "-")?,
             }
         }

@@ -28,7 +28,8 @@ pub(crate) struct DatasetWriter {
 
 impl DatasetWriter {
     pub fn create(destination: &Path) -> Result<Self, DatasetError> {
-        let mut name = destination.file_name().ok_or_else(|| DatasetError::io(destination, "is not a file path"))?.to_owned();
+        let mut name =
+            destination.file_name().ok_or_else(|| DatasetError::io(destination, "is not a file path"))?.to_owned();
         name.push(".tmp");
         let temporary = destination.with_file_name(name);
         let file = File::create(&temporary).map_err(|e| DatasetError::io(&temporary, format!("cannot create: {e}")))?;
@@ -69,7 +70,12 @@ impl DatasetWriter {
         self.buffer.clear();
         message.encode(&mut self.buffer).expect("a Vec grows as needed");
         let nanos = (time * 1e9).round() as u64;
-        let header = mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time: nanos, publish_time: nanos };
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.sequence,
+            log_time: nanos,
+            publish_time: nanos,
+        };
         self.sequence += 1;
         let writer = self.writer.as_mut().expect("writer is open until finish");
         writer.write_to_known_channel(&header, &self.buffer).map_err(|e| DatasetError::io(&self.temporary, e))

@@ -67,7 +67,8 @@ mod tests {
 
     #[test]
     fn frames_round_trip() {
-        let frame = cusgail::v1::Frame { index: 3, time: 0.3, vehicle_id: vec![1, 2], s: vec![1.0, 2.0], ..Default::default() };
+        let frame =
+            cusgail::v1::Frame { index: 3, time: 0.3, vehicle_id: vec![1, 2], s: vec![1.0, 2.0], ..Default::default() };
         let back = cusgail::v1::Frame::decode(frame.encode_to_vec().as_slice()).unwrap();
         assert_eq!(back, frame);
     }

@@ -129,28 +129,60 @@ pub enum Message {
 #[derive(Clone, Debug, PartialEq)]
 pub enum ShmError {
     /// Fewer bytes than the fixed header.
-    Truncated { len: usize },
-    BadMagic { found: [u8; 4] },
-    UnsupportedVersion { found: u16 },
-    UnknownKind { found: u16 },
+    Truncated {
+        len: usize,
+    },
+    BadMagic {
+        found: [u8; 4],
+    },
+    UnsupportedVersion {
+        found: u16,
+    },
+    UnknownKind {
+        found: u16,
+    },
     /// Flag bits beyond the optional columns this version knows.
-    UnknownFlags { flags: u32 },
+    UnknownFlags {
+        flags: u32,
+    },
     /// The header's body length differs from the bytes that follow it.
-    LengthMismatch { declared: u32, actual: usize },
+    LengthMismatch {
+        declared: u32,
+        actual: usize,
+    },
     /// The columns the header describes need a different number of bytes
     /// than the body has (`needed` is None where the sizes overflow).
-    ColumnsMismatch { samples: u32, observation_len: u32, action_width: u32, needed: Option<usize>, body: u32 },
-    BadBool { column: &'static str, sample: usize, value: u8 },
+    ColumnsMismatch {
+        samples: u32,
+        observation_len: u32,
+        action_width: u32,
+        needed: Option<usize>,
+        body: u32,
+    },
+    BadBool {
+        column: &'static str,
+        sample: usize,
+        value: u8,
+    },
     StreamHeader(prost::DecodeError),
     /// `decode_chunk` got a stream header.
     NotAChunk,
     /// A column that is neither one value per sample (per sample × width for
     /// observation and action) nor, if optional, empty.
-    Ragged { column: &'static str, len: usize, samples: u32 },
+    Ragged {
+        column: &'static str,
+        len: usize,
+        samples: u32,
+    },
     /// The message would exceed the 4 GiB a body length can describe.
-    TooLarge { bytes: usize },
+    TooLarge {
+        bytes: usize,
+    },
     /// The buffer to encode into is not exactly the message's length.
-    BufferSize { needed: usize, got: usize },
+    BufferSize {
+        needed: usize,
+        got: usize,
+    },
 }
 
 impl std::fmt::Display for ShmError {
@@ -165,7 +197,10 @@ impl std::fmt::Display for ShmError {
             }
             Self::UnknownKind { found } => write!(f, "unknown message kind {found} (1: stream header, 2: chunk)"),
             Self::UnknownFlags { flags } => {
-                write!(f, "flags {flags:#x} name columns that layout version {VERSION} does not have (known: {KNOWN_FLAGS:#x})")
+                write!(
+                    f,
+                    "flags {flags:#x} name columns that layout version {VERSION} does not have (known: {KNOWN_FLAGS:#x})"
+                )
             }
             Self::LengthMismatch { declared, actual } => {
                 write!(f, "the header declares a body of {declared} bytes but {actual} bytes follow it")
@@ -188,7 +223,9 @@ impl std::fmt::Display for ShmError {
                 "column `{column}` has {len} values, which is not one per sample (or per sample × width) \
                  of {samples} samples; such a chunk cannot be sent"
             ),
-            Self::TooLarge { bytes } => write!(f, "a message of {bytes} bytes exceeds the 4 GiB a body length describes"),
+            Self::TooLarge { bytes } => {
+                write!(f, "a message of {bytes} bytes exceeds the 4 GiB a body length describes")
+            }
             Self::BufferSize { needed, got } => {
                 write!(f, "the message needs a buffer of exactly {needed} bytes, got {got}")
             }
@@ -429,7 +466,8 @@ pub fn decode(bytes: &[u8]) -> Result<Message, ShmError> {
     match u16_at(6) {
         1 => StreamHeader::decode(body).map(Message::StreamHeader).map_err(ShmError::StreamHeader),
         2 => {
-            let shape = Shape { samples: u32_at(12), observation_len: u32_at(16), action_width: u32_at(20), flags: u32_at(24) };
+            let shape =
+                Shape { samples: u32_at(12), observation_len: u32_at(16), action_width: u32_at(20), flags: u32_at(24) };
             decode_columns(bytes, shape, declared).map(Message::Chunk)
         }
         found => Err(ShmError::UnknownKind { found }),
@@ -551,9 +589,15 @@ mod tests {
     fn chunks_round_trip_with_and_without_optional_columns() {
         let full = full_chunk();
         assert_eq!(decode(&encode(&full, 7)).unwrap(), Message::Chunk(full.clone()));
-        let bare = TrajectoryChunk { samples: 3, observation: full.observation.clone(), action: full.action.clone(), ..Default::default() };
+        let bare = TrajectoryChunk {
+            samples: 3,
+            observation: full.observation.clone(),
+            action: full.action.clone(),
+            ..Default::default()
+        };
         assert_eq!(decode_chunk(&encode(&bare, 7)).unwrap(), bare);
-        let some = TrajectoryChunk { done: full.done.clone(), policy_version: full.policy_version.clone(), ..bare.clone() };
+        let some =
+            TrajectoryChunk { done: full.done.clone(), policy_version: full.policy_version.clone(), ..bare.clone() };
         assert_eq!(decode_chunk(&encode(&some, 7)).unwrap(), some);
         let empty = TrajectoryChunk::default();
         assert_eq!(decode_chunk(&encode(&empty, 0)).unwrap(), empty);
@@ -578,7 +622,13 @@ mod tests {
     /// action width 2, `done` present (flags bit 2).
     #[test]
     fn the_layout_is_what_the_module_documents() {
-        let chunk = TrajectoryChunk { samples: 1, observation: vec![1.0], action: vec![2.0, -2.0], done: vec![true], ..Default::default() };
+        let chunk = TrajectoryChunk {
+            samples: 1,
+            observation: vec![1.0],
+            action: vec![2.0, -2.0],
+            done: vec![true],
+            ..Default::default()
+        };
         let mut expected = Vec::new();
         expected.extend_from_slice(b"CSHM");
         expected.extend_from_slice(&1u16.to_le_bytes()); // version

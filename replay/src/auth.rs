@@ -31,7 +31,11 @@ impl BearerToken {
     }
 
     pub fn check<T>(&self, request: Request<T>) -> Result<Request<T>, Status> {
-        let given = request.metadata().get("authorization").and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+        let given = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
         match given {
             Some(token) if constant_time_eq(token.as_bytes(), self.expected.as_bytes()) => Ok(request),
             Some(_) => Err(Status::unauthenticated("wrong bearer token")),

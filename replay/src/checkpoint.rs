@@ -80,7 +80,10 @@ pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, Checkpo
 
 fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
     let file = std::fs::File::create(path).map_err(|e| fail(path, format!("cannot create: {e}")))?;
-    let mut writer = mcap::WriteOptions::new().compression(Some(mcap::Compression::Lz4)).create(BufWriter::new(file)).map_err(|e| fail(path, e))?;
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Lz4))
+        .create(BufWriter::new(file))
+        .map_err(|e| fail(path, e))?;
     let no_metadata = BTreeMap::new();
     let mut channel = |topic: &str, message: &str| -> Result<u16, CheckpointError> {
         let schema = writer.add_schema(message, "protobuf", cusgail_proto::DESCRIPTORS).map_err(|e| fail(path, e))?;
@@ -95,7 +98,12 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
     }
     let mut sequence = 0u32;
     let mut put = |channel_id: u16, message: &dyn Fn() -> Vec<u8>| {
-        let header = mcap::records::MessageHeader { channel_id, sequence, log_time: sequence as u64, publish_time: sequence as u64 };
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time: sequence as u64,
+            publish_time: sequence as u64,
+        };
         sequence += 1;
         writer.write_to_known_channel(&header, &message()).map_err(|e| fail(path, e))
     };
@@ -123,7 +131,9 @@ fn checkpoints(dir: &Path) -> Vec<PathBuf> {
         .flatten()
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("replay-") && n.ends_with(".mcap")))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("replay-") && n.ends_with(".mcap"))
+        })
         .collect();
     files.sort();
     files
@@ -153,7 +163,9 @@ pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
     for message in stream {
         let message = message.map_err(|e| fail(path, format!("truncated or corrupt: {e}")))?;
         let data = &*message.data;
-        let corrupt = |e: cusgail_proto::prost::DecodeError| fail(path, format!("corrupt message on {}: {e}", message.channel.topic));
+        let corrupt = |e: cusgail_proto::prost::DecodeError| {
+            fail(path, format!("corrupt message on {}: {e}", message.channel.topic))
+        };
         match message.channel.topic.as_str() {
             LAYOUT_TOPIC => header = Some(StreamHeader::decode(data).map_err(corrupt)?),
             END_TOPIC => end = Some(CheckpointResponse::decode(data).map_err(corrupt)?),

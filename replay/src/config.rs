@@ -120,9 +120,11 @@ impl Default for ExpertConfig {
 impl Config {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-        let config: Config = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        let config: Config =
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
         config.tables().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        crate::shm::service_name(&config.shm.service).map_err(|e| anyhow::anyhow!("{}: shm.service: {e}", path.display()))?;
+        crate::shm::service_name(&config.shm.service)
+            .map_err(|e| anyhow::anyhow!("{}: shm.service: {e}", path.display()))?;
         Ok(config)
     }
 
@@ -140,8 +142,14 @@ impl Config {
         let rollout_limiter = match r.samples_per_insert {
             None => RateLimiter::min_size(r.min_size),
             Some(spi) => {
-                anyhow::ensure!(spi.is_finite() && spi > 0.0, "rollout.samples_per_insert: must be a positive number, got {spi}");
-                anyhow::ensure!(r.error_buffer.is_finite() && r.error_buffer >= 0.0, "rollout.error_buffer: must be >= 0");
+                anyhow::ensure!(
+                    spi.is_finite() && spi > 0.0,
+                    "rollout.samples_per_insert: must be a positive number, got {spi}"
+                );
+                anyhow::ensure!(
+                    r.error_buffer.is_finite() && r.error_buffer >= 0.0,
+                    "rollout.error_buffer: must be >= 0"
+                );
                 RateLimiter { samples_per_insert: spi, min_size: r.min_size, error_buffer: r.error_buffer }
             }
         };

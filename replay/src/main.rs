@@ -11,12 +11,12 @@
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use cusgail_replay::auth::{BearerToken, load_token};
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
 use cusgail_replay::service::{ReplayService, State};
 use cusgail_replay::shm::ShmIngest;
-use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use std::path::PathBuf;
 use tonic::transport::server::TcpIncoming;
 
@@ -135,7 +135,8 @@ async fn serve(args: Args) -> Result<()> {
     } else {
         None
     };
-    let listener = tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("cannot bind {}", config.listen))?;
+    let listener =
+        tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("cannot bind {}", config.listen))?;
     let address = listener.local_addr()?;
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)

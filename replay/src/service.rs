@@ -47,12 +47,23 @@ pub struct State {
     pub generated: Option<GeneratedTable>,
     rng: IndexRng,
     lag: Option<Lag>,
+    /// Samples served from the expert table (it is static, so only these count).
+    expert_sampled: u64,
     config: TablesConfig,
 }
 
 impl State {
     pub fn new(config: TablesConfig) -> Self {
-        Self { header: None, expert: None, rollout: None, generated: None, rng: IndexRng::new(config.seed), lag: None, config }
+        Self {
+            header: None,
+            expert: None,
+            rollout: None,
+            generated: None,
+            rng: IndexRng::new(config.seed),
+            lag: None,
+            expert_sampled: 0,
+            config,
+        }
     }
 
     /// Fixes the layout and creates the rollout and generated tables for it.
@@ -103,7 +114,13 @@ pub fn layout_of(header: &StreamHeader) -> Layout {
 fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Status> {
     let describe = |h: &StreamHeader| {
         let s = h.schema.clone().unwrap_or_default();
-        format!("schema {:016x} ({} features × {} frames), action width {}", s.hash, s.features.len(), s.history_frames, h.action_width)
+        format!(
+            "schema {:016x} ({} features × {} frames), action width {}",
+            s.hash,
+            s.features.len(),
+            s.history_frames,
+            h.action_width
+        )
     };
     let (e, g) = (expected.schema.clone().unwrap_or_default(), got.schema.clone().unwrap_or_default());
     let same = e.hash == g.hash
@@ -166,7 +183,10 @@ impl ReplayService {
     /// Writes a checkpoint now (the tables are copied under the lock and
     /// written without it).
     pub async fn checkpoint_now(&self) -> Result<pb::CheckpointResponse, Status> {
-        let dir = self.checkpoint_dir.clone().ok_or_else(|| Status::failed_precondition("no checkpoint_dir is configured"))?;
+        let dir = self
+            .checkpoint_dir
+            .clone()
+            .ok_or_else(|| Status::failed_precondition("no checkpoint_dir is configured"))?;
         let snapshot = crate::checkpoint::Snapshot::of(&self.lock());
         let written = tokio::task::spawn_blocking(move || crate::checkpoint::write(&snapshot, &dir))
             .await
@@ -204,7 +224,9 @@ impl ReplayService {
             Some(expected) => check_header(expected, header),
             None => {
                 if header.schema.as_ref().is_none_or(|s| s.features.is_empty()) || header.action_width == 0 {
-                    return Err(Status::invalid_argument("the stream header needs an observation schema and an action width"));
+                    return Err(Status::invalid_argument(
+                        "the stream header needs an observation schema and an action width",
+                    ));
                 }
                 state.adopt(header);
                 Ok(())
@@ -223,11 +245,7 @@ impl ReplayService {
                 let result = match table {
                     ROLLOUT => {
                         let rollout = state.rollout.as_mut().expect("tables exist after the handshake");
-                        if !rollout.may_insert(chunk.samples as u64) {
-                            None
-                        } else {
-                            Some(rollout.insert(chunk))
-                        }
+                        if !rollout.may_insert(chunk.samples as u64) { None } else { Some(rollout.insert(chunk)) }
                     }
                     _ => Some(state.generated.as_mut().expect("tables exist after the handshake").insert(chunk)),
                 };
@@ -252,7 +270,10 @@ impl ReplayService {
                 let state = &mut *state;
                 let found = match table {
                     EXPERT => match &state.expert {
-                        Some(expert) => expert.sample(n, &mut state.rng).map(|s| (s, None)),
+                        Some(expert) => {
+                            state.expert_sampled += n as u64;
+                            expert.sample(n, &mut state.rng).map(|s| (s, None))
+                        }
                         None => return Err(Status::failed_precondition("no expert data is loaded")),
                     },
                     ROLLOUT => state.rollout.as_mut().and_then(|r| r.take(n, version)).map(|(s, lag)| (s, Some(lag))),
@@ -262,7 +283,12 @@ impl ReplayService {
                     if let Some(lag) = lag {
                         state.lag = Some(match state.lag {
                             None => lag,
-                            Some(l) => Lag { min: l.min.min(lag.min), max: l.max.max(lag.max), sum: l.sum + lag.sum, samples: l.samples + lag.samples },
+                            Some(l) => Lag {
+                                min: l.min.min(lag.min),
+                                max: l.max.max(lag.max),
+                                sum: l.sum + lag.sum,
+                                samples: l.samples + lag.samples,
+                            },
                         });
                     }
                     self.sampled.notify_waiters();
@@ -276,7 +302,10 @@ impl ReplayService {
                 }
             }
             if tokio::time::timeout_at(deadline, wake).await.is_err() {
-                return Err(Status::deadline_exceeded(format!("no batch of {n} from `{table}` within {} ms", timeout.as_millis())));
+                return Err(Status::deadline_exceeded(format!(
+                    "no batch of {n} from `{table}` within {} ms",
+                    timeout.as_millis()
+                )));
             }
         }
     }
@@ -286,7 +315,11 @@ fn table_name(header: &StreamHeader, allowed: &[&str]) -> Result<String, Status>
     if allowed.contains(&header.table.as_str()) {
         Ok(header.table.clone())
     } else {
-        Err(Status::invalid_argument(format!("unknown table {:?}; this call takes {}", header.table, allowed.join(", "))))
+        Err(Status::invalid_argument(format!(
+            "unknown table {:?}; this call takes {}",
+            header.table,
+            allowed.join(", ")
+        )))
     }
 }
 
@@ -305,7 +338,9 @@ impl Replay for ReplayService {
                 Some(Item::Chunk(c)) => c,
                 _ => {
                     let index = response.chunks + 1;
-                    return Err(self.refuse(Status::invalid_argument(format!("message {index} of the stream is not a chunk"))));
+                    return Err(
+                        self.refuse(Status::invalid_argument(format!("message {index} of the stream is not a chunk")))
+                    );
                 }
             };
             self.insert_chunk(&table, response.chunks, &chunk).await?;
@@ -319,15 +354,20 @@ impl Replay for ReplayService {
 
     async fn sample(&self, request: Request<SampleRequest>) -> Result<Response<Self::SampleStream>, Status> {
         let request = request.into_inner();
-        let header = request.header.clone().ok_or_else(|| Status::invalid_argument("a sample request needs a StreamHeader"))?;
+        let header =
+            request.header.clone().ok_or_else(|| Status::invalid_argument("a sample request needs a StreamHeader"))?;
         let table = table_name(&header, &[EXPERT, ROLLOUT, GENERATED])?;
         {
             let state = self.lock();
-            let expected = state.header.as_ref().ok_or_else(|| Status::failed_precondition("replay holds no data yet"))?;
+            let expected =
+                state.header.as_ref().ok_or_else(|| Status::failed_precondition("replay holds no data yet"))?;
             check_header(expected, &header)?;
         }
         if request.batch_size == 0 || request.batch_size > crate::store::MAX_CHUNK_SAMPLES {
-            return Err(Status::invalid_argument(format!("batch_size must be 1..={}", crate::store::MAX_CHUNK_SAMPLES)));
+            return Err(Status::invalid_argument(format!(
+                "batch_size must be 1..={}",
+                crate::store::MAX_CHUNK_SAMPLES
+            )));
         }
         let timeout = Duration::from_millis(if request.timeout_ms == 0 { 10_000 } else { request.timeout_ms as u64 });
         let (tx, rx) = mpsc::channel(2);
@@ -335,7 +375,8 @@ impl Replay for ReplayService {
         tokio::spawn(async move {
             let mut sent = 0u32;
             while request.batches == 0 || sent < request.batches {
-                let batch = service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout).await;
+                let batch =
+                    service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout).await;
                 let failed = batch.is_err();
                 if tx.send(batch).await.is_err() || failed {
                     break;
@@ -349,19 +390,30 @@ impl Replay for ReplayService {
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
         let state = self.lock();
         let counts = [
-            state.expert.as_ref().map_or((0, 0), |_| (0, 0)),
+            (0, state.expert_sampled),
             state.rollout.as_ref().map_or((0, 0), |r| (r.inserts, r.samples)),
             state.generated.as_ref().map_or((0, 0), |g| (g.inserts, g.samples)),
         ];
         let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
         let elapsed = snapshot.at.elapsed().as_secs_f64().max(1e-9);
         let rate = |k: usize| {
-            ((counts[k].0 - snapshot.counts[k].0) as f64 / elapsed, (counts[k].1 - snapshot.counts[k].1) as f64 / elapsed)
+            (
+                (counts[k].0 - snapshot.counts[k].0) as f64 / elapsed,
+                (counts[k].1 - snapshot.counts[k].1) as f64 / elapsed,
+            )
         };
         let lag = state.lag.unwrap_or(Lag { min: 0, max: 0, sum: 0, samples: 0 });
         let mut tables = Vec::new();
         if let Some(e) = &state.expert {
-            tables.push(TableInfo { name: EXPERT.into(), size: e.len() as u64, capacity: e.len() as u64, ..Default::default() });
+            tables.push(TableInfo {
+                name: EXPERT.into(),
+                size: e.len() as u64,
+                capacity: e.len() as u64,
+                inserted: e.len() as u64,
+                sampled: state.expert_sampled,
+                samples_per_second: rate(0).1,
+                ..Default::default()
+            });
         }
         if let Some(r) = &state.rollout {
             let (ins, smp) = rate(1);

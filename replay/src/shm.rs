@@ -193,7 +193,13 @@ impl Waiter {
 
     /// Inserts as gRPC does, waiting on the rate limiter; None if replay is
     /// stopping first.
-    fn insert(&self, replay: &ReplayService, table: &str, index: u64, chunk: &TrajectoryChunk) -> Option<Result<(), Status>> {
+    fn insert(
+        &self,
+        replay: &ReplayService,
+        table: &str,
+        index: u64,
+        chunk: &TrajectoryChunk,
+    ) -> Option<Result<(), Status>> {
         let mut stopped = self.stopped.clone();
         self.runtime.block_on(async {
             tokio::select! {
@@ -279,7 +285,9 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
                     stream.refused += 1;
                     tracing::warn!(%publisher, %table, code = ?status.code(), error = status.message(), "refused a shared-memory chunk");
                 }
-                None => tracing::info!(%publisher, index, "replay is stopping: a held-back shared-memory chunk was not stored"),
+                None => {
+                    tracing::info!(%publisher, index, "replay is stopping: a held-back shared-memory chunk was not stored")
+                }
             },
         }
     }
@@ -310,11 +318,18 @@ mod tests {
     use crate::service::{State as Tables, TablesConfig};
     use crate::store::tests::chunk;
     use crate::tables::ExpertSampling;
-    use cusgail_proto::cusgail::v1::{InfoRequest, ObservationFeature, ObservationSchema, StreamHeader, replay_server::Replay};
+    use cusgail_proto::cusgail::v1::{
+        InfoRequest, ObservationFeature, ObservationSchema, StreamHeader, replay_server::Replay,
+    };
 
     fn header(hash: u64) -> StreamHeader {
         let features = (0..3).map(|i| ObservationFeature { name: format!("f{i}"), ..Default::default() }).collect();
-        StreamHeader { schema: Some(ObservationSchema { features, history_frames: 1, hash }), action_width: 2, sender: 1, table: "rollout".into() }
+        StreamHeader {
+            schema: Some(ObservationSchema { features, history_frames: 1, hash }),
+            action_width: 2,
+            sender: 1,
+            table: "rollout".into(),
+        }
     }
 
     fn header_bytes(h: &StreamHeader) -> Vec<u8> {
@@ -364,7 +379,8 @@ mod tests {
 
         /// (rollout size, refused) as `Info` reports them.
         fn info(&self) -> (u64, u64) {
-            let info = self.runtime.block_on(self.replay.info(tonic::Request::new(InfoRequest {}))).unwrap().into_inner();
+            let info =
+                self.runtime.block_on(self.replay.info(tonic::Request::new(InfoRequest {}))).unwrap().into_inner();
             (info.tables.iter().find(|t| t.name == "rollout").map_or(0, |t| t.size), info.refused)
         }
     }

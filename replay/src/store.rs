@@ -246,7 +246,10 @@ pub(crate) mod tests {
         assert_eq!(validate(&chunk(0, 4, 1), LAYOUT), Ok(()));
         let mut bad = chunk(0, 4, 1);
         bad.action.pop();
-        assert_eq!(validate(&bad, LAYOUT), Err(ChunkError::Shape { column: "action", got: 7, expected: 8, samples: 4 }));
+        assert_eq!(
+            validate(&bad, LAYOUT),
+            Err(ChunkError::Shape { column: "action", got: 7, expected: 8, samples: 4 })
+        );
         let mut bad = chunk(0, 4, 1);
         bad.observation[7] = f32::NAN;
         assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::NotFinite { column: "observation", sample: 2, .. })));

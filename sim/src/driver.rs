@@ -135,8 +135,8 @@ impl DriverParams {
         if gap == f64::INFINITY {
             return self.max_accel * free;
         }
-        let desired_gap =
-            self.min_gap + (v * self.time_gap + v * closing / (2.0 * (self.max_accel * self.comfort_decel).sqrt())).max(0.0);
+        let desired_gap = self.min_gap
+            + (v * self.time_gap + v * closing / (2.0 * (self.max_accel * self.comfort_decel).sqrt())).max(0.0);
         let ratio = desired_gap / gap.max(0.1);
         self.max_accel * (free - ratio * ratio)
     }

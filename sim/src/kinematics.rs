@@ -39,7 +39,12 @@ pub struct DerivedMotion {
 pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotion {
     let n = xy.len();
     if n < 2 {
-        return DerivedMotion { speed: vec![0.0; n], heading: vec![0.0; n], acceleration: vec![0.0; n], yaw_rate: vec![0.0; n] };
+        return DerivedMotion {
+            speed: vec![0.0; n],
+            heading: vec![0.0; n],
+            acceleration: vec![0.0; n],
+            yaw_rate: vec![0.0; n],
+        };
     }
     let mut p = xy.to_vec();
     for _ in 0..smoothing_passes {
@@ -55,7 +60,9 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
         let angle = match last {
             _ if speed >= STANDING_SPEED => match last {
                 // Unwrap so yaw rates never jump by 2π.
-                Some(prev) => prev + (raw - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
+                Some(prev) => {
+                    prev + (raw - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+                }
                 None => raw,
             },
             Some(prev) => prev,
@@ -116,10 +123,12 @@ mod tests {
     fn constant_acceleration_on_a_straight_is_recovered_exactly() {
         // p_t = 10·t·dt + ½·2·(t·dt)²  ⇒ a = 2, ω = 0 everywhere inside the track.
         let dt = 0.1;
-        let xy: Vec<[f64; 2]> = (0..50).map(|t| {
-            let time = t as f64 * dt;
-            [10.0 * time + time * time, 0.0]
-        }).collect();
+        let xy: Vec<[f64; 2]> = (0..50)
+            .map(|t| {
+                let time = t as f64 * dt;
+                [10.0 * time + time * time, 0.0]
+            })
+            .collect();
         let m = derive(&xy, dt, 0);
         for t in 1..48 {
             assert!((m.acceleration[t] - 2.0).abs() < 1e-9, "t={t}: {}", m.acceleration[t]);
@@ -133,10 +142,12 @@ mod tests {
     fn circle_gives_speed_over_radius() {
         let (radius, speed, dt) = (50.0, 10.0, 0.1);
         let omega = speed / radius;
-        let xy: Vec<[f64; 2]> = (0..200).map(|t| {
-            let a = omega * t as f64 * dt;
-            [radius * a.sin(), radius * (1.0 - a.cos())]
-        }).collect();
+        let xy: Vec<[f64; 2]> = (0..200)
+            .map(|t| {
+                let a = omega * t as f64 * dt;
+                [radius * a.sin(), radius * (1.0 - a.cos())]
+            })
+            .collect();
         let m = derive(&xy, dt, DEFAULT_SMOOTHING_PASSES);
         for t in 2..197 {
             assert!((m.yaw_rate[t] - omega).abs() < 1e-6, "t={t}: {}", m.yaw_rate[t]);
@@ -150,16 +161,28 @@ mod tests {
     fn inverts_the_simulation_integrator() {
         // Drive a vehicle through a lane change on a curved road with known
         // actions; the actions derived from its world positions must match.
-        let road = ReferenceLine::new(&[Piece { length: 300.0, curvature: 0.0 }, Piece { length: 600.0, curvature: 1.0 / 800.0 }]);
+        let road = ReferenceLine::new(&[
+            Piece { length: 300.0, curvature: 0.0 },
+            Piece { length: 600.0, curvature: 1.0 / 800.0 },
+        ]);
         let dt = 0.1;
         let mut motion = Motion { s: 250.0, d: 1.875, speed: 20.0, ..Motion::default() };
         let mut applied = Vec::new();
         let mut xy = Vec::new();
         for t in 0..300 {
             let time = t as f64 * dt;
-            let steer = if (5.0..6.0).contains(&time) { 0.06 } else if (6.0..7.0).contains(&time) { -0.06 } else { 0.0 };
+            let steer = if (5.0..6.0).contains(&time) {
+                0.06
+            } else if (6.0..7.0).contains(&time) {
+                -0.06
+            } else {
+                0.0
+            };
             let kappa = road.curvature_at(motion.s);
-            let action = Action { acceleration: (time * 0.7).sin(), yaw_rate: steer + kappa * motion.speed * motion.heading.cos() };
+            let action = Action {
+                acceleration: (time * 0.7).sin(),
+                yaw_rate: steer + kappa * motion.speed * motion.heading.cos(),
+            };
             let (x, y) = road.to_world(motion.s, motion.d);
             xy.push([x, y]);
             applied.push(action);
@@ -185,7 +208,10 @@ mod tests {
         let m = derive(&xy, 0.1, 0);
         assert!(m.heading.iter().all(|h| (h - std::f64::consts::FRAC_PI_2).abs() < 1e-12));
         assert!(m.yaw_rate.iter().all(|w| w.abs() < 1e-12));
-        assert_eq!(derive(&[[1.0, 2.0]], 0.1, 1), DerivedMotion { speed: vec![0.0], heading: vec![0.0], acceleration: vec![0.0], yaw_rate: vec![0.0] });
+        assert_eq!(
+            derive(&[[1.0, 2.0]], 0.1, 1),
+            DerivedMotion { speed: vec![0.0], heading: vec![0.0], acceleration: vec![0.0], yaw_rate: vec![0.0] }
+        );
         // Two samples: a speed but no second difference; three: one of each.
         let two = derive(&[[0.0, 0.0], [1.0, 0.0]], 0.1, 0);
         assert_eq!((two.speed, two.acceleration), (vec![10.0, 10.0], vec![0.0, 0.0]));

@@ -86,11 +86,7 @@ pub struct AgentRun<'a> {
 impl AgentRun<'_> {
     /// The usable span: the shortest of the four slices.
     pub fn usable_len(&self) -> usize {
-        self.agent_xy
-            .len()
-            .min(self.expert_xy.len())
-            .min(self.agent_controls.len())
-            .min(self.expert_controls.len())
+        self.agent_xy.len().min(self.expert_xy.len()).min(self.agent_controls.len()).min(self.expert_controls.len())
     }
 
     fn squared_position_error(&self, k: usize) -> f64 {
@@ -129,15 +125,11 @@ pub fn micro_metrics(runs: &[AgentRun<'_>], dt: f64) -> MicroMetrics {
         .map(|&horizon| {
             let k = (horizon / dt).round() as usize;
             let reaching = runs.iter().filter(|run| run.usable_len() > k);
-            (
-                horizon,
-                mean(reaching.map(|run| run.squared_position_error(k))).map(f64::sqrt),
-            )
+            (horizon, mean(reaching.map(|run| run.squared_position_error(k))).map(f64::sqrt))
         })
         .collect();
-    let pooled_squared_errors = runs
-        .iter()
-        .flat_map(|run| (0..run.usable_len()).map(|k| run.squared_position_error(k)));
+    let pooled_squared_errors =
+        runs.iter().flat_map(|run| (0..run.usable_len()).map(|k| run.squared_position_error(k)));
     let spans = || {
         runs.iter().map(|run| {
             let n = run.usable_len();
@@ -156,20 +148,13 @@ pub fn micro_metrics(runs: &[AgentRun<'_>], dt: f64) -> MicroMetrics {
 }
 
 fn mean_control_error(runs: &[&AgentRun<'_>]) -> Option<f64> {
-    let steps = || {
-        runs.iter().flat_map(|run| {
-            (0..run.usable_len()).map(|k| (run.agent_controls[k], run.expert_controls[k]))
-        })
-    };
+    let steps =
+        || runs.iter().flat_map(|run| (0..run.usable_len()).map(|k| (run.agent_controls[k], run.expert_controls[k])));
     let normalised_rmse = |c: usize| {
         let rmse = mean(steps().map(|(agent, expert)| (agent[c] - expert[c]).powi(2)))?.sqrt();
         let expert_mean = mean(steps().map(|(_, expert)| expert[c]))?;
         let expert_std = mean(steps().map(|(_, expert)| (expert[c] - expert_mean).powi(2)))?.sqrt();
-        Some(if expert_std >= MIN_CONTROL_STD {
-            rmse / expert_std
-        } else {
-            rmse
-        })
+        Some(if expert_std >= MIN_CONTROL_STD { rmse / expert_std } else { rmse })
     };
     Some((normalised_rmse(0)? + normalised_rmse(1)?) / 2.0)
 }
@@ -200,9 +185,7 @@ pub fn discrete_frechet(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
 
 /// Travelled distance of a path: the sum of its segment lengths (m).
 pub fn travelled_distance(path: &[[f64; 2]]) -> f64 {
-    path.windows(2)
-        .map(|segment| distance(segment[0], segment[1]))
-        .sum()
+    path.windows(2).map(|segment| distance(segment[0], segment[1])).sum()
 }
 
 /// How one controlled agent's episode ended.
@@ -240,8 +223,7 @@ impl FrameSample {
     pub fn following_headway(&self) -> Option<f64> {
         let gap = self.gap_to_leader?;
         let headway = gap / self.speed;
-        (gap >= 0.0 && self.speed > FOLLOWING_MIN_SPEED && headway <= FOLLOWING_MAX_HEADWAY_S)
-            .then_some(headway)
+        (gap >= 0.0 && self.speed > FOLLOWING_MIN_SPEED && headway <= FOLLOWING_MAX_HEADWAY_S).then_some(headway)
     }
 }
 
@@ -267,8 +249,7 @@ pub fn macro_metrics(outcomes: &[AgentOutcome], frames: &[FrameSample]) -> Macro
     // count ≤ total, so an empty total gives 0.
     let share = |count: usize, total: usize| count as f64 / total.max(1) as f64;
     let agents = outcomes.len();
-    let count =
-        |predicate: fn(&AgentOutcome) -> bool| outcomes.iter().filter(|o| predicate(o)).count();
+    let count = |predicate: fn(&AgentOutcome) -> bool| outcomes.iter().filter(|o| predicate(o)).count();
     let steps: usize = outcomes.iter().map(|o| o.steps).sum();
     let hard_brake_steps: usize = outcomes.iter().map(|o| o.hard_brake_steps).sum();
     MacroMetrics {
@@ -293,11 +274,8 @@ pub fn wasserstein_1d(a: &[f64], b: &[f64]) -> Option<f64> {
     // Both CDFs are constant between consecutive pooled sample points.
     let mut points: Vec<f64> = a.iter().chain(&b).copied().collect();
     points.sort_by(f64::total_cmp);
-    let cdf =
-        |sorted: &[f64], x: f64| sorted.partition_point(|&v| v <= x) as f64 / sorted.len() as f64;
-    let area = points
-        .windows(2)
-        .map(|w| (cdf(&a, w[0]) - cdf(&b, w[0])).abs() * (w[1] - w[0]));
+    let cdf = |sorted: &[f64], x: f64| sorted.partition_point(|&v| v <= x) as f64 / sorted.len() as f64;
+    let area = points.windows(2).map(|w| (cdf(&a, w[0]) - cdf(&b, w[0])).abs() * (w[1] - w[0]));
     Some(area.sum())
 }
 
@@ -314,9 +292,7 @@ pub fn jensen_shannon(a: &[f64], b: &[f64], lo: f64, hi: f64, bins: usize) -> Op
         let mut counts = vec![0.0; bins];
         let finite = values.iter().filter(|v| v.is_finite());
         for &v in finite.clone() {
-            let bin = ((v - lo) / width * bins as f64)
-                .floor()
-                .clamp(0.0, (bins - 1) as f64);
+            let bin = ((v - lo) / width * bins as f64).floor().clamp(0.0, (bins - 1) as f64);
             counts[bin as usize] += 1.0;
         }
         let total = finite.count() as f64;
@@ -353,10 +329,7 @@ pub struct DistributionDistances {
 
 /// Compares the simulated samples with the expert's (ranges in the module doc;
 /// headway only over following samples).
-pub fn distribution_distances(
-    simulated: &[FrameSample],
-    expert: &[FrameSample],
-) -> DistributionDistances {
+pub fn distribution_distances(simulated: &[FrameSample], expert: &[FrameSample]) -> DistributionDistances {
     let compare = |quantity: fn(&FrameSample) -> Option<f64>, (lo, hi): (f64, f64)| {
         let a: Vec<f64> = simulated.iter().filter_map(quantity).collect();
         let b: Vec<f64> = expert.iter().filter_map(quantity).collect();
@@ -407,21 +380,13 @@ mod tests {
     }
 
     fn shifted(path: &[[f64; 2]], offsets: &[[f64; 2]]) -> Vec<[f64; 2]> {
-        path.iter()
-            .zip(offsets)
-            .map(|(p, o)| [p[0] + o[0], p[1] + o[1]])
-            .collect()
+        path.iter().zip(offsets).map(|(p, o)| [p[0] + o[0], p[1] + o[1]]).collect()
     }
 
     /// A run with the given (agent, expert) positions and (agent, expert) controls.
     fn run<'a>(xy: [&'a [[f64; 2]]; 2], controls: [&'a [[f64; 2]]; 2]) -> AgentRun<'a> {
         let ([agent_xy, expert_xy], [agent_controls, expert_controls]) = (xy, controls);
-        AgentRun {
-            agent_xy,
-            expert_xy,
-            agent_controls,
-            expert_controls,
-        }
+        AgentRun { agent_xy, expert_xy, agent_controls, expert_controls }
     }
 
     const NO_CONTROLS: &[[f64; 2]] = &[[0.0; 2]; 101];
@@ -516,10 +481,7 @@ mod tests {
             assert_eq!(m.rmse_at_horizon_s.len(), 10);
             assert!(m.rmse_at_horizon_s.iter().all(|&(_, rmse)| rmse.is_none()));
             assert_eq!([m.rmse_episode, m.mce, m.frechet], [None; 3]);
-            assert_eq!(
-                [m.travelled_distance_agent, m.travelled_distance_expert],
-                [None; 2]
-            );
+            assert_eq!([m.travelled_distance_agent, m.travelled_distance_expert], [None; 2]);
         }
     }
 
@@ -554,22 +516,14 @@ mod tests {
 
     /// Frame samples from (speed, acceleration, gap to leader).
     fn frames(samples: &[(f64, f64, Option<f64>)]) -> Vec<FrameSample> {
-        let frame = |&(speed, acceleration, gap_to_leader)| FrameSample {
-            speed,
-            acceleration,
-            gap_to_leader,
-        };
+        let frame = |&(speed, acceleration, gap_to_leader)| FrameSample { speed, acceleration, gap_to_leader };
         samples.iter().map(frame).collect()
     }
 
     #[test]
     fn macro_rates_headway_and_flow_speed() {
-        let outcome = |collided, off_road, steps, hard_brake_steps| AgentOutcome {
-            collided,
-            off_road,
-            steps,
-            hard_brake_steps,
-        };
+        let outcome =
+            |collided, off_road, steps, hard_brake_steps| AgentOutcome { collided, off_road, steps, hard_brake_steps };
         let outcomes = [
             outcome(false, false, 100, 0), // succeeded
             outcome(true, false, 40, 4),   // collided
@@ -641,10 +595,7 @@ mod tests {
         // P = 1 in bin 0; Q = 1/3 in bin 0 (0.05), 2/3 in bin 9 (0.95, 42); M = (2/3, 1/3):
         // KL(P‖M) = ln(3/2), KL(Q‖M) = ⅓ln(1/2) + ⅔ln 2 = ⅓ln 2; JS = ½ln(3/2) + ⅙ln 2
         let (a, b) = ([-5.0, f64::NAN], [0.05, 0.95, 42.0, f64::NAN]);
-        assert_close(
-            jensen_shannon(&a, &b, 0.0, 1.0, 10),
-            0.5 * 1.5_f64.ln() + LN_2 / 6.0,
-        );
+        assert_close(jensen_shannon(&a, &b, 0.0, 1.0, 10), 0.5 * 1.5_f64.ln() + LN_2 / 6.0);
         assert_eq!(jensen_shannon(&[], &[1.0], 0.0, 1.0, 10), None);
         assert_eq!(jensen_shannon(&[1.0], &[1.0], 1.0, 1.0, 10), None);
         assert_eq!(jensen_shannon(&[1.0], &[1.0], 0.0, 1.0, 0), None);

@@ -133,10 +133,10 @@ pub const OBSERVATION_LEN: usize = FEATURES.len();
 /// Stable hash of the layout (names and units in order): the schema version
 /// that every stream handshake and data file carries.
 pub fn schema_hash() -> u64 {
-    FEATURES.iter().flat_map(|f| f.name.bytes().chain([b':']).chain(f.unit.bytes()).chain([b';'])).fold(
-        0xcbf2_9ce4_8422_2325u64,
-        |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3),
-    )
+    FEATURES
+        .iter()
+        .flat_map(|f| f.name.bytes().chain([b':']).chain(f.unit.bytes()).chain([b';']))
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// The feature table as Markdown, for `docs/observation.md`.
@@ -192,13 +192,20 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
     set(Feature::LaneCount, section.open_lanes as f64);
     set(Feature::LaneIndex, lane_index);
     set(Feature::SpeedLimit, v.lane.map_or(road.default_speed_limit, |l| section.lanes[l].speed_limit));
-    set(Feature::LaneEnd, lane.map_or(0.0, |l| if l.to >= road.length() { MAX_LANE_END_M } else { (l.to - s).clamp(0.0, MAX_LANE_END_M) }));
+    set(
+        Feature::LaneEnd,
+        lane.map_or(
+            0.0,
+            |l| if l.to >= road.length() { MAX_LANE_END_M } else { (l.to - s).clamp(0.0, MAX_LANE_END_M) },
+        ),
+    );
     set(Feature::Curvature, section.curvature);
     let [right_line, left_line] = [0, 1].map(|side| v.lane.map(|l| section.lanes[l].lines[side].as_ref()));
     let solid = |line: Option<Option<&LineSpan>>| line.map_or(1.0, |line| if may_cross(line) { 0.0 } else { 1.0 });
     set(Feature::LeftLineSolid, solid(left_line));
     set(Feature::RightLineSolid, solid(right_line));
-    let yellow = left_line.flatten().is_some_and(|l| l.colour == crate::road::LineColour::Yellow && l.style != LineStyle::None);
+    let yellow =
+        left_line.flatten().is_some_and(|l| l.colour == crate::road::LineColour::Yellow && l.style != LineStyle::None);
     set(Feature::LeftLineYellow, yellow as u8 as f64);
     set(Feature::InRestricted, lane.is_some_and(|l| l.kind == LaneKind::Restricted) as u8 as f64);
 
@@ -221,8 +228,11 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
         (true, [Feature::FrontLeftPresent, Feature::LeftPresent, Feature::RearLeftPresent]),
         (false, [Feature::FrontRightPresent, Feature::RightPresent, Feature::RearRightPresent]),
     ] {
-        let found =
-            v.lane.and_then(|l| section.lanes[l].neighbours[left as usize]).map(|n| split_lane(sim, n, index)).unwrap_or_default();
+        let found = v
+            .lane
+            .and_then(|l| section.lanes[l].neighbours[left as usize])
+            .map(|n| split_lane(sim, n, index))
+            .unwrap_or_default();
         neighbour(front, found.ahead, false);
         neighbour(side, found.alongside, false);
         neighbour(rear, found.behind, true);

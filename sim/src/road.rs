@@ -83,7 +83,11 @@ impl ReferenceLine {
         }
         if s < 0.0 {
             let first = &self.pieces[0];
-            return Pose { x: first.x0 + s * first.heading0.cos(), y: first.y0 + s * first.heading0.sin(), heading: first.heading0 };
+            return Pose {
+                x: first.x0 + s * first.heading0.cos(),
+                y: first.y0 + s * first.heading0.sin(),
+                heading: first.heading0,
+            };
         }
         let p = self.piece_at(s);
         p.pose(s - p.s0)
@@ -205,7 +209,8 @@ pub enum SignClass {
 }
 
 impl SignClass {
-    pub const ALL: [SignClass; 4] = [SignClass::Warning, SignClass::Prohibition, SignClass::Directional, SignClass::Guide];
+    pub const ALL: [SignClass; 4] =
+        [SignClass::Warning, SignClass::Prohibition, SignClass::Directional, SignClass::Guide];
 }
 
 #[derive(Clone, Debug)]
@@ -278,7 +283,8 @@ pub enum RoadType {
 
 impl RoadType {
     pub const COUNT: usize = 5;
-    pub const ALL: [RoadType; 5] = [RoadType::Main, RoadType::Merge, RoadType::Diverge, RoadType::Ramp, RoadType::SignalApproach];
+    pub const ALL: [RoadType; 5] =
+        [RoadType::Main, RoadType::Merge, RoadType::Diverge, RoadType::Ramp, RoadType::SignalApproach];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -361,10 +367,7 @@ impl Road {
         if let Some(limit) = self.lanes[lane].speed_limit {
             return limit;
         }
-        self.speed_limits
-            .iter()
-            .find(|(from, to, _)| s >= *from && s < *to)
-            .map_or(self.default_speed_limit, |p| p.2)
+        self.speed_limits.iter().find(|(from, to, _)| s >= *from && s < *to).map_or(self.default_speed_limit, |p| p.2)
     }
 
     /// Lateral neighbour of `lane` that exists at `s`: the next slot to the
@@ -504,7 +507,8 @@ impl RoadSections {
     /// The sections of `road`, which must not change afterwards.
     pub fn new(road: &Road) -> Self {
         let piece_starts = road.reference.pieces.iter().map(|p| p.s0);
-        let spans = road.lanes.iter().flat_map(|l| l.left_line.iter().chain(&l.right_line)).flat_map(|l| [l.from, l.to]);
+        let spans =
+            road.lanes.iter().flat_map(|l| l.left_line.iter().chain(&l.right_line)).flat_map(|l| [l.from, l.to]);
         let mut starts: Vec<f64> = [f64::NEG_INFINITY, 0.0, road.length()]
             .into_iter()
             .chain(piece_starts)
@@ -570,7 +574,9 @@ impl Section {
             lanes,
             drivable_areas: road.drivable_areas(s).collect(),
             signs_ahead: road.signs_ahead(s),
-            signal_ahead: road.signal_ahead(s, LOOKAHEAD_M).map(|g| road.signals.iter().position(|o| std::ptr::eq(o, g)).unwrap()),
+            signal_ahead: road
+                .signal_ahead(s, LOOKAHEAD_M)
+                .map(|g| road.signals.iter().position(|o| std::ptr::eq(o, g)).unwrap()),
             road_type_off_lanes: road.road_type(None, s),
             open_lanes: road.open_lanes(s).count(),
         }
@@ -623,7 +629,10 @@ mod tests {
                     assert_eq!(answers.open_lanes_to_the_right, to_the_right, "{name} s={s} lane {l}");
                 }
                 assert_eq!(here.signs_ahead, road.signs_ahead(s), "{name} s={s}");
-                assert_eq!(here.signal_ahead.map(|g| road.signals[g].s), road.signal_ahead(s, LOOKAHEAD_M).map(|g| g.s));
+                assert_eq!(
+                    here.signal_ahead.map(|g| road.signals[g].s),
+                    road.signal_ahead(s, LOOKAHEAD_M).map(|g| g.s)
+                );
                 assert_eq!(here.road_type_off_lanes, road.road_type(None, s), "{name} s={s}");
                 assert_eq!(here.open_lanes, road.open_lanes(s).count(), "{name} s={s}");
                 for d in (-80..=80).map(|i| i as f64 * 0.25) {

@@ -279,9 +279,11 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         let curvature = match p.radius {
             None => 0.0,
             Some(r) => {
-                check(r.is_finite() && r.abs() >= 10.0, || format!("reference[{i}].radius"), || {
-                    format!("must be at least 10 m in magnitude (positive turns left), got {r}")
-                })?;
+                check(
+                    r.is_finite() && r.abs() >= 10.0,
+                    || format!("reference[{i}].radius"),
+                    || format!("must be at least 10 m in magnitude (positive turns left), got {r}"),
+                )?;
                 1.0 / r
             }
         };
@@ -313,7 +315,11 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
                 .enumerate()
                 .map(|(j, sp)| {
                     let (a, b) = (sp.from.unwrap_or(l.from), sp.to.unwrap_or(to));
-                    check(b > a, || key(&format!("{side}[{j}]")), || format!("to must be greater than from ({b} <= {a})"))?;
+                    check(
+                        b > a,
+                        || key(&format!("{side}[{j}]")),
+                        || format!("to must be greater than from ({b} <= {a})"),
+                    )?;
                     Ok(LineSpan { from: a, to: b, style: sp.style, colour: sp.colour })
                 })
                 .collect()
@@ -334,24 +340,31 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         for b in &lanes[i + 1..] {
             let overlap_s = a.from < b.to && b.from < a.to;
             let overlap_d = (a.center - b.center).abs() < 0.5 * (a.width + b.width) - 0.01;
-            check(!(overlap_s && overlap_d), || format!("lanes ({:?}, {:?})", a.id, b.id), || {
-                "overlap on the road: give them different centers or disjoint from..to".into()
-            })?;
+            check(
+                !(overlap_s && overlap_d),
+                || format!("lanes ({:?}, {:?})", a.id, b.id),
+                || "overlap on the road: give them different centers or disjoint from..to".into(),
+            )?;
         }
     }
     lanes.sort_by(|a, b| a.center.total_cmp(&b.center));
     let lane_index = |id: &str, key: String| -> Result<usize, String> {
         lanes.iter().position(|l| l.id == id).ok_or_else(|| {
-            format!("{key}: no lane {id:?}; lanes are {}", lanes.iter().map(|l| l.id.as_str()).collect::<Vec<_>>().join(", "))
+            format!(
+                "{key}: no lane {id:?}; lanes are {}",
+                lanes.iter().map(|l| l.id.as_str()).collect::<Vec<_>>().join(", ")
+            )
         })
     };
 
     let mut speed_limits = Vec::new();
     for (i, p) in file.speed_limits.iter().enumerate() {
         finite_positive(p.limit, &format!("speed_limits[{i}].limit"))?;
-        check(within(p.from) && within(p.to) && p.to > p.from, || format!("speed_limits[{i}]"), || {
-            format!("from..to must be an interval on the road 0..={length}, got {}..{}", p.from, p.to)
-        })?;
+        check(
+            within(p.from) && within(p.to) && p.to > p.from,
+            || format!("speed_limits[{i}]"),
+            || format!("from..to must be an interval on the road 0..={length}, got {}..{}", p.from, p.to),
+        )?;
         speed_limits.push((p.from, p.to, p.limit));
     }
     let mut signs = Vec::new();
@@ -361,7 +374,11 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
     }
     let mut signals = Vec::new();
     for (i, g) in file.signals.iter().enumerate() {
-        check(within(g.s), || format!("signals[{i}].s"), || format!("must lie on the road, 0..={length}, got {}", g.s))?;
+        check(
+            within(g.s),
+            || format!("signals[{i}].s"),
+            || format!("must lie on the road, 0..={length}, got {}", g.s),
+        )?;
         for (field, v) in [("green", g.green), ("yellow", g.yellow), ("red", g.red)] {
             finite_positive(v, &format!("signals[{i}].{field}"))?;
         }
@@ -370,28 +387,36 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
     }
     let mut zones = Vec::new();
     for (i, z) in file.zones.iter().enumerate() {
-        check(within(z.from) && within(z.to) && z.to > z.from, || format!("zones[{i}]"), || {
-            format!("from..to must be an interval on the road 0..={length}, got {}..{}", z.from, z.to)
-        })?;
+        check(
+            within(z.from) && within(z.to) && z.to > z.from,
+            || format!("zones[{i}]"),
+            || format!("from..to must be an interval on the road 0..={length}, got {}..{}", z.from, z.to),
+        )?;
         zones.push(Zone { kind: z.kind, from: z.from, to: z.to });
     }
     check(!file.entries.is_empty(), || "entries".into(), || "needs at least one traffic entry".into())?;
     let mut entries = Vec::new();
     for (i, e) in file.entries.iter().enumerate() {
         let lane = lane_index(&e.lane, format!("entries[{i}].lane"))?;
-        check(lanes[lane].kind != LaneKind::Restricted, || format!("entries[{i}].lane"), || {
-            "traffic cannot enter on a restricted lane".into()
-        })?;
-        check(e.flow.is_finite() && e.flow >= 0.0 && e.flow <= 3600.0, || format!("entries[{i}].flow"), || {
-            format!("must be vehicles per hour in 0..=3600 for one lane, got {}", e.flow)
-        })?;
+        check(
+            lanes[lane].kind != LaneKind::Restricted,
+            || format!("entries[{i}].lane"),
+            || "traffic cannot enter on a restricted lane".into(),
+        )?;
+        check(
+            e.flow.is_finite() && e.flow >= 0.0 && e.flow <= 3600.0,
+            || format!("entries[{i}].flow"),
+            || format!("must be vehicles per hour in 0..=3600 for one lane, got {}", e.flow),
+        )?;
         share(e.exit_share, &format!("entries[{i}].exit_share"))?;
         let exit_lane = match &e.exit_lane {
             Some(id) => {
                 let x = lane_index(id, format!("entries[{i}].exit_lane"))?;
-                check(lanes[x].kind == LaneKind::Exit, || format!("entries[{i}].exit_lane"), || {
-                    format!("lane {id:?} is not of kind \"exit\"")
-                })?;
+                check(
+                    lanes[x].kind == LaneKind::Exit,
+                    || format!("entries[{i}].exit_lane"),
+                    || format!("lane {id:?} is not of kind \"exit\""),
+                )?;
                 Some(x)
             }
             None => {
@@ -407,10 +432,16 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         share(v, &format!("styles.{field}"))?;
     }
     let total = st.conservative + st.normal + st.aggressive;
-    check((total - 1.0).abs() < 1e-6, || "styles".into(), || format!("conservative + normal + aggressive must be 1, got {total}"))?;
-    check((0.0..=0.5).contains(&st.variation), || "styles.variation".into(), || {
-        format!("must be between 0 and 0.5, got {}", st.variation)
-    })?;
+    check(
+        (total - 1.0).abs() < 1e-6,
+        || "styles".into(),
+        || format!("conservative + normal + aggressive must be 1, got {total}"),
+    )?;
+    check(
+        (0.0..=0.5).contains(&st.variation),
+        || "styles.variation".into(),
+        || format!("must be between 0 and 0.5, got {}", st.variation),
+    )?;
     let b = &file.behaviours;
     for (field, v) in [
         ("overtaking", b.overtaking),
@@ -419,19 +450,25 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         ("red_light", b.red_light),
         ("wrong_way", b.wrong_way),
     ] {
-        check((0.0..=0.5).contains(&v), || format!("behaviours.{field}"), || {
-            format!("rare behaviours are rates between 0 and 0.5, got {v}")
-        })?;
+        check(
+            (0.0..=0.5).contains(&v),
+            || format!("behaviours.{field}"),
+            || format!("rare behaviours are rates between 0 and 0.5, got {v}"),
+        )?;
     }
     let wrong_way_lanes: Vec<usize> = (0..lanes.len()).filter(|&i| lanes[i].kind == LaneKind::Restricted).collect();
-    check(b.wrong_way == 0.0 || !wrong_way_lanes.is_empty(), || "behaviours.wrong_way".into(), || {
-        "needs a lane of kind \"restricted\" (a shoulder) where wrong-way vehicles can enter".into()
-    })?;
+    check(
+        b.wrong_way == 0.0 || !wrong_way_lanes.is_empty(),
+        || "behaviours.wrong_way".into(),
+        || "needs a lane of kind \"restricted\" (a shoulder) where wrong-way vehicles can enter".into(),
+    )?;
     let v = &file.vehicles;
     for (field, [lo, hi]) in [("length", v.length), ("width", v.width)] {
-        check(lo.is_finite() && lo > 0.5 && hi >= lo && hi < 30.0, || format!("vehicles.{field}"), || {
-            format!("must be [min, max] metres with 0.5 < min <= max < 30, got [{lo}, {hi}]")
-        })?;
+        check(
+            lo.is_finite() && lo > 0.5 && hi >= lo && hi < 30.0,
+            || format!("vehicles.{field}"),
+            || format!("must be [min, max] metres with 0.5 < min <= max < 30, got [{lo}, {hi}]"),
+        )?;
     }
 
     Ok(Scenario {
@@ -512,10 +549,8 @@ flow = 1000.0
 
     #[test]
     fn overlapping_lanes_are_refused() {
-        let text = MINIMAL.replace(
-            "[[entries]]",
-            "[[lanes]]\nid = \"b\"\nkind = \"driving\"\ncenter = 3.0\n[[entries]]",
-        );
+        let text =
+            MINIMAL.replace("[[entries]]", "[[lanes]]\nid = \"b\"\nkind = \"driving\"\ncenter = 3.0\n[[entries]]");
         assert!(error_of(&text).contains("lanes (\"a\", \"b\"): overlap"));
     }
 

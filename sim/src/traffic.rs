@@ -22,7 +22,7 @@
 
 use crate::driver::{DriverParams, Manoeuvre, RareBehaviours, Style};
 use crate::rng::Rng;
-use crate::road::{LaneKind, Road, RoadSections, Section, SignalState, LOOKAHEAD_M};
+use crate::road::{LOOKAHEAD_M, LaneKind, Road, RoadSections, Section, SignalState};
 use crate::scenario::{Demand, Scenario};
 use crate::vehicle::{Action, Motion, OrientedBox, VehicleId};
 use std::f64::consts::PI;
@@ -379,7 +379,8 @@ impl Simulation {
             let after = MotionTerms::of(v, self.sections.locate_from(v.motion.s, before.section));
             self.terms[i] = after;
             let time = self.time + DT;
-            self.departing[i] = settle(v, &self.road, self.sections.section(after.section), s_before, time, after.lateral_half_extent);
+            self.departing[i] =
+                settle(v, &self.road, self.sections.section(after.section), s_before, time, after.lateral_half_extent);
         }
         self.time += DT;
         self.steps += 1;
@@ -431,7 +432,12 @@ impl Simulation {
         let mut a = match self.leaders[i] {
             Some(l) => {
                 let direction = if v.wrong_way { -1.0 } else { 1.0 };
-                p.idm(m.speed, desired_speed, l.gap, direction * (self.speed_along(i) - self.speed_along(l.index as usize)))
+                p.idm(
+                    m.speed,
+                    desired_speed,
+                    l.gap,
+                    direction * (self.speed_along(i) - self.speed_along(l.index as usize)),
+                )
             }
             None => p.idm(m.speed, desired_speed, f64::INFINITY, 0.0),
         };
@@ -487,9 +493,12 @@ impl Simulation {
         let f = &self.vehicles[follower];
         let desired = self.desired_speed(follower);
         match leader {
-            Some(l) => {
-                f.params.idm(f.motion.speed, desired, l.gap, self.speed_along(follower) - self.speed_along(l.index as usize))
-            }
+            Some(l) => f.params.idm(
+                f.motion.speed,
+                desired,
+                l.gap,
+                self.speed_along(follower) - self.speed_along(l.index as usize),
+            ),
             None => f.params.idm(f.motion.speed, desired, f64::INFINITY, 0.0),
         }
     }
@@ -565,10 +574,13 @@ impl Simulation {
                 label = Manoeuvre::RestrictedArea;
             } else if lane.kind == LaneKind::Restricted {
                 incentive += 0.8;
-            } else if v.rare.has(RareBehaviours::OVERTAKING) && (v.overtaking.is_some() || (left && blocked_by_slower)) {
+            } else if v.rare.has(RareBehaviours::OVERTAKING) && (v.overtaking.is_some() || (left && blocked_by_slower))
+            {
                 incentive += 0.7;
                 label = Manoeuvre::Overtaking;
-            } else if cutting_in && new_follower.is_some_and(|f| f.gap < 1.2 * self.vehicles[f.index as usize].motion.speed) {
+            } else if cutting_in
+                && new_follower.is_some_and(|f| f.gap < 1.2 * self.vehicles[f.index as usize].motion.speed)
+            {
                 label = Manoeuvre::CuttingIn;
             }
             let score = incentive - threshold;
@@ -595,7 +607,9 @@ impl Simulation {
         let passed_overtaken = left
             || match v.overtaking {
                 None => true,
-                Some((id, _)) => self.vehicles.iter().find(|o| o.id == id).is_none_or(|o| o.motion.s < s - v.length - 10.0),
+                Some((id, _)) => {
+                    self.vehicles.iter().find(|o| o.id == id).is_none_or(|o| o.motion.s < s - v.length - 10.0)
+                }
             };
         kind_ok && markings_ok && passed_overtaken
     }
@@ -791,7 +805,10 @@ impl Simulation {
             let s = lane.from + 0.5 * v.length;
             let desired = limit * v.params.speed_factor;
             let split = list.partition_point(|o| o.s < s);
-            if list[..split].last().is_some_and(|o| s - o.s - 0.5 * (v.length + self.vehicles[o.index as usize].length) < 1.0) {
+            if list[..split]
+                .last()
+                .is_some_and(|o| s - o.s - 0.5 * (v.length + self.vehicles[o.index as usize].length) < 1.0)
+            {
                 return Err(v);
             }
             // Enter at the speed the gap allows (IDM equilibrium at a shortened
@@ -1095,7 +1112,8 @@ mod tests {
 
     #[test]
     fn same_seed_same_traffic_and_another_seed_differs() {
-        let state = |sim: &Simulation| format!("{:?}", sim.vehicles().iter().map(|v| (v.id, v.motion)).collect::<Vec<_>>());
+        let state =
+            |sim: &Simulation| format!("{:?}", sim.vehicles().iter().map(|v| (v.id, v.motion)).collect::<Vec<_>>());
         let (a, _) = run("merge", 3, 900);
         let (b, _) = run("merge", 3, 900);
         let (c, _) = run("merge", 4, 900);
@@ -1107,8 +1125,15 @@ mod tests {
     fn expert_traffic_flows_with_rare_collisions() {
         let (_, merge) = run("merge", 1, 3000);
         let count = |d: &[Departure], r: DepartureReason| d.iter().filter(|x| x.reason == r).count();
-        assert!(count(&merge, DepartureReason::ReachedEnd) > 150, "{} reached the end", count(&merge, DepartureReason::ReachedEnd));
-        assert!(count(&merge, DepartureReason::Collision) * 100 <= merge.len(), "collisions in expert traffic stay rare");
+        assert!(
+            count(&merge, DepartureReason::ReachedEnd) > 150,
+            "{} reached the end",
+            count(&merge, DepartureReason::ReachedEnd)
+        );
+        assert!(
+            count(&merge, DepartureReason::Collision) * 100 <= merge.len(),
+            "collisions in expert traffic stay rare"
+        );
         assert!(merge.iter().map(|d| d.vehicle.events.lane_changes as usize).sum::<usize>() > 50);
         let (_, offramp) = run("offramp", 1, 3000);
         assert!(count(&offramp, DepartureReason::TookExit) > 10, "the off-ramp is used");

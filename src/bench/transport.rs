@@ -166,7 +166,10 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let limit = 1..=MAX_SAMPLES_PER_MESSAGE;
     ensure!(args.producers >= 1, "--producers must be at least 1");
     ensure!(args.streams >= 1, "--streams must be at least 1");
-    ensure!(limit.contains(&args.chunk) && limit.contains(&args.batch), "--chunk and --batch must be 1..={MAX_SAMPLES_PER_MESSAGE}");
+    ensure!(
+        limit.contains(&args.chunk) && limit.contains(&args.batch),
+        "--chunk and --batch must be 1..={MAX_SAMPLES_PER_MESSAGE}"
+    );
     ensure!(args.shm_samples >= 1 && args.grpc_samples >= 1, "--shm-samples and --grpc-samples must be at least 1");
     ensure!(args.timeout_s >= 1, "--timeout-s must be at least 1");
     let binaries = Binaries::find()?;
@@ -213,7 +216,10 @@ fn print_table(r: &Report) {
         "sample: {}-float observation + 2-float action + per-sample columns = {:.0} bytes; chunks of {}, batches of {}",
         r.observation_len, r.sample_bytes, r.chunk_samples, r.batch_samples
     );
-    println!("{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}", "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail");
+    println!(
+        "{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}",
+        "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail"
+    );
     for run in &r.runs {
         println!(
             "{:<10}{:>10}{:>12}{:>14.0}{:>10.1}{:>18.0}{:>13.2}s",
@@ -248,7 +254,13 @@ impl Binaries {
 }
 
 /// One transport's run on a fresh replay; returns it with the bytes per sample.
-fn measure(runtime: &tokio::runtime::Runtime, binaries: &Binaries, args: &TransportArgs, transport: Transport, chunks: u64) -> Result<(Run, f64)> {
+fn measure(
+    runtime: &tokio::runtime::Runtime,
+    binaries: &Binaries,
+    args: &TransportArgs,
+    transport: Transport,
+    chunks: u64,
+) -> Result<(Run, f64)> {
     let total = args.producers as u64 * chunks * u64::from(args.chunk);
     eprintln!("{}: {} producers × {} samples", name(transport), args.producers, chunks * u64::from(args.chunk));
     let replay = Replay::start(&binaries.replay, total)?;
@@ -284,7 +296,8 @@ fn measure(runtime: &tokio::runtime::Runtime, binaries: &Binaries, args: &Transp
         sent.seconds = sent.seconds.max(report.seconds);
     }
     ensure!(sent.samples == total, "the producers sent {} samples, {total} were planned", sent.samples);
-    let info = runtime.block_on(async { client(&replay).await?.info(InfoRequest {}).await.context("Info") })?.into_inner();
+    let info =
+        runtime.block_on(async { client(&replay).await?.info(InfoRequest {}).await.context("Info") })?.into_inner();
     check_info(&info, total)?;
     replay.stop()?;
     let seconds = last_batch.duration_since(started).as_secs_f64();
@@ -441,10 +454,22 @@ struct Producer {
 }
 
 impl Producer {
-    fn start(binary: &std::path::Path, replay: &Replay, transport: Transport, chunks: u64, chunk: u32, actor_id: u32) -> Result<Self> {
+    fn start(
+        binary: &std::path::Path,
+        replay: &Replay,
+        transport: Transport,
+        chunks: u64,
+        chunk: u32,
+        actor_id: u32,
+    ) -> Result<Self> {
         let mut command = Command::new(binary);
         command
-            .args(["bench", "transport-producer", "--transport", transport.to_possible_value().expect("no skipped variants").get_name()])
+            .args([
+                "bench",
+                "transport-producer",
+                "--transport",
+                transport.to_possible_value().expect("no skipped variants").get_name(),
+            ])
             .args(["--address", &replay.address, "--service", &replay.service])
             .args(["--chunks", &chunks.to_string(), "--chunk", &chunk.to_string(), "--actor-id", &actor_id.to_string()])
             .env("CUSGAIL_TOKEN", &replay.token)
@@ -460,7 +485,8 @@ impl Producer {
     /// Waits until the producer has opened its stream.
     fn ready(&mut self) -> Result<()> {
         let stdout = self.stdout.take().expect("ready is called once");
-        let (line, reader) = read_line_within(stdout, START_TIMEOUT).with_context(|| format!("waiting for {} to be ready", self.process.what))?;
+        let (line, reader) = read_line_within(stdout, START_TIMEOUT)
+            .with_context(|| format!("waiting for {} to be ready", self.process.what))?;
         ensure!(line.trim() == "ready", "{} printed {line:?} instead of `ready`", self.process.what);
         self.stdout = Some(reader);
         Ok(())
@@ -469,7 +495,9 @@ impl Producer {
     /// Tells the ready producer to start sending.
     fn go(&mut self) -> Result<()> {
         let stdin = self.stdin.as_mut().expect("piped stdin");
-        writeln!(stdin, "go").and_then(|()| stdin.flush()).with_context(|| format!("cannot start {}", self.process.what))
+        writeln!(stdin, "go")
+            .and_then(|()| stdin.flush())
+            .with_context(|| format!("cannot start {}", self.process.what))
     }
 
     /// The producer's exit status, if it has exited.
@@ -482,7 +510,11 @@ impl Producer {
     fn finish(mut self) -> Result<ProducerReport> {
         let what = self.process.what.clone();
         let mut line = String::new();
-        self.stdout.take().expect("ready was called").read_line(&mut line).with_context(|| format!("reading {what}'s report"))?;
+        self.stdout
+            .take()
+            .expect("ready was called")
+            .read_line(&mut line)
+            .with_context(|| format!("reading {what}'s report"))?;
         drop(self.stdin.take());
         let status = self.process.child.wait()?;
         ensure!(status.success(), "{what} exited with {status}");
@@ -497,7 +529,9 @@ async fn first_exit(producers: &mut [Producer]) -> anyhow::Error {
         for producer in producers.iter_mut() {
             match producer.exited() {
                 Ok(None) => {}
-                Ok(Some(status)) => return anyhow!("{} exited ({status}) before the consumer had every sample", producer.process.what),
+                Ok(Some(status)) => {
+                    return anyhow!("{} exited ({status}) before the consumer had every sample", producer.process.what);
+                }
                 Err(error) => return error,
             }
         }
@@ -553,7 +587,8 @@ fn realistic_chunk(n: u32, actor_id: u32) -> Result<TrajectoryChunk> {
         sim.drain_departures().for_each(drop);
     }
     let n = n as usize;
-    let mut c = TrajectoryChunk { samples: n as u32, observation: vec![0.0; n * OBSERVATION_LEN], ..Default::default() };
+    let mut c =
+        TrajectoryChunk { samples: n as u32, observation: vec![0.0; n * OBSERVATION_LEN], ..Default::default() };
     let (sigma_a, sigma_y) = (1.0f32, 0.1f32);
     let mut filled = 0;
     let mut episode = 0u64;
@@ -562,7 +597,12 @@ fn realistic_chunk(n: u32, actor_id: u32) -> Result<TrajectoryChunk> {
         episode += sim.drain_departures().count() as u64;
         ensure!(!sim.vehicles().is_empty(), "the training segment emptied while building samples");
         for (i, v) in sim.vehicles().iter().enumerate().take(n - filled) {
-            observe(&sim, i, Terminal::default(), &mut c.observation[filled * OBSERVATION_LEN..(filled + 1) * OBSERVATION_LEN]);
+            observe(
+                &sim,
+                i,
+                Terminal::default(),
+                &mut c.observation[filled * OBSERVATION_LEN..(filled + 1) * OBSERVATION_LEN],
+            );
             let (a, y) = (v.motion.acceleration as f32, v.motion.yaw_rate as f32);
             c.action.extend([a, y]);
             let z2 = (a / sigma_a).powi(2) + (y / sigma_y).powi(2);
@@ -667,7 +707,11 @@ impl Decoder for SampleCodec {
 async fn wait_for_layout(mut client: Client) -> Result<()> {
     let deadline = Instant::now() + START_TIMEOUT;
     while client.info(InfoRequest {}).await.context("Info")?.into_inner().layout.is_none() {
-        ensure!(Instant::now() < deadline, "replay had no stream header from the producers within {} s", START_TIMEOUT.as_secs());
+        ensure!(
+            Instant::now() < deadline,
+            "replay had no stream header from the producers within {} s",
+            START_TIMEOUT.as_secs()
+        );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     Ok(())
@@ -689,7 +733,13 @@ fn plan(total: u64, batch: u32, streams: usize) -> Vec<(u32, u32)> {
 }
 
 /// Opens the consumer's sample streams on the rollout table.
-async fn open_streams(replay: &Replay, total: u64, batch: u32, streams: usize, timeout: Duration) -> Result<Vec<tonic::Streaming<SampleBatch>>> {
+async fn open_streams(
+    replay: &Replay,
+    total: u64,
+    batch: u32,
+    streams: usize,
+    timeout: Duration,
+) -> Result<Vec<tonic::Streaming<SampleBatch>>> {
     let header = cusgail_dataset::stream_header(1, "rollout");
     let mut opened = Vec::new();
     for (batch_size, batches) in plan(total, batch, streams) {
@@ -703,7 +753,12 @@ async fn open_streams(replay: &Replay, total: u64, batch: u32, streams: usize, t
         let mut grpc = tonic::client::Grpc::new(connect(replay).await?).max_decoding_message_size(usize::MAX);
         grpc.ready().await.context("connecting a sample stream")?;
         let path = PathAndQuery::from_static("/cusgail.v1.Replay/Sample");
-        opened.push(grpc.server_streaming(tonic::Request::new(request), path, SampleCodec).await.context("opening a sample stream")?.into_inner());
+        opened.push(
+            grpc.server_streaming(tonic::Request::new(request), path, SampleCodec)
+                .await
+                .context("opening a sample stream")?
+                .into_inner(),
+        );
     }
     Ok(opened)
 }
@@ -768,7 +823,8 @@ mod tests {
     fn producers_send_one_finite_value_per_sample_in_every_column() {
         let c = realistic_chunk(300, 7).unwrap();
         assert_eq!((c.samples, c.observation.len(), c.action.len()), (300, 300 * OBSERVATION_LEN, 600));
-        let per_sample = [c.behaviour_log_prob.len(), c.done.len(), c.truncated.len(), c.agent_id.len(), c.episode_id.len()];
+        let per_sample =
+            [c.behaviour_log_prob.len(), c.done.len(), c.truncated.len(), c.agent_id.len(), c.episode_id.len()];
         let more = [c.style.len(), c.command.len(), c.policy_version.len(), c.actor_id.len()];
         assert!(per_sample.iter().chain(&more).all(|&n| n == 300) && c.reward.is_empty(), "{per_sample:?} {more:?}");
         assert!(c.observation.iter().chain(&c.action).chain(&c.behaviour_log_prob).all(|v| v.is_finite()));
@@ -781,7 +837,10 @@ mod tests {
             let requests = plan(total, batch, streams);
             let taken: u64 = requests.iter().map(|&(size, batches)| u64::from(size) * u64::from(batches)).sum();
             assert_eq!(taken, total, "{requests:?}");
-            assert!(requests.iter().all(|&(size, batches)| size > 0 && batches > 0), "0 batches would mean an endless stream");
+            assert!(
+                requests.iter().all(|&(size, batches)| size > 0 && batches > 0),
+                "0 batches would mean an endless stream"
+            );
         }
     }
 }

@@ -5,11 +5,15 @@ use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 use cusgail_proto::shm::{self, ShmError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
+use std::time::Duration;
 
 /// Bytes a publisher's memory is first sized for; larger messages make it
 /// grow (in powers of two), so this only saves early reallocations.
 const INITIAL_MESSAGE_BYTES: usize = 64 << 10;
+/// How long `send` waits for replay to make room before it fails, by default.
+pub const DELIVERY_DEADLINE: Duration = Duration::from_secs(30);
 
 /// The stream being published: its sender id and what went out on it.
 struct Open {
@@ -23,7 +27,8 @@ struct Open {
 ///
 /// Not `Send` (iceoryx2 ports are not): create it on the thread that uses it.
 /// A full queue at replay (replay waiting on its rate limiter) makes `send`
-/// wait; a message that reaches no subscriber is an error, never a silent loss.
+/// wait, up to a deadline ([`DELIVERY_DEADLINE`] by default) after which it
+/// fails; a message that reaches no subscriber is an error, never a silent loss.
 pub struct ShmSink {
     service: String,
     publisher: Publisher<ipc::Service, [u8], ()>,
@@ -41,6 +46,12 @@ impl ShmSink {
     /// Opens (or creates) replay's ingest services named `service` (replay's
     /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher.
     pub fn new(service: &str) -> Result<Self, SinkError> {
+        Self::with_delivery_deadline(service, DELIVERY_DEADLINE)
+    }
+
+    /// Like [`Self::new`], failing a `send` that replay has not made room
+    /// for within `deadline`.
+    pub fn with_delivery_deadline(service: &str, deadline: Duration) -> Result<Self, SinkError> {
         let name = ServiceName::new(service).map_err(|e| failed("invalid service name", service, format!("{e:?}")))?;
         let node = NodeBuilder::new()
             // The actor handles its own signals.
@@ -75,8 +86,17 @@ impl ShmSink {
             // Chunks vary in size; the default (static) strategy would refuse
             // any larger than the initial slice.
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            // Wait for room in a full queue rather than drop.
+            // Wait for room in a full queue rather than drop, but not
+            // forever: a replay that was killed is only noticed at iceoryx2's
+            // dead-node cleanup, and the actor must get an error to act on.
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if info.elapsed_time > deadline {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
             .create()
             .map_err(|e| failed("cannot create a publisher", service, e))?;
         let notifier =
@@ -147,6 +167,25 @@ mod tests {
         let err = sink.open(&header()).unwrap_err();
         assert!(matches!(err, SinkError::NoSubscriber { .. }), "{err}");
         assert!(err.to_string().contains("no replay subscribes"), "{err}");
+    }
+
+    #[test]
+    fn a_replay_that_stops_taking_messages_makes_send_fail_after_the_deadline() {
+        let service = unique_service("stalled");
+        let deadline = Duration::from_millis(200);
+        let mut sink = ShmSink::with_delivery_deadline(&service, deadline).unwrap();
+        let node =
+            NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+        let pubsub =
+            node.service_builder(&service.as_str().try_into().unwrap()).publish_subscribe::<[u8]>().open().unwrap();
+        let _never_reads = pubsub.subscriber_builder().create().unwrap();
+        sink.open(&header()).unwrap();
+        let chunk = TrajectoryChunk { samples: 1, observation: vec![], action: vec![0.0, 0.0], ..Default::default() };
+        let started = std::time::Instant::now();
+        let failed = (0..4 * shm::SUBSCRIBER_BUFFER).find_map(|_| sink.send(&chunk).err());
+        let failed = failed.expect("a full queue that never drains must end in an error");
+        assert!(!matches!(failed, SinkError::Layout(_)), "the chunk itself is fine: {failed}");
+        assert!(started.elapsed() >= deadline, "it waited for the deadline first");
     }
 
     #[test]

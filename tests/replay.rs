@@ -4,27 +4,16 @@
 mod common;
 
 use cusgail_proto::cusgail::v1::{
-    InfoRequest, InsertRequest, ObservationFeature, ObservationSchema, SampleRequest, StreamHeader, TrajectoryChunk,
-    insert_request::Item, replay_client::ReplayClient,
+    InfoRequest, InsertRequest, SampleRequest, StreamHeader, TrajectoryChunk, insert_request::Item,
+    replay_client::ReplayClient,
 };
 use tonic::Code;
 use tonic::metadata::MetadataValue;
 use tonic::transport::Channel;
 
 const TOKEN: &str = "test-token-123";
-const FEATURES: usize = 4;
 
-fn header(table: &str, hash: u64) -> StreamHeader {
-    let features = (0..FEATURES)
-        .map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() })
-        .collect();
-    StreamHeader {
-        schema: Some(ObservationSchema { features, history_frames: 1, hash }),
-        action_width: 2,
-        sender: 7,
-        table: table.into(),
-    }
-}
+use common::{FEATURES, small_header as header};
 
 /// Sample k of the chunk carries `first + k` in every observation and action slot.
 fn chunk(first: u32, n: u32, version: u64) -> TrajectoryChunk {

@@ -5,15 +5,14 @@
 
 mod common;
 
+use common::FEATURES;
 use cusgail_actor::{GrpcSink, SampleSink, Sent, ShmSink};
 use cusgail_proto::cusgail::v1::{
-    InfoRequest, InfoResponse, ObservationFeature, ObservationSchema, SampleRequest, StreamHeader, TrajectoryChunk,
-    replay_client::ReplayClient,
+    InfoRequest, InfoResponse, SampleRequest, StreamHeader, TrajectoryChunk, replay_client::ReplayClient,
 };
 use std::time::{Duration, Instant};
 
 const TOKEN: &str = "test-token-shm";
-const FEATURES: usize = 4;
 const VERSION: u64 = 3;
 
 /// An iceoryx2 service name no other test (or test run) uses.
@@ -30,15 +29,7 @@ fn replay(dir: &std::path::Path, service: &str) -> common::Service {
 }
 
 fn header(hash: u64) -> StreamHeader {
-    let features = (0..FEATURES)
-        .map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() })
-        .collect();
-    StreamHeader {
-        schema: Some(ObservationSchema { features, history_frames: 1, hash }),
-        action_width: 2,
-        sender: 7,
-        table: "rollout".into(),
-    }
+    common::small_header("rollout", hash)
 }
 
 /// Sample k carries `first + k` in every column, so that every column of

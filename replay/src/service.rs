@@ -46,7 +46,8 @@ pub struct State {
     pub rollout: Option<RolloutTable>,
     pub generated: Option<GeneratedTable>,
     rng: IndexRng,
-    lag: Option<Lag>,
+    /// Policy lag of every rollout sample served so far.
+    lag: Lag,
     /// Samples served from the expert table (it is static, so only these count).
     expert_sampled: u64,
     config: TablesConfig,
@@ -60,7 +61,7 @@ impl State {
             rollout: None,
             generated: None,
             rng: IndexRng::new(config.seed),
-            lag: None,
+            lag: Lag::NONE,
             expert_sampled: 0,
             config,
         }
@@ -280,24 +281,14 @@ impl ReplayService {
                     _ => state.generated.as_mut().and_then(|g| g.sample(n, &mut state.rng)).map(|s| (s, None)),
                 };
                 if let Some((samples, lag)) = found {
-                    if let Some(lag) = lag {
-                        state.lag = Some(match state.lag {
-                            None => lag,
-                            Some(l) => Lag {
-                                min: l.min.min(lag.min),
-                                max: l.max.max(lag.max),
-                                sum: l.sum + lag.sum,
-                                samples: l.samples + lag.samples,
-                            },
-                        });
-                    }
+                    let lag = lag.unwrap_or(Lag::NONE);
+                    state.lag = state.lag.merge(lag);
                     self.sampled.notify_waiters();
-                    let lag = lag.unwrap_or(Lag { min: 0, max: 0, sum: 0, samples: 1 });
                     return Ok(SampleBatch {
                         samples: Some(samples),
-                        policy_lag_min: lag.min,
+                        policy_lag_min: lag.min_or_zero(),
                         policy_lag_max: lag.max,
-                        policy_lag_mean: lag.sum as f64 / lag.samples.max(1) as f64,
+                        policy_lag_mean: lag.mean(),
                     });
                 }
             }
@@ -402,7 +393,7 @@ impl Replay for ReplayService {
                 (counts[k].1 - snapshot.counts[k].1) as f64 / elapsed,
             )
         };
-        let lag = state.lag.unwrap_or(Lag { min: 0, max: 0, sum: 0, samples: 0 });
+        let lag = state.lag;
         let mut tables = Vec::new();
         if let Some(e) = &state.expert {
             tables.push(TableInfo {
@@ -425,9 +416,9 @@ impl Replay for ReplayService {
                 sampled: r.samples,
                 inserts_per_second: ins,
                 samples_per_second: smp,
-                policy_lag_min: if lag.samples == 0 { 0 } else { lag.min },
+                policy_lag_min: lag.min_or_zero(),
                 policy_lag_max: lag.max,
-                policy_lag_mean: lag.sum as f64 / lag.samples.max(1) as f64,
+                policy_lag_mean: lag.mean(),
                 dropped_stale: r.dropped_stale,
             });
         }

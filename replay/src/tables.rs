@@ -104,13 +104,38 @@ impl ExpertTable {
     }
 }
 
-/// Policy lag of the samples in one served batch, in weight versions.
+/// Policy lag of served samples, in weight versions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Lag {
     pub min: u64,
     pub max: u64,
     pub sum: u64,
     pub samples: u64,
+}
+
+impl Lag {
+    /// No samples yet.
+    pub const NONE: Lag = Lag { min: u64::MAX, max: 0, sum: 0, samples: 0 };
+
+    /// Both sets of samples together.
+    pub fn merge(self, other: Lag) -> Lag {
+        Lag {
+            min: self.min.min(other.min),
+            max: self.max.max(other.max),
+            sum: self.sum + other.sum,
+            samples: self.samples + other.samples,
+        }
+    }
+
+    /// The smallest lag, 0 when there are no samples.
+    pub fn min_or_zero(&self) -> u64 {
+        if self.samples == 0 { 0 } else { self.min }
+    }
+
+    /// The mean lag, 0 when there are no samples.
+    pub fn mean(&self) -> f64 {
+        self.sum as f64 / self.samples.max(1) as f64
+    }
 }
 
 /// On-policy FIFO: samples are served once, oldest first; samples more than
@@ -189,12 +214,7 @@ impl RolloutTable {
         self.store.pop_front(n);
         self.samples += n as u64;
         let lags = chunk.policy_version.iter().map(|v| current_version.saturating_sub(*v));
-        let lag = lags.fold(Lag { min: u64::MAX, max: 0, sum: 0, samples: 0 }, |l, x| Lag {
-            min: l.min.min(x),
-            max: l.max.max(x),
-            sum: l.sum + x,
-            samples: l.samples + 1,
-        });
+        let lag = lags.fold(Lag::NONE, |l, x| l.merge(Lag { min: x, max: x, sum: x, samples: 1 }));
         Some((chunk, lag))
     }
 }

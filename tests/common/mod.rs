@@ -1,5 +1,6 @@
 //! Starting the workspace's real binaries for process-level tests.
 
+use cusgail_proto::cusgail::v1::{ObservationFeature, ObservationSchema, StreamHeader};
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
@@ -52,4 +53,21 @@ pub fn start(binary: PathBuf, args: &[&str], token: &str) -> Service {
         .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
         .to_string();
     Service { child, address }
+}
+
+/// Features per observation in the tests' small layout.
+pub const FEATURES: usize = 4;
+
+/// A stream header for `table` with a small made-up schema of [`FEATURES`]
+/// features (hash `hash`), one frame and 2-wide actions, from sender 7.
+pub fn small_header(table: &str, hash: u64) -> StreamHeader {
+    let features = (0..FEATURES)
+        .map(|i| ObservationFeature { name: format!("f{i}"), unit: "1".into(), group: "g".into() })
+        .collect();
+    StreamHeader {
+        schema: Some(ObservationSchema { features, history_frames: 1, hash }),
+        action_width: 2,
+        sender: 7,
+        table: table.into(),
+    }
 }

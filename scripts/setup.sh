@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs what Cusgail needs on a fresh Debian machine that has Rust:
-# a C compiler (zstd is built from C), Python's venv, and the project's
-# Python environment in .venv (official MCAP readers and SUMO for the
-# benchmarks, python/requirements.txt). Safe to run again: it does only what
+# a C compiler (zstd and libtch are built from C/C++), Python's venv, and the
+# project's Python environment in .venv (python/requirements.txt: PyTorch,
+# whose libtorch the learner links, official MCAP readers, TensorBoard, and
+# SUMO for the benchmarks). Safe to run again: it does only what
 # is missing. No protoc is needed (protox compiles the .proto files).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,4 +36,8 @@ if [ ! -x .venv/bin/python ] || [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; 
     .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements.txt
     echo "$wanted" > "$stamp"
 fi
+# The learner builds against the torch wheel's libtorch (.cargo/config.toml
+# points LIBTORCH here; torch-sys checks the version).
+torch_dir=$(.venv/bin/python -c 'import pathlib, torch; print(pathlib.Path(torch.__file__).parent)')
+[ "$(readlink .venv/libtorch 2>/dev/null)" = "$torch_dir" ] || ln -sfn "$torch_dir" .venv/libtorch
 say "ready"

@@ -1,11 +1,15 @@
-//! `cusgail-actor`: the actors' side of the sample path.
+//! `cusgail-actor`: the actors' side of the system.
 //!
-//! An actor steps its microsimulations and streams what its vehicles did
-//! (observations, actions, log-probabilities, flags, ids, style, command,
-//! policy version) to replay as `TrajectoryChunk`s. For now this crate is the
-//! library that carries them: the [`SampleSink`] trait and its two
-//! transports, which replay treats identically (the same handshake, checks,
-//! refusals and back-pressure):
+//! An actor steps its microsimulations, chooses its vehicles' actions with
+//! the learner's latest policy, and streams what they did (observations,
+//! actions, log-probabilities, flags, ids, style, command, policy version) to
+//! replay as `TrajectoryChunk`s. For now this crate is the library for both:
+//!
+//! - [`policy`]: batched pure-Rust inference of the policy network from the
+//!   learner's `PolicyWeights` ([`Policy`]), and Gaussian action sampling.
+//!
+//! and the [`SampleSink`] trait with its two transports, which replay treats
+//! identically (the same handshake, checks, refusals and back-pressure):
 //!
 //! - [`GrpcSink`]: client streaming to `Replay/Insert`, from any host.
 //! - [`ShmSink`]: iceoryx2 publish–subscribe in the layout of
@@ -23,9 +27,11 @@
 //! is given.
 
 mod grpc;
+pub mod policy;
 mod shm;
 
 pub use grpc::GrpcSink;
+pub use policy::{Policy, PolicyError, PolicyInput, PolicyOutput, Scratch};
 pub use shm::ShmSink;
 
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};

@@ -1,0 +1,91 @@
+//! Behaviour cloning: a [`GaussianPolicy`] fitted to the expert's (s, a) by
+//! maximum likelihood ([`bc_negative_log_likelihood`]). It is an algorithm of
+//! its own (the baseline) and Cus-GAIL's collision-avoidance expert.
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use crate::losses::bc_negative_log_likelihood;
+use crate::nets::{GaussianPolicy, PolicyInput};
+use crate::optim::AdamConfig;
+use crate::parallel::Replicated;
+use crate::shuffle::Shuffler;
+
+/// `[bc]` in an experiment config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcConfig {
+    pub adam: AdamConfig,
+    pub minibatch: usize,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        Self { adam: AdamConfig { max_grad_norm: 1.0, ..AdamConfig::with_learning_rate(1e-3) }, minibatch: 256 }
+    }
+}
+
+impl BcConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.adam.validate("bc.adam")?;
+        if self.minibatch == 0 {
+            return Err("bc.minibatch must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Expert samples: normalised observations [N, L], actions [N, A], and the
+/// conditioning columns [N] i64.
+pub struct ExpertBatch {
+    pub observation: Tensor,
+    pub action: Tensor,
+    pub style: Tensor,
+    pub latent: Tensor,
+    pub command: Tensor,
+}
+crate::shard_by_rows!(ExpertBatch { observation, action, style, latent, command });
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct BcStats {
+    pub negative_log_likelihood: f64,
+    /// RMSE of the policy mean against the expert action, per action unit.
+    pub action_rmse: f64,
+    pub minibatches: usize,
+}
+
+/// One epoch of maximum-likelihood steps over `batch`.
+pub fn bc_epoch(
+    policy: &mut Replicated<GaussianPolicy>,
+    batch: &ExpertBatch,
+    config: &BcConfig,
+    shuffler: &mut Shuffler,
+) -> BcStats {
+    let n = batch.observation.size()[0];
+    let order = shuffler.permutation(n as usize, batch.observation.device());
+    let mut stats = BcStats::default();
+    for start in (0..n).step_by(config.minibatch) {
+        let minibatch = batch.select_rows(&order.narrow(0, start, (n - start).min(config.minibatch as i64)));
+        let report = policy.step(&minibatch, |policy, shard| {
+            let distribution = policy.forward(&input(shard));
+            (bc_negative_log_likelihood(&distribution, &shard.action), ())
+        });
+        stats.negative_log_likelihood += report.loss;
+        stats.minibatches += 1;
+    }
+    stats.negative_log_likelihood /= stats.minibatches.max(1) as f64;
+    stats.action_rmse = action_rmse(policy.model(), batch);
+    stats
+}
+
+/// √E[(μ(s) − a_E)²] over all samples and action components.
+pub fn action_rmse(policy: &GaussianPolicy, batch: &ExpertBatch) -> f64 {
+    tch::no_grad(|| {
+        let mean = policy.forward(&input(batch)).mean;
+        (mean - &batch.action).square().mean(Kind::Float).sqrt().double_value(&[])
+    })
+}
+
+fn input(batch: &ExpertBatch) -> PolicyInput<'_> {
+    PolicyInput { observation: &batch.observation, style: &batch.style, latent: &batch.latent, command: &batch.command }
+}

@@ -1,0 +1,236 @@
+//! `cusgail-learner bench`: the learner's update and the actors' inference,
+//! each beside its peer in the same run.
+//!
+//! 1. Samples/s of one PPO epoch and one discriminator epoch for the default
+//!    network and batch on the CPU (or the first `--devices` entry), and the
+//!    same network, batch and thread count in Python PyTorch
+//!    (`python/learner_bench.py`, run from the project's `.venv`).
+//! 2. The actors' pure-Rust batched forward pass against libtorch's forward of
+//!    the same policy and batch, both on one thread.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use cusgail_actor::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Scratch};
+use serde::Serialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::discriminator::{DiscriminatorKind, PairBatch};
+use crate::nets::{ObservationShape, PolicyInput};
+use crate::ppo::RolloutBatch;
+use crate::trainer::{Trainer, TrainerConfig};
+
+#[derive(Clone, Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Samples in the rollout batch (and expert/generated pairs).
+    #[arg(long, default_value_t = 8192)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 512)]
+    pub minibatch: usize,
+    /// History frames of the 70-feature observation.
+    #[arg(long, default_value_t = 4)]
+    pub frames: i64,
+    /// libtorch intra-op threads for the training part (Python gets the same).
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
+    /// Timed repeats per figure (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Samples per forward pass in the inference part.
+    #[arg(long, default_value_t = 1024)]
+    pub inference_batch: usize,
+    /// Device for the training part.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Skip the Python PyTorch peer.
+    #[arg(long)]
+    pub no_python: bool,
+}
+
+/// Features per observation frame (`cusgail_sim::observation::OBSERVATION_LEN`).
+const FRAME_LEN: i64 = 70;
+
+#[derive(Debug, Serialize)]
+struct Report {
+    device: String,
+    threads: i32,
+    batch: usize,
+    minibatch: usize,
+    observation_len: i64,
+    rust_ppo_samples_per_s: f64,
+    rust_discriminator_samples_per_s: f64,
+    rust_combined_samples_per_s: f64,
+    python: Option<serde_json::Value>,
+    /// Rust combined / Python combined.
+    ratio_vs_python: Option<f64>,
+    inference_batch: usize,
+    pure_rust_inference_samples_per_s: f64,
+    libtorch_inference_samples_per_s: f64,
+    pure_rust_gflops: f64,
+    libtorch_gflops: f64,
+    /// Pure Rust / libtorch.
+    inference_ratio: f64,
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let devices = crate::parallel::parse_devices(&args.device).map_err(anyhow::Error::msg)?;
+    let shape = ObservationShape { frames: args.frames, frame_len: FRAME_LEN };
+    let mut config = TrainerConfig { discriminator_kind: Some(DiscriminatorKind::Binary), ..Default::default() };
+    config.ppo.minibatch = args.minibatch;
+    config.discriminator.minibatch = args.minibatch;
+    tch::set_num_threads(args.threads);
+    let schema = crate::export::numbered_schema(shape);
+    let mut trainer = Trainer::new(config, schema.clone(), &devices[..1]);
+    let n = args.batch as i64;
+    let device = trainer.device();
+    let options = (Kind::Float, device);
+    tch::manual_seed(0);
+    let rollout = RolloutBatch {
+        observation: Tensor::randn([n, shape.len()], options),
+        action: Tensor::randn([n, 2], options),
+        old_log_prob: Tensor::full([n], -1.0, options),
+        advantage: Tensor::randn([n], options),
+        returns: Tensor::randn([n], options),
+        style: Tensor::zeros([n], (Kind::Int64, device)),
+        latent: Tensor::zeros([n], (Kind::Int64, device)),
+        command: Tensor::zeros([n], (Kind::Int64, device)),
+    };
+    let pairs = PairBatch {
+        expert_observation: Tensor::randn([n, shape.len()], options),
+        expert_action: Tensor::rand([n, 2], options) * 2.0 - 1.0,
+        expert_style: Tensor::ones([n], (Kind::Int64, device)),
+        generated_observation: Tensor::randn([n, shape.len()], options),
+        generated_action: Tensor::rand([n, 2], options) * 2.0 - 1.0,
+    };
+    let ppo_s = median_seconds(args.repeats, || {
+        trainer.ppo_epoch(&rollout);
+    });
+    let disc_s = median_seconds(args.repeats, || {
+        trainer.discriminator_epoch(&pairs);
+    });
+    let python = if args.no_python { None } else { Some(python_peer(args, shape)?) };
+    let python_combined = python.as_ref().and_then(|p| p["combined_samples_per_s"].as_f64());
+    let rust_combined = args.batch as f64 / (ppo_s + disc_s);
+
+    // Inference, one thread each, on the CPU.
+    tch::set_num_threads(1);
+    let cpu_trainer = Trainer::new(TrainerConfig::default(), schema, &[Device::Cpu]);
+    let weights = cpu_trainer.policy_weights(1);
+    let policy = Policy::from_weights(&weights).context("the exported weights do not load in the actor")?;
+    let b = args.inference_batch;
+    let observations: Vec<f32> =
+        (0..b * shape.len() as usize).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect();
+    let zeros = vec![0u32; b];
+    let input = ActorInput { observations: &observations, styles: &zeros, latents: &[], commands: &zeros };
+    let input = &input;
+    let (mut scratch, mut out) = (Scratch::default(), PolicyOutput::default());
+    let rust_s = median_seconds(args.repeats.max(5), || {
+        for _ in 0..10 {
+            policy.forward(*input, &mut scratch, &mut out).expect("valid input");
+        }
+    }) / 10.0;
+    let obs = Tensor::from_slice(&observations).view([b as i64, shape.len()]);
+    let zeros_t = Tensor::zeros([b as i64], (Kind::Int64, Device::Cpu));
+    let torch_s = median_seconds(args.repeats.max(5), || {
+        tch::no_grad(|| {
+            for _ in 0..10 {
+                let x = cpu_trainer.normalize_tensor(&obs);
+                let input = PolicyInput { observation: &x, style: &zeros_t, latent: &zeros_t, command: &zeros_t };
+                let d = cpu_trainer.actor_critic().policy.forward(&input);
+                let _ = (d.mean.double_value(&[0, 0]), d.log_std.double_value(&[0, 0]));
+            }
+        })
+    }) / 10.0;
+    let flops = policy.flops_per_sample() as f64 * b as f64;
+    let report = Report {
+        device: format!("{device:?}"),
+        threads: args.threads,
+        batch: args.batch,
+        minibatch: args.minibatch,
+        observation_len: shape.len(),
+        rust_ppo_samples_per_s: args.batch as f64 / ppo_s,
+        rust_discriminator_samples_per_s: args.batch as f64 / disc_s,
+        rust_combined_samples_per_s: rust_combined,
+        ratio_vs_python: python_combined.map(|p| rust_combined / p),
+        python,
+        inference_batch: b,
+        pure_rust_inference_samples_per_s: b as f64 / rust_s,
+        libtorch_inference_samples_per_s: b as f64 / torch_s,
+        pure_rust_gflops: flops / rust_s / 1e9,
+        libtorch_gflops: flops / torch_s / 1e9,
+        inference_ratio: torch_s / rust_s,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
+
+fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
+    work(); // warm-up
+    let mut times: Vec<f64> = (0..repeats.max(1))
+        .map(|_| {
+            let start = Instant::now();
+            work();
+            start.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+fn python_peer(args: &BenchArgs, shape: ObservationShape) -> anyhow::Result<serde_json::Value> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv/bin/python");
+    let script = root.join("python/learner_bench.py");
+    if !python.exists() {
+        bail!("{} not found: run scripts/setup.sh (or pass --no-python)", python.display());
+    }
+    let output = std::process::Command::new(&python)
+        .arg(&script)
+        .args(["--batch", &args.batch.to_string(), "--minibatch", &args.minibatch.to_string()])
+        .args(["--observation-len", &shape.len().to_string(), "--threads", &args.threads.to_string()])
+        .args(["--repeats", &args.repeats.to_string()])
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    if !output.status.success() {
+        bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&output.stderr));
+    }
+    serde_json::from_slice(&output.stdout).with_context(|| format!("{} printed no JSON", script.display()))
+}
+
+fn print_table(r: &Report) {
+    println!(
+        "learner update ({}, {} threads, batch {}, minibatch {}, observation {}):",
+        r.device, r.threads, r.batch, r.minibatch, r.observation_len
+    );
+    let py = |key: &str| r.python.as_ref().and_then(|p| p[key].as_f64());
+    for (name, rust, key) in [
+        ("PPO epoch", r.rust_ppo_samples_per_s, "ppo_samples_per_s"),
+        ("discriminator epoch", r.rust_discriminator_samples_per_s, "discriminator_samples_per_s"),
+        ("both", r.rust_combined_samples_per_s, "combined_samples_per_s"),
+    ] {
+        match py(key) {
+            Some(p) => println!(
+                "  {name:<20} Rust {rust:>10.0} samples/s   Python {p:>10.0} samples/s   ratio {:.2}",
+                rust / p
+            ),
+            None => println!("  {name:<20} Rust {rust:>10.0} samples/s"),
+        }
+    }
+    println!("policy inference (one thread, batch {}):", r.inference_batch);
+    println!(
+        "  pure Rust {:>10.0} samples/s ({:.1} GFLOP/s)   libtorch {:>10.0} samples/s ({:.1} GFLOP/s)   ratio {:.2}",
+        r.pure_rust_inference_samples_per_s,
+        r.pure_rust_gflops,
+        r.libtorch_inference_samples_per_s,
+        r.libtorch_gflops,
+        r.inference_ratio
+    );
+}

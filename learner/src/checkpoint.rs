@@ -1,0 +1,92 @@
+//! Checkpoint files: `<dir>/checkpoint-<iteration>/` holding `tensors.ot`
+//! (every variable and optimiser moment, libtorch's format) and
+//! `state.json` (config, counters, normaliser, shuffler). A checkpoint is
+//! written into a temporary directory, synced and renamed into place, so a
+//! crash never leaves a half-written one under the final name; reading takes
+//! the newest that loads, reporting any newer one that does not.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use tch::Tensor;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("checkpoint directory {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("cannot write tensors to {path}: {source}")]
+    Save { path: PathBuf, source: tch::TchError },
+    #[error("checkpoint {path} is unusable: {reason}")]
+    Corrupt { path: PathBuf, reason: String },
+}
+
+const PREFIX: &str = "checkpoint-";
+
+pub fn write(
+    dir: &Path,
+    iteration: u64,
+    tensors: &[(String, Tensor)],
+    state: &[u8],
+) -> Result<PathBuf, CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let name = format!("{PREFIX}{iteration:010}");
+    let tmp = dir.join(format!(".{name}.tmp"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).map_err(io(&tmp))?;
+    let tensors_path = tmp.join("tensors.ot");
+    let cpu: Vec<(String, Tensor)> =
+        tensors.iter().map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu).contiguous())).collect();
+    Tensor::save_multi(&cpu, &tensors_path)
+        .map_err(|source| CheckpointError::Save { path: tensors_path.clone(), source })?;
+    let state_path = tmp.join("state.json");
+    std::fs::write(&state_path, state).map_err(io(&state_path))?;
+    for file in [&tensors_path, &state_path] {
+        std::fs::File::open(file).and_then(|f| f.sync_all()).map_err(io(file))?;
+    }
+    let target = dir.join(&name);
+    if target.exists() {
+        std::fs::remove_dir_all(&target).map_err(io(&target))?;
+    }
+    std::fs::rename(&tmp, &target).map_err(io(&target))?;
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    Ok(target)
+}
+
+pub struct Loaded {
+    pub path: PathBuf,
+    pub tensors: BTreeMap<String, Tensor>,
+    pub state: Vec<u8>,
+}
+
+/// The newest checkpoint under `dir` that reads back whole.
+pub fn read_latest(dir: &Path) -> Result<Option<Loaded>, CheckpointError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(CheckpointError::Io { path: dir.to_path_buf(), source }),
+    };
+    let mut candidates: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(PREFIX)))
+        .collect();
+    candidates.sort();
+    while let Some(path) = candidates.pop() {
+        match read(&path) {
+            Ok(loaded) => return Ok(Some(loaded)),
+            Err(e) => tracing::warn!("skipping checkpoint: {e}"),
+        }
+    }
+    Ok(None)
+}
+
+fn read(path: &Path) -> Result<Loaded, CheckpointError> {
+    let corrupt = |reason: String| CheckpointError::Corrupt { path: path.to_path_buf(), reason };
+    let state = std::fs::read(path.join("state.json")).map_err(|e| corrupt(format!("state.json: {e}")))?;
+    let tensors = Tensor::load_multi(path.join("tensors.ot")).map_err(|e| corrupt(format!("tensors.ot: {e}")))?;
+    Ok(Loaded { path: path.to_path_buf(), tensors: tensors.into_iter().collect(), state })
+}

@@ -1,0 +1,188 @@
+//! The discriminator update and the rewards it gives the generator.
+//!
+//! GAIL's discriminator is binary (expert vs generated); Cus-GAIL's DC
+//! discriminator has four classes (fake, conservative, normal, aggressive).
+//! Both carry seed 001's balance penalty (losses in [`crate::losses`]).
+
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::losses::{DiscriminatorDiagnostics, dc_discriminator_loss, dc_reward, gail_discriminator_loss, gail_reward};
+use crate::nets::{DC_CLASSES, Discriminator};
+use crate::optim::AdamConfig;
+use crate::parallel::Replicated;
+use crate::shuffle::Shuffler;
+
+/// Which discriminator an algorithm uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DiscriminatorKind {
+    /// GAIL: D(s, a) = P(expert).
+    Binary,
+    /// Cus-GAIL's DC: softmax over fake and the driver styles.
+    DriverClasses,
+}
+
+impl DiscriminatorKind {
+    pub fn classes(self) -> i64 {
+        match self {
+            Self::Binary => 1,
+            Self::DriverClasses => DC_CLASSES,
+        }
+    }
+}
+
+/// `[discriminator]` in an experiment config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiscriminatorConfig {
+    pub adam: AdamConfig,
+    /// γ of the balance penalty γ·E[(D(s_E, a_E) − D(s_G, a_G))²]; 0 turns it off.
+    pub balance_penalty: f64,
+    pub epochs: usize,
+    /// Pairs (one expert, one generated sample each) per minibatch.
+    pub minibatch: usize,
+    /// DC reward: σ of the cluster-centre weight and its floor.
+    pub centre_scale: f64,
+    pub centre_min_weight: f64,
+}
+
+impl Default for DiscriminatorConfig {
+    fn default() -> Self {
+        Self {
+            adam: AdamConfig { max_grad_norm: 1.0, ..AdamConfig::with_learning_rate(1e-4) },
+            balance_penalty: 1.5,
+            epochs: 1,
+            minibatch: 512,
+            centre_scale: 1.0,
+            centre_min_weight: 0.5,
+        }
+    }
+}
+
+impl DiscriminatorConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.adam.validate("discriminator.adam")?;
+        if !(self.balance_penalty >= 0.0 && self.balance_penalty.is_finite()) {
+            return Err(format!("discriminator.balance_penalty = {}: must be >= 0 (0 = off)", self.balance_penalty));
+        }
+        if self.epochs == 0 || self.minibatch == 0 {
+            return Err("discriminator.epochs and discriminator.minibatch must be >= 1".into());
+        }
+        if !(self.centre_scale > 0.0 && (0.0..=1.0).contains(&self.centre_min_weight)) {
+            return Err("discriminator.centre_scale must be > 0 and centre_min_weight in [0, 1]".into());
+        }
+        Ok(())
+    }
+}
+
+/// Expert and generated pairs, row i of one beside row i of the other.
+pub struct PairBatch {
+    /// Normalised observations [N, L] and actions [N, A].
+    pub expert_observation: Tensor,
+    pub expert_action: Tensor,
+    /// [N] i64 in 1..=3 (DC only).
+    pub expert_style: Tensor,
+    pub generated_observation: Tensor,
+    pub generated_action: Tensor,
+}
+crate::shard_by_rows!(PairBatch {
+    expert_observation,
+    expert_action,
+    expert_style,
+    generated_observation,
+    generated_action
+});
+
+/// Means over an update's minibatches.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct DiscriminatorStats {
+    pub loss: f64,
+    pub cross_entropy: f64,
+    pub penalty: f64,
+    pub d_expert: f64,
+    pub d_generated: f64,
+    pub accuracy: f64,
+    pub grad_norm: f64,
+    pub minibatches: usize,
+    pub pairs: usize,
+}
+
+/// One epoch over the pairs of `batch`, in shuffled minibatches.
+pub fn discriminator_epoch(
+    discriminator: &mut Replicated<Discriminator>,
+    batch: &PairBatch,
+    config: &DiscriminatorConfig,
+    shuffler: &mut Shuffler,
+) -> DiscriminatorStats {
+    let n = batch.expert_observation.size()[0];
+    let order = shuffler.permutation(n as usize, batch.expert_observation.device());
+    let mut stats = DiscriminatorStats::default();
+    for start in (0..n).step_by(config.minibatch) {
+        let len = (n - start).min(config.minibatch as i64);
+        let minibatch = batch.select_rows(&order.narrow(0, start, len));
+        let report = discriminator.step(&minibatch, |d, shard| {
+            let expert = d.forward(&shard.expert_observation, &shard.expert_action);
+            let generated = d.forward(&shard.generated_observation, &shard.generated_action);
+            if d.classes == 1 {
+                gail_discriminator_loss(&expert, &generated, config.balance_penalty)
+            } else {
+                dc_discriminator_loss(&expert, &shard.expert_style, &generated, config.balance_penalty)
+            }
+        });
+        for (share, d) in &report.shards {
+            accumulate(&mut stats, *share, d);
+        }
+        stats.loss += report.loss;
+        stats.grad_norm += report.grad_norm;
+        stats.minibatches += 1;
+        stats.pairs += len as usize;
+    }
+    let m = stats.minibatches.max(1) as f64;
+    for value in [
+        &mut stats.loss,
+        &mut stats.cross_entropy,
+        &mut stats.penalty,
+        &mut stats.d_expert,
+        &mut stats.d_generated,
+        &mut stats.accuracy,
+        &mut stats.grad_norm,
+    ] {
+        *value /= m;
+    }
+    stats
+}
+
+fn accumulate(stats: &mut DiscriminatorStats, share: f64, d: &DiscriminatorDiagnostics) {
+    stats.cross_entropy += share * d.cross_entropy;
+    stats.penalty += share * d.penalty;
+    stats.d_expert += share * d.d_expert;
+    stats.d_generated += share * d.d_generated;
+    stats.accuracy += share * d.accuracy;
+}
+
+/// The generator's reward for generated pairs: −log(1 − D) for GAIL; for DC
+/// the class-aware reward of an agent of `style` (1..=3; 0 = unknown is
+/// rewarded as GAIL would, with D = 1 − p_fake) at `centre_distance` from
+/// its style's centre. All [N]; returns [N] without gradient.
+pub fn generator_reward(
+    discriminator: &Discriminator,
+    observation: &Tensor,
+    action: &Tensor,
+    style: &Tensor,
+    centre_distance: &Tensor,
+    config: &DiscriminatorConfig,
+) -> Tensor {
+    tch::no_grad(|| {
+        let logits = discriminator.forward(observation, action);
+        if discriminator.classes == 1 {
+            return gail_reward(&logits);
+        }
+        let known = style.gt(0);
+        let class_aware =
+            dc_reward(&logits, &style.clamp_min(1), centre_distance, config.centre_scale, config.centre_min_weight);
+        let p_fake = logits.softmax(-1, tch::Kind::Float).select(1, 0);
+        let unknown = -(p_fake.clamp_min(1e-8)).log();
+        class_aware.where_self(&known, &unknown)
+    })
+}

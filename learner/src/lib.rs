@@ -1,0 +1,30 @@
+//! `cusgail-learner`: trains the policy and everything around it with tch
+//! (libtorch), on one or more devices.
+//!
+//! - [`nets`]: the Gaussian policy with CIL branches and an optional GRU over
+//!   the history frames, the value network, the discriminators (binary and
+//!   DC), InfoGAIL's posterior.
+//! - [`losses`]: every loss and reward, one function each, with its equation.
+//! - [`ppo`], [`discriminator`], [`bc`]: one epoch of each update.
+//! - [`parallel`]: data parallelism over devices; [`optim`]: Adam with
+//!   clipping; [`normalizer`]: running observation statistics.
+//! - [`trainer`]: the learner's whole state, its weights export
+//!   ([`export`]) and checkpoints ([`checkpoint`]).
+//!
+//! What this crate must not do: define wire formats (the weights manifest
+//! is `cusgail_proto`'s `PolicyWeights`), or reach into the actors: they get
+//! only the manifest.
+
+pub mod bc;
+pub mod bench;
+pub mod checkpoint;
+pub mod discriminator;
+pub mod export;
+pub mod losses;
+pub mod nets;
+pub mod normalizer;
+pub mod optim;
+pub mod parallel;
+pub mod ppo;
+pub mod shuffle;
+pub mod trainer;

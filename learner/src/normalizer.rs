@@ -1,0 +1,135 @@
+//! Running observation normalisation: x̂ = clamp((x − μ) / √(σ² + ε), −10, 10)
+//! per feature, with μ and σ² merged batch by batch (Chan et al.'s parallel
+//! update, in f64 so that millions of samples do not drift). Every network
+//! sees normalised observations; the actors get μ and the denominator with
+//! the policy weights (`normalizer.mean`, `normalizer.std`).
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// Normalised observations are clipped to ±this.
+pub const CLIP: f64 = 10.0;
+const EPSILON: f64 = 1e-8;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalizer {
+    count: f64,
+    mean: Vec<f64>,
+    /// Sum of squared deviations from the mean.
+    m2: Vec<f64>,
+}
+
+impl Normalizer {
+    pub fn new(len: usize) -> Self {
+        Self { count: 0.0, mean: vec![0.0; len], m2: vec![0.0; len] }
+    }
+
+    pub fn len(&self) -> usize {
+        self.mean.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.mean.is_empty()
+    }
+
+    pub fn count(&self) -> f64 {
+        self.count
+    }
+
+    /// Merges the statistics of `rows` (row-major, `len()` per row).
+    pub fn update(&mut self, rows: &[f32]) {
+        let len = self.len();
+        assert_eq!(rows.len() % len, 0, "rows of {len} features");
+        let n = (rows.len() / len) as f64;
+        if n == 0.0 {
+            return;
+        }
+        let mut batch_mean = vec![0.0f64; len];
+        for row in rows.chunks_exact(len) {
+            for (m, &x) in batch_mean.iter_mut().zip(row) {
+                *m += x as f64;
+            }
+        }
+        batch_mean.iter_mut().for_each(|m| *m /= n);
+        let mut batch_m2 = vec![0.0f64; len];
+        for row in rows.chunks_exact(len) {
+            for ((s, &m), &x) in batch_m2.iter_mut().zip(&batch_mean).zip(row) {
+                *s += (x as f64 - m) * (x as f64 - m);
+            }
+        }
+        let total = self.count + n;
+        for j in 0..len {
+            let delta = batch_mean[j] - self.mean[j];
+            self.mean[j] += delta * n / total;
+            self.m2[j] += batch_m2[j] + delta * delta * self.count * n / total;
+        }
+        self.count = total;
+    }
+
+    /// μ and √(σ² + ε) as f32, what the actors apply.
+    pub fn mean_and_std(&self) -> (Vec<f32>, Vec<f32>) {
+        let mean = self.mean.iter().map(|&m| m as f32).collect();
+        let std = self
+            .m2
+            .iter()
+            .map(|&s| {
+                let variance = if self.count > 0.0 { s / self.count } else { 1.0 };
+                (variance + EPSILON).sqrt() as f32
+            })
+            .collect();
+        (mean, std)
+    }
+
+    /// The normalisation as tensors on `device`, ready for [`Self::apply`].
+    pub fn tensors(&self, device: Device) -> NormalizerTensors {
+        let (mean, std) = self.mean_and_std();
+        NormalizerTensors {
+            mean: Tensor::from_slice(&mean).to_device(device),
+            std: Tensor::from_slice(&std).to_device(device),
+        }
+    }
+}
+
+pub struct NormalizerTensors {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl NormalizerTensors {
+    /// [B, L] → [B, L].
+    pub fn apply(&self, observations: &Tensor) -> Tensor {
+        ((observations - &self.mean) / &self.std).clamp(-CLIP, CLIP).to_kind(Kind::Float)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn merged_batches_match_one_pass() {
+        let rows: Vec<f32> = (0..60).map(|i| ((i * 37) % 11) as f32 * 0.5 - 1.0).collect();
+        let mut whole = Normalizer::new(3);
+        whole.update(&rows);
+        let mut parts = Normalizer::new(3);
+        parts.update(&rows[..21]);
+        parts.update(&rows[21..]);
+        let ((m1, s1), (m2, s2)) = (whole.mean_and_std(), parts.mean_and_std());
+        for j in 0..3 {
+            assert!((m1[j] - m2[j]).abs() < 1e-6 && (s1[j] - s2[j]).abs() < 1e-6);
+            let column: Vec<f64> = rows.iter().skip(j).step_by(3).map(|&x| x as f64).collect();
+            let mean = column.iter().sum::<f64>() / 20.0;
+            let var = column.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 20.0;
+            assert!((m1[j] as f64 - mean).abs() < 1e-6 && (s1[j] as f64 - var.sqrt()).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn apply_clips() {
+        let mut n = Normalizer::new(1);
+        n.update(&[-1.0, 1.0]);
+        let x = n.tensors(Device::Cpu).apply(&Tensor::from_slice(&[0.5f32, 100.0]).view([2, 1]));
+        let x: Vec<f32> = Vec::try_from(&x.flatten(0, -1)).unwrap();
+        assert!((x[0] - 0.5).abs() < 1e-6 && x[1] == 10.0);
+    }
+}

@@ -1,0 +1,170 @@
+//! The PPO generator update (CleanRL's `ppo_continuous_action` loop, for
+//! one batch of rollouts whose advantages are already computed): epochs ×
+//! shuffled minibatches, each one data-parallel optimisation step of
+//!
+//! L = L^CLIP + c_V·L^V − c_H·E[H(π)]     (losses in [`crate::losses`])
+//!
+//! with advantages normalised per minibatch (before the batch is split
+//! across devices, so that replicas see the same statistics).
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor};
+
+use crate::losses::{SurrogateDiagnostics, entropy_bonus, ppo_clipped_surrogate, value_loss};
+use crate::nets::{ActorCritic, PolicyInput};
+use crate::optim::AdamConfig;
+use crate::parallel::Replicated;
+use crate::shuffle::Shuffler;
+
+/// `[ppo]` in an experiment config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    pub adam: AdamConfig,
+    /// ε of the clipped surrogate.
+    pub clip: f64,
+    pub epochs: usize,
+    pub minibatch: usize,
+    /// Discount γ and GAE λ.
+    pub gamma: f32,
+    pub gae_lambda: f32,
+    pub value_coefficient: f64,
+    pub entropy_coefficient: f64,
+    pub normalize_advantages: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            adam: AdamConfig::with_learning_rate(3e-4),
+            clip: 0.2,
+            epochs: 4,
+            minibatch: 512,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            value_coefficient: 0.5,
+            entropy_coefficient: 0.0,
+            normalize_advantages: true,
+        }
+    }
+}
+
+impl PpoConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.adam.validate("ppo.adam")?;
+        let checks = [
+            (self.clip > 0.0 && self.clip < 1.0, "ppo.clip must be in (0, 1)"),
+            (self.epochs >= 1, "ppo.epochs must be >= 1"),
+            (self.minibatch >= 1, "ppo.minibatch must be >= 1"),
+            ((0.0..=1.0).contains(&self.gamma), "ppo.gamma must be in [0, 1]"),
+            ((0.0..=1.0).contains(&self.gae_lambda), "ppo.gae_lambda must be in [0, 1]"),
+            (self.value_coefficient >= 0.0, "ppo.value_coefficient must be >= 0"),
+            (self.entropy_coefficient >= 0.0, "ppo.entropy_coefficient must be >= 0"),
+        ];
+        checks.iter().find(|(ok, _)| !ok).map_or(Ok(()), |(_, message)| Err(message.to_string()))
+    }
+}
+
+/// On-policy samples with their advantages, on the master device.
+pub struct RolloutBatch {
+    /// Normalised observations [N, L].
+    pub observation: Tensor,
+    /// [N, A] as sampled.
+    pub action: Tensor,
+    /// log π_old(a | s) [N].
+    pub old_log_prob: Tensor,
+    pub advantage: Tensor,
+    pub returns: Tensor,
+    /// [N] i64.
+    pub style: Tensor,
+    pub latent: Tensor,
+    pub command: Tensor,
+}
+crate::shard_by_rows!(RolloutBatch { observation, action, old_log_prob, advantage, returns, style, latent, command });
+
+/// Means over an update's minibatches: what CleanRL logs per iteration.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct PpoStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_fraction: f64,
+    pub grad_norm: f64,
+    pub minibatches: usize,
+    pub samples: usize,
+}
+
+struct ShardStats {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    surrogate: SurrogateDiagnostics,
+}
+
+/// One epoch: every sample of `batch` once, in shuffled minibatches.
+pub fn ppo_epoch(
+    actor_critic: &mut Replicated<ActorCritic>,
+    batch: &RolloutBatch,
+    config: &PpoConfig,
+    shuffler: &mut Shuffler,
+) -> PpoStats {
+    let n = batch.observation.size()[0];
+    let order = shuffler.permutation(n as usize, batch.observation.device());
+    let mut stats = PpoStats::default();
+    for start in (0..n).step_by(config.minibatch) {
+        let len = (n - start).min(config.minibatch as i64);
+        let mut minibatch = batch.select_rows(&order.narrow(0, start, len));
+        if config.normalize_advantages && len > 1 {
+            let a = &minibatch.advantage;
+            minibatch.advantage = (a - a.mean(Kind::Float)) / (a.std(true) + 1e-8);
+        }
+        let report = actor_critic.step(&minibatch, |model, shard| {
+            let input = PolicyInput {
+                observation: &shard.observation,
+                style: &shard.style,
+                latent: &shard.latent,
+                command: &shard.command,
+            };
+            let distribution = model.policy.forward(&input);
+            let (policy_loss, surrogate) = ppo_clipped_surrogate(
+                &distribution.log_prob(&shard.action),
+                &shard.old_log_prob,
+                &shard.advantage,
+                config.clip,
+            );
+            let value_loss = value_loss(&model.value.forward(&input), &shard.returns);
+            let entropy = entropy_bonus(&distribution);
+            let loss = &policy_loss + config.value_coefficient * &value_loss - config.entropy_coefficient * &entropy;
+            let stats = ShardStats {
+                policy_loss: policy_loss.double_value(&[]),
+                value_loss: value_loss.double_value(&[]),
+                entropy: entropy.double_value(&[]),
+                surrogate,
+            };
+            (loss, stats)
+        });
+        for (share, s) in &report.shards {
+            stats.policy_loss += share * s.policy_loss;
+            stats.value_loss += share * s.value_loss;
+            stats.entropy += share * s.entropy;
+            stats.approx_kl += share * s.surrogate.approx_kl;
+            stats.clip_fraction += share * s.surrogate.clip_fraction;
+        }
+        stats.grad_norm += report.grad_norm;
+        stats.minibatches += 1;
+        stats.samples += len as usize;
+    }
+    let m = stats.minibatches.max(1) as f64;
+    for value in [
+        &mut stats.policy_loss,
+        &mut stats.value_loss,
+        &mut stats.entropy,
+        &mut stats.approx_kl,
+        &mut stats.clip_fraction,
+        &mut stats.grad_norm,
+    ] {
+        *value /= m;
+    }
+    stats
+}

@@ -1,0 +1,476 @@
+//! Everything the learner trains and must keep: the networks on their
+//! devices with their optimisers, the observation normaliser, the minibatch
+//! shuffler and the counters. Algorithms drive it through the epoch methods;
+//! it exports weights for the actors and saves and restores checkpoints
+//! ([`crate::checkpoint`]) that resume bit-identically on CPU.
+
+use std::path::{Path, PathBuf};
+
+use cusgail_proto::cusgail::v1::{ObservationFeature, ObservationSchema, PolicyWeights};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+use crate::bc::{BcConfig, BcStats, ExpertBatch, bc_epoch};
+use crate::checkpoint::{self, CheckpointError};
+use crate::discriminator::{
+    DiscriminatorConfig, DiscriminatorKind, DiscriminatorStats, PairBatch, discriminator_epoch,
+};
+use crate::export::policy_weights;
+use crate::nets::{ActorCritic, Discriminator, GaussianPolicy, NetworkConfig, ObservationShape, Posterior};
+use crate::normalizer::{Normalizer, NormalizerTensors};
+use crate::parallel::Replicated;
+use crate::ppo::{PpoConfig, PpoStats, RolloutBatch, ppo_epoch};
+use crate::shuffle::Shuffler;
+
+/// The training hyper-parameters of every network.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainerConfig {
+    pub network: NetworkConfig,
+    pub ppo: PpoConfig,
+    pub discriminator: DiscriminatorConfig,
+    pub bc: BcConfig,
+    pub discriminator_kind: Option<DiscriminatorKind>,
+    pub seed: u64,
+}
+
+impl TrainerConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        self.network.validate()?;
+        self.ppo.validate()?;
+        self.discriminator.validate()?;
+        self.bc.validate()
+    }
+}
+
+/// Progress that checkpoints carry and resume from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    pub iteration: u64,
+    pub policy_version: u64,
+    pub env_steps: u64,
+    pub curriculum_stage: usize,
+}
+
+pub struct Trainer {
+    pub config: TrainerConfig,
+    /// The observation layout trained on (replay's stream header), and its shape.
+    schema: ObservationSchema,
+    pub shape: ObservationShape,
+    pub counters: Counters,
+    normalizer: Normalizer,
+    normalizer_tensors: NormalizerTensors,
+    actor_critic: Replicated<ActorCritic>,
+    discriminator: Replicated<Discriminator>,
+    bc: Replicated<GaussianPolicy>,
+    posterior: Option<Replicated<Posterior>>,
+    shuffler: Shuffler,
+}
+
+/// What a checkpoint's `state.json` holds beside the tensors.
+#[derive(Serialize, Deserialize)]
+struct SavedState {
+    config: TrainerConfig,
+    schema: SavedSchema,
+    counters: Counters,
+    normalizer: Normalizer,
+    shuffler: u64,
+    adam_steps: Vec<(String, u64)>,
+}
+
+/// `ObservationSchema` in `state.json`.
+#[derive(Serialize, Deserialize)]
+struct SavedSchema {
+    /// (name, unit, group) per feature.
+    features: Vec<(String, String, String)>,
+    history_frames: u32,
+    hash: u64,
+}
+
+impl From<&ObservationSchema> for SavedSchema {
+    fn from(s: &ObservationSchema) -> Self {
+        Self {
+            features: s.features.iter().map(|f| (f.name.clone(), f.unit.clone(), f.group.clone())).collect(),
+            history_frames: s.history_frames,
+            hash: s.hash,
+        }
+    }
+}
+
+impl From<SavedSchema> for ObservationSchema {
+    fn from(s: SavedSchema) -> Self {
+        Self {
+            features: s
+                .features
+                .into_iter()
+                .map(|(name, unit, group)| ObservationFeature { name, unit, group })
+                .collect(),
+            history_frames: s.history_frames,
+            hash: s.hash,
+        }
+    }
+}
+
+impl Trainer {
+    /// Builds every network for observations laid out as `schema`, on
+    /// `devices` (the first is the master), initialised from `config.seed`.
+    pub fn new(config: TrainerConfig, schema: ObservationSchema, devices: &[Device]) -> Self {
+        let shape =
+            ObservationShape { frames: schema.history_frames.max(1) as i64, frame_len: schema.features.len() as i64 };
+        tch::manual_seed(config.seed as i64);
+        let network = &config.network;
+        let actor_critic = Replicated::new(devices, config.ppo.adam, |root| ActorCritic::new(root, shape, network));
+        let classes = config.discriminator_kind.unwrap_or(DiscriminatorKind::Binary).classes();
+        let discriminator = Replicated::new(devices, config.discriminator.adam, |root| {
+            Discriminator::new(&(root / "discriminator"), shape, network, classes)
+        });
+        let bc =
+            Replicated::new(devices, config.bc.adam, |root| GaussianPolicy::new(&(root / "policy"), shape, network));
+        let posterior = (network.latent_codes > 0).then(|| {
+            Replicated::new(devices, config.discriminator.adam, |root| {
+                Posterior::new(&(root / "posterior"), shape, network)
+            })
+        });
+        let normalizer = Normalizer::new(shape.len() as usize);
+        let normalizer_tensors = normalizer.tensors(devices[0]);
+        Self {
+            shuffler: Shuffler::new(config.seed ^ 0x5eed),
+            config,
+            schema,
+            shape,
+            counters: Counters::default(),
+            normalizer,
+            normalizer_tensors,
+            actor_critic,
+            discriminator,
+            bc,
+            posterior,
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.actor_critic.devices()[0]
+    }
+
+    pub fn actor_critic(&self) -> &ActorCritic {
+        self.actor_critic.model()
+    }
+
+    pub fn discriminator(&self) -> &Discriminator {
+        self.discriminator.model()
+    }
+
+    pub fn bc_policy(&self) -> &GaussianPolicy {
+        self.bc.model()
+    }
+
+    pub fn posterior(&self) -> Option<&Posterior> {
+        self.posterior.as_ref().map(|p| p.model())
+    }
+
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.normalizer
+    }
+
+    /// Folds raw observations (row-major, [`ObservationShape::len`] per row)
+    /// into the normaliser.
+    pub fn update_normalizer(&mut self, observations: &[f32]) {
+        self.normalizer.update(observations);
+        self.normalizer_tensors = self.normalizer.tensors(self.device());
+    }
+
+    /// Raw observations → normalised [N, L] on the master device.
+    pub fn normalize(&self, observations: &[f32]) -> Tensor {
+        let rows = (observations.len() / self.shape.len() as usize) as i64;
+        self.normalize_tensor(&Tensor::from_slice(observations).view([rows, self.shape.len()]))
+    }
+
+    /// Raw observations [N, L] → normalised, on the master device.
+    pub fn normalize_tensor(&self, observations: &Tensor) -> Tensor {
+        self.normalizer_tensors.apply(&observations.to_device(self.device()))
+    }
+
+    pub fn ppo_epoch(&mut self, batch: &RolloutBatch) -> PpoStats {
+        ppo_epoch(&mut self.actor_critic, batch, &self.config.ppo, &mut self.shuffler)
+    }
+
+    pub fn discriminator_epoch(&mut self, batch: &PairBatch) -> DiscriminatorStats {
+        discriminator_epoch(&mut self.discriminator, batch, &self.config.discriminator, &mut self.shuffler)
+    }
+
+    pub fn bc_epoch(&mut self, batch: &ExpertBatch) -> BcStats {
+        bc_epoch(&mut self.bc, batch, &self.config.bc, &mut self.shuffler)
+    }
+
+    pub fn schema(&self) -> &ObservationSchema {
+        &self.schema
+    }
+
+    /// The generator's weights for the actors.
+    pub fn policy_weights(&self, version: u64) -> PolicyWeights {
+        self.weights_of(self.actor_critic.variables(), version)
+    }
+
+    /// The BC policy's weights (the baseline, and Cus-GAIL's collision-avoidance expert).
+    pub fn bc_weights(&self, version: u64) -> PolicyWeights {
+        self.weights_of(self.bc.variables(), version)
+    }
+
+    fn weights_of(&self, variables: &std::collections::BTreeMap<String, Tensor>, version: u64) -> PolicyWeights {
+        let prefix = ActorCritic::POLICY_PREFIX;
+        policy_weights(version, variables, prefix, &self.normalizer, self.shape, &self.config.network, &self.schema)
+    }
+
+    /// Writes a checkpoint under `dir` (atomically) and returns its path.
+    pub fn save(&self, dir: &Path) -> Result<PathBuf, CheckpointError> {
+        let mut tensors = self.actor_critic.state("actor_critic.");
+        tensors.extend(self.discriminator.state("discriminator."));
+        tensors.extend(self.bc.state("bc."));
+        let mut adam_steps = vec![
+            ("actor_critic".to_string(), self.actor_critic.optimiser().steps()),
+            ("discriminator".to_string(), self.discriminator.optimiser().steps()),
+            ("bc".to_string(), self.bc.optimiser().steps()),
+        ];
+        if let Some(posterior) = &self.posterior {
+            tensors.extend(posterior.state("posterior."));
+            adam_steps.push(("posterior".to_string(), posterior.optimiser().steps()));
+        }
+        let state = SavedState {
+            config: self.config.clone(),
+            schema: SavedSchema::from(&self.schema),
+            counters: self.counters.clone(),
+            normalizer: self.normalizer.clone(),
+            shuffler: self.shuffler.state,
+            adam_steps,
+        };
+        checkpoint::write(
+            dir,
+            self.counters.iteration,
+            &tensors,
+            &serde_json::to_vec_pretty(&state).expect("serialisable"),
+        )
+    }
+
+    /// Restores the newest good checkpoint under `dir` onto `devices`;
+    /// `None` when there is none.
+    pub fn resume(dir: &Path, devices: &[Device]) -> Result<Option<(Self, PathBuf)>, CheckpointError> {
+        let Some(found) = checkpoint::read_latest(dir)? else { return Ok(None) };
+        let state: SavedState = serde_json::from_slice(&found.state)
+            .map_err(|e| CheckpointError::Corrupt { path: found.path.clone(), reason: format!("state.json: {e}") })?;
+        let mut trainer = Self::new(state.config, state.schema.into(), devices);
+        let steps = |name: &str| state.adam_steps.iter().find(|(n, _)| n == name).map_or(0, |(_, s)| *s);
+        let corrupt = |reason: String| CheckpointError::Corrupt { path: found.path.clone(), reason };
+        trainer.actor_critic.load_state("actor_critic.", steps("actor_critic"), &found.tensors).map_err(corrupt)?;
+        trainer.discriminator.load_state("discriminator.", steps("discriminator"), &found.tensors).map_err(corrupt)?;
+        trainer.bc.load_state("bc.", steps("bc"), &found.tensors).map_err(corrupt)?;
+        if let Some(posterior) = &mut trainer.posterior {
+            posterior.load_state("posterior.", steps("posterior"), &found.tensors).map_err(corrupt)?;
+        }
+        trainer.counters = state.counters;
+        trainer.normalizer = state.normalizer;
+        trainer.normalizer_tensors = trainer.normalizer.tensors(trainer.device());
+        trainer.shuffler = Shuffler::new(state.shuffler);
+        Ok(Some((trainer, found.path)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::discriminator::DiscriminatorKind;
+    use tch::Kind;
+
+    const SHAPE: ObservationShape = ObservationShape { frames: 2, frame_len: 4 };
+
+    fn schema() -> ObservationSchema {
+        crate::export::numbered_schema(SHAPE)
+    }
+
+    fn small_config() -> TrainerConfig {
+        let mut config = TrainerConfig {
+            network: NetworkConfig {
+                hidden: vec![32, 32],
+                value_hidden: vec![32],
+                discriminator_hidden: vec![32],
+                gru_hidden: 8,
+                cil: true,
+                style_conditioning: true,
+                ..Default::default()
+            },
+            discriminator_kind: Some(DiscriminatorKind::DriverClasses),
+            seed: 9,
+            ..Default::default()
+        };
+        config.ppo.minibatch = 16;
+        config.discriminator.minibatch = 16;
+        config.bc.minibatch = 16;
+        config
+    }
+
+    /// A deterministic synthetic expert: the action is a smooth function of
+    /// the observation (what BC should learn), observations are normal.
+    struct Synthetic {
+        observation: Vec<f32>,
+        action: Vec<f32>,
+        n: i64,
+    }
+
+    fn synthetic(n: i64, seed: i64) -> Synthetic {
+        tch::manual_seed(seed);
+        let obs = Tensor::randn([n, SHAPE.len()], tch::kind::FLOAT_CPU);
+        let accel = (obs.select(1, 0) - obs.select(1, 5) * 0.5).tanh() * 2.0;
+        let yaw = obs.select(1, 2).tanh() * 0.3;
+        let action = Tensor::stack(&[accel, yaw], 1);
+        Synthetic {
+            observation: Vec::try_from(&obs.flatten(0, -1)).unwrap(),
+            action: Vec::try_from(&action.flatten(0, -1)).unwrap(),
+            n,
+        }
+    }
+
+    fn ids(values: &[i64]) -> Tensor {
+        Tensor::from_slice(values)
+    }
+
+    fn expert_batch(trainer: &Trainer, data: &Synthetic) -> ExpertBatch {
+        let n = data.n as usize;
+        ExpertBatch {
+            observation: trainer.normalize(&data.observation),
+            action: Tensor::from_slice(&data.action).view([data.n, 2]),
+            style: ids(&(0..n).map(|i| 1 + (i % 3) as i64).collect::<Vec<_>>()),
+            latent: Tensor::zeros([data.n], (Kind::Int64, Device::Cpu)),
+            command: ids(&(0..n).map(|i| (i % 5) as i64).collect::<Vec<_>>()),
+        }
+    }
+
+    /// Generated pairs from a uniformly random policy over the action box.
+    fn random_pairs(trainer: &Trainer, data: &Synthetic, expert: &ExpertBatch) -> PairBatch {
+        let low = Tensor::from_slice(&trainer.config.network.action_low);
+        let high = Tensor::from_slice(&trainer.config.network.action_high);
+        let random = Tensor::rand([data.n, 2], tch::kind::FLOAT_CPU) * (&high - &low) + &low;
+        PairBatch {
+            expert_observation: expert.observation.shallow_clone(),
+            expert_action: expert.action.shallow_clone(),
+            expert_style: expert.style.shallow_clone(),
+            generated_observation: expert.observation.flip([0]),
+            generated_action: random,
+        }
+    }
+
+    fn rollout(expert: &ExpertBatch) -> RolloutBatch {
+        let n = expert.observation.size()[0];
+        RolloutBatch {
+            observation: expert.observation.shallow_clone(),
+            action: &expert.action + 0.1,
+            old_log_prob: Tensor::full([n], -1.0, tch::kind::FLOAT_CPU),
+            advantage: Tensor::randn([n], tch::kind::FLOAT_CPU),
+            returns: Tensor::randn([n], tch::kind::FLOAT_CPU),
+            style: expert.style.shallow_clone(),
+            latent: expert.latent.shallow_clone(),
+            command: expert.command.shallow_clone(),
+        }
+    }
+
+    #[test]
+    fn bc_reduces_action_error_by_a_large_factor() {
+        let data = synthetic(1024, 1);
+        let mut config = small_config();
+        config.network.gru_hidden = 0;
+        config.bc.minibatch = 64;
+        let mut trainer = Trainer::new(config, schema(), &[Device::Cpu]);
+        trainer.update_normalizer(&data.observation);
+        let batch = expert_batch(&trainer, &data);
+        let start = crate::bc::action_rmse(trainer.bc_policy(), &batch);
+        let mut last = trainer.bc_epoch(&batch);
+        for _ in 0..60 {
+            last = trainer.bc_epoch(&batch);
+        }
+        assert!(last.action_rmse * 5.0 < start, "action RMSE {start:.4} → {:.4}", last.action_rmse);
+    }
+
+    #[test]
+    fn discriminator_separates_expert_from_a_random_policy() {
+        let data = synthetic(512, 2);
+        let mut config = small_config();
+        config.discriminator_kind = Some(DiscriminatorKind::Binary);
+        config.discriminator.adam.learning_rate = 3e-3;
+        config.network.discriminator_hidden = vec![64, 64];
+        let mut trainer = Trainer::new(config, schema(), &[Device::Cpu]);
+        trainer.update_normalizer(&data.observation);
+        let expert = expert_batch(&trainer, &data);
+        let pairs = random_pairs(&trainer, &data, &expert);
+        let accuracy: Vec<f64> = (0..30).map(|_| trainer.discriminator_epoch(&pairs).accuracy).collect();
+        let (first, last) = (accuracy[0], accuracy[accuracy.len() - 1]);
+        assert!(first < 0.75 && last > 0.9, "accuracy by epoch: {accuracy:.3?}");
+        assert!(accuracy[10..].iter().sum::<f64>() / 20.0 > accuracy[..10].iter().sum::<f64>() / 10.0);
+    }
+
+    fn train(trainer: &mut Trainer, data: &Synthetic, iterations: usize) {
+        for _ in 0..iterations {
+            trainer.update_normalizer(&data.observation[..(SHAPE.len() as usize * 64)]);
+            let expert = expert_batch(trainer, data);
+            tch::manual_seed(trainer.counters.iteration as i64);
+            let pairs = random_pairs(trainer, data, &expert);
+            trainer.ppo_epoch(&rollout(&expert));
+            trainer.discriminator_epoch(&pairs);
+            trainer.bc_epoch(&expert);
+            trainer.counters.iteration += 1;
+        }
+    }
+
+    fn all_variables(trainer: &Trainer) -> Vec<(String, Vec<f32>)> {
+        let mut out = Vec::new();
+        for (prefix, store) in [
+            ("ac", trainer.actor_critic.state("")),
+            ("d", trainer.discriminator.state("")),
+            ("bc", trainer.bc.state("")),
+        ] {
+            for (name, t) in store {
+                out.push((format!("{prefix}.{name}"), Vec::try_from(&t.flatten(0, -1)).unwrap()));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn resume_continues_bit_identically() {
+        let data = synthetic(64, 3);
+        let mut straight = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        train(&mut straight, &data, 4);
+
+        let dir = tempfile::tempdir().unwrap();
+        let mut first_half = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        train(&mut first_half, &data, 2);
+        let saved = first_half.save(dir.path()).unwrap();
+        drop(first_half);
+        let (mut resumed, path) = Trainer::resume(dir.path(), &[Device::Cpu]).unwrap().unwrap();
+        assert_eq!(path, saved);
+        assert_eq!(resumed.counters.iteration, 2);
+        train(&mut resumed, &data, 2);
+
+        assert_eq!(resumed.counters, straight.counters);
+        assert_eq!(resumed.normalizer, straight.normalizer);
+        let (a, b) = (all_variables(&straight), all_variables(&resumed));
+        assert_eq!(a.len(), b.len());
+        for ((name, x), (_, y)) in a.iter().zip(&b) {
+            assert!(x == y, "{name} differs after resume");
+        }
+    }
+
+    #[test]
+    fn a_cut_short_checkpoint_is_skipped_for_the_previous_good_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut trainer = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        trainer.counters.iteration = 1;
+        let good = trainer.save(dir.path()).unwrap();
+        trainer.counters.iteration = 2;
+        let newer = trainer.save(dir.path()).unwrap();
+        let tensors = newer.join("tensors.ot");
+        let bytes = std::fs::read(&tensors).unwrap();
+        std::fs::write(&tensors, &bytes[..bytes.len() / 2]).unwrap();
+        let (resumed, path) = Trainer::resume(dir.path(), &[Device::Cpu]).unwrap().unwrap();
+        assert_eq!(path, good);
+        assert_eq!(resumed.counters.iteration, 1);
+        assert!(Trainer::resume(&dir.path().join("none"), &[Device::Cpu]).unwrap().is_none());
+    }
+}

@@ -13,6 +13,7 @@ const PROTOS: &[&str] = &[
     "cusgail/v1/replay.proto",
     "cusgail/v1/control.proto",
     "foxglove/scene.proto",
+    "tensorboard/event.proto",
 ];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The main job: generate the default expert data set (10 minutes of the
-# built-in training segment) and print its summary. Local training joins this
-# script when it lands. Sets up first.
+# The main job: local mode on the default experiment (PS-GAIL,
+# experiments/ps-gail.toml) — generates the expert data of the training and
+# test segments if missing, trains with replay, learner and 2 actors on this
+# host, and ends with the evaluation table on the test segment. Sets up
+# first. Extra arguments go to `cusgail local` (e.g. --actors 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-mkdir -p out
-cargo run --release --locked --bin cusgail -- data generate --scenario merge --minutes 10 --seed 1 --out out/merge-expert.mcap
-cargo run --release --locked --bin cusgail -- data info out/merge-expert.mcap
-echo "Open out/merge-expert.mcap in Foxglove (3D panel, topic /foxglove/scene) to watch the traffic."
+cargo build --release --locked --bins --workspace
+exec target/release/cusgail local "$@"

@@ -1,8 +1,10 @@
-//! `cusgail`: the command line of Cusgail — expert data sets, benchmarks
-//! (and, as they land, local mode and the experiment client).
+//! `cusgail`: the command line of Cusgail — local mode, expert data sets,
+//! benchmarks and the experiment client.
 
 mod bench;
 mod data;
+mod exp;
+mod local;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -16,6 +18,10 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train on this host: replay, learner and actors as child processes.
+    Local(local::LocalArgs),
+    /// Control experiments on a running learner.
+    Exp(exp::ExpArgs),
     /// Expert trajectory data sets (MCAP).
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -31,6 +37,8 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result: Result<()> = match cli.command {
+        Command::Local(args) => local::run(args),
+        Command::Exp(args) => exp::run(args),
         Command::Data(command) => data::run(command),
         Command::Bench(command) => bench::run(command),
     };

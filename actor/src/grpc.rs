@@ -1,6 +1,7 @@
 //! The gRPC sink: one client-streaming `Replay/Insert` call per stream.
 
 use crate::{SampleSink, Sent, SinkError};
+use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{
     InsertRequest, InsertResponse, StreamHeader, TrajectoryChunk, insert_request::Item, replay_client::ReplayClient,
 };
@@ -8,26 +9,13 @@ use tokio::runtime::{Handle, RuntimeFlavor};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::metadata::{Ascii, MetadataValue};
-use tonic::service::Interceptor;
+use tonic::Status;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
-use tonic::{Request, Status};
 
 /// Chunks queued for the call before `send` blocks. A few are enough to keep
 /// the connection busy; more would only hide back-pressure from the actor.
 const QUEUED_CHUNKS: usize = 4;
-
-/// Adds `authorization: Bearer <token>` to every request.
-#[derive(Clone)]
-struct Bearer(MetadataValue<Ascii>);
-
-impl Interceptor for Bearer {
-    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
-        request.metadata_mut().insert("authorization", self.0.clone());
-        Ok(request)
-    }
-}
 
 /// The open stream: a background task runs the call and reads chunks from
 /// a bounded channel, so `send` blocks when replay (or the network) does.
@@ -56,14 +44,13 @@ impl GrpcSink {
         if runtime.runtime_flavor() == RuntimeFlavor::CurrentThread {
             return Err(bad("GrpcSink needs a multi-threaded tokio runtime".into()));
         }
-        let bearer =
-            format!("Bearer {token}").parse().map_err(|_| bad("the token is not valid in a gRPC header".into()))?;
+        let bearer = Bearer::new(token).map_err(bad)?;
         let channel = Channel::from_shared(endpoint.to_string()).map_err(|e| bad(e.to_string()))?;
         let channel = runtime
             .block_on(channel.connect())
             .map_err(|source| SinkError::Connect { endpoint: endpoint.to_string(), source })?;
         tracing::debug!(endpoint, "connected to replay");
-        Ok(Self { runtime, client: ReplayClient::with_interceptor(channel, Bearer(bearer)), call: None })
+        Ok(Self { runtime, client: ReplayClient::with_interceptor(channel, bearer), call: None })
     }
 
     /// Ends the call: waits for replay's answer.

@@ -3,8 +3,15 @@
 //! An actor steps its microsimulations, chooses its vehicles' actions with
 //! the learner's latest policy, and streams what they did (observations,
 //! actions, log-probabilities, flags, ids, style, command, policy version) to
-//! replay as `TrajectoryChunk`s. For now this crate is the library for both:
+//! replay as `TrajectoryChunk`s. The binary `cusgail-actor` is [`run`] (that
+//! loop) and [`evaluate`] (the metric tables); the library is:
 //!
+//! - [`env`]: episodes on a data set's expert scenes, PS-GAIL style: N
+//!   recorded vehicles handed to the policy, the rest to expert drivers.
+//! - [`rollout`]: E envs stepped with one batched forward pass, and the
+//!   chunks of their samples with each agent's segment contiguous.
+//! - [`evaluate`]: the micro and macro metrics of a policy per agent count,
+//!   beside the oracle row of the expert data.
 //! - [`policy`]: batched pure-Rust inference of the policy network from the
 //!   learner's `PolicyWeights` ([`Policy`]), and Gaussian action sampling.
 //!
@@ -22,13 +29,20 @@
 //!
 //! What this crate must not do: link libtorch or any other tensor runtime
 //! (policy inference in actors is pure Rust; libtorch belongs to the learner
-//! alone), depend on `cusgail-replay` (actors and replay share only the wire
-//! contract in `cusgail-proto`), or interpret observations: it sends what it
-//! is given.
+//! alone), depend on `cusgail-replay` or the learner (actors share only the
+//! wire contract in `cusgail-proto` with them), serve anything (actors are
+//! clients), or interpret observations beyond the indicator flags a terminal
+//! step sets: it sends what the simulation observed.
 
+pub mod env;
+pub mod evaluate;
 mod grpc;
 pub mod policy;
+pub mod rollout;
+pub mod run;
 mod shm;
+#[cfg(test)]
+mod testing;
 
 pub use grpc::GrpcSink;
 pub use policy::{Policy, PolicyError, PolicyInput, PolicyOutput, Scratch};

@@ -832,7 +832,13 @@ mod tests {
         tensors.push(random("heads.mean.weight", &[k, a, width]));
         tensors.push(random("heads.mean.bias", &[k, a]));
         tensors.push(random("heads.log_std", &[k, a]));
-        PolicyWeights { version: 7, architecture: Some(arch.clone()), schema: Some(schema(arch)), tensors }
+        PolicyWeights {
+            version: 7,
+            architecture: Some(arch.clone()),
+            schema: Some(schema(arch)),
+            tensors,
+            ..PolicyWeights::default()
+        }
     }
 
     /// The forward pass as weights.proto writes it, one sample at a time in
@@ -996,6 +1002,7 @@ mod tests {
                 tensor("heads.mean.bias", &[2, 2], &[0.0, 0.0, 0.5, -0.5]),
                 tensor("heads.log_std", &[2, 2], &[-1.0, -2.0, 0.1, 0.2]),
             ],
+            ..PolicyWeights::default()
         };
         let policy = Policy::from_weights(&weights).unwrap();
         assert_eq!(policy.version(), 3);

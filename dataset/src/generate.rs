@@ -1,7 +1,7 @@
 //! Recording the built-in expert drivers into a data set.
 
 use crate::scene::{VehicleBox, road_update, traffic_update};
-use crate::write::DatasetWriter;
+use crate::write::{Channels, McapWriter};
 use crate::{DatasetError, FORMAT_VERSION};
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::driver::{Manoeuvre, Style};
@@ -208,7 +208,8 @@ pub fn generate(
     }
 
     // Pass 3: write the file in time order.
-    let mut writer = DatasetWriter::create(out)?;
+    let mut writer = McapWriter::create(out)?;
+    let channels = Channels::add(&mut writer)?;
     let info = pb::DatasetInfo {
         format_version: FORMAT_VERSION,
         scenario_name: scenario.name.clone(),
@@ -227,9 +228,9 @@ pub fn generate(
             hash: schema_hash(),
         }),
     };
-    writer.write(writer.channels.dataset, start, &info)?;
+    writer.write(channels.dataset, start, &info)?;
     if options.scene {
-        writer.write(writer.channels.scene, start, &road_update(&road, start))?;
+        writer.write(channels.scene, start, &road_update(&road, start))?;
     }
     let mut closing: Vec<&Labels> = labels.iter().flatten().collect();
     closing.sort_by(|a, b| a.info.departed_at.total_cmp(&b.info.departed_at).then(a.info.id.cmp(&b.info.id)));
@@ -238,7 +239,7 @@ pub fn generate(
     for f in 0..frames {
         let time = start + (f + 1) as f64 * DT;
         let frame_rows = &rows[frame_starts[f]..frame_starts[f + 1]];
-        writer.write(writer.channels.frames, time, &frame_message(f as u64, time, frame_rows))?;
+        writer.write(channels.frames, time, &frame_message(f as u64, time, frame_rows))?;
         if options.scene {
             let boxes = frame_rows.iter().map(|r| {
                 let l = labels[r.vehicle as usize].as_ref().expect("every recorded vehicle has labels");
@@ -250,13 +251,14 @@ pub fn generate(
                     width: l.info.width as f64,
                     style: l.style,
                     wrong_way: l.wrong_way,
+                    controlled: false,
                 }
             });
-            writer.write(writer.channels.scene, time, &traffic_update(&road, time, boxes))?;
+            writer.write(channels.scene, time, &traffic_update(&road, time, boxes))?;
         }
         while next_closing < closing.len() && closing[next_closing].info.departed_at <= time + 1e-9 {
             let l = closing[next_closing];
-            writer.write(writer.channels.vehicles, l.info.departed_at, &l.info)?;
+            writer.write(channels.vehicles, l.info.departed_at, &l.info)?;
             next_closing += 1;
         }
         if f % 200 == 0 || f + 1 == frames {
@@ -264,7 +266,7 @@ pub fn generate(
         }
     }
     for l in &closing[next_closing..] {
-        writer.write(writer.channels.vehicles, l.info.departed_at, &l.info)?;
+        writer.write(channels.vehicles, l.info.departed_at, &l.info)?;
     }
     writer.finish()?;
     let bytes = std::fs::metadata(out).map_err(|e| DatasetError::io(out, e))?.len();

@@ -13,7 +13,8 @@
 //! [`generate()`] records the built-in expert drivers on a scenario;
 //! [`read()`] loads and checks a file; [`Summary`] describes one;
 //! [`expert_samples()`] turns one into (observation, action, style, command)
-//! samples by observing every recorded scene.
+//! samples by observing every recorded scene; [`SceneRecorder`] writes the
+//! Foxglove scene alone, for recordings of simulated traffic.
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
@@ -26,7 +27,8 @@ mod write;
 
 pub use generate::{GenerateOptions, generate};
 pub use read::{Dataset, read};
-pub use samples::{ACTION_WIDTH, expert_samples, stream_header};
+pub use samples::{ACTION_WIDTH, expert_samples, recorded_vehicle, stream_header};
+pub use scene::{SceneRecorder, VehicleBox};
 pub use summary::{Distribution, Summary};
 
 /// MCAP topics of a data set.

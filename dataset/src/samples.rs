@@ -49,6 +49,12 @@ pub fn expert_samples(
     let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
         .map_err(|e| bad(e.to_string()))?;
     let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
+    // A track's last frame is the one before it departs, which is a step
+    // before its recorded departure time (or the recording's last frame).
+    let mut last_frame: HashMap<u32, usize> = HashMap::new();
+    for (f, frame) in data.frames.iter().enumerate() {
+        last_frame.extend(frame.vehicle_id.iter().map(|&id| (id, f)));
+    }
     let mut sim = Simulation::new(&scenario, 0);
     let mut last_action: HashMap<u32, (f64, f64)> = HashMap::new();
     let mut histories: HashMap<u32, History> = HashMap::new();
@@ -57,38 +63,21 @@ pub fn expert_samples(
     let mut stacked = vec![0.0f32; width];
     let mut chunks = Vec::new();
     let mut chunk = pb::TrajectoryChunk::default();
-    let dt = data.info.dt;
-    for frame in &data.frames {
+    for (f, frame) in data.frames.iter().enumerate() {
         let mut recorded = Vec::with_capacity(frame.vehicle_id.len());
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
             let label = labels
                 .get(&id)
                 .ok_or_else(|| bad(format!("frame {}: vehicle {id} has no /cusgail/vehicles record", frame.index)))?;
-            let (acceleration, yaw_rate) = last_action.get(&id).copied().unwrap_or((0.0, 0.0));
-            let style = Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal);
-            recorded.push(RecordedVehicle {
-                id,
-                style,
-                length: label.length as f64,
-                width: label.width as f64,
-                wrong_way: frame.heading_to_lane[k].cos() < 0.0,
-                lane: usize::try_from(frame.lane[k]).ok().filter(|&l| l < scenario.road.lanes.len()),
-                motion: Motion {
-                    s: frame.s[k],
-                    d: frame.d[k] as f64,
-                    heading: frame.heading_to_lane[k] as f64,
-                    speed: frame.speed[k] as f64,
-                    acceleration,
-                    yaw_rate,
-                },
-            });
+            let last_action = last_action.get(&id).copied().unwrap_or((0.0, 0.0));
+            recorded.push(recorded_vehicle(frame, k, label, last_action, scenario.road.lanes.len()));
         }
         sim.replace_vehicles(frame.time, recorded);
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
             let label = labels[&id];
-            let last = label.departed_at - frame.time < 0.5 * dt;
+            let last = last_frame[&id] == f;
             let reason = pb::DepartureReason::try_from(label.departure).unwrap_or(pb::DepartureReason::Unspecified);
             let terminal = Terminal {
                 collision: last && reason == pb::DepartureReason::Collision,
@@ -124,6 +113,37 @@ pub fn expert_samples(
     Ok(chunks)
 }
 
+/// Vehicle `k` of a recorded frame as [`Simulation::replace_vehicles`] takes
+/// it: `label` is its `/cusgail/vehicles` record, `last_action` the
+/// (acceleration, yaw rate) of its previous frame (zero in its first) and
+/// `lanes` the scenario's lane count. Expert samples and episode starts both
+/// build scenes with it, so they see the same vehicles.
+pub fn recorded_vehicle(
+    frame: &pb::Frame,
+    k: usize,
+    label: &pb::VehicleInfo,
+    (acceleration, yaw_rate): (f64, f64),
+    lanes: usize,
+) -> RecordedVehicle {
+    RecordedVehicle {
+        id: frame.vehicle_id[k],
+        style: Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal),
+        length: label.length as f64,
+        width: label.width as f64,
+        wrong_way: frame.heading_to_lane[k].cos() < 0.0,
+        lane: usize::try_from(frame.lane[k]).ok().filter(|&l| l < lanes),
+        exit_lane: usize::try_from(label.exit_lane).ok().filter(|&l| l < lanes),
+        motion: Motion {
+            s: frame.s[k],
+            d: frame.d[k] as f64,
+            heading: frame.heading_to_lane[k] as f64,
+            speed: frame.speed[k] as f64,
+            acceleration,
+            yaw_rate,
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,7 +172,12 @@ mod tests {
         assert!(chunks.iter().flat_map(|c| &c.style).all(|s| (1..=3).contains(s)));
         let commands: std::collections::BTreeSet<u32> = chunks.iter().flat_map(|c| c.command.iter().copied()).collect();
         assert!(commands.len() >= 3, "main, diverge, merge or signal approach all appear: {commands:?}");
-        assert!(chunks.iter().flat_map(|c| &c.truncated).any(|&t| t), "tracks end");
+        // Every track ends exactly once, in its last frame: done for a collision
+        // or leaving the road, truncated otherwise.
+        let ends = chunks.iter().flat_map(|c| c.done.iter().zip(&c.truncated)).filter(|(d, t)| **d || **t).count();
+        let tracks: std::collections::BTreeSet<u32> = data.frames.iter().flat_map(|f| f.vehicle_id.clone()).collect();
+        assert_eq!(ends, tracks.len());
+        assert!(chunks.iter().flat_map(|c| c.done.iter().zip(&c.truncated)).all(|(d, t)| !(*d && *t)));
         assert_eq!(stream_header(history, "expert").schema.unwrap().history_frames, 3);
     }
 }

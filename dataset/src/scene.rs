@@ -1,6 +1,7 @@
 //! Foxglove 3D scene of a recording: the road drawn once, then one entity
 //! holding every vehicle (and signal head) per frame, replaced each frame, so
-//! departed vehicles vanish without deletions.
+//! departed vehicles vanish without deletions. Data sets carry it on
+//! [`topics::SCENE`]; [`SceneRecorder`] writes it alone (evaluation rollouts).
 
 use cusgail_proto::foxglove::{
     Color, CubePrimitive, KeyValuePair, LinePrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate,
@@ -9,6 +10,10 @@ use cusgail_proto::foxglove::{
 use cusgail_proto::prost_types::{Duration, Timestamp};
 use cusgail_sim::driver::Style;
 use cusgail_sim::road::{LaneKind, LineColour, LineStyle, Road, SignalState};
+use std::path::Path;
+
+use crate::write::McapWriter;
+use crate::{DatasetError, topics};
 
 /// Frame of reference of every entity.
 pub const FRAME_ID: &str = "road";
@@ -114,7 +119,10 @@ pub fn road_update(road: &Road, time: f64) -> SceneUpdate {
     }
 }
 
-fn style_colour(style: Style, wrong_way: bool) -> Option<Color> {
+fn style_colour(style: Style, wrong_way: bool, controlled: bool) -> Option<Color> {
+    if controlled {
+        return rgba(1.0, 0.85, 0.0, 1.0);
+    }
     if wrong_way {
         return rgba(0.9, 0.1, 0.9, 1.0);
     }
@@ -134,16 +142,19 @@ pub struct VehicleBox {
     pub width: f64,
     pub style: Style,
     pub wrong_way: bool,
+    /// Driven by a policy.
+    pub controlled: bool,
 }
 
 /// Every vehicle as a box coloured by style (green conservative, blue
-/// normal, red aggressive, magenta wrong-way), and signal heads by aspect.
+/// normal, red aggressive, magenta wrong-way, yellow policy-controlled), and
+/// signal heads by aspect.
 pub fn traffic_update(road: &Road, time: f64, vehicles: impl Iterator<Item = VehicleBox>) -> SceneUpdate {
     let mut cubes: Vec<CubePrimitive> = vehicles
         .map(|v| CubePrimitive {
             pose: Some(Pose { position: Some(Vector3 { x: v.x, y: v.y, z: 0.75 }), orientation: yaw(v.heading) }),
             size: Some(Vector3 { x: v.length, y: v.width, z: 1.5 }),
-            color: style_colour(v.style, v.wrong_way),
+            color: style_colour(v.style, v.wrong_way, v.controlled),
         })
         .collect();
     for signal in &road.signals {
@@ -175,5 +186,38 @@ pub fn traffic_update(road: &Road, time: f64, vehicles: impl Iterator<Item = Veh
             lines: vec![],
             texts: vec![],
         }],
+    }
+}
+
+/// An MCAP file holding only the scene, on [`topics::SCENE`], written
+/// atomically like a data set: the road once, then the traffic frame by frame.
+pub struct SceneRecorder {
+    writer: McapWriter,
+    channel: u16,
+}
+
+impl SceneRecorder {
+    /// Starts a recording at `path` (in place only once [`Self::finish`]ed)
+    /// with `road` drawn at `time` (s).
+    pub fn create(path: &Path, road: &Road, time: f64) -> Result<Self, DatasetError> {
+        let mut writer = McapWriter::create(path)?;
+        let channel = writer.channel(topics::SCENE, "foxglove.SceneUpdate")?;
+        writer.write(channel, time, &road_update(road, time))?;
+        Ok(Self { writer, channel })
+    }
+
+    /// Records one frame of traffic on `road` at `time` (s).
+    pub fn frame(
+        &mut self,
+        road: &Road,
+        time: f64,
+        vehicles: impl Iterator<Item = VehicleBox>,
+    ) -> Result<(), DatasetError> {
+        self.writer.write(self.channel, time, &traffic_update(road, time, vehicles))
+    }
+
+    /// Completes the file and moves it into place.
+    pub fn finish(self) -> Result<(), DatasetError> {
+        self.writer.finish()
     }
 }

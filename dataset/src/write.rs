@@ -1,4 +1,4 @@
-//! Atomic MCAP writing with the data-set channels.
+//! Atomic MCAP writing: data sets with their channels, and scene recordings.
 
 use crate::{DatasetError, topics};
 use cusgail_proto::DESCRIPTORS;
@@ -15,18 +15,29 @@ pub(crate) struct Channels {
     pub scene: u16,
 }
 
+impl Channels {
+    /// Adds the data-set channels to `writer`.
+    pub fn add(writer: &mut McapWriter) -> Result<Self, DatasetError> {
+        Ok(Self {
+            dataset: writer.channel(topics::DATASET, "cusgail.v1.DatasetInfo")?,
+            frames: writer.channel(topics::FRAMES, "cusgail.v1.Frame")?,
+            vehicles: writer.channel(topics::VEHICLES, "cusgail.v1.VehicleInfo")?,
+            scene: writer.channel(topics::SCENE, "foxglove.SceneUpdate")?,
+        })
+    }
+}
+
 /// Writes into `<dest>.tmp` and renames onto `dest` only in [`Self::finish`];
 /// dropped unfinished, it removes the temporary file.
-pub(crate) struct DatasetWriter {
+pub(crate) struct McapWriter {
     writer: Option<mcap::Writer<BufWriter<File>>>,
     temporary: PathBuf,
     destination: PathBuf,
-    pub channels: Channels,
     sequence: u32,
     buffer: Vec<u8>,
 }
 
-impl DatasetWriter {
+impl McapWriter {
     pub fn create(destination: &Path) -> Result<Self, DatasetError> {
         let mut name =
             destination.file_name().ok_or_else(|| DatasetError::io(destination, "is not a file path"))?.to_owned();
@@ -40,29 +51,25 @@ impl DatasetWriter {
             .compression_threads(0)
             .profile("cusgail")
             .library(concat!("cusgail-dataset ", env!("CARGO_PKG_VERSION")));
-        let mut writer = options.create(BufWriter::new(file)).map_err(|e| DatasetError::io(&temporary, e))?;
-        let no_metadata = BTreeMap::new();
-        let mut channel = |topic: &str, message: &str| -> Result<u16, mcap::McapError> {
-            let schema = writer.add_schema(message, "protobuf", DESCRIPTORS)?;
-            writer.add_channel(schema, topic, "protobuf", &no_metadata)
-        };
-        let channels = (|| {
-            Ok::<_, mcap::McapError>(Channels {
-                dataset: channel(topics::DATASET, "cusgail.v1.DatasetInfo")?,
-                frames: channel(topics::FRAMES, "cusgail.v1.Frame")?,
-                vehicles: channel(topics::VEHICLES, "cusgail.v1.VehicleInfo")?,
-                scene: channel(topics::SCENE, "foxglove.SceneUpdate")?,
-            })
-        })()
-        .map_err(|e| DatasetError::io(&temporary, e))?;
+        let writer = options.create(BufWriter::new(file)).map_err(|e| DatasetError::io(&temporary, e))?;
         Ok(Self {
             writer: Some(writer),
             temporary,
             destination: destination.to_path_buf(),
-            channels,
             sequence: 0,
             buffer: Vec::new(),
         })
+    }
+
+    /// Adds a protobuf channel on `topic` carrying `message` (a full name in
+    /// [`DESCRIPTORS`]), with the whole descriptor set as its schema.
+    pub fn channel(&mut self, topic: &str, message: &str) -> Result<u16, DatasetError> {
+        let writer = self.writer.as_mut().expect("writer is open until finish");
+        let schema =
+            writer.add_schema(message, "protobuf", DESCRIPTORS).map_err(|e| DatasetError::io(&self.temporary, e))?;
+        writer
+            .add_channel(schema, topic, "protobuf", &BTreeMap::new())
+            .map_err(|e| DatasetError::io(&self.temporary, e))
     }
 
     /// Writes one message stamped with simulation time `time` (s).
@@ -92,7 +99,7 @@ impl DatasetWriter {
     }
 }
 
-impl Drop for DatasetWriter {
+impl Drop for McapWriter {
     fn drop(&mut self) {
         if let Some(writer) = self.writer.take() {
             // Unfinished: never leave a partial file behind (the destination is untouched).

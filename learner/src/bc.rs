@@ -54,9 +54,12 @@ pub struct BcStats {
     pub minibatches: usize,
 }
 
-/// One epoch of maximum-likelihood steps over `batch`.
-pub fn bc_epoch(
-    policy: &mut Replicated<GaussianPolicy>,
+/// One epoch of maximum-likelihood steps over `batch`, on the policy that
+/// `policy_of` picks out of the replicated model (the BC policy itself, or
+/// the generator when GAIL starts from the BC solution).
+pub fn bc_epoch<M: Send>(
+    model: &mut Replicated<M>,
+    policy_of: fn(&M) -> &GaussianPolicy,
     batch: &ExpertBatch,
     config: &BcConfig,
     shuffler: &mut Shuffler,
@@ -66,15 +69,15 @@ pub fn bc_epoch(
     let mut stats = BcStats::default();
     for start in (0..n).step_by(config.minibatch) {
         let minibatch = batch.select_rows(&order.narrow(0, start, (n - start).min(config.minibatch as i64)));
-        let report = policy.step(&minibatch, |policy, shard| {
-            let distribution = policy.forward(&input(shard));
+        let report = model.step(&minibatch, |model, shard| {
+            let distribution = policy_of(model).forward(&input(shard));
             (bc_negative_log_likelihood(&distribution, &shard.action), ())
         });
         stats.negative_log_likelihood += report.loss;
         stats.minibatches += 1;
     }
     stats.negative_log_likelihood /= stats.minibatches.max(1) as f64;
-    stats.action_rmse = action_rmse(policy.model(), batch);
+    stats.action_rmse = action_rmse(policy_of(model.model()), batch);
     stats
 }
 

@@ -49,6 +49,8 @@ pub fn policy_weights(
         }),
         schema: Some(schema.clone()),
         tensors,
+        controlled_agents: 1,
+        experiment: String::new(),
     }
 }
 

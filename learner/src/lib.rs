@@ -10,6 +10,10 @@
 //!   clipping; [`normalizer`]: running observation statistics.
 //! - [`trainer`]: the learner's whole state, its weights export
 //!   ([`export`]) and checkpoints ([`checkpoint`]).
+//! - [`experiment`]: the TOML experiment config; [`run`]: the training loop
+//!   of one experiment; [`service`]: the `Weights` and `Control` gRPC
+//!   services; [`replay`]: the client of replay; [`evaluation`]: the
+//!   evaluation table on the test segment; [`tensorboard`]: event files.
 //!
 //! What this crate must not do: define wire formats (the weights manifest
 //! is `cusgail_proto`'s `PolicyWeights`), or reach into the actors: they get
@@ -19,6 +23,8 @@ pub mod bc;
 pub mod bench;
 pub mod checkpoint;
 pub mod discriminator;
+pub mod evaluation;
+pub mod experiment;
 pub mod export;
 pub mod losses;
 pub mod nets;
@@ -26,5 +32,9 @@ pub mod normalizer;
 pub mod optim;
 pub mod parallel;
 pub mod ppo;
+pub mod replay;
+pub mod run;
+pub mod service;
 pub mod shuffle;
+pub mod tensorboard;
 pub mod trainer;

@@ -11,8 +11,9 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
+/// `[*.adam]` in an experiment config; keys left out take [`Default`]'s values.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct AdamConfig {
     pub learning_rate: f64,
     pub beta1: f64,
@@ -20,6 +21,12 @@ pub struct AdamConfig {
     pub epsilon: f64,
     /// Gradients are scaled down to this global L2 norm (0: no clipping).
     pub max_grad_norm: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self::with_learning_rate(3e-4)
+    }
 }
 
 impl AdamConfig {

@@ -168,3 +168,67 @@ pub fn ppo_epoch(
     }
     stats
 }
+
+/// GAE over a batch of rollout samples as replay serves them: rows of many
+/// agents, each agent's steps in order. Rows are grouped by (actor, episode,
+/// agent); a group whose last row is not terminal is bootstrapped with that
+/// row's value (its successor is in a later batch, or was cut at the
+/// horizon). Returns (advantages, returns), one per row.
+pub fn advantages_by_agent(
+    samples: &cusgail_proto::cusgail::v1::TrajectoryChunk,
+    rewards: &[f32],
+    values: &[f32],
+    discount: crate::losses::Discount,
+) -> (Vec<f32>, Vec<f32>) {
+    let n = samples.samples as usize;
+    let mut groups: std::collections::HashMap<(u32, u64, u32), Vec<usize>> = std::collections::HashMap::new();
+    for row in 0..n {
+        groups.entry((samples.actor_id[row], samples.episode_id[row], samples.agent_id[row])).or_default().push(row);
+    }
+    let (mut advantages, mut returns) = (vec![0.0; n], vec![0.0; n]);
+    let (mut r, mut v, mut d, mut a, mut ret) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for rows in groups.values() {
+        r.clear();
+        v.clear();
+        d.clear();
+        r.extend(rows.iter().map(|&i| rewards[i]));
+        v.extend(rows.iter().map(|&i| values[i]));
+        d.extend(rows.iter().map(|&i| samples.done[i]));
+        a.resize(rows.len(), 0.0);
+        ret.resize(rows.len(), 0.0);
+        let bootstrap = *v.last().unwrap();
+        crate::losses::generalised_advantage_estimation(&r, &v, &d, bootstrap, discount, &mut a, &mut ret);
+        for (k, &i) in rows.iter().enumerate() {
+            advantages[i] = a[k];
+            returns[i] = ret[k];
+        }
+    }
+    (advantages, returns)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::losses::Discount;
+    use cusgail_proto::cusgail::v1::TrajectoryChunk;
+
+    #[test]
+    fn advantages_follow_each_agent_separately() {
+        // Two agents interleaved; agent 1 ends terminal, agent 2 is bootstrapped.
+        let samples = TrajectoryChunk {
+            samples: 4,
+            done: vec![false, false, true, false],
+            agent_id: vec![1, 2, 1, 2],
+            episode_id: vec![5, 5, 5, 5],
+            actor_id: vec![0; 4],
+            ..Default::default()
+        };
+        let discount = Discount { gamma: 0.5, lambda: 1.0 };
+        let (a, r) = advantages_by_agent(&samples, &[1.0, 2.0, 1.0, 2.0], &[0.0, 1.0, 0.0, 1.0], discount);
+        // Agent 1: Â_1 = 1 (terminal); Â_0 = 1 + 0.5·0 − 0 + 0.5·1 = 1.5.
+        assert_eq!((a[0], a[2]), (1.5, 1.0));
+        // Agent 2: bootstrap V = 1: Â_1 = 2 + 0.5 − 1 = 1.5; Â_0 = 2 + 0.5 − 1 + 0.5·1.5 = 2.25.
+        assert_eq!((a[1], a[3]), (2.25, 1.5));
+        assert_eq!(r[1], 3.25);
+    }
+}

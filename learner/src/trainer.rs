@@ -198,8 +198,15 @@ impl Trainer {
         discriminator_epoch(&mut self.discriminator, batch, &self.config.discriminator, &mut self.shuffler)
     }
 
+    /// BC on the BC policy.
     pub fn bc_epoch(&mut self, batch: &ExpertBatch) -> BcStats {
-        bc_epoch(&mut self.bc, batch, &self.config.bc, &mut self.shuffler)
+        bc_epoch(&mut self.bc, |policy| policy, batch, &self.config.bc, &mut self.shuffler)
+    }
+
+    /// BC on the generator: adversarial training then starts from the BC
+    /// solution instead of a random policy.
+    pub fn warm_start_epoch(&mut self, batch: &ExpertBatch) -> BcStats {
+        bc_epoch(&mut self.actor_critic, |ac| &ac.policy, batch, &self.config.bc, &mut self.shuffler)
     }
 
     pub fn schema(&self) -> &ObservationSchema {

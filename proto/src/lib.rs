@@ -27,6 +27,13 @@ pub mod foxglove {
     include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
 }
 
+/// The subset of TensorFlow's `Event` and `Summary` that TensorBoard event
+/// files hold: the learner's scalars.
+pub mod tensorboard {
+    include!(concat!(env!("OUT_DIR"), "/tensorboard.rs"));
+}
+
+pub mod auth;
 pub mod shm;
 
 pub use prost;
@@ -57,6 +64,7 @@ mod tests {
             "cusgail.v1.PolicyWeights",
             "cusgail.v1.StartExperimentRequest",
             "foxglove.SceneUpdate",
+            "tensorboard.Event",
         ] {
             assert!(names.iter().any(|n| n == wanted), "{wanted} missing from {names:?}");
         }

@@ -9,7 +9,6 @@
 //! stores and serves samples: it checks their schema, shapes and values, and
 //! never interprets observations beyond that.
 
-pub mod auth;
 pub mod checkpoint;
 pub mod config;
 pub mod rate_limiter;

@@ -11,8 +11,8 @@
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use cusgail_proto::auth::{BearerToken, load_token};
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
-use cusgail_replay::auth::{BearerToken, load_token};
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
 use cusgail_replay::service::{ReplayService, State};
@@ -88,7 +88,7 @@ async fn serve(args: Args) -> Result<()> {
     if let Some(dir) = args.checkpoint_dir {
         config.checkpoint_dir = Some(dir);
     }
-    let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref()))?;
+    let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref())).map_err(anyhow::Error::msg)?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
         let (restored, bad) = checkpoint::latest(dir);

@@ -17,6 +17,13 @@
 //! and, with the lists, its place in its own lane's list. Each derived value
 //! is exactly what the direct computation gives, so caching changes no bit.
 //!
+//! Policy-controlled vehicles ([`Simulation::set_controlled`]) take the
+//! actions given to [`Simulation::step_with`] instead of their driver's: no
+//! decisions of their own, their lane is wherever their centre is, and they
+//! depart (collision, off-road, end, exit) like any other vehicle, which
+//! [`Departure::vehicle`]'s `controlled` flag tells. Everyone else reacts to
+//! them as to any vehicle (they lead, follow and block as their boxes do).
+//!
 //! Determinism: all randomness comes from [`Rng`] streams seeded from the run
 //! seed; iteration orders are fixed, so a seed gives a bit-identical run.
 
@@ -66,6 +73,8 @@ pub struct Vehicle {
     /// The exit lane this vehicle is routed to, if it leaves by a ramp.
     pub exit_lane: Option<usize>,
     pub wrong_way: bool,
+    /// Driven by the actions given to [`Simulation::step_with`], not by its driver.
+    pub controlled: bool,
     pub entered_at: f64,
     pub events: BehaviourEvents,
     /// The vehicle being overtaken and since when, until this one is back
@@ -99,6 +108,8 @@ pub struct RecordedVehicle {
     pub width: f64,
     pub wrong_way: bool,
     pub lane: Option<usize>,
+    /// The exit lane it is routed to, if known: its driver heads there.
+    pub exit_lane: Option<usize>,
     pub motion: Motion,
 }
 
@@ -316,7 +327,10 @@ impl Simulation {
     /// Replaces every vehicle by recorded ones at `time`, so that
     /// [`crate::observation::observe`] sees a recorded scene exactly as it
     /// would see a simulated one (expert samples, episode starts). Drivers of
-    /// recorded vehicles get their style's central parameters.
+    /// recorded vehicles get their style's central parameters. Arrivals start
+    /// afresh from `time` (an episode starting late in a recording must not
+    /// find every arrival since time 0 queued at the entries), and new
+    /// vehicles get ids above the recorded ones.
     pub fn replace_vehicles(&mut self, time: f64, recorded: impl IntoIterator<Item = RecordedVehicle>) {
         self.time = time;
         self.vehicles.clear();
@@ -334,8 +348,9 @@ impl Simulation {
                 lane: r.lane,
                 target_lane: None,
                 manoeuvre: if wrong_way { Manoeuvre::WrongWay } else { Manoeuvre::LaneKeeping },
-                exit_lane: None,
+                exit_lane: r.exit_lane,
                 wrong_way,
+                controlled: false,
                 entered_at: time,
                 events: BehaviourEvents::default(),
                 overtaking: None,
@@ -347,8 +362,29 @@ impl Simulation {
         }
         self.departing.clear();
         self.departing.resize(self.vehicles.len(), None);
+        for entry in &mut self.entries {
+            entry.queued = 0;
+            entry.pending = None;
+            entry.next_arrival =
+                if entry.rate > 0.0 { time + entry.rng.exponential(entry.rate) } else { f64::INFINITY };
+        }
+        let above_recorded = self.vehicles.iter().map(|v| v.id + 1).max().unwrap_or(1);
+        self.next_id = self.next_id.max(above_recorded);
         self.rebuild_occupancy();
         self.find_leaders();
+    }
+
+    /// Hands the vehicle at `index` in [`Self::vehicles`] to an external
+    /// policy (`true`) or back to its driver (`false`). A lane change its
+    /// driver had begun is dropped either way: a controlled vehicle's lane is
+    /// wherever its centre is, and a driver taking over starts from there.
+    pub fn set_controlled(&mut self, index: usize, controlled: bool) {
+        let v = &mut self.vehicles[index];
+        v.controlled = controlled;
+        v.target_lane = None;
+        v.overtaking = None;
+        v.change_label = Manoeuvre::LaneKeeping;
+        v.changing_right = false;
     }
 
     /// Vehicles that departed since the last call.
@@ -356,12 +392,29 @@ impl Simulation {
         self.departures.drain(..)
     }
 
-    /// Advances the simulation by [`DT`].
+    /// Advances the simulation by [`DT`], every vehicle driven by its driver
+    /// (controlled ones coast: see [`Self::step_with`]).
     pub fn step(&mut self) {
+        self.step_with(&[]);
+    }
+
+    /// Advances the simulation by [`DT`], the controlled vehicles at the given
+    /// indices in [`Self::vehicles`] taking the given actions (clamped by
+    /// [`Motion::advance`]'s bounds); a controlled vehicle given none takes
+    /// the zero action. Indices are those before the step: departures and
+    /// arrivals renumber vehicles.
+    ///
+    /// # Panics
+    /// If an index is out of range or its vehicle is not controlled.
+    pub fn step_with(&mut self, actions: &[(usize, Action)]) {
         self.decisions.clear();
         for i in 0..self.vehicles.len() {
             let decision = self.decide(i);
             self.decisions.push(decision);
+        }
+        for &(i, action) in actions {
+            assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
+            self.decisions[i].action = action;
         }
         self.departing.clear();
         self.departing.resize(self.vehicles.len(), None);
@@ -394,8 +447,13 @@ impl Simulation {
         self.find_leaders();
     }
 
+    /// What the driver of vehicle `i` does this step; a controlled vehicle
+    /// has no driver, and waits for its action.
     fn decide(&self, i: usize) -> Decision {
         let v = &self.vehicles[i];
+        if v.controlled {
+            return Decision { action: Action::default(), lane_change: None };
+        }
         let desired_speed = self.desired_speed(i);
         let acceleration = self.car_following(i, desired_speed);
         let decides_now = v.target_lane.is_none()
@@ -1086,6 +1144,7 @@ fn sample_vehicle(demand: &Demand, entry: &mut EntryState, id: VehicleId, time: 
         manoeuvre: Manoeuvre::LaneKeeping,
         exit_lane,
         wrong_way: rare.has(RareBehaviours::WRONG_WAY),
+        controlled: false,
         entered_at: time,
         events: BehaviourEvents::default(),
         overtaking: None,
@@ -1139,6 +1198,124 @@ mod tests {
         assert!(count(&offramp, DepartureReason::TookExit) > 10, "the off-ramp is used");
     }
 
+    /// A normal-style car of `id` at (s, d) in `lane` of the merge segment at `speed`.
+    fn car(id: VehicleId, s: f64, d: f64, lane: usize, speed: f64) -> RecordedVehicle {
+        RecordedVehicle {
+            id,
+            style: Style::Normal,
+            length: 4.5,
+            width: 1.8,
+            wrong_way: false,
+            lane: Some(lane),
+            exit_lane: None,
+            motion: Motion { s, d, speed, ..Motion::default() },
+        }
+    }
+
+    /// The merge segment holding only `cars` at time 0 (arrivals enter far behind them).
+    fn scene(cars: Vec<RecordedVehicle>) -> Simulation {
+        let mut sim = Simulation::new(&Scenario::load("merge").unwrap(), 1);
+        sim.replace_vehicles(0.0, cars);
+        sim
+    }
+
+    /// Steps with `action` for the controlled vehicle `id` while it is on the
+    /// road, up to `steps` times; returns the departures.
+    fn drive(sim: &mut Simulation, id: VehicleId, action: Action, steps: usize) -> Vec<Departure> {
+        let mut departures = Vec::new();
+        for _ in 0..steps {
+            let Some(index) = sim.vehicles().iter().position(|v| v.id == id) else { break };
+            sim.step_with(&[(index, action)]);
+            departures.extend(sim.drain_departures());
+        }
+        departures
+    }
+
+    // Lanes of the merge segment (right to left): shoulder, ramp, main_0, main_1, main_2.
+    const MAIN_1: usize = 3;
+    const MAIN_2: usize = 4;
+
+    #[test]
+    fn a_controlled_vehicle_moves_as_the_kinematics_say_and_its_lane_follows_it() {
+        let mut sim = scene(vec![car(1, 200.0, 5.625, MAIN_1, 20.0)]);
+        sim.set_controlled(0, true);
+        let mut expected = sim.vehicles()[0].motion;
+        let accelerate = Action { acceleration: 1.5, yaw_rate: 0.0 };
+        let left = Action { acceleration: 0.0, yaw_rate: 0.15 };
+        let straighten = Action { acceleration: 0.0, yaw_rate: -0.15 };
+        let plan = [(accelerate, 10), (left, 10), (straighten, 10)];
+        for action in plan.iter().flat_map(|&(a, n)| std::iter::repeat_n(a, n)) {
+            let curvature = sim.road().reference.curvature_at(expected.s);
+            expected.advance(action, curvature, DT);
+            sim.step_with(&[(0, action)]);
+            let v = &sim.vehicles()[0];
+            assert_eq!((v.id, v.motion), (1, expected), "arrivals are appended, so it stays at index 0");
+            assert_eq!(v.target_lane, None, "a controlled vehicle makes no lane change of its own");
+        }
+        assert!((expected.speed - 21.5).abs() < 1e-12 && expected.heading.abs() < 1e-12);
+        let v = &sim.vehicles()[0];
+        assert!(v.motion.d > 7.5, "two seconds of steering moved it into main_2: d = {}", v.motion.d);
+        assert_eq!(v.lane, Some(MAIN_2));
+        assert!(sim.occupants(MAIN_2).iter().any(|o| o.index == 0));
+        assert!(!sim.occupants(MAIN_1).iter().any(|o| o.index == 0), "its footprint has left main_1");
+        assert!(sim.drain_departures().next().is_none());
+    }
+
+    #[test]
+    fn a_controlled_vehicle_steered_off_the_road_departs_off_road() {
+        let mut sim = scene(vec![car(1, 200.0, 9.375, MAIN_2, 20.0)]);
+        sim.set_controlled(0, true);
+        let departures = drive(&mut sim, 1, Action { acceleration: 0.0, yaw_rate: 0.3 }, 50);
+        let off = departures.iter().find(|d| d.vehicle.id == 1).expect("it left the road within 5 s");
+        assert_eq!(off.reason, DepartureReason::OffRoad);
+        assert!(off.vehicle.controlled);
+        assert!(off.vehicle.motion.d > 10.0, "it left over the left edge: d = {}", off.vehicle.motion.d);
+    }
+
+    #[test]
+    fn a_controlled_vehicle_driven_into_its_leader_departs_in_a_collision() {
+        let mut sim = scene(vec![car(1, 200.0, 5.625, MAIN_1, 25.0), car(2, 230.0, 5.625, MAIN_1, 5.0)]);
+        sim.set_controlled(0, true);
+        assert_eq!(sim.leader(0).map(|l| l.index), Some(1));
+        let departures = drive(&mut sim, 1, Action { acceleration: 4.0, yaw_rate: 0.0 }, 30);
+        let reason = |id| departures.iter().find(|d| d.vehicle.id == id).map(|d| (d.reason, d.vehicle.controlled));
+        assert_eq!(reason(1), Some((DepartureReason::Collision, true)));
+        assert_eq!(reason(2), Some((DepartureReason::Collision, false)), "the driver ahead was hit");
+    }
+
+    #[test]
+    fn drivers_follow_a_controlled_vehicle() {
+        let mut sim = scene(vec![car(1, 240.0, 5.625, MAIN_1, 20.0), car(2, 200.0, 5.625, MAIN_1, 20.0)]);
+        sim.set_controlled(0, true);
+        let mut hardest = 0.0f64;
+        for _ in 0..20 {
+            assert_eq!(sim.leader(1).map(|l| l.index), Some(0), "the driver follows the controlled car");
+            sim.step_with(&[(0, Action { acceleration: -6.0, yaw_rate: 0.0 })]);
+            hardest = hardest.min(sim.vehicles()[1].motion.acceleration);
+        }
+        assert!(hardest < -3.0, "the driver brakes for it: {hardest} m/s²");
+    }
+
+    #[test]
+    #[should_panic(expected = "not policy-controlled")]
+    fn actions_for_a_driven_vehicle_are_refused() {
+        let mut sim = scene(vec![car(1, 200.0, 5.625, MAIN_1, 20.0)]);
+        sim.step_with(&[(0, Action::default())]);
+    }
+
+    #[test]
+    fn a_replaced_scene_restarts_arrivals_with_new_ids() {
+        let mut sim = scene(vec![car(1, 200.0, 5.625, MAIN_1, 20.0)]);
+        sim.replace_vehicles(600.0, vec![car(40, 200.0, 5.625, MAIN_1, 20.0)]);
+        sim.step();
+        assert!(sim.queued().iter().all(|&q| q <= 1), "no backlog of ten minutes of arrivals: {:?}", sim.queued());
+        for _ in 0..100 {
+            sim.step();
+        }
+        assert!(sim.vehicles().len() > 1, "traffic keeps arriving");
+        assert!(sim.vehicles().iter().filter(|v| v.id != 40).all(|v| v.id > 40));
+    }
+
     #[test]
     fn a_recorded_scene_observes_like_the_simulated_one() {
         let (sim, _) = run("merge", 2, 1200);
@@ -1152,6 +1329,7 @@ mod tests {
                 width: v.width,
                 wrong_way: v.wrong_way,
                 lane: v.lane,
+                exit_lane: v.exit_lane,
                 motion: v.motion,
             })
             .collect();

@@ -1,3 +1,6 @@
+// Each test crate uses a part of this module.
+#![allow(dead_code)]
+
 //! Starting the workspace's real binaries for process-level tests.
 
 use cusgail_proto::cusgail::v1::{ObservationFeature, ObservationSchema, StreamHeader};

@@ -1,22 +1,44 @@
-//! Bearer-token guard for every RPC, and where the token comes from.
+//! The bearer token that guards every Cusgail service: where it comes from,
+//! the server-side check, and the client-side interceptor that sends it
+//! (`authorization: Bearer <token>` on every call).
 
 use std::path::Path;
+use tonic::metadata::{Ascii, MetadataValue};
 use tonic::{Request, Status};
 
 /// Reads the token from a file (trimmed) or, if no file is given, from the
 /// environment variable `CUSGAIL_TOKEN`. An empty token is refused: every
 /// service must be guarded.
-pub fn load_token(file: Option<&Path>) -> anyhow::Result<String> {
+pub fn load_token(file: Option<&Path>) -> Result<String, String> {
     let token = match file {
         Some(path) => std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("cannot read the token file {}: {e}", path.display()))?
+            .map_err(|e| format!("cannot read the token file {}: {e}", path.display()))?
             .trim()
             .to_string(),
         None => std::env::var("CUSGAIL_TOKEN")
-            .map_err(|_| anyhow::anyhow!("no token: pass --token-file or set CUSGAIL_TOKEN"))?,
+            .map_err(|_| "no token: pass --token-file or set CUSGAIL_TOKEN".to_string())?,
     };
-    anyhow::ensure!(!token.is_empty(), "the token is empty");
+    if token.is_empty() {
+        return Err("the token is empty".into());
+    }
     Ok(token)
+}
+
+/// Client side: adds `authorization: Bearer <token>` to every request.
+#[derive(Clone)]
+pub struct Bearer(MetadataValue<Ascii>);
+
+impl Bearer {
+    pub fn new(token: &str) -> Result<Self, String> {
+        format!("Bearer {token}").parse().map(Self).map_err(|_| "the token is not valid in a gRPC header".to_string())
+    }
+}
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        request.metadata_mut().insert("authorization", self.0.clone());
+        Ok(request)
+    }
 }
 
 /// A tonic interceptor that admits requests carrying `authorization: Bearer <token>`.

@@ -1,0 +1,338 @@
+//! Evaluation: a policy driving N vehicles of expert scenes, measured with
+//! the simulation's metrics (design §5) against each agent's own expert from
+//! the same start, for each agent count, plus the oracle row of the expert
+//! data itself; printed in the shape of seed 000's Tables 3–6.
+//!
+//! Actions are the policy's means (deterministic), and every (agent count,
+//! episode) draws from its own seeded stream, so a seed gives the same table
+//! and the oracle is measured on exactly the episodes the policy drove.
+//! What this module must not do: define a metric (they live in
+//! `cusgail_sim::metrics`, once).
+
+use crate::env::{
+    AgentEnd, Batch, Env, EnvConfig, ExpertScenes, ExpertWindow, PolicyMismatch, StepResult, check_policy,
+};
+use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, deterministic};
+use cusgail_dataset::{DatasetError, SceneRecorder, VehicleBox};
+use cusgail_proto::cusgail::v1::EvaluationRow;
+use cusgail_sim::metrics::{
+    AgentOutcome, AgentRun, FrameSample, RMSE_HORIZONS_S, is_hard_brake, macro_metrics, micro_metrics,
+};
+use cusgail_sim::rng::Rng;
+use cusgail_sim::traffic::{DT, DepartureReason};
+
+/// Agent counts of the papers' tables.
+pub const DEFAULT_AGENT_COUNTS: [usize; 6] = [1, 5, 10, 20, 50, 100];
+/// Simulated time between two episodes in a recording, s.
+const RECORDING_GAP_S: f64 = 2.0;
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub agent_counts: Vec<usize>,
+    /// Episodes per agent count.
+    pub episodes: usize,
+    pub seed: u64,
+    pub horizon_steps: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            agent_counts: DEFAULT_AGENT_COUNTS.to_vec(),
+            episodes: 10,
+            seed: 1,
+            horizon_steps: crate::env::DEFAULT_HORIZON_STEPS,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    #[error(transparent)]
+    Mismatch(#[from] PolicyMismatch),
+    #[error("policy inference: {0}")]
+    Policy(#[from] PolicyError),
+    #[error("recording the rollouts: {0}")]
+    Recording(#[from] DatasetError),
+}
+
+/// The stream of episode `episode` with `agents` agents: the env's seed, then
+/// the generator that picks its start.
+fn episode_stream(seed: u64, agents: usize, episode: usize) -> (u64, Rng) {
+    let mut rng = Rng::new(seed).fork(((agents as u64) << 32) | episode as u64);
+    (rng.next_u64(), rng)
+}
+
+/// One agent's episode beside its expert's.
+struct Run {
+    xy: Vec<[f64; 2]>,
+    controls: Vec<[f64; 2]>,
+    frames: Vec<FrameSample>,
+    collided: bool,
+    off_road: bool,
+    expert: ExpertWindow,
+}
+
+/// Runs `config.episodes` episodes per agent count with `policy`'s mean
+/// actions and returns one row per count, in order. With `recorder`, every
+/// rollout is recorded back to back (policy-driven vehicles in yellow).
+pub fn evaluate(
+    policy: &Policy,
+    scenes: &ExpertScenes,
+    config: &EvalConfig,
+    mut recorder: Option<&mut SceneRecorder>,
+) -> Result<Vec<EvaluationRow>, EvaluateError> {
+    let architecture = policy.architecture();
+    check_policy(policy, architecture.frames as usize)?;
+    let env_config = EnvConfig {
+        history_frames: architecture.frames as usize,
+        horizon_steps: config.horizon_steps,
+        latent_codes: architecture.latent_codes,
+        record: true,
+    };
+    let (mut batch, mut scratch, mut output) = (Batch::default(), Scratch::new(), PolicyOutput::default());
+    let (mut actions, mut log_probs, mut results) = (Vec::new(), Vec::new(), Vec::<StepResult>::new());
+    let mut clock = 0.0;
+    let mut rows = Vec::with_capacity(config.agent_counts.len());
+    for &agents in &config.agent_counts {
+        let mut runs = Vec::new();
+        for episode in 0..config.episodes {
+            let (seed, mut rng) = episode_stream(config.seed, agents, episode);
+            let mut env = Env::new(scenes, env_config, seed);
+            env.reset(agents, &mut rng);
+            let mut record = |env: &Env<'_>| match recorder.as_deref_mut() {
+                Some(recorder) => record_frame(recorder, env, clock + env.steps() as f64 * DT),
+                None => Ok(()),
+            };
+            record(&env)?;
+            while !env.finished() {
+                batch.clear();
+                env.observe(&mut batch);
+                policy.forward(batch.input(), &mut scratch, &mut output)?;
+                actions.resize(2 * batch.len(), 0.0);
+                log_probs.resize(batch.len(), 0.0);
+                deterministic(&output, &mut actions, &mut log_probs)?;
+                results.clear();
+                env.step(&actions, &mut results);
+                record(&env)?;
+            }
+            clock += env.steps() as f64 * DT + RECORDING_GAP_S;
+            for agent in env.agents() {
+                let departed = |reason| agent.end == Some(AgentEnd::Departed(reason));
+                runs.push(Run {
+                    xy: agent.record.xy.clone(),
+                    controls: agent.record.controls.clone(),
+                    frames: agent.record.frames.clone(),
+                    collided: departed(DepartureReason::Collision),
+                    off_road: departed(DepartureReason::OffRoad),
+                    expert: scenes.expert_window(agent.id, env.start_frame(), config.horizon_steps),
+                });
+            }
+        }
+        rows.push(row(agents as u32, &runs));
+    }
+    Ok(rows)
+}
+
+/// The expert data's own row on the episodes [`evaluate`] runs with
+/// `config`: each agent replaced by its expert (so RMSE, MCE and Fréchet
+/// are 0), macro metrics from the expert frames. Its `agents` is 0.
+pub fn oracle_row(scenes: &ExpertScenes, config: &EvalConfig) -> EvaluationRow {
+    let mut runs = Vec::new();
+    for &agents in &config.agent_counts {
+        for episode in 0..config.episodes {
+            let (_, mut rng) = episode_stream(config.seed, agents, episode);
+            let start = scenes.pick(agents, config.horizon_steps, &mut rng);
+            for id in start.agents {
+                let expert = scenes.expert_window(id, start.frame, config.horizon_steps);
+                runs.push(Run {
+                    xy: expert.xy.clone(),
+                    controls: expert.controls.clone(),
+                    frames: expert.frames.clone(),
+                    collided: expert.collided,
+                    off_road: expert.off_road,
+                    expert,
+                });
+            }
+        }
+    }
+    row(0, &runs)
+}
+
+fn record_frame(recorder: &mut SceneRecorder, env: &Env<'_>, time: f64) -> Result<(), DatasetError> {
+    let sim = env.simulation();
+    let road = sim.road();
+    let boxes = sim.vehicles().iter().map(|v| {
+        let m = &v.motion;
+        let (x, y) = road.reference.to_world(m.s, m.d);
+        VehicleBox {
+            x,
+            y,
+            heading: road.reference.pose_at(m.s).heading + m.heading,
+            length: v.length,
+            width: v.width,
+            style: v.style,
+            wrong_way: v.wrong_way,
+            controlled: v.controlled,
+        }
+    });
+    recorder.frame(road, time, boxes)
+}
+
+fn row(agents: u32, runs: &[Run]) -> EvaluationRow {
+    let agent_runs: Vec<AgentRun<'_>> = runs
+        .iter()
+        .map(|r| AgentRun {
+            agent_xy: &r.xy,
+            expert_xy: &r.expert.xy,
+            agent_controls: &r.controls,
+            expert_controls: &r.expert.controls,
+        })
+        .collect();
+    let micro = micro_metrics(&agent_runs, DT);
+    let outcomes: Vec<AgentOutcome> = runs
+        .iter()
+        .map(|r| AgentOutcome {
+            collided: r.collided,
+            off_road: r.off_road,
+            steps: r.controls.len(),
+            hard_brake_steps: r.controls.iter().filter(|c| is_hard_brake(c[0])).count(),
+        })
+        .collect();
+    let frames: Vec<FrameSample> = runs.iter().flat_map(|r| r.frames.iter().copied()).collect();
+    let macros = macro_metrics(&outcomes, &frames);
+    let value = |v: Option<f64>| v.unwrap_or(f64::NAN);
+    EvaluationRow {
+        agents,
+        rmse_at_horizon: micro.rmse_at_horizon_s.iter().map(|&(_, rmse)| value(rmse)).collect(),
+        rmse_episode: value(micro.rmse_episode),
+        mce: value(micro.mce),
+        frechet: value(micro.frechet),
+        travelled_distance: value(micro.travelled_distance_agent),
+        tsr: macros.tsr,
+        cr: macros.cr,
+        off_road_rate: macros.off_road_rate,
+        hard_brake_rate: macros.hard_brake_rate,
+        th: value(macros.th),
+        afs: value(macros.afs),
+    }
+}
+
+/// The rows (and the oracle) as two tables, microscopic then macroscopic,
+/// in the shape of seed 000's Tables 3–6; a missing value prints as `-`.
+pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
+    let cell = |v: f64| if v.is_finite() { format!("{v:>8.3}") } else { format!("{:>8}", "-") };
+    let label =
+        |r: &EvaluationRow, is_oracle: bool| if is_oracle { "oracle".to_string() } else { r.agents.to_string() };
+    let all: Vec<(&EvaluationRow, bool)> = rows.iter().map(|r| (r, false)).chain(oracle.map(|r| (r, true))).collect();
+    let mut out = String::from("Microscopic (per agent against its expert; RMSE in m)\n");
+    out += &format!("{:>7}", "agents");
+    for h in RMSE_HORIZONS_S {
+        out += &format!("{:>8}", format!("@{h}s"));
+    }
+    out += &format!("{:>8}{:>8}{:>8}{:>8}\n", "episode", "MCE", "Fréchet", "travel");
+    for &(r, is_oracle) in &all {
+        out += &format!("{:>7}", label(r, is_oracle));
+        for h in 0..RMSE_HORIZONS_S.len() {
+            out += &cell(r.rmse_at_horizon.get(h).copied().unwrap_or(f64::NAN));
+        }
+        out += &[r.rmse_episode, r.mce, r.frechet, r.travelled_distance].map(cell).concat();
+        out += "\n";
+    }
+    out += "\nMacroscopic (rates of controlled agents; TH in s, AFS in m/s)\n";
+    out += &format!("{:>7}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}\n", "agents", "TSR", "CR", "offroad", "hardbrk", "TH", "AFS");
+    for &(r, is_oracle) in &all {
+        out += &format!("{:>7}", label(r, is_oracle));
+        out += &[r.tsr, r.cr, r.off_road_rate, r.hard_brake_rate, r.th, r.afs].map(cell).concat();
+        out += "\n";
+    }
+    out
+}
+
+/// The rows and the oracle as JSON (`{"rmse_horizons_s": [...], "rows":
+/// [...], "oracle": {...}}`, each row's `rmse_at_horizon` in the order of
+/// `rmse_horizons_s`), missing values as `null`.
+pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_json::Value {
+    let number = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
+    let object = |r: &EvaluationRow| {
+        serde_json::json!({
+            "agents": r.agents,
+            "rmse_at_horizon": r.rmse_at_horizon.iter().map(|&v| number(v)).collect::<Vec<_>>(),
+            "rmse_episode": number(r.rmse_episode),
+            "mce": number(r.mce),
+            "frechet": number(r.frechet),
+            "travelled_distance": number(r.travelled_distance),
+            "tsr": number(r.tsr),
+            "cr": number(r.cr),
+            "off_road_rate": number(r.off_road_rate),
+            "hard_brake_rate": number(r.hard_brake_rate),
+            "th": number(r.th),
+            "afs": number(r.afs),
+        })
+    };
+    serde_json::json!({
+        "rmse_horizons_s": RMSE_HORIZONS_S,
+        "rows": rows.iter().map(object).collect::<Vec<_>>(),
+        "oracle": oracle.map(object),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{random_policy, scenes};
+
+    fn config(agent_counts: Vec<usize>, episodes: usize) -> EvalConfig {
+        EvalConfig { agent_counts, episodes, seed: 7, horizon_steps: 100 }
+    }
+
+    #[test]
+    fn one_row_per_agent_count_with_rates_in_range_and_a_recording() {
+        let scenes = scenes();
+        let policy = random_policy(2, 0.3, 1);
+        let config = config(vec![1, 3], 2);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval.mcap");
+        let mut recorder = SceneRecorder::create(&path, &scenes.scenario().road, 0.0).unwrap();
+        let rows = evaluate(&policy, scenes, &config, Some(&mut recorder)).unwrap();
+        recorder.finish().unwrap();
+        assert_eq!(rows.iter().map(|r| r.agents).collect::<Vec<_>>(), vec![1, 3]);
+        for r in &rows {
+            for rate in [r.tsr, r.cr, r.off_road_rate, r.hard_brake_rate] {
+                assert!((0.0..=1.0).contains(&rate), "{r:?}");
+            }
+            assert_eq!(r.rmse_at_horizon.len(), RMSE_HORIZONS_S.len());
+            assert!(r.rmse_at_horizon[0].is_finite() && r.rmse_episode.is_finite() && r.mce.is_finite(), "{r:?}");
+        }
+        // Compared as text: a missing value is NaN, which equals nothing.
+        let again = evaluate(&policy, scenes, &config, None).unwrap();
+        assert_eq!(format!("{again:?}"), format!("{rows:?}"), "a seed gives the same table");
+        let oracle = oracle_row(scenes, &config);
+        assert_eq!((oracle.agents, oracle.rmse_episode, oracle.mce, oracle.frechet), (0, 0.0, 0.0, 0.0));
+        assert!(oracle.afs > 5.0 && oracle.th.is_finite(), "{oracle:?}");
+        let text = table(&rows, Some(&oracle));
+        assert_eq!(text.lines().filter(|l| l.trim_start().starts_with("oracle")).count(), 2, "{text}");
+        let report = json(&rows, Some(&oracle));
+        assert_eq!(report["rows"].as_array().unwrap().len(), 2);
+        assert_eq!(report["oracle"]["mce"], 0.0);
+        // The recording holds the road and one frame per step of every episode.
+        let bytes = std::fs::read(&path).unwrap();
+        let topics: Vec<String> =
+            mcap::MessageStream::new(&bytes).unwrap().map(|m| m.unwrap().channel.topic.clone()).collect();
+        assert!(topics.iter().all(|t| t == cusgail_dataset::topics::SCENE));
+        assert!(topics.len() > 1 + 2 * 2 * 10, "{} scene messages", topics.len());
+    }
+
+    #[test]
+    fn a_random_policy_crashes_more_than_the_experts() {
+        let scenes = scenes();
+        let config = config(vec![5], 3);
+        let rows = evaluate(&random_policy(2, 20.0, 2), scenes, &config, None).unwrap();
+        let oracle = oracle_row(scenes, &config);
+        let failures = |r: &EvaluationRow| r.cr + r.off_road_rate;
+        assert!(failures(&rows[0]) > failures(&oracle) + 0.3, "policy {:?} oracle {oracle:?}", rows[0]);
+        assert!(rows[0].tsr < oracle.tsr);
+        assert!(rows[0].rmse_episode > 1.0);
+    }
+}

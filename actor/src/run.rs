@@ -1,0 +1,443 @@
+//! The actor process: weights in from the learner, samples out to replay.
+//!
+//! A background task watches the learner's `Weights` service (reconnecting
+//! with backoff while the learner is not up or the stream breaks), rebuilds
+//! each newer version into a [`Policy`] and publishes it on a watch channel.
+//! The step loop, on the calling thread, waits for the first version, then
+//! steps its [`Rollouts`], swaps in a newer policy between steps when one has
+//! arrived (never waiting on the network for it), and sends a chunk every
+//! `chunk_steps` steps. A sink that fails (replay gone, deadline) is reopened
+//! with backoff and the chunk sent again; when `stop` turns true (the binary
+//! ties it to SIGTERM and Ctrl-C) the loop ends after flushing what was
+//! gathered.
+//!
+//! What this module must not do: bind a port (actors are clients), or exit
+//! because a peer is away: only bad configuration or incompatible weights
+//! stop it.
+
+use crate::env::{EnvConfig, ExpertScenes, check_policy};
+use crate::policy::Policy;
+use crate::rollout::{RolloutConfig, Rollouts};
+use crate::{GrpcSink, SampleSink, ShmSink};
+use anyhow::{Context, Result, bail};
+use cusgail_proto::auth::Bearer;
+use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
+use cusgail_proto::cusgail::v1::{PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::runtime::Runtime;
+use tokio::sync::watch;
+use tonic::transport::Channel;
+
+/// How often the loop reports its speed.
+const REPORT_EVERY: Duration = Duration::from_secs(5);
+/// Backoff between reconnection attempts: doubling from the first to the last.
+const BACKOFF: (Duration, Duration) = (Duration::from_millis(200), Duration::from_secs(10));
+/// Steps of sleep while backing off, so a stop request is seen promptly.
+const SLEEP_SLICE: Duration = Duration::from_millis(100);
+
+/// How samples reach replay.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// gRPC client streaming to replay at this endpoint.
+    Grpc { endpoint: String },
+    /// iceoryx2 shared memory on this host, to replay's ingest service of this name.
+    Shm { service: String },
+}
+
+/// Everything an actor process needs.
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    /// The learner's endpoint (`http://host:port`).
+    pub learner: String,
+    pub transport: Transport,
+    pub token: String,
+    /// Expert data set whose scenes start the episodes.
+    pub data: PathBuf,
+    pub actor_id: u32,
+    pub sims: usize,
+    pub history_frames: usize,
+    pub horizon_steps: usize,
+    pub chunk_steps: usize,
+    pub seed: u64,
+}
+
+/// Prefixes `http://` to an address given without a scheme.
+pub fn endpoint(address: &str) -> String {
+    if address.contains("://") { address.to_string() } else { format!("http://{address}") }
+}
+
+/// Doubling waits between retries, reset by a success.
+struct Backoff(Duration);
+
+impl Backoff {
+    fn new() -> Self {
+        Self(BACKOFF.0)
+    }
+
+    fn next(&mut self) -> Duration {
+        let wait = self.0;
+        self.0 = (self.0 * 2).min(BACKOFF.1);
+        wait
+    }
+}
+
+/// Runs an actor on `runtime` (multi-threaded: it runs the network while the
+/// loop steps on the calling thread) until `stop` turns true.
+pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) -> Result<()> {
+    anyhow::ensure!(config.sims >= 1, "--sims must be at least 1");
+    anyhow::ensure!(config.history_frames >= 1, "--history-frames must be at least 1");
+    anyhow::ensure!(config.horizon_steps >= 1, "--horizon-s must be at least one step");
+    anyhow::ensure!(config.chunk_steps >= 1, "--chunk-steps must be at least 1");
+    let scenes = ExpertScenes::load(&config.data)
+        .with_context(|| format!("loading expert scenes from {}", config.data.display()))?;
+    let bearer = Bearer::new(&config.token).map_err(anyhow::Error::msg)?;
+    let (weights_sender, mut weights) = watch::channel(None);
+    let watcher = runtime.spawn(watch_weights(config.learner.clone(), bearer, weights_sender));
+
+    tracing::info!(learner = %config.learner, "waiting for the first weights");
+    let mut stopped = stop.clone();
+    let first = runtime.block_on(async {
+        tokio::select! {
+            first = weights.wait_for(Option::is_some) => first.ok().and_then(|w| w.clone()),
+            _ = stopped.wait_for(|&s| s) => None,
+        }
+    });
+    let Some(mut current) = first else {
+        watcher.abort();
+        return Ok(());
+    };
+    weights.mark_unchanged();
+    check_policy(&current.policy, config.history_frames).context("the learner's first weights")?;
+    let latent_codes = current.policy.architecture().latent_codes;
+    tracing::info!(version = current.policy.version(), controlled = current.controlled_agents, "weights received");
+
+    let env = EnvConfig {
+        history_frames: config.history_frames,
+        horizon_steps: config.horizon_steps,
+        latent_codes,
+        record: false,
+    };
+    let mut rollouts =
+        Rollouts::new(&scenes, RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed });
+    let mut header = cusgail_dataset::stream_header(config.history_frames, "rollout");
+    header.sender = config.actor_id;
+    let mut replay = Replay { runtime, config: &config, header, sink: None, stop: stop.clone() };
+
+    let mut chunk = TrajectoryChunk::default();
+    let (mut steps, mut samples) = (0u64, 0u64);
+    let (mut report_at, mut reported) = (Instant::now(), (0u64, 0u64));
+    while !*stop.borrow() {
+        if weights.has_changed().unwrap_or(false)
+            && let Some(next) = weights.borrow_and_update().clone()
+        {
+            let version = next.policy.version();
+            match check_policy(&next.policy, config.history_frames) {
+                Err(error) => tracing::error!(version, "refusing weights: {error}"),
+                Ok(()) if next.policy.architecture().latent_codes != latent_codes => {
+                    tracing::error!(version, "refusing weights: the number of latent codes changed");
+                }
+                Ok(()) => {
+                    tracing::debug!(version, controlled = next.controlled_agents, "new weights");
+                    current = next;
+                }
+            }
+        }
+        let policy = &current.policy;
+        samples += rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
+        steps += 1;
+        if steps.is_multiple_of(config.chunk_steps as u64) && rollouts.take_chunk(&mut chunk) {
+            replay.send(&chunk);
+        }
+        if report_at.elapsed() >= REPORT_EVERY {
+            let seconds = report_at.elapsed().as_secs_f64();
+            tracing::info!(
+                steps_per_s = %format!("{:.1}", (steps - reported.0) as f64 / seconds),
+                samples_per_s = %format!("{:.0}", (samples - reported.1) as f64 / seconds),
+                agents = rollouts.agents(),
+                policy_version = current.policy.version(),
+                "acting"
+            );
+            (report_at, reported) = (Instant::now(), (steps, samples));
+        }
+    }
+    if rollouts.take_chunk(&mut chunk) {
+        replay.send(&chunk);
+    }
+    replay.finish();
+    watcher.abort();
+    Ok(())
+}
+
+/// The sink to replay, reopened when it fails.
+struct Replay<'a> {
+    runtime: &'a Runtime,
+    config: &'a RunConfig,
+    header: StreamHeader,
+    sink: Option<Box<dyn SampleSink>>,
+    stop: watch::Receiver<bool>,
+}
+
+impl Replay<'_> {
+    fn open(&self) -> Result<Box<dyn SampleSink>> {
+        let mut sink: Box<dyn SampleSink> = match &self.config.transport {
+            Transport::Grpc { endpoint } => {
+                Box::new(GrpcSink::connect(self.runtime.handle().clone(), endpoint, &self.config.token)?)
+            }
+            Transport::Shm { service } => Box::new(ShmSink::new(service)?),
+        };
+        sink.open(&self.header)?;
+        Ok(sink)
+    }
+
+    /// Sends `chunk`, reopening the sink (with backoff) as often as sending
+    /// fails, until it is sent or the actor stops.
+    fn send(&mut self, chunk: &TrajectoryChunk) {
+        let mut backoff = Backoff::new();
+        loop {
+            let sent = match self.sink.as_mut() {
+                Some(sink) => sink.send(chunk).map_err(anyhow::Error::from),
+                None => self.open().and_then(|mut sink| {
+                    tracing::info!(transport = ?self.config.transport, "streaming to replay");
+                    let sent = sink.send(chunk);
+                    self.sink = Some(sink);
+                    Ok(sent?)
+                }),
+            };
+            let Err(error) = sent else { return };
+            self.sink = None;
+            if *self.stop.borrow() {
+                tracing::warn!(samples = chunk.samples, "replay: {error:#}; stopping without these samples");
+                return;
+            }
+            let wait = backoff.next();
+            tracing::warn!(retry_in_s = wait.as_secs_f64(), "replay: {error:#}");
+            self.sleep(wait);
+        }
+    }
+
+    fn sleep(&self, wait: Duration) {
+        let until = Instant::now() + wait;
+        while !*self.stop.borrow() && Instant::now() < until {
+            std::thread::sleep(SLEEP_SLICE.min(until - Instant::now()));
+        }
+    }
+
+    fn finish(&mut self) {
+        if let Some(mut sink) = self.sink.take() {
+            match sink.finish() {
+                Ok(sent) => tracing::info!(chunks = sent.chunks, samples = sent.samples, "stream finished"),
+                Err(error) => tracing::warn!("replay: {error}"),
+            }
+        }
+    }
+}
+
+/// Returns at SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut terminate) => {
+            tokio::select! {
+                _ = ctrl_c => {}
+                _ = terminate.recv() => {}
+            }
+        }
+        Err(error) => {
+            tracing::warn!(%error, "cannot watch SIGTERM; Ctrl-C still stops the actor");
+            let _ = ctrl_c.await;
+        }
+    }
+}
+
+/// A version of the learner's weights, rebuilt into a policy off the step loop.
+struct Published {
+    policy: Policy,
+    /// Agents per simulation for the next episodes (at least 1).
+    controlled_agents: usize,
+}
+
+/// Follows the learner's weights for ever, publishing each newer version
+/// that makes a valid policy.
+async fn watch_weights(learner: String, bearer: Bearer, weights: watch::Sender<Option<Arc<Published>>>) {
+    let mut backoff = Backoff::new();
+    let mut newest = 0u64;
+    loop {
+        let result = async {
+            let channel = Channel::from_shared(learner.clone())?.connect().await?;
+            let mut client = WeightsClient::with_interceptor(channel, bearer.clone());
+            let mut stream = client.watch(WeightsRequest { after_version: newest }).await?.into_inner();
+            while let Some(next) = stream.message().await? {
+                if next.version <= newest {
+                    continue;
+                }
+                newest = next.version;
+                backoff = Backoff::new();
+                match Policy::from_weights(&next) {
+                    Ok(policy) => {
+                        let controlled_agents = (next.controlled_agents as usize).max(1);
+                        weights.send_replace(Some(Arc::new(Published { policy, controlled_agents })));
+                    }
+                    Err(error) => tracing::error!(version = next.version, "refusing weights: {error}"),
+                }
+            }
+            Ok::<_, anyhow::Error>(())
+        }
+        .await;
+        let wait = backoff.next();
+        match result {
+            Ok(()) => tracing::info!(retry_in_s = wait.as_secs_f64(), "the learner ended the weights stream"),
+            Err(error) => tracing::warn!(retry_in_s = wait.as_secs_f64(), "learner weights: {error:#}"),
+        }
+        tokio::time::sleep(wait).await;
+    }
+}
+
+/// The learner's newest weights (for `evaluate --learner`).
+pub fn latest_weights(runtime: &Runtime, learner: &str, token: &str) -> Result<PolicyWeights> {
+    let bearer = Bearer::new(token).map_err(anyhow::Error::msg)?;
+    runtime.block_on(async {
+        let channel = Channel::from_shared(learner.to_string())?
+            .connect()
+            .await
+            .with_context(|| format!("cannot connect to the learner at {learner}"))?;
+        let mut client = WeightsClient::with_interceptor(channel, bearer);
+        match client.latest(WeightsRequest { after_version: 0 }).await {
+            Ok(response) => Ok(response.into_inner()),
+            Err(status) if status.code() == tonic::Code::NotFound => bail!("the learner has published no weights yet"),
+            Err(status) => Err(status).context("Weights/Latest"),
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{dataset, random_weights};
+    use cusgail_proto::auth::BearerToken;
+    use cusgail_proto::cusgail::v1::replay_server::{Replay as ReplayRpc, ReplayServer};
+    use cusgail_proto::cusgail::v1::weights_server::{Weights, WeightsServer};
+    use cusgail_proto::cusgail::v1::{
+        CheckpointRequest, CheckpointResponse, InfoRequest, InfoResponse, InsertRequest, InsertResponse, SampleBatch,
+        SampleRequest, insert_request::Item,
+    };
+    use std::pin::Pin;
+    use tokio::sync::mpsc;
+    use tokio_stream::{Stream, StreamExt};
+    use tonic::{Request, Response, Status, Streaming};
+
+    type Boxed<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+    /// Publishes one version, then nothing.
+    struct FakeLearner(PolicyWeights);
+
+    #[tonic::async_trait]
+    impl Weights for FakeLearner {
+        async fn latest(&self, _: Request<WeightsRequest>) -> Result<Response<PolicyWeights>, Status> {
+            Ok(Response::new(self.0.clone()))
+        }
+
+        type WatchStream = Boxed<PolicyWeights>;
+
+        async fn watch(&self, _: Request<WeightsRequest>) -> Result<Response<Self::WatchStream>, Status> {
+            let once = tokio_stream::iter([Ok(self.0.clone())]).chain(tokio_stream::pending());
+            Ok(Response::new(Box::pin(once)))
+        }
+    }
+
+    /// Passes on what is inserted.
+    struct FakeReplay(mpsc::UnboundedSender<Item>);
+
+    #[tonic::async_trait]
+    impl ReplayRpc for FakeReplay {
+        async fn insert(&self, request: Request<Streaming<InsertRequest>>) -> Result<Response<InsertResponse>, Status> {
+            let mut stream = request.into_inner();
+            let (mut chunks, mut samples) = (0, 0);
+            while let Some(item) = stream.message().await?.and_then(|r| r.item) {
+                if let Item::Chunk(chunk) = &item {
+                    (chunks, samples) = (chunks + 1, samples + chunk.samples as u64);
+                }
+                let _ = self.0.send(item);
+            }
+            Ok(Response::new(InsertResponse { chunks, samples }))
+        }
+
+        type SampleStream = Boxed<SampleBatch>;
+
+        async fn sample(&self, _: Request<SampleRequest>) -> Result<Response<Self::SampleStream>, Status> {
+            Err(Status::unimplemented("fake"))
+        }
+
+        async fn info(&self, _: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
+            Err(Status::unimplemented("fake"))
+        }
+
+        async fn checkpoint(&self, _: Request<CheckpointRequest>) -> Result<Response<CheckpointResponse>, Status> {
+            Err(Status::unimplemented("fake"))
+        }
+    }
+
+    #[test]
+    fn an_actor_takes_the_learners_weights_and_streams_its_samples_to_replay() {
+        let weights = random_weights(2, 0.3, 1);
+        let token = "s3cret";
+        let servers = tokio::runtime::Runtime::new().unwrap();
+        let (inserted, mut received) = mpsc::unbounded_channel();
+        let listener = servers.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
+        let address = format!("http://{}", listener.local_addr().unwrap());
+        let guard = BearerToken::new(token);
+        let (learner, replay) = (guard.clone(), guard);
+        servers.spawn(
+            tonic::transport::Server::builder()
+                .add_service(WeightsServer::with_interceptor(FakeLearner(weights.clone()), move |r| learner.check(r)))
+                .add_service(ReplayServer::with_interceptor(FakeReplay(inserted), move |r| replay.check(r)))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+
+        let config = RunConfig {
+            learner: address.clone(),
+            transport: Transport::Grpc { endpoint: address.clone() },
+            token: token.into(),
+            data: dataset(),
+            actor_id: 7,
+            sims: 2,
+            history_frames: 2,
+            horizon_steps: 40,
+            chunk_steps: 10,
+            seed: 1,
+        };
+        let (stop_sender, stop) = watch::channel(false);
+        let actor = std::thread::spawn(move || {
+            let runtime = tokio::runtime::Runtime::new().unwrap();
+            run(config, &runtime, stop)
+        });
+        let (mut header, mut chunks) = (None, Vec::new());
+        servers.block_on(async {
+            let deadline = tokio::time::sleep(Duration::from_secs(60));
+            tokio::pin!(deadline);
+            while chunks.len() < 3 {
+                tokio::select! {
+                    item = received.recv() => match item.expect("replay is up") {
+                        Item::Header(h) => header = Some(h),
+                        Item::Chunk(c) => chunks.push(c),
+                    },
+                    _ = &mut deadline => panic!("only {} chunks arrived", chunks.len()),
+                }
+            }
+        });
+        stop_sender.send(true).unwrap();
+        actor.join().unwrap().unwrap();
+
+        let header = header.expect("the stream opens with its header");
+        assert_eq!((header.table.as_str(), header.sender, header.action_width), ("rollout", 7, 2));
+        assert_eq!(header.schema.unwrap().history_frames, 2);
+        for chunk in &chunks {
+            assert!(chunk.samples > 0);
+            assert!(chunk.policy_version.iter().all(|&v| v == weights.version));
+            assert!(chunk.actor_id.iter().all(|&a| a == 7));
+        }
+        // The weights ask for 2 agents per simulation: 2 sims × 2 × 10 steps.
+        assert!(chunks.iter().all(|c| c.samples <= 40), "{:?}", chunks.iter().map(|c| c.samples).collect::<Vec<_>>());
+    }
+}

@@ -1,0 +1,268 @@
+//! Experiment configuration: one TOML file says which algorithm to train,
+//! for how long, with which curriculum and hyper-parameters. Every key has a
+//! default (the tables in `experiments/*.toml` list them); unknown keys and
+//! bad values are refused with the key's name.
+
+use serde::{Deserialize, Serialize};
+
+use crate::bc::BcConfig;
+use crate::discriminator::{DiscriminatorConfig, DiscriminatorKind};
+use crate::nets::NetworkConfig;
+use crate::ppo::PpoConfig;
+use crate::trainer::TrainerConfig;
+
+/// The algorithms the training loop runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algorithm {
+    /// Behaviour cloning on the expert table alone.
+    Bc,
+    /// GAIL: PPO generator, binary discriminator, one controlled agent.
+    Gail,
+    /// Parameter-shared GAIL with a curriculum over the number of agents.
+    PsGail,
+    /// PS-GAIL with DC (style classes, style-conditioned policy) and CIL
+    /// (one policy branch per road-type command).
+    CusGail,
+}
+
+impl Algorithm {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Bc => "BC",
+            Self::Gail => "GAIL",
+            Self::PsGail => "PS-GAIL",
+            Self::CusGail => "Cus-GAIL",
+        }
+    }
+
+    pub fn is_adversarial(self) -> bool {
+        self != Self::Bc
+    }
+}
+
+/// PS-GAIL's curriculum: agents per simulation, stage by stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Curriculum {
+    /// Controlled agents per simulation in each stage.
+    pub agents: Vec<u32>,
+    /// Iterations spent in each stage before the next (the last stage lasts).
+    pub iterations_per_stage: u64,
+}
+
+impl Default for Curriculum {
+    fn default() -> Self {
+        Self { agents: vec![1, 5, 10, 20, 50, 100], iterations_per_stage: 50 }
+    }
+}
+
+impl Curriculum {
+    /// (stage, agents) at `iteration`.
+    pub fn at(&self, iteration: u64) -> (usize, u32) {
+        let stage = ((iteration / self.iterations_per_stage.max(1)) as usize).min(self.agents.len() - 1);
+        (stage, self.agents[stage])
+    }
+}
+
+/// `[rollout]`: what one iteration consumes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RolloutConfig {
+    /// Samples per iteration (rollout samples, and as many expert pairs).
+    pub batch: u32,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        Self { batch: 4096 }
+    }
+}
+
+/// `[evaluation]`: the test segment and how the table is made.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvaluationConfig {
+    /// Expert data of the test segment (MCAP); empty: no evaluation.
+    pub data: String,
+    pub agent_counts: Vec<u32>,
+    pub episodes: u32,
+    /// Evaluate every this many iterations (0: only at the end and on request).
+    pub every_iterations: u64,
+}
+
+impl Default for EvaluationConfig {
+    fn default() -> Self {
+        Self { data: String::new(), agent_counts: vec![1, 5, 10, 20, 50, 100], episodes: 4, every_iterations: 0 }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExperimentConfig {
+    pub name: String,
+    pub algorithm: Algorithm,
+    pub seed: u64,
+    /// Training stops after this many iterations (0: until stopped).
+    pub iterations: u64,
+    /// Or after this much wall-clock time, s (0: no limit).
+    pub max_duration_s: f64,
+    /// BC iterations on the expert table before adversarial training starts
+    /// (the generator starts from the BC solution; 0: from scratch).
+    pub bc_warm_start_iterations: u64,
+    /// Epochs over each iteration's batch for BC.
+    pub bc_epochs: usize,
+    /// Devices to train on: `cpu`, `cuda:0,cuda:1`, `cpu,cpu`.
+    pub devices: String,
+    /// Write a checkpoint every this many iterations (0: only on stop).
+    pub checkpoint_every_iterations: u64,
+    pub curriculum: Curriculum,
+    pub rollout: RolloutConfig,
+    pub evaluation: EvaluationConfig,
+    pub network: NetworkConfig,
+    pub ppo: PpoConfig,
+    pub discriminator: DiscriminatorConfig,
+    pub bc: BcConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        Self {
+            name: "experiment".into(),
+            algorithm: Algorithm::PsGail,
+            seed: 1,
+            iterations: 200,
+            max_duration_s: 0.0,
+            bc_warm_start_iterations: 0,
+            bc_epochs: 1,
+            devices: "cpu".into(),
+            checkpoint_every_iterations: 25,
+            curriculum: Curriculum::default(),
+            rollout: RolloutConfig::default(),
+            evaluation: EvaluationConfig::default(),
+            network: NetworkConfig::default(),
+            ppo: PpoConfig::default(),
+            discriminator: DiscriminatorConfig::default(),
+            bc: BcConfig::default(),
+        }
+    }
+}
+
+impl ExperimentConfig {
+    /// Parses and validates; `origin` names the text in errors (a path).
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, String> {
+        let mut config: Self = toml::from_str(text).map_err(|e| format!("experiment {origin}: {e}"))?;
+        config.apply_algorithm();
+        config.validate().map_err(|e| format!("experiment {origin}: {e}"))?;
+        Ok(config)
+    }
+
+    /// What each algorithm implies for the networks and the curriculum.
+    fn apply_algorithm(&mut self) {
+        match self.algorithm {
+            Algorithm::Bc => {}
+            Algorithm::Gail => self.curriculum.agents = vec![1],
+            Algorithm::PsGail => {}
+            Algorithm::CusGail => {
+                self.network.style_conditioning = true;
+                self.network.cil = true;
+            }
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.name.is_empty()
+            || self.name.len() > 64
+            || !self.name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        {
+            return Err(format!("name = {:?}: use 1 to 64 letters, digits, '-', '_' or '.'", self.name));
+        }
+        crate::parallel::parse_devices(&self.devices).map_err(|e| format!("devices: {e}"))?;
+        if self.curriculum.agents.is_empty() || self.curriculum.agents.iter().any(|&a| !(1..=100).contains(&a)) {
+            return Err(format!("curriculum.agents = {:?}: give 1 or more counts in 1..=100", self.curriculum.agents));
+        }
+        if self.rollout.batch == 0 || self.rollout.batch > 1 << 20 {
+            return Err(format!("rollout.batch = {}: must be in 1..=1048576", self.rollout.batch));
+        }
+        if self.bc_epochs == 0 {
+            return Err("bc_epochs must be >= 1".into());
+        }
+        if self.evaluation.agent_counts.iter().any(|&a| !(1..=100).contains(&a)) || self.evaluation.episodes == 0 {
+            return Err("evaluation.agent_counts must be in 1..=100 and evaluation.episodes >= 1".into());
+        }
+        if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
+            return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
+        }
+        self.trainer().validate()
+    }
+
+    pub fn trainer(&self) -> TrainerConfig {
+        TrainerConfig {
+            network: self.network.clone(),
+            ppo: self.ppo.clone(),
+            discriminator: self.discriminator.clone(),
+            bc: self.bc.clone(),
+            discriminator_kind: Some(if self.algorithm == Algorithm::CusGail {
+                DiscriminatorKind::DriverClasses
+            } else {
+                DiscriminatorKind::Binary
+            }),
+            seed: self.seed,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_parse_and_algorithms_imply_their_networks() {
+        let config = ExperimentConfig::from_toml("", "empty").unwrap();
+        assert_eq!(config, ExperimentConfig::default());
+        let cus = ExperimentConfig::from_toml("algorithm = \"cus-gail\"", "t").unwrap();
+        assert!(cus.network.cil && cus.network.style_conditioning);
+        assert_eq!(cus.trainer().discriminator_kind, Some(DiscriminatorKind::DriverClasses));
+        let gail = ExperimentConfig::from_toml("algorithm = \"gail\"", "t").unwrap();
+        assert_eq!(gail.curriculum.agents, [1]);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let cases = [
+            ("algorithm = \"dqn\"", "algorithm"),
+            ("[ppo]\nclip = 3.0", "ppo.clip"),
+            ("[curriculum]\nagents = [0]", "curriculum.agents"),
+            ("[rollout]\nbatchsize = 3", "batchsize"),
+            ("devices = \"tpu:0\"", "devices"),
+            ("[discriminator]\nbalance_penalty = -1.0", "discriminator.balance_penalty"),
+        ];
+        for (text, key) in cases {
+            let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();
+            assert!(error.contains(key) && error.contains("bad.toml"), "{text:?} → {error}");
+        }
+    }
+
+    #[test]
+    fn shipped_experiments_parse() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments");
+        let mut algorithms = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let text = std::fs::read_to_string(&path).unwrap();
+            let config = ExperimentConfig::from_toml(&text, &path.display().to_string()).unwrap();
+            algorithms.push(config.algorithm);
+        }
+        for wanted in [Algorithm::Bc, Algorithm::Gail, Algorithm::PsGail, Algorithm::CusGail] {
+            assert!(algorithms.contains(&wanted), "experiments/ has no {wanted:?} config");
+        }
+    }
+
+    #[test]
+    fn curriculum_advances_and_stays_at_the_last_stage() {
+        let c = Curriculum { agents: vec![1, 5, 10], iterations_per_stage: 10 };
+        assert_eq!(c.at(0), (0, 1));
+        assert_eq!(c.at(10), (1, 5));
+        assert_eq!(c.at(999), (2, 10));
+    }
+}

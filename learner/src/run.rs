@@ -1,0 +1,506 @@
+//! The training loop of one experiment, on its own thread. It reads like
+//! seed 001's Algorithm 1, one iteration at a time:
+//!
+//! 1. pull a batch of rollouts (the actors' samples under the current
+//!    policy) and as many expert samples from replay;
+//! 2. fold the rollouts into the observation normaliser;
+//! 3. reward each generated pair with the discriminator (−log(1 − D), or
+//!    DC's class-aware reward), value it with the critic, GAE per agent;
+//! 4. PPO epochs on the generator, then discriminator epochs (balance
+//!    penalty) on expert vs generated pairs;
+//! 5. publish the new weights (version + 1, with the curriculum's agent
+//!    count), log the diagnostics, checkpoint now and then.
+//!
+//! BC (and the optional warm start of the generator) replaces 1–4 by
+//! maximum-likelihood epochs on expert batches. Between iterations the loop
+//! obeys the control service: pause, resume, stop (after a checkpoint),
+//! checkpoint now.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use cusgail_proto::cusgail::v1::{
+    ExperimentState, ExperimentStatus, MetricsUpdate, PolicyWeights, Scalar, StreamHeader, TrajectoryChunk,
+};
+use prost::Message;
+use tch::{Kind, Tensor};
+
+use crate::bc::ExpertBatch;
+use crate::discriminator::{PairBatch, generator_reward};
+use crate::experiment::{Algorithm, ExperimentConfig};
+use crate::losses::Discount;
+use crate::nets::PolicyInput;
+use crate::ppo::{RolloutBatch, advantages_by_agent};
+use crate::replay::Replay;
+use crate::tensorboard::EventWriter;
+use crate::trainer::Trainer;
+
+/// The newest policy weights, shared between the training loop (the only
+/// writer) and the weights service.
+pub type WeightsHub = tokio::sync::watch::Sender<Option<Arc<PolicyWeights>>>;
+
+/// A checkpoint asked for by the control service, answered with its path.
+type CheckpointReply = std::sync::mpsc::Sender<Result<(PathBuf, u64), String>>;
+
+#[derive(Default)]
+struct Commands {
+    paused: bool,
+    stop: bool,
+    checkpoints: Vec<CheckpointReply>,
+}
+
+/// One experiment: its configuration, where its outputs go, and the state
+/// that the control service reads and steers.
+pub struct Experiment {
+    pub id: String,
+    pub config: ExperimentConfig,
+    pub out_dir: PathBuf,
+    status: Mutex<ExperimentStatus>,
+    commands: Mutex<Commands>,
+    changed: Condvar,
+    pub metrics: tokio::sync::broadcast::Sender<MetricsUpdate>,
+}
+
+impl Experiment {
+    pub fn new(id: String, config: ExperimentConfig, out_dir: PathBuf) -> Arc<Self> {
+        let status = ExperimentStatus {
+            id: id.clone(),
+            name: config.name.clone(),
+            algorithm: config.algorithm.name().to_string(),
+            state: ExperimentState::Starting as i32,
+            started_at_unix_s: unix_now(),
+            checkpoint_dir: out_dir.join("checkpoints").display().to_string(),
+            ..Default::default()
+        };
+        Arc::new(Self {
+            id,
+            config,
+            out_dir,
+            status: Mutex::new(status),
+            commands: Mutex::default(),
+            changed: Condvar::new(),
+            metrics: tokio::sync::broadcast::channel(256).0,
+        })
+    }
+
+    pub fn status(&self) -> ExperimentStatus {
+        self.status.lock().unwrap().clone()
+    }
+
+    pub fn state(&self) -> ExperimentState {
+        ExperimentState::try_from(self.status.lock().unwrap().state).unwrap_or(ExperimentState::Unspecified)
+    }
+
+    pub fn is_finished(&self) -> bool {
+        matches!(self.state(), ExperimentState::Stopped | ExperimentState::Failed)
+    }
+
+    fn set_state(&self, state: ExperimentState) {
+        self.status.lock().unwrap().state = state as i32;
+    }
+
+    pub fn pause(&self) {
+        self.command(|c| c.paused = true);
+    }
+
+    pub fn resume(&self) {
+        self.command(|c| c.paused = false);
+    }
+
+    /// Asks the loop to stop after a last checkpoint.
+    pub fn stop(&self) {
+        self.command(|c| c.stop = true);
+        if !self.is_finished() {
+            self.set_state(ExperimentState::Stopping);
+        }
+    }
+
+    /// Asks for a checkpoint at the next iteration boundary.
+    pub fn request_checkpoint(&self) -> std::sync::mpsc::Receiver<Result<(PathBuf, u64), String>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.command(|c| c.checkpoints.push(tx));
+        rx
+    }
+
+    fn command(&self, change: impl FnOnce(&mut Commands)) {
+        change(&mut self.commands.lock().unwrap());
+        self.changed.notify_all();
+    }
+
+    fn stop_requested(&self) -> bool {
+        self.commands.lock().unwrap().stop
+    }
+
+    /// Where the newest published weights are written (what `cusgail-actor
+    /// evaluate --weights` reads).
+    pub fn weights_path(&self) -> PathBuf {
+        self.out_dir.join("weights-latest.pb")
+    }
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// Runs `experiment` to its end (iterations, duration or stop), then marks
+/// it stopped, or failed with the error.
+pub fn run(experiment: Arc<Experiment>, replay: Replay, hub: WeightsHub) {
+    let result = Loop::start(&experiment, replay, hub).and_then(|mut l| l.run());
+    let mut status = experiment.status.lock().unwrap();
+    match result {
+        Ok(()) => status.state = ExperimentState::Stopped as i32,
+        Err(error) => {
+            tracing::error!(experiment = %experiment.id, "training failed: {error:#}");
+            status.state = ExperimentState::Failed as i32;
+            status.error = format!("{error:#}");
+        }
+    }
+}
+
+/// How long one sampling call waits for a full batch: short, so that stop
+/// and pause are obeyed promptly while actors are slow or gone.
+const SAMPLE_WAIT: Duration = Duration::from_secs(2);
+
+struct Loop<'a> {
+    experiment: &'a Experiment,
+    config: &'a ExperimentConfig,
+    replay: Replay,
+    hub: WeightsHub,
+    layout: StreamHeader,
+    trainer: Trainer,
+    events: EventWriter,
+    started: Instant,
+}
+
+impl<'a> Loop<'a> {
+    fn start(experiment: &'a Experiment, replay: Replay, hub: WeightsHub) -> anyhow::Result<Self> {
+        let config = &experiment.config;
+        let layout = wait_for_layout(experiment, &replay)?;
+        let schema = layout.schema.clone().context("replay's layout has no observation schema")?;
+        let devices = crate::parallel::parse_devices(&config.devices).map_err(anyhow::Error::msg)?;
+        let checkpoints = experiment.out_dir.join("checkpoints");
+        let trainer = match Trainer::resume(&checkpoints, &devices)? {
+            Some((trainer, path)) => {
+                tracing::info!(path = %path.display(), iteration = trainer.counters.iteration, "resumed");
+                anyhow::ensure!(
+                    trainer.schema() == &schema,
+                    "{} was trained on another observation layout than replay holds",
+                    path.display()
+                );
+                trainer
+            }
+            None => Trainer::new(config.trainer(), schema, &devices),
+        };
+        let events = EventWriter::create(&experiment.out_dir.join("tensorboard"))
+            .with_context(|| format!("creating TensorBoard events under {}", experiment.out_dir.display()))?;
+        let mut this = Self { experiment, config, replay, hub, layout, trainer, events, started: Instant::now() };
+        if this.trainer.normalizer().count() == 0.0 {
+            // Start the normaliser from the experts, so the first rollouts are
+            // already seen on a sensible scale.
+            let expert = this.sample("expert", config.rollout.batch)?;
+            this.trainer.update_normalizer(&expert.observation);
+        }
+        this.publish()?;
+        experiment.set_state(ExperimentState::Running);
+        Ok(this)
+    }
+
+    fn run(&mut self) -> anyhow::Result<()> {
+        loop {
+            if !self.obey_commands()? {
+                break;
+            }
+            let iteration = self.trainer.counters.iteration;
+            let elapsed = self.started.elapsed().as_secs_f64();
+            if (self.config.iterations > 0 && iteration >= self.config.iterations)
+                || (self.config.max_duration_s > 0.0 && elapsed >= self.config.max_duration_s)
+            {
+                break;
+            }
+            let started = Instant::now();
+            let scalars = if self.config.algorithm == Algorithm::Bc {
+                self.bc_iteration(false)?
+            } else if iteration < self.config.bc_warm_start_iterations {
+                self.bc_iteration(true)?
+            } else {
+                match self.adversarial_iteration()? {
+                    Some(scalars) => scalars,
+                    None => continue, // no full batch yet: check the commands again
+                }
+            };
+            self.trainer.counters.iteration += 1;
+            self.publish()?;
+            self.report(scalars, started.elapsed().as_secs_f64())?;
+            let every = self.config.checkpoint_every_iterations;
+            if every > 0 && self.trainer.counters.iteration.is_multiple_of(every) {
+                self.checkpoint()?;
+            }
+        }
+        self.checkpoint()?;
+        self.events.flush()?;
+        Ok(())
+    }
+
+    /// Handles pause, stop and checkpoint requests; false when the loop must end.
+    fn obey_commands(&mut self) -> anyhow::Result<bool> {
+        let experiment = self.experiment;
+        let mut commands = experiment.commands.lock().unwrap();
+        loop {
+            for reply in std::mem::take(&mut commands.checkpoints) {
+                drop(commands);
+                let answer =
+                    self.checkpoint().map(|p| (p, self.trainer.counters.iteration)).map_err(|e| format!("{e:#}"));
+                let _ = reply.send(answer);
+                commands = experiment.commands.lock().unwrap();
+            }
+            if commands.stop {
+                return Ok(false);
+            }
+            if !commands.paused {
+                experiment.set_state(ExperimentState::Running);
+                return Ok(true);
+            }
+            experiment.set_state(ExperimentState::Paused);
+            commands = experiment.changed.wait(commands).unwrap();
+        }
+    }
+
+    fn sample(&self, table: &str, samples: u32) -> anyhow::Result<TrajectoryChunk> {
+        loop {
+            match self.try_sample(table, samples)? {
+                Some(batch) => return Ok(batch),
+                None if self.experiment.stop_requested() => bail!("stopped while waiting for {table} samples"),
+                None => {}
+            }
+        }
+    }
+
+    /// A batch, or None when replay had none within [`SAMPLE_WAIT`].
+    fn try_sample(&self, table: &str, samples: u32) -> anyhow::Result<Option<TrajectoryChunk>> {
+        let timeout = SAMPLE_WAIT;
+        let version = self.trainer.counters.policy_version;
+        match self.replay.sample(&self.layout, table, samples, timeout, version) {
+            Ok(batch) => Ok(Some(batch.samples)),
+            Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
+                tracing::info!(table, samples, "waiting for samples from replay");
+                Ok(None)
+            }
+            Err(status) => Err(anyhow::anyhow!("sampling {samples} from replay's {table} table: {status}")),
+        }
+    }
+
+    fn expert_batch(&self, samples: &TrajectoryChunk) -> ExpertBatch {
+        let n = samples.samples as i64;
+        let device = self.trainer.device();
+        ExpertBatch {
+            observation: self.trainer.normalize(&samples.observation),
+            action: Tensor::from_slice(&samples.action).view([n, 2]).to_device(device),
+            style: ids(&samples.style, device),
+            latent: Tensor::zeros([n], (Kind::Int64, device)),
+            command: ids(&samples.command, device),
+        }
+    }
+
+    fn bc_iteration(&mut self, warm_start: bool) -> anyhow::Result<Vec<(String, f64)>> {
+        let expert = self.sample("expert", self.config.rollout.batch)?;
+        let batch = self.expert_batch(&expert);
+        let mut stats = Default::default();
+        for _ in 0..self.config.bc_epochs {
+            stats = if warm_start { self.trainer.warm_start_epoch(&batch) } else { self.trainer.bc_epoch(&batch) };
+        }
+        self.trainer.counters.env_steps += u64::from(expert.samples);
+        Ok(vec![
+            ("bc/negative_log_likelihood".into(), stats.negative_log_likelihood),
+            ("bc/action_rmse".into(), stats.action_rmse),
+        ])
+    }
+
+    fn adversarial_iteration(&mut self) -> anyhow::Result<Option<Vec<(String, f64)>>> {
+        let Some(rollout) = self.try_sample("rollout", self.config.rollout.batch)? else { return Ok(None) };
+        let expert = self.sample("expert", rollout.samples)?;
+        self.trainer.update_normalizer(&rollout.observation);
+        let n = rollout.samples as i64;
+        let device = self.trainer.device();
+        let observation = self.trainer.normalize(&rollout.observation);
+        let action = Tensor::from_slice(&rollout.action).view([n, 2]).to_device(device);
+        let (style, command) = (ids(&rollout.style, device), ids(&rollout.command, device));
+        let latent = Tensor::zeros([n], (Kind::Int64, device));
+
+        // Rewards from the discriminator, values from the critic, then GAE.
+        let distance = Tensor::zeros([n], (Kind::Float, device));
+        let reward = generator_reward(
+            self.trainer.discriminator(),
+            &observation,
+            &action,
+            &style,
+            &distance,
+            &self.config.discriminator,
+        );
+        let value = tch::no_grad(|| {
+            let input = PolicyInput { observation: &observation, style: &style, latent: &latent, command: &command };
+            self.trainer.actor_critic().value.forward(&input)
+        });
+        let (rewards, values) = (to_vec(&reward), to_vec(&value));
+        let discount = Discount { gamma: self.config.ppo.gamma, lambda: self.config.ppo.gae_lambda };
+        let (advantages, returns) = advantages_by_agent(&rollout, &rewards, &values, discount);
+        let generator = RolloutBatch {
+            observation: observation.shallow_clone(),
+            action: action.shallow_clone(),
+            old_log_prob: Tensor::from_slice(&rollout.behaviour_log_prob).to_device(device),
+            advantage: Tensor::from_slice(&advantages).to_device(device),
+            returns: Tensor::from_slice(&returns).to_device(device),
+            style,
+            latent,
+            command,
+        };
+        let mut ppo = Default::default();
+        for _ in 0..self.config.ppo.epochs {
+            ppo = self.trainer.ppo_epoch(&generator);
+        }
+        let expert_batch = self.expert_batch(&expert);
+        let pairs = PairBatch {
+            expert_observation: expert_batch.observation,
+            expert_action: expert_batch.action,
+            expert_style: expert_batch.style.clamp(1, 3),
+            generated_observation: observation,
+            generated_action: action,
+        };
+        let mut discriminator = Default::default();
+        for _ in 0..self.config.discriminator.epochs {
+            discriminator = self.trainer.discriminator_epoch(&pairs);
+        }
+        self.trainer.counters.env_steps += rollout.samples as u64;
+
+        let agents: std::collections::HashSet<(u32, u64, u32)> = (0..rollout.samples as usize)
+            .map(|i| (rollout.actor_id[i], rollout.episode_id[i], rollout.agent_id[i]))
+            .collect();
+        let terminal = rollout.done.iter().filter(|&&d| d).count() as f64;
+        let lag: f64 = rollout
+            .policy_version
+            .iter()
+            .map(|&v| self.trainer.counters.policy_version.saturating_sub(v) as f64)
+            .sum::<f64>()
+            / n.max(1) as f64;
+        let reward_mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n.max(1) as f64;
+        let reward_std =
+            (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
+        Ok(Some(vec![
+            ("discriminator/d_expert".into(), discriminator.d_expert),
+            ("discriminator/d_generated".into(), discriminator.d_generated),
+            ("discriminator/accuracy".into(), discriminator.accuracy),
+            ("discriminator/balance_penalty".into(), discriminator.penalty),
+            ("discriminator/cross_entropy".into(), discriminator.cross_entropy),
+            ("ppo/policy_loss".into(), ppo.policy_loss),
+            ("ppo/value_loss".into(), ppo.value_loss),
+            ("ppo/entropy".into(), ppo.entropy),
+            ("ppo/approx_kl".into(), ppo.approx_kl),
+            ("ppo/clip_fraction".into(), ppo.clip_fraction),
+            ("ppo/explained_variance".into(), explained_variance(&values, &returns)),
+            ("rollout/reward_mean".into(), reward_mean),
+            ("rollout/reward_std".into(), reward_std),
+            ("rollout/terminal_per_agent_episode".into(), terminal / agents.len().max(1) as f64),
+            ("rollout/policy_lag".into(), lag),
+        ]))
+    }
+
+    /// Publishes the trained policy as the next version.
+    fn publish(&mut self) -> anyhow::Result<()> {
+        self.trainer.counters.policy_version += 1;
+        let version = self.trainer.counters.policy_version;
+        let (stage, agents) = self.config.curriculum.at(self.trainer.counters.iteration);
+        self.trainer.counters.curriculum_stage = stage;
+        let mut weights = if self.config.algorithm == Algorithm::Bc {
+            self.trainer.bc_weights(version)
+        } else {
+            self.trainer.policy_weights(version)
+        };
+        weights.controlled_agents = agents;
+        weights.experiment = self.experiment.id.clone();
+        write_atomically(&self.experiment.weights_path(), &weights.encode_to_vec())?;
+        self.hub.send_replace(Some(Arc::new(weights)));
+        let mut status = self.experiment.status.lock().unwrap();
+        status.policy_version = version;
+        status.controlled_agents = agents;
+        Ok(())
+    }
+
+    fn report(&mut self, mut scalars: Vec<(String, f64)>, iteration_s: f64) -> anyhow::Result<()> {
+        let counters = self.trainer.counters.clone();
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let steps_per_s = counters.env_steps as f64 / elapsed.max(1e-9);
+        scalars.push(("perf/env_steps_per_s".into(), steps_per_s));
+        scalars.push(("perf/iteration_s".into(), iteration_s));
+        scalars.push(("curriculum/controlled_agents".into(), self.experiment.status().controlled_agents as f64));
+        let step = counters.iteration as i64;
+        let pairs: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        self.events.scalars(step, &pairs)?;
+        {
+            let mut status = self.experiment.status.lock().unwrap();
+            status.iteration = counters.iteration;
+            status.env_steps = counters.env_steps;
+            status.env_steps_per_second = steps_per_s;
+        }
+        let line: Vec<String> = scalars.iter().map(|(t, v)| format!("{t}={v:.4}")).collect();
+        tracing::info!(experiment = %self.experiment.id, iteration = counters.iteration, "{}", line.join(" "));
+        let _ = self.experiment.metrics.send(MetricsUpdate {
+            id: self.experiment.id.clone(),
+            iteration: counters.iteration,
+            wall_time_unix_s: unix_now(),
+            scalars: scalars.into_iter().map(|(tag, value)| Scalar { tag, value }).collect(),
+        });
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+        let path = self.trainer.save(&self.experiment.out_dir.join("checkpoints"))?;
+        tracing::info!(path = %path.display(), "checkpoint written");
+        Ok(path)
+    }
+}
+
+/// Waits until replay holds data (its layout is known), or stop.
+fn wait_for_layout(experiment: &Experiment, replay: &Replay) -> anyhow::Result<StreamHeader> {
+    loop {
+        if let Some(layout) = replay.layout()? {
+            return Ok(layout);
+        }
+        if experiment.stop_requested() {
+            bail!("stopped before replay held any data");
+        }
+        tracing::info!("waiting for replay to hold expert data");
+        std::thread::sleep(Duration::from_secs(1));
+    }
+}
+
+fn ids(values: &[u32], device: tch::Device) -> Tensor {
+    Tensor::from_slice(&values.iter().map(|&v| v as i64).collect::<Vec<_>>()).to_device(device)
+}
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    Vec::try_from(&t.to_device(tch::Device::Cpu).to_kind(Kind::Float).flatten(0, -1)).expect("f32 tensor")
+}
+
+/// 1 − Var(R − V) / Var(R): how much of the returns the critic explains.
+fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let n = returns.len().max(1) as f64;
+    let mean = |x: &mut dyn Iterator<Item = f64>| x.sum::<f64>() / n;
+    let r_mean = mean(&mut returns.iter().map(|&r| r as f64));
+    let r_var = mean(&mut returns.iter().map(|&r| (r as f64 - r_mean).powi(2)));
+    let diff: Vec<f64> = returns.iter().zip(values).map(|(&r, &v)| (r - v) as f64).collect();
+    let d_mean = diff.iter().sum::<f64>() / n;
+    let d_var = diff.iter().map(|d| (d - d_mean).powi(2)).sum::<f64>() / n;
+    if r_var > 0.0 { 1.0 - d_var / r_var } else { 0.0 }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}

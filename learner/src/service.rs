@@ -1,0 +1,262 @@
+//! The learner's gRPC face: `Weights` (actors fetch and watch the newest
+//! policy) and `Control` (start, watch and steer experiments). One
+//! experiment trains at a time; finished ones stay listed.
+
+use std::path::PathBuf;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+
+use cusgail_proto::cusgail::v1::{
+    CheckpointNowResponse, EvaluateRequest, EvaluateResponse, ExperimentRef, ExperimentStatus, ListExperimentsRequest,
+    ListExperimentsResponse, MetricsUpdate, PolicyWeights, StartExperimentRequest, WeightsRequest,
+    control_server::Control, weights_server::Weights,
+};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use crate::experiment::ExperimentConfig;
+use crate::run::{Experiment, WeightsHub};
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+/// Serves the newest weights from the hub the training loop publishes into.
+#[derive(Clone)]
+pub struct WeightsService {
+    hub: WeightsHub,
+}
+
+impl WeightsService {
+    pub fn new(hub: WeightsHub) -> Self {
+        Self { hub }
+    }
+}
+
+#[tonic::async_trait]
+impl Weights for WeightsService {
+    async fn latest(&self, _: Request<WeightsRequest>) -> Result<Response<PolicyWeights>, Status> {
+        let latest = self.hub.borrow().clone();
+        latest.map(|w| Response::new((*w).clone())).ok_or_else(|| Status::not_found("no weights published yet"))
+    }
+
+    type WatchStream = BoxStream<PolicyWeights>;
+
+    async fn watch(&self, request: Request<WeightsRequest>) -> Result<Response<Self::WatchStream>, Status> {
+        let mut after = request.into_inner().after_version;
+        let mut receiver = self.hub.subscribe();
+        let stream = channel_stream(move |tx| async move {
+            loop {
+                let newest = receiver.borrow_and_update().clone();
+                if let Some(weights) = newest.filter(|w| w.version > after) {
+                    after = weights.version;
+                    if tx.send(Ok((*weights).clone())).await.is_err() {
+                        return;
+                    }
+                }
+                if receiver.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+}
+
+/// A stream fed by a task writing into a channel.
+fn channel_stream<T: Send + 'static, F>(
+    body: impl FnOnce(tokio::sync::mpsc::Sender<Result<T, Status>>) -> F,
+) -> BoxStream<T>
+where
+    F: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tokio::spawn(body(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+/// What a new experiment needs from the process: where replay is, where
+/// outputs go, and the weights hub.
+#[derive(Clone)]
+pub struct LearnerContext {
+    pub replay_endpoint: String,
+    pub token: String,
+    pub out_root: PathBuf,
+    pub hub: WeightsHub,
+    pub runtime: tokio::runtime::Handle,
+}
+
+#[derive(Clone)]
+pub struct ControlService {
+    context: LearnerContext,
+    experiments: Arc<Mutex<Vec<Arc<Experiment>>>>,
+}
+
+impl ControlService {
+    pub fn new(context: LearnerContext) -> Self {
+        Self { context, experiments: Arc::default() }
+    }
+
+    /// Validates `config`, then trains it on a thread of its own.
+    pub fn start(&self, config: ExperimentConfig) -> Result<Arc<Experiment>, Status> {
+        let mut experiments = self.experiments.lock().unwrap();
+        if let Some(running) = experiments.iter().find(|e| !e.is_finished()) {
+            return Err(Status::failed_precondition(format!(
+                "experiment {} is still running: stop it first (one experiment trains at a time)",
+                running.id
+            )));
+        }
+        let id = unique_id(&config.name, &experiments);
+        let out_dir = self.context.out_root.join(&id);
+        let replay = crate::replay::Replay::connect(
+            self.context.runtime.clone(),
+            &self.context.replay_endpoint,
+            &self.context.token,
+        )
+        .map_err(|e| Status::unavailable(format!("{e:#}")))?;
+        let experiment = Experiment::new(id, config, out_dir);
+        let (run, hub) = (experiment.clone(), self.context.hub.clone());
+        std::thread::Builder::new()
+            .name(format!("train-{}", experiment.id))
+            .spawn(move || crate::run::run(run, replay, hub))
+            .map_err(|e| Status::internal(format!("cannot start the training thread: {e}")))?;
+        experiments.push(experiment.clone());
+        tracing::info!(id = %experiment.id, algorithm = experiment.config.algorithm.name(), "experiment started");
+        Ok(experiment)
+    }
+
+    /// Stops every experiment (each checkpoints first) and waits for them.
+    pub fn stop_all_and_wait(&self) {
+        let experiments = self.experiments.lock().unwrap().clone();
+        for experiment in &experiments {
+            experiment.stop();
+        }
+        while !experiments.iter().all(|e| e.is_finished()) {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
+    fn find(&self, id: &str) -> Result<Arc<Experiment>, Status> {
+        let experiments = self.experiments.lock().unwrap();
+        let found = if id.is_empty() { experiments.last() } else { experiments.iter().find(|e| e.id == id) };
+        found.cloned().ok_or_else(|| Status::not_found(format!("no experiment {id:?}")))
+    }
+}
+
+/// The name, or the name with the first free `-N` suffix.
+fn unique_id(name: &str, experiments: &[Arc<Experiment>]) -> String {
+    let taken = |id: &str| experiments.iter().any(|e| e.id == id);
+    if !taken(name) {
+        return name.to_string();
+    }
+    (2..).map(|n| format!("{name}-{n}")).find(|id| !taken(id)).expect("a free suffix")
+}
+
+#[tonic::async_trait]
+impl Control for ControlService {
+    async fn start_experiment(
+        &self,
+        request: Request<StartExperimentRequest>,
+    ) -> Result<Response<ExperimentStatus>, Status> {
+        let request = request.into_inner();
+        let mut config =
+            ExperimentConfig::from_toml(&request.config_toml, "in the request").map_err(Status::invalid_argument)?;
+        if !request.name.is_empty() {
+            config.name = request.name;
+            config.validate().map_err(Status::invalid_argument)?;
+        }
+        let this = self.clone();
+        let experiment = tokio::task::spawn_blocking(move || this.start(config))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))??;
+        Ok(Response::new(experiment.status()))
+    }
+
+    async fn get_status(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
+        Ok(Response::new(self.find(&request.into_inner().id)?.status()))
+    }
+
+    async fn list_experiments(
+        &self,
+        _: Request<ListExperimentsRequest>,
+    ) -> Result<Response<ListExperimentsResponse>, Status> {
+        let experiments = self.experiments.lock().unwrap().iter().map(|e| e.status()).collect();
+        Ok(Response::new(ListExperimentsResponse { experiments }))
+    }
+
+    async fn pause(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        experiment.pause();
+        Ok(Response::new(experiment.status()))
+    }
+
+    async fn resume(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        experiment.resume();
+        Ok(Response::new(experiment.status()))
+    }
+
+    async fn stop(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        experiment.stop();
+        Ok(Response::new(experiment.status()))
+    }
+
+    async fn checkpoint_now(&self, request: Request<ExperimentRef>) -> Result<Response<CheckpointNowResponse>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        if experiment.is_finished() {
+            return Err(Status::failed_precondition(format!("experiment {} has finished", experiment.id)));
+        }
+        let reply = experiment.request_checkpoint();
+        let answer = tokio::task::spawn_blocking(move || reply.recv())
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|_| Status::aborted("the experiment ended before the checkpoint"))?;
+        let (path, iteration) = answer.map_err(Status::internal)?;
+        Ok(Response::new(CheckpointNowResponse { path: path.display().to_string(), iteration }))
+    }
+
+    async fn evaluate(&self, request: Request<EvaluateRequest>) -> Result<Response<EvaluateResponse>, Status> {
+        let request = request.into_inner();
+        let experiment = self.find(&request.id)?;
+        let weights = self
+            .context
+            .hub
+            .borrow()
+            .clone()
+            .filter(|w| w.experiment == experiment.id)
+            .ok_or_else(|| Status::failed_precondition("the experiment has published no weights yet"))?;
+        let response =
+            tokio::task::spawn_blocking(move || crate::evaluation::evaluate(&experiment, &weights, &request))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+                .map_err(|e| Status::invalid_argument(format!("{e:#}")))?;
+        Ok(Response::new(response))
+    }
+
+    type StreamMetricsStream = BoxStream<MetricsUpdate>;
+
+    async fn stream_metrics(
+        &self,
+        request: Request<ExperimentRef>,
+    ) -> Result<Response<Self::StreamMetricsStream>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        let mut updates = experiment.metrics.subscribe();
+        let stream = channel_stream(move |tx| async move {
+            loop {
+                // Wake up now and then to notice that the experiment ended.
+                match tokio::time::timeout(std::time::Duration::from_secs(1), updates.recv()).await {
+                    Ok(Ok(update)) => {
+                        if tx.send(Ok(update)).await.is_err() {
+                            return;
+                        }
+                    }
+                    // A slow reader skips what it missed.
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => {}
+                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => return,
+                    Err(_) if experiment.is_finished() => return,
+                    Err(_) => {}
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+}

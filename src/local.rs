@@ -1,0 +1,309 @@
+//! `cusgail local`: the whole system on one host. Generates the default
+//! expert data if it is missing, then starts `cusgail-replay` (expert table,
+//! iceoryx2 ingest), `cusgail-learner` (training the experiment) and N
+//! `cusgail-actor`s as child processes on 127.0.0.1, shows progress, and
+//! ends with the evaluation table on the test segment. Ctrl-C stops the
+//! experiment after a checkpoint, then the processes.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use cusgail_proto::cusgail::v1::{EvaluateRequest, ExperimentRef, ExperimentState};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// The experiment local mode trains when no `--config` is given.
+const DEFAULT_EXPERIMENT: &str = include_str!("../experiments/ps-gail.toml");
+
+#[derive(Args)]
+pub struct LocalArgs {
+    /// Experiment config (TOML); default: experiments/ps-gail.toml (embedded).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Actor processes.
+    #[arg(long, default_value_t = 2)]
+    actors: u32,
+    /// Simulations per actor.
+    #[arg(long, default_value_t = 4)]
+    sims: u32,
+    /// History frames stacked per observation (replay, actors and learner agree on it).
+    #[arg(long, default_value_t = 4)]
+    history_frames: u32,
+    /// Outputs: data, logs, checkpoints, TensorBoard, recordings.
+    #[arg(long, default_value = "out/local")]
+    out: PathBuf,
+    /// Expert data of the training segment (generated if missing).
+    #[arg(long)]
+    train_data: Option<PathBuf>,
+    /// Expert data of the test segment (generated if missing).
+    #[arg(long)]
+    test_data: Option<PathBuf>,
+    /// Learner devices, e.g. cuda:0 (overrides the config's `devices`).
+    #[arg(long)]
+    devices: Option<String>,
+}
+
+/// A child process, stopped (SIGTERM, then kill) when dropped.
+struct Process {
+    name: String,
+    child: Child,
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            // SIGTERM first: replay and actors shut down cleanly on it.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            for _ in 0..50 {
+                if let Ok(Some(_)) = self.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            tracing::warn!(process = %self.name, "did not stop on SIGTERM; killing it");
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// The workspace binary `name` beside this executable.
+fn sibling(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the cusgail executable")?;
+    let path = exe.with_file_name(name);
+    if !path.exists() {
+        bail!("{} is missing: build the workspace (cargo build --release --workspace)", path.display());
+    }
+    Ok(path)
+}
+
+/// Starts a service that prints `listening on ADDR` first; returns it and ADDR.
+fn start_service(name: &str, command: &mut Command, log: &Path) -> Result<(Process, String)> {
+    let log_file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+    let mut child =
+        command.stdout(Stdio::piped()).stderr(log_file).spawn().with_context(|| format!("starting {name}"))?;
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
+    let process = Process { name: name.into(), child };
+    let address = line
+        .trim()
+        .strip_prefix("listening on ")
+        .with_context(|| format!("{name} did not start; see {}", log.display()))?
+        .to_string();
+    Ok((process, format!("http://{address}")))
+}
+
+fn ensure_data(path: &Path, scenario: &str, minutes: f64, seed: u64) -> Result<()> {
+    if path.exists() {
+        return Ok(());
+    }
+    eprintln!("generating {minutes} minutes of expert data on {scenario} → {}", path.display());
+    let scenario = cusgail_sim::scenario::Scenario::load(scenario)?;
+    let options = cusgail_dataset::GenerateOptions { minutes, seed, warmup_s: 120.0, scene: false };
+    cusgail_dataset::generate(&scenario, &options, path, &mut |_| {})
+        .with_context(|| format!("generating {}", path.display()))?;
+    Ok(())
+}
+
+pub fn run(args: LocalArgs) -> Result<()> {
+    if args.actors == 0 || args.sims == 0 || args.history_frames == 0 {
+        bail!("--actors, --sims and --history-frames must be at least 1");
+    }
+    let out = &args.out;
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let train = args.train_data.clone().unwrap_or_else(|| out.join("data/merge-expert.mcap"));
+    let test = args.test_data.clone().unwrap_or_else(|| out.join("data/offramp-expert.mcap"));
+    for path in [&train, &test] {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+    }
+    ensure_data(&train, "merge", 10.0, 1)?;
+    ensure_data(&test, "offramp", 5.0, 2)?;
+
+    let experiment = match &args.config {
+        Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+        None => DEFAULT_EXPERIMENT.to_string(),
+    };
+    let experiment = local_experiment(&experiment, &test, args.devices.as_deref())?;
+    let experiment_path = out.join("experiment.toml");
+    std::fs::write(&experiment_path, &experiment)?;
+
+    let token = random_token();
+    let token_path = out.join("token");
+    write_private(&token_path, &token)?;
+    let replay_config = out.join("replay.toml");
+    // One shared-memory service per run, so that runs side by side do not mix.
+    let shm_service = format!("cusgail-local-{}", std::process::id());
+    std::fs::write(
+        &replay_config,
+        replay_toml(&train, args.history_frames, &out.join("replay-checkpoints"), &shm_service),
+    )?;
+
+    let (replay, replay_address) = start_service(
+        "replay",
+        Command::new(sibling("cusgail-replay")?)
+            .args(["--config"])
+            .arg(&replay_config)
+            .args(["--token-file"])
+            .arg(&token_path)
+            .args(["--listen", "127.0.0.1:0"]),
+        &logs.join("replay.log"),
+    )?;
+    let (learner, learner_address) = start_service(
+        "learner",
+        Command::new(sibling("cusgail-learner")?)
+            .args(["serve", "--replay", &replay_address, "--listen", "127.0.0.1:0", "--token-file"])
+            .arg(&token_path)
+            .arg("--out")
+            .arg(out.join("experiments"))
+            .arg("--experiment")
+            .arg(&experiment_path),
+        &logs.join("learner.log"),
+    )?;
+    let mut actors = Vec::new();
+    for k in 0..args.actors {
+        let log = logs.join(format!("actor-{k}.log"));
+        let log_file = std::fs::File::create(&log)?;
+        let child = Command::new(sibling("cusgail-actor")?)
+            .args(["run", "--learner", &learner_address, "--replay", &replay_address, "--transport", "shm"])
+            .args(["--shm-service", &shm_service])
+            .arg("--data")
+            .arg(&train)
+            .args(["--actor-id", &k.to_string(), "--sims", &args.sims.to_string()])
+            .args(["--history-frames", &args.history_frames.to_string(), "--seed", &(k as u64 + 1).to_string()])
+            .arg("--token-file")
+            .arg(&token_path)
+            .stdout(Stdio::null())
+            .stderr(log_file)
+            .spawn()
+            .context("starting an actor")?;
+        actors.push(Process { name: format!("actor-{k}"), child });
+    }
+    eprintln!(
+        "local mode: replay {replay_address}, learner {learner_address}, {} actors × {} sims; logs in {}",
+        args.actors,
+        args.sims,
+        logs.display()
+    );
+
+    let runtime = tokio::runtime::Runtime::new()?;
+    let result = runtime.block_on(follow(&learner_address, &token));
+    drop(actors);
+    drop(learner);
+    drop(replay);
+    let (status, evaluation) = result?;
+    crate::exp::print_evaluation(&evaluation);
+    println!("\noutputs:");
+    println!("  checkpoints:  {}", status.checkpoint_dir);
+    println!("  TensorBoard:  tensorboard --logdir {}", out.join("experiments").display());
+    println!("  weights:      {}", out.join("experiments").join(&status.id).join("weights-latest.pb").display());
+    println!("  logs:         {}", logs.display());
+    Ok(())
+}
+
+/// Shows progress until the experiment ends (or Ctrl-C stops it), then
+/// evaluates its final policy on the test segment.
+async fn follow(
+    learner: &str,
+    token: &str,
+) -> Result<(cusgail_proto::cusgail::v1::ExperimentStatus, cusgail_proto::cusgail::v1::EvaluateResponse)> {
+    let mut control = crate::exp::connect(learner, token).await?;
+    let status = control.get_status(ExperimentRef::default()).await?.into_inner();
+    let id = status.id.clone();
+    let bar = ProgressBar::new_spinner().with_style(ProgressStyle::with_template("{spinner} [{elapsed}] {msg}")?);
+    bar.enable_steady_tick(Duration::from_millis(200));
+    let mut updates = control.stream_metrics(ExperimentRef { id: id.clone() }).await?.into_inner();
+    let mut stopping = false;
+    loop {
+        tokio::select! {
+            update = updates.message() => match update? {
+                Some(update) => {
+                    let get = |tag: &str| update.scalars.iter().find(|s| s.tag == tag).map(|s| s.value);
+                    let mut message = format!("iteration {}", update.iteration);
+                    for (tag, label) in [
+                        ("perf/env_steps_per_s", "env steps/s"),
+                        ("curriculum/controlled_agents", "agents/sim"),
+                        ("discriminator/accuracy", "D accuracy"),
+                        ("rollout/reward_mean", "reward"),
+                        ("rollout/terminal_per_agent_episode", "crashes/episode"),
+                        ("bc/action_rmse", "BC action RMSE"),
+                    ] {
+                        if let Some(v) = get(tag) {
+                            message.push_str(&format!(" · {label} {v:.3}"));
+                        }
+                    }
+                    bar.set_message(message);
+                }
+                None => break,
+            },
+            _ = tokio::signal::ctrl_c(), if !stopping => {
+                bar.println("Ctrl-C: stopping the experiment after a checkpoint");
+                control.stop(ExperimentRef { id: id.clone() }).await?;
+                stopping = true;
+            }
+        }
+    }
+    let status = loop {
+        let status = control.get_status(ExperimentRef { id: id.clone() }).await?.into_inner();
+        match ExperimentState::try_from(status.state) {
+            Ok(ExperimentState::Stopped) => break status,
+            Ok(ExperimentState::Failed) => bail!("the experiment failed: {}", status.error),
+            _ => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    };
+    bar.finish_with_message(format!("finished at iteration {}", status.iteration));
+    eprintln!("evaluating the final policy on the test segment…");
+    let evaluation = control.evaluate(EvaluateRequest { id: id.clone(), ..Default::default() }).await?.into_inner();
+    Ok((status, evaluation))
+}
+
+fn random_token() -> String {
+    let mut bytes = [0u8; 24];
+    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
+        let _ = std::io::Read::read_exact(&mut f, &mut bytes);
+    }
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn write_private(path: &Path, text: &str) -> Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    std::io::Write::write_all(&mut file, text.as_bytes())?;
+    Ok(())
+}
+
+fn replay_toml(train: &Path, history_frames: u32, checkpoints: &Path, shm_service: &str) -> String {
+    format!(
+        "# Written by `cusgail local`.\n\
+         checkpoint_dir = {checkpoints:?}\n\
+         checkpoint_every_s = 300.0\n\
+         [expert]\nfiles = [{train:?}]\nhistory_frames = {history_frames}\n\
+         [rollout]\nmax_policy_lag = 1\n\
+         [shm]\nenabled = true\nservice = {shm_service:?}\n",
+        checkpoints = checkpoints.display().to_string(),
+        train = train.display().to_string(),
+    )
+}
+
+/// The experiment TOML with local mode's test segment (and devices, if given).
+fn local_experiment(text: &str, test: &Path, devices: Option<&str>) -> Result<String> {
+    let mut table: toml::Table = text.parse().context("the experiment config is not valid TOML")?;
+    let evaluation = table.entry("evaluation").or_insert_with(|| toml::Value::Table(Default::default()));
+    let toml::Value::Table(evaluation) = evaluation else { bail!("experiment: `evaluation` must be a table") };
+    evaluation.insert("data".into(), toml::Value::String(test.display().to_string()));
+    if let Some(devices) = devices {
+        table.insert("devices".into(), toml::Value::String(devices.into()));
+    }
+    Ok(toml::to_string(&table)?)
+}

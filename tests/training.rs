@@ -1,0 +1,193 @@
+//! End-to-end training with the real binaries on 127.0.0.1: `cusgail-replay`
+//! with an expert data set, `cusgail-learner serve` training a small
+//! PS-GAIL experiment, two `cusgail-actor run`s. Checks that the learner's
+//! iterations advance on rollouts of several weight versions, that training
+//! goes on after `kill -9` of an actor, that pause, resume, checkpoint and
+//! stop work over gRPC control, and that a call without the token is refused.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cusgail_proto::auth::Bearer;
+use cusgail_proto::cusgail::v1::{
+    ExperimentRef, ExperimentState, ExperimentStatus, ListExperimentsRequest, control_client::ControlClient,
+};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+const TOKEN: &str = "training-test-token";
+
+type Control = ControlClient<InterceptedService<Channel, Bearer>>;
+
+fn generate(dir: &Path, name: &str, scenario: &str, minutes: &str) -> std::path::PathBuf {
+    let out = dir.join(name);
+    let status = Command::new(common::binary("cusgail"))
+        .args(["data", "generate", "--scenario", scenario, "--minutes", minutes, "--seed", "3", "--warmup-s", "60"])
+        .arg("--no-scene")
+        .arg("--out")
+        .arg(&out)
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "generating {name}");
+    out
+}
+
+/// A small, quick PS-GAIL: tiny networks, small batches, a curriculum of
+/// 1 then 2 agents, trained until stopped.
+const EXPERIMENT: &str = r#"
+name = "e2e"
+algorithm = "ps-gail"
+iterations = 0
+bc_warm_start_iterations = 1
+checkpoint_every_iterations = 2
+[curriculum]
+agents = [1, 2]
+iterations_per_stage = 2
+[rollout]
+batch = 256
+[network]
+hidden = [32]
+value_hidden = [32]
+discriminator_hidden = [32]
+[ppo]
+epochs = 1
+minibatch = 128
+[discriminator]
+minibatch = 128
+[bc]
+minibatch = 128
+"#;
+
+fn actor(learner: &str, replay: &str, data: &Path, id: u32) -> Child {
+    Command::new(common::binary("cusgail-actor"))
+        .args(["run", "--learner", learner, "--replay", replay, "--transport", "grpc"])
+        .arg("--data")
+        .arg(data)
+        .args(["--actor-id", &id.to_string(), "--sims", "2", "--history-frames", "2", "--seed", &id.to_string()])
+        .args(["--chunk-steps", "20"])
+        .env("CUSGAIL_TOKEN", TOKEN)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting an actor")
+}
+
+async fn control(address: &str, token: &str) -> Control {
+    let channel =
+        tonic::transport::Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    ControlClient::with_interceptor(channel, Bearer::new(token).unwrap())
+}
+
+async fn status(control: &mut Control) -> ExperimentStatus {
+    control.get_status(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner()
+}
+
+/// Waits until `done` holds for the experiment's status, or panics after `limit`.
+async fn wait_for(
+    control: &mut Control,
+    what: &str,
+    limit: Duration,
+    done: impl Fn(&ExperimentStatus) -> bool,
+) -> ExperimentStatus {
+    let start = Instant::now();
+    loop {
+        let s = status(control).await;
+        if done(&s) {
+            return s;
+        }
+        assert!(s.state != ExperimentState::Failed as i32, "the experiment failed: {}", s.error);
+        assert!(start.elapsed() < limit, "timed out waiting for {what}; last status {s:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ps_gail_trains_end_to_end_and_obeys_control() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", "1");
+    let replay = common::start(
+        common::binary("cusgail-replay"),
+        &[
+            "--expert",
+            train.to_str().unwrap(),
+            "--config",
+            write(dir.path(), "replay.toml", "[expert]\nhistory_frames = 2\n[rollout]\nmax_policy_lag = 2\n")
+                .to_str()
+                .unwrap(),
+        ],
+        TOKEN,
+    );
+    let experiment = write(dir.path(), "e2e.toml", EXPERIMENT);
+    let learner = common::start(
+        common::binary("cusgail-learner"),
+        &[
+            "serve",
+            "--replay",
+            &format!("http://{}", replay.address),
+            "--out",
+            dir.path().join("out").to_str().unwrap(),
+        ]
+        .iter()
+        .copied()
+        .chain(["--experiment", experiment.to_str().unwrap()])
+        .collect::<Vec<_>>(),
+        TOKEN,
+    );
+    let learner_url = format!("http://{}", learner.address);
+    let replay_url = format!("http://{}", replay.address);
+    let mut actors = [actor(&learner_url, &replay_url, &train, 1), actor(&learner_url, &replay_url, &train, 2)];
+
+    // Without the token: refused.
+    let mut intruder = control(&learner.address, "wrong").await;
+    let refused = intruder.list_experiments(ListExperimentsRequest {}).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unauthenticated);
+
+    let mut control = control(&learner.address, TOKEN).await;
+    // Several weight versions reach the actors: the iterations advance only on
+    // rollouts no more than 2 versions old, and each iteration publishes one.
+    let running = wait_for(&mut control, "5 iterations", Duration::from_secs(240), |s| s.iteration >= 5).await;
+    assert!(running.policy_version >= 5, "{running:?}");
+    assert_eq!(running.controlled_agents, 2, "the curriculum moved to its second stage: {running:?}");
+
+    // kill -9 one actor: training goes on with the other.
+    actors[0].kill().unwrap();
+    actors[0].wait().unwrap();
+    let before = status(&mut control).await.iteration;
+    wait_for(&mut control, "progress after kill -9", Duration::from_secs(120), |s| s.iteration >= before + 3).await;
+
+    // Pause holds the iteration count; resume lets it advance again.
+    control.pause(ExperimentRef { id: "e2e".into() }).await.unwrap();
+    let paused =
+        wait_for(&mut control, "paused", Duration::from_secs(60), |s| s.state == ExperimentState::Paused as i32).await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(status(&mut control).await.iteration, paused.iteration, "no iteration while paused");
+    let checkpoint = control.checkpoint_now(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
+    assert!(Path::new(&checkpoint.path).join("tensors.ot").exists(), "{checkpoint:?}");
+    control.resume(ExperimentRef { id: "e2e".into() }).await.unwrap();
+    wait_for(&mut control, "progress after resume", Duration::from_secs(120), |s| s.iteration > paused.iteration).await;
+
+    // Stop: a last checkpoint, then stopped.
+    control.stop(ExperimentRef { id: "e2e".into() }).await.unwrap();
+    let stopped =
+        wait_for(&mut control, "stopped", Duration::from_secs(60), |s| s.state == ExperimentState::Stopped as i32)
+            .await;
+    let checkpoints: Vec<_> = std::fs::read_dir(&stopped.checkpoint_dir).unwrap().filter_map(|e| e.ok()).collect();
+    assert!(checkpoints.len() >= 2, "checkpoints in {}", stopped.checkpoint_dir);
+    let events = std::fs::read_dir(dir.path().join("out/e2e/tensorboard")).unwrap().count();
+    assert_eq!(events, 1, "one TensorBoard event file");
+    for actor in &mut actors[1..] {
+        let _ = actor.kill();
+        let _ = actor.wait();
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}

@@ -139,10 +139,9 @@ pub fn run(args: LocalArgs) -> Result<()> {
     let replay_config = out.join("replay.toml");
     // One shared-memory service per run, so that runs side by side do not mix.
     let shm_service = format!("cusgail-local-{}", std::process::id());
-    std::fs::write(
-        &replay_config,
-        replay_toml(&train, args.history_frames, &out.join("replay-checkpoints"), &shm_service),
-    )?;
+    let batch = rollout_batch(&experiment)?;
+    let replay_toml = replay_toml(&train, args.history_frames, &out.join("replay-checkpoints"), &shm_service, batch);
+    std::fs::write(&replay_config, replay_toml)?;
 
     let (replay, replay_address) = start_service(
         "replay",
@@ -283,17 +282,27 @@ fn write_private(path: &Path, text: &str) -> Result<()> {
     Ok(())
 }
 
-fn replay_toml(train: &Path, history_frames: u32, checkpoints: &Path, shm_service: &str) -> String {
+/// Replay's config: the expert table, shared-memory ingest, and a rollout
+/// table that holds actors at most one batch ahead of the learner (samples
+/// per insert 1), so that on a small host the CPU goes to learning rather
+/// than to rollouts that would go stale.
+fn replay_toml(train: &Path, history_frames: u32, checkpoints: &Path, shm_service: &str, batch: u64) -> String {
     format!(
         "# Written by `cusgail local`.\n\
          checkpoint_dir = {checkpoints:?}\n\
          checkpoint_every_s = 300.0\n\
          [expert]\nfiles = [{train:?}]\nhistory_frames = {history_frames}\n\
-         [rollout]\nmax_policy_lag = 1\n\
+         [rollout]\nmax_policy_lag = 1\nsamples_per_insert = 1.0\nmin_size = {batch}\nerror_buffer = {batch}.0\n\
          [shm]\nenabled = true\nservice = {shm_service:?}\n",
         checkpoints = checkpoints.display().to_string(),
         train = train.display().to_string(),
     )
+}
+
+/// `rollout.batch` of the experiment (the learner's default when not set).
+fn rollout_batch(experiment: &str) -> Result<u64> {
+    let table: toml::Table = experiment.parse()?;
+    Ok(table.get("rollout").and_then(|r| r.get("batch")).and_then(|b| b.as_integer()).unwrap_or(4096).max(1) as u64)
 }
 
 /// The experiment TOML with local mode's test segment (and devices, if given).

@@ -36,13 +36,18 @@ fn generate(dir: &Path, name: &str, scenario: &str, minutes: &str) -> std::path:
     out
 }
 
+/// Replay as local mode runs it: actors at most a batch ahead of the learner
+/// (samples per insert 1), so stale rollouts must make room when dropped.
+const REPLAY_CONFIG: &str = "[expert]\nhistory_frames = 2\n\
+    [rollout]\nmax_policy_lag = 2\nsamples_per_insert = 1.0\nmin_size = 256\nerror_buffer = 256.0\n";
+
 /// A small, quick PS-GAIL: tiny networks, small batches, a curriculum of
 /// 1 then 2 agents, trained until stopped.
 const EXPERIMENT: &str = r#"
 name = "e2e"
 algorithm = "ps-gail"
 iterations = 0
-bc_warm_start_iterations = 1
+bc_warm_start_iterations = 3
 checkpoint_every_iterations = 2
 [curriculum]
 agents = [1, 2]
@@ -116,9 +121,7 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
             "--expert",
             train.to_str().unwrap(),
             "--config",
-            write(dir.path(), "replay.toml", "[expert]\nhistory_frames = 2\n[rollout]\nmax_policy_lag = 2\n")
-                .to_str()
-                .unwrap(),
+            write(dir.path(), "replay.toml", REPLAY_CONFIG).to_str().unwrap(),
         ],
         TOKEN,
     );

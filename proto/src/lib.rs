@@ -69,8 +69,9 @@ mod tests {
             assert!(names.iter().any(|n| n == wanted), "{wanted} missing from {names:?}");
         }
         assert!(set.file.iter().any(|f| f.name() == "google/protobuf/timestamp.proto"));
-        let services: Vec<&str> = set.file.iter().flat_map(|f| f.service.iter().map(|s| s.name())).collect();
-        assert_eq!(services, vec!["Replay", "Control"]);
+        let mut services: Vec<&str> = set.file.iter().flat_map(|f| f.service.iter().map(|s| s.name())).collect();
+        services.sort();
+        assert_eq!(services, ["Control", "Replay", "Weights"]);
     }
 
     #[test]

@@ -277,7 +277,13 @@ impl ReplayService {
                         }
                         None => return Err(Status::failed_precondition("no expert data is loaded")),
                     },
-                    ROLLOUT => state.rollout.as_mut().and_then(|r| r.take(n, version)).map(|(s, lag)| (s, Some(lag))),
+                    ROLLOUT => {
+                        let taken = state.rollout.as_mut().and_then(|r| r.take(n, version));
+                        // Even a failed take drops stale samples, which makes
+                        // room: inserts held back by the rate limiter re-check.
+                        self.sampled.notify_waiters();
+                        taken.map(|(s, lag)| (s, Some(lag)))
+                    }
                     _ => state.generated.as_mut().and_then(|g| g.sample(n, &mut state.rng)).map(|s| (s, None)),
                 };
                 if let Some((samples, lag)) = found {

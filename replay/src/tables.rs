@@ -178,7 +178,14 @@ impl RolloutTable {
 
     /// May a chunk of `n` samples go in now (rate limiter)?
     pub fn may_insert(&self, n: u64) -> bool {
-        self.limiter.may_insert(self.inserts, self.samples, n)
+        self.limiter.may_insert(self.inserts, self.consumed(), n)
+    }
+
+    /// Samples that left the table: served, or dropped (stale or full). The
+    /// rate limiter counts them all, or actors whose samples went stale
+    /// would wait for a learner that will never take them.
+    fn consumed(&self) -> u64 {
+        self.samples + self.dropped_stale + self.dropped_full
     }
 
     /// Stores a validated chunk. A full table drops its oldest samples.
@@ -206,7 +213,7 @@ impl RolloutTable {
     /// limiter allows; otherwise None (the caller waits and retries).
     pub fn take(&mut self, n: usize, current_version: u64) -> Option<(TrajectoryChunk, Lag)> {
         self.drop_stale(current_version);
-        if self.store.len() < n || !self.limiter.may_sample(self.inserts, self.samples, n as u64) {
+        if self.store.len() < n || !self.limiter.may_sample(self.inserts, self.consumed(), n as u64) {
             return None;
         }
         let indices: Vec<usize> = (0..n).collect();

@@ -64,11 +64,8 @@ pub fn bc_epoch<M: Send>(
     config: &BcConfig,
     shuffler: &mut Shuffler,
 ) -> BcStats {
-    let n = batch.observation.size()[0];
-    let order = shuffler.permutation(n as usize, batch.observation.device());
     let mut stats = BcStats::default();
-    for start in (0..n).step_by(config.minibatch) {
-        let minibatch = batch.select_rows(&order.narrow(0, start, (n - start).min(config.minibatch as i64)));
+    for minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
         let report = model.step(&minibatch, |model, shard| {
             let distribution = policy_of(model).forward(&input(shard));
             (bc_negative_log_likelihood(&distribution, &shard.action), ())

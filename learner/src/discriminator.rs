@@ -115,12 +115,9 @@ pub fn discriminator_epoch(
     config: &DiscriminatorConfig,
     shuffler: &mut Shuffler,
 ) -> DiscriminatorStats {
-    let n = batch.expert_observation.size()[0];
-    let order = shuffler.permutation(n as usize, batch.expert_observation.device());
     let mut stats = DiscriminatorStats::default();
-    for start in (0..n).step_by(config.minibatch) {
-        let len = (n - start).min(config.minibatch as i64);
-        let minibatch = batch.select_rows(&order.narrow(0, start, len));
+    for minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
+        let len = minibatch.expert_observation.size()[0];
         let report = discriminator.step(&minibatch, |d, shard| {
             let expert = d.forward(&shard.expert_observation, &shard.expert_action);
             let generated = d.forward(&shard.generated_observation, &shard.generated_action);

@@ -62,7 +62,7 @@ pub trait Shard: Send {
 }
 
 /// Implements [`Shard`] for a struct whose fields are all [B, ...] tensors,
-/// and `select_rows(index)` (the rows of a minibatch).
+/// with `select_rows(index)` and `shuffled_minibatches(size, shuffler)`.
 #[macro_export]
 macro_rules! shard_by_rows {
     ($batch:ident { $first:ident $(, $field:ident)* $(,)? }) => {
@@ -72,6 +72,18 @@ macro_rules! shard_by_rows {
                     $first: self.$first.index_select(0, index),
                     $($field: self.$field.index_select(0, index),)*
                 }
+            }
+
+            /// One epoch's minibatches: every row once, shuffled, `size`
+            /// rows each (the last may have fewer).
+            pub fn shuffled_minibatches(&self, size: usize, shuffler: &mut $crate::shuffle::Shuffler) -> Vec<Self> {
+                let rows = self.$first.size()[0];
+                let order = shuffler.permutation(rows as usize, self.$first.device());
+                let size = size.max(1) as i64;
+                (0..rows)
+                    .step_by(size as usize)
+                    .map(|start| self.select_rows(&order.narrow(0, start, (rows - start).min(size))))
+                    .collect()
             }
         }
         impl $crate::parallel::Shard for $batch {
@@ -298,7 +310,8 @@ mod tests {
         tch::manual_seed(5);
         let mut two = Replicated::new(&[Device::Cpu, Device::Cpu], adam, mlp);
         assert_eq!(snapshot(&one), snapshot(&two));
-        assert_eq!(batch.select_rows(&Tensor::from_slice(&[3i64, 0])).rows(), 2);
+        let epoch = batch.shuffled_minibatches(16, &mut crate::shuffle::Shuffler::new(1));
+        assert_eq!(epoch.iter().map(|b| b.rows()).collect::<Vec<_>>(), [16, 16, 5]);
         for _ in 0..3 {
             let (a, b) = (one.step(&batch, mse), two.step(&batch, mse));
             assert!((a.loss - b.loss).abs() < 1e-5 && (a.grad_norm - b.grad_norm).abs() < 1e-5);

@@ -109,12 +109,9 @@ pub fn ppo_epoch(
     config: &PpoConfig,
     shuffler: &mut Shuffler,
 ) -> PpoStats {
-    let n = batch.observation.size()[0];
-    let order = shuffler.permutation(n as usize, batch.observation.device());
     let mut stats = PpoStats::default();
-    for start in (0..n).step_by(config.minibatch) {
-        let len = (n - start).min(config.minibatch as i64);
-        let mut minibatch = batch.select_rows(&order.narrow(0, start, len));
+    for mut minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
+        let len = minibatch.observation.size()[0];
         if config.normalize_advantages && len > 1 {
             let a = &minibatch.advantage;
             minibatch.advantage = (a - a.mean(Kind::Float)) / (a.std(true) + 1e-8);

@@ -181,6 +181,14 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
             .await;
     let checkpoints: Vec<_> = std::fs::read_dir(&stopped.checkpoint_dir).unwrap().filter_map(|e| e.ok()).collect();
     assert!(checkpoints.len() >= 2, "checkpoints in {}", stopped.checkpoint_dir);
+    // The CLI client sees the same.
+    let cli = Command::new(common::binary("cusgail"))
+        .args(["exp", "--learner", &learner_url, "status", "e2e"])
+        .env("CUSGAIL_TOKEN", TOKEN)
+        .output()
+        .unwrap();
+    let printed = String::from_utf8_lossy(&cli.stdout);
+    assert!(cli.status.success() && printed.starts_with("e2e (PS-GAIL): stopped"), "{printed}");
     let events = std::fs::read_dir(dir.path().join("out/e2e/tensorboard")).unwrap().count();
     assert_eq!(events, 1, "one TensorBoard event file");
     for actor in &mut actors[1..] {

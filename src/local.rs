@@ -6,6 +6,9 @@
 //! experiment after a checkpoint, then the processes.
 
 use std::io::{BufRead, BufReader};
+// Children get process groups of their own: a terminal's Ctrl-C reaches only
+// local mode, which stops them in order (experiment first, with a checkpoint).
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -179,6 +182,7 @@ pub fn run(args: LocalArgs) -> Result<()> {
             .arg(&token_path)
             .stdout(Stdio::null())
             .stderr(log_file)
+            .process_group(0)
             .spawn()
             .context("starting an actor")?;
         actors.push(Process { name: format!("actor-{k}"), child });
@@ -241,7 +245,7 @@ async fn follow(
                 None => break,
             },
             _ = tokio::signal::ctrl_c(), if !stopping => {
-                bar.println("Ctrl-C: stopping the experiment after a checkpoint");
+                bar.suspend(|| eprintln!("Ctrl-C: stopping the experiment after a checkpoint"));
                 control.stop(ExperimentRef { id: id.clone() }).await?;
                 stopping = true;
             }

@@ -136,7 +136,7 @@ pub fn run(args: LocalArgs) -> Result<()> {
     let experiment_path = out.join("experiment.toml");
     std::fs::write(&experiment_path, &experiment)?;
 
-    let token = random_token();
+    let token = random_token()?;
     let token_path = out.join("token");
     write_private(&token_path, &token)?;
     let replay_config = out.join("replay.toml");
@@ -265,12 +265,14 @@ async fn follow(
     Ok((status, evaluation))
 }
 
-fn random_token() -> String {
+/// A fresh bearer token; a failure to read randomness is an error, never a
+/// guessable token.
+fn random_token() -> Result<String> {
     let mut bytes = [0u8; 24];
-    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
-        let _ = std::io::Read::read_exact(&mut f, &mut bytes);
-    }
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut bytes))
+        .context("reading /dev/urandom for the run's token")?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
 fn write_private(path: &Path, text: &str) -> Result<()> {

@@ -31,7 +31,7 @@ pub struct BenchArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 512)]
     pub minibatch: usize,
-    /// History frames of the 70-feature observation.
+    /// History frames of the simulation's observation (70 features each).
     #[arg(long, default_value_t = 4)]
     pub frames: i64,
     /// libtorch intra-op threads for the training part (Python gets the same).
@@ -50,9 +50,6 @@ pub struct BenchArgs {
     #[arg(long)]
     pub no_python: bool,
 }
-
-/// Features per observation frame (`cusgail_sim::observation::OBSERVATION_LEN`).
-const FRAME_LEN: i64 = 70;
 
 #[derive(Debug, Serialize)]
 struct Report {
@@ -78,12 +75,15 @@ struct Report {
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let devices = crate::parallel::parse_devices(&args.device).map_err(anyhow::Error::msg)?;
-    let shape = ObservationShape { frames: args.frames, frame_len: FRAME_LEN };
+    anyhow::ensure!(args.frames >= 1, "--frames must be at least 1");
+    // The simulation's own observation layout, as the actors send it.
+    let schema =
+        cusgail_dataset::stream_header(args.frames as usize, "rollout").schema.expect("a stream header has a schema");
+    let shape = ObservationShape { frames: args.frames, frame_len: schema.features.len() as i64 };
     let mut config = TrainerConfig { discriminator_kind: Some(DiscriminatorKind::Binary), ..Default::default() };
     config.ppo.minibatch = args.minibatch;
     config.discriminator.minibatch = args.minibatch;
     tch::set_num_threads(args.threads);
-    let schema = crate::export::numbered_schema(shape);
     let mut trainer = Trainer::new(config, schema.clone(), &devices[..1]);
     let n = args.batch as i64;
     let device = trainer.device();

@@ -35,10 +35,6 @@ impl Algorithm {
             Self::CusGail => "Cus-GAIL",
         }
     }
-
-    pub fn is_adversarial(self) -> bool {
-        self != Self::Bc
-    }
 }
 
 /// PS-GAIL's curriculum: agents per simulation, stage by stage.

@@ -161,10 +161,6 @@ impl<M: Send> Replicated<M> {
         &self.adam
     }
 
-    pub fn set_learning_rate(&mut self, learning_rate: f64) {
-        self.adam.config.learning_rate = learning_rate;
-    }
-
     /// One step of the mean of `loss` over `batch`. `loss` gets a replica's
     /// model and its shard, and returns the shard's mean loss and any
     /// diagnostics.

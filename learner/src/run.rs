@@ -270,7 +270,7 @@ impl<'a> Loop<'a> {
     fn sample(&self, table: &str, samples: u32) -> anyhow::Result<TrajectoryChunk> {
         loop {
             match self.try_sample(table, samples)? {
-                Some(batch) => return Ok(batch),
+                Some(batch) => return Ok(batch.samples),
                 None if self.experiment.stop_requested() => bail!("stopped while waiting for {table} samples"),
                 None => {}
             }
@@ -278,11 +278,11 @@ impl<'a> Loop<'a> {
     }
 
     /// A batch, or None when replay had none within [`SAMPLE_WAIT`].
-    fn try_sample(&self, table: &str, samples: u32) -> anyhow::Result<Option<TrajectoryChunk>> {
+    fn try_sample(&self, table: &str, samples: u32) -> anyhow::Result<Option<crate::replay::Batch>> {
         let timeout = SAMPLE_WAIT;
         let version = self.trainer.counters.policy_version;
         match self.replay.sample(&self.layout, table, samples, timeout, version) {
-            Ok(batch) => Ok(Some(batch.samples)),
+            Ok(batch) => Ok(Some(batch)),
             Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
                 tracing::info!(table, samples, "waiting for samples from replay");
                 Ok(None)
@@ -318,7 +318,9 @@ impl<'a> Loop<'a> {
     }
 
     fn adversarial_iteration(&mut self) -> anyhow::Result<Option<Vec<(String, f64)>>> {
-        let Some(rollout) = self.try_sample("rollout", self.config.rollout.batch)? else { return Ok(None) };
+        let Some(batch) = self.try_sample("rollout", self.config.rollout.batch)? else { return Ok(None) };
+        // Replay measured the batch's lag against the version asked with.
+        let (rollout, lag) = (batch.samples, batch.policy_lag_mean);
         let expert = self.sample("expert", rollout.samples)?;
         self.trainer.update_normalizer(&rollout.observation);
         let n = rollout.samples as i64;
@@ -377,12 +379,6 @@ impl<'a> Loop<'a> {
             .map(|i| (rollout.actor_id[i], rollout.episode_id[i], rollout.agent_id[i]))
             .collect();
         let terminal = rollout.done.iter().filter(|&&d| d).count() as f64;
-        let lag: f64 = rollout
-            .policy_version
-            .iter()
-            .map(|&v| self.trainer.counters.policy_version.saturating_sub(v) as f64)
-            .sum::<f64>()
-            / n.max(1) as f64;
         let reward_mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n.max(1) as f64;
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();

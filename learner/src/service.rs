@@ -97,6 +97,13 @@ impl ControlService {
 
     /// Validates `config`, then trains it on a thread of its own.
     pub fn start(&self, config: ExperimentConfig) -> Result<Arc<Experiment>, Status> {
+        // Connect before taking the registry's lock: no network wait under it.
+        let replay = crate::replay::Replay::connect(
+            self.context.runtime.clone(),
+            &self.context.replay_endpoint,
+            &self.context.token,
+        )
+        .map_err(|e| Status::unavailable(format!("{e:#}")))?;
         let mut experiments = self.experiments.lock().unwrap();
         if let Some(running) = experiments.iter().find(|e| !e.is_finished()) {
             return Err(Status::failed_precondition(format!(
@@ -106,12 +113,6 @@ impl ControlService {
         }
         let id = unique_id(&config.name, &experiments);
         let out_dir = self.context.out_root.join(&id);
-        let replay = crate::replay::Replay::connect(
-            self.context.runtime.clone(),
-            &self.context.replay_endpoint,
-            &self.context.token,
-        )
-        .map_err(|e| Status::unavailable(format!("{e:#}")))?;
         let experiment = Experiment::new(id, config, out_dir);
         let (run, hub) = (experiment.clone(), self.context.hub.clone());
         std::thread::Builder::new()

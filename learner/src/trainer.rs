@@ -164,10 +164,6 @@ impl Trainer {
         self.bc.model()
     }
 
-    pub fn posterior(&self) -> Option<&Posterior> {
-        self.posterior.as_ref().map(|p| p.model())
-    }
-
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
     }

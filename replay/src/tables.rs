@@ -335,6 +335,20 @@ mod tests {
     }
 
     #[test]
+    fn stale_rollouts_make_room_like_served_ones() {
+        // Actors may run 4 + 2 = 6 ahead; 6 samples of version 1 fill that.
+        let limiter = RateLimiter { samples_per_insert: 1.0, min_size: 4, error_buffer: 2.0 };
+        let mut table = RolloutTable::new(LAYOUT, 100, 1, limiter);
+        table.insert(&chunk(0, 6, 1)).unwrap();
+        assert!(!table.may_insert(1));
+        // The learner is at version 5: the attempt drops all 6 as stale and
+        // serves nothing, yet inserts may go on.
+        assert!(table.take(4, 5).is_none());
+        assert_eq!(table.dropped_stale, 6);
+        assert!(table.may_insert(6));
+    }
+
+    #[test]
     fn generated_table_is_bounded() {
         let mut table = GeneratedTable::new(LAYOUT, 5);
         table.insert(&chunk(0, 8, 1)).unwrap();

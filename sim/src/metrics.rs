@@ -9,14 +9,21 @@
 //!
 //! An [`AgentRun`] aligns an agent's episode with the logged expert trajectory of
 //! the same vehicle from the episode start (index 0 is the start state). The
-//! agent may end early (collision, off-road), so only the first
-//! `n = min(len of the four slices)` steps are used: the *usable span* (so a
-//! trailing position without a control is ignored). Runs with an empty usable
-//! span are ignored. With `e_k = ‖p_agent[k] − p_expert[k]‖`:
+//! agent may end early (collision, off-road, the end of the road); its
+//! controls then stop, so control metrics and paths use only the first
+//! `n = min(len of the four slices)` steps: the *usable span* (so a trailing
+//! position without a control is ignored). Runs with an empty usable span are
+//! ignored. Position errors are measured over the expert's span instead,
+//! `k < m = min(len of the expert's slices)`, with an agent that ended early
+//! held where it ended (a crashed car does not drive on):
+//! `e_k = ‖p_agent[min(k, last)] − p_expert[k]‖`. Averaging only over the
+//! agents still driving would reward a policy for losing its hard cases: its
+//! RMSE at 10 s would be that of the few that survived, often those standing
+//! in a queue.
 //!
 //! - **RMSE at horizon h**: `k = round(h / dt)`,
-//!   `RMSE_h = sqrt(mean over agents with n > k of e_k²)`, for h = 1, 2, …, 10 s.
-//! - **Episode RMSE**: `sqrt(mean of e_k²)` pooled over every agent-step `k < n`.
+//!   `RMSE_h = sqrt(mean over agents with m > k of e_k²)`, for h = 1, 2, …, 10 s.
+//! - **Episode RMSE**: `sqrt(mean of e_k²)` pooled over every agent-step `k < m`.
 //! - **MCE** (mean control error): for each channel c ∈ {acceleration, yaw rate},
 //!   `RMSE_c = sqrt(mean (u_agent,c − u_expert,c)²)` pooled over agent-steps, and
 //!   σ_c the population standard deviation of `u_expert,c` over the same steps;
@@ -89,8 +96,15 @@ impl AgentRun<'_> {
         self.agent_xy.len().min(self.expert_xy.len()).min(self.agent_controls.len()).min(self.expert_controls.len())
     }
 
+    /// The span of position errors: the expert's (none without an agent position).
+    fn reference_len(&self) -> usize {
+        if self.agent_xy.is_empty() { 0 } else { self.expert_xy.len().min(self.expert_controls.len()) }
+    }
+
+    /// e_k², with an agent that ended before step k held where it ended.
     fn squared_position_error(&self, k: usize) -> f64 {
-        squared_distance(self.agent_xy[k], self.expert_xy[k])
+        let held = k.min(self.agent_xy.len() - 1);
+        squared_distance(self.agent_xy[held], self.expert_xy[k])
     }
 }
 
@@ -124,12 +138,12 @@ pub fn micro_metrics(runs: &[AgentRun<'_>], dt: f64) -> MicroMetrics {
         .iter()
         .map(|&horizon| {
             let k = (horizon / dt).round() as usize;
-            let reaching = runs.iter().filter(|run| run.usable_len() > k);
+            let reaching = runs.iter().filter(|run| run.reference_len() > k);
             (horizon, mean(reaching.map(|run| run.squared_position_error(k))).map(f64::sqrt))
         })
         .collect();
     let pooled_squared_errors =
-        runs.iter().flat_map(|run| (0..run.usable_len()).map(|k| run.squared_position_error(k)));
+        runs.iter().flat_map(|run| (0..run.reference_len()).map(|k| run.squared_position_error(k)));
     let spans = || {
         runs.iter().map(|run| {
             let n = run.usable_len();
@@ -392,10 +406,10 @@ mod tests {
     const NO_CONTROLS: &[[f64; 2]] = &[[0.0; 2]; 101];
 
     #[test]
-    fn rmse_at_horizons_excludes_agents_that_ended_early() {
+    fn rmse_holds_agents_that_ended_early_where_they_ended() {
         let expert_a = line(4);
         let agent_a = shifted(&expert_a, &[[0.0, 0.0], [3.0, 4.0], [3.0, 4.0], [3.0, 4.0]]);
-        let expert_b = line(6); // full expert log, but agent B ended after 2 steps
+        let expert_b = line(6); // full expert log, but agent B ended at step 1, at (7, 8)
         let agent_b = shifted(&expert_b, &[[0.0, 0.0], [6.0, 8.0]]);
         let a = run([&agent_a, &expert_a], [NO_CONTROLS; 2]);
         let b = run([&agent_b, &expert_b], [NO_CONTROLS; 2]);
@@ -403,15 +417,18 @@ mod tests {
         assert_eq!(m.agents, 2);
         let horizons: Vec<f64> = m.rmse_at_horizon_s.iter().map(|&(h, _)| h).collect();
         assert_eq!(horizons, RMSE_HORIZONS_S);
-        // 1 s, k = 1: both agents, sqrt((25 + 100) / 2) = sqrt(62.5)
+        // 1 s, k = 1: sqrt((25 + 100) / 2) = sqrt(62.5)
         assert_close(m.rmse_at_horizon_s[0].1, 62.5_f64.sqrt());
-        // 2 s and 3 s: only agent A, sqrt(25) = 5
-        assert_close(m.rmse_at_horizon_s[1].1, 5.0);
-        assert_close(m.rmse_at_horizon_s[2].1, 5.0);
-        // 4 s, k = 4: nobody reaches it
-        assert_eq!(m.rmse_at_horizon_s[3].1, None);
-        // pooled: (0 + 25 + 25 + 25 + 0 + 100) / 6 = 175 / 6
-        assert_close(m.rmse_episode, (175.0_f64 / 6.0).sqrt());
+        // k = 2, 3: B stays at (7, 8) while its expert moves on to (2, 0), (3, 0)
+        assert_close(m.rmse_at_horizon_s[1].1, ((25.0 + 89.0) / 2.0_f64).sqrt());
+        assert_close(m.rmse_at_horizon_s[2].1, ((25.0 + 80.0) / 2.0_f64).sqrt());
+        // k = 4, 5: A's expert log has ended, B's has not
+        assert_close(m.rmse_at_horizon_s[3].1, 73.0_f64.sqrt());
+        assert_close(m.rmse_at_horizon_s[4].1, 68.0_f64.sqrt());
+        // k = 6: beyond both expert logs
+        assert_eq!(m.rmse_at_horizon_s[5].1, None);
+        // pooled over the expert spans: (0 + 25 + 25 + 25 + 0 + 100 + 89 + 80 + 73 + 68) / 10
+        assert_close(m.rmse_episode, 48.5_f64.sqrt());
     }
 
     #[test]

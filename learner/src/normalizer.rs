@@ -3,6 +3,12 @@
 //! update, in f64 so that millions of samples do not drift). Every network
 //! sees normalised observations; the actors get μ and the denominator with
 //! the policy weights (`normalizer.mean`, `normalizer.std`).
+//!
+//! A feature that never varied in training (a signal's distance on a road
+//! without signals) gets the denominator [`UNSEEN_STD`], so it reads as 0
+//! wherever it is used: the networks cannot have learnt anything from it,
+//! and dividing an unseen value by √ε would feed them ±10 where they only
+//! ever saw 0.
 
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -10,6 +16,11 @@ use tch::{Device, Kind, Tensor};
 /// Normalised observations are clipped to ±this.
 pub const CLIP: f64 = 10.0;
 const EPSILON: f64 = 1e-8;
+/// Below this variance a feature counts as never having varied.
+const CONSTANT_VARIANCE: f64 = 1e-12;
+/// The denominator of a feature that never varied: (x − μ) / it is
+/// below 1e-20 for any observation value the features can take.
+pub const UNSEEN_STD: f32 = 1e30;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalizer {
@@ -74,7 +85,7 @@ impl Normalizer {
             .iter()
             .map(|&s| {
                 let variance = if self.count > 0.0 { s / self.count } else { 1.0 };
-                (variance + EPSILON).sqrt() as f32
+                if variance < CONSTANT_VARIANCE { UNSEEN_STD } else { (variance + EPSILON).sqrt() as f32 }
             })
             .collect();
         (mean, std)
@@ -122,6 +133,17 @@ mod tests {
             let var = column.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 20.0;
             assert!((m1[j] as f64 - mean).abs() < 1e-6 && (s1[j] as f64 - var.sqrt()).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn a_feature_that_never_varied_reads_as_zero() {
+        let mut n = Normalizer::new(2);
+        n.update(&[150.0, -1.0, 150.0, 1.0]);
+        assert_eq!(n.mean_and_std().1[0], UNSEEN_STD);
+        let x = n.tensors(Device::Cpu).apply(&Tensor::from_slice(&[20.0f32, 1.0]).view([1, 2]));
+        let x: Vec<f32> = Vec::try_from(&x.flatten(0, -1)).unwrap();
+        assert!(x[0].abs() < 1e-20, "an unseen signal distance must not saturate the input: {}", x[0]);
+        assert!((x[1] - 1.0).abs() < 1e-6);
     }
 
     #[test]

@@ -13,6 +13,9 @@ use tch::{Device, Kind, Tensor};
 use crate::nets::{NetworkConfig, ObservationShape};
 use crate::normalizer::Normalizer;
 
+/// The policy's log σ variable, exported clamped as the learner uses it.
+const POLICY_LOG_STD: &str = "heads.log_std";
+
 /// The manifest of the policy whose variables are `variables` (names under
 /// `prefix`, which is stripped), with the normaliser it sees through.
 pub fn policy_weights(
@@ -29,7 +32,10 @@ pub fn policy_weights(
         vec![named("normalizer.mean", &[mean.len() as u32], &mean), named("normalizer.std", &[std.len() as u32], &std)];
     for (name, variable) in variables {
         let Some(name) = name.strip_prefix(prefix) else { continue };
-        let values = tch::no_grad(|| variable.to_device(Device::Cpu).to_kind(Kind::Float).contiguous());
+        let values = tch::no_grad(|| {
+            let used = if name == POLICY_LOG_STD { network.clamp_log_std(variable) } else { variable.shallow_clone() };
+            used.to_device(Device::Cpu).to_kind(Kind::Float).contiguous()
+        });
         let shape: Vec<u32> = values.size().iter().map(|&d| d as u32).collect();
         let data: Vec<f32> = Vec::try_from(&values.flatten(0, -1)).expect("f32 on the CPU");
         tensors.push(named(name, &shape, &data));

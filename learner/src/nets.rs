@@ -23,6 +23,8 @@ pub const DC_CLASSES: i64 = 1 + STYLE_CLASSES;
 /// Branches when CIL is on: one per road-type command (main road, merge,
 /// diverge, ramp, signal approach).
 pub const CIL_COMMANDS: i64 = 5;
+/// The smallest σ of the policy's Gaussian, so exploration never vanishes.
+pub const MIN_STD: f64 = 0.0067;
 
 /// Shapes of every network; `[network]` in an experiment config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -42,6 +44,13 @@ pub struct NetworkConfig {
     /// Bounds of (acceleration, yaw rate) that the policy mean stays within.
     pub action_low: [f32; 2],
     pub action_high: [f32; 2],
+    /// σ of the policy's Gaussian per action before training, in action
+    /// units: exploration noise on the scale of each action (a yaw rate of
+    /// 0.5 rad/s is not a small wobble, an acceleration of 0.5 m/s² is).
+    pub initial_std: [f32; 2],
+    /// The largest σ per action that training may reach, so PPO cannot
+    /// drown the discriminator's signal in noise.
+    pub max_std: [f32; 2],
     pub value_hidden: Vec<i64>,
     pub discriminator_hidden: Vec<i64>,
 }
@@ -56,6 +65,8 @@ impl Default for NetworkConfig {
             cil: false,
             action_low: [-6.0, -0.5],
             action_high: [4.0, 0.5],
+            initial_std: [0.5, 0.05],
+            max_std: [2.0, 0.2],
             value_hidden: vec![256, 256],
             discriminator_hidden: vec![256, 256],
         }
@@ -84,6 +95,12 @@ impl NetworkConfig {
             if !(low.is_finite() && high.is_finite() && low < high) {
                 return Err(format!("network.action_low/high[{j}] = {low}/{high}: need finite low < high"));
             }
+            let (initial, max) = (self.initial_std[j] as f64, self.max_std[j] as f64);
+            if !(MIN_STD..=1e3).contains(&max) || !(MIN_STD..=max).contains(&initial) {
+                return Err(format!(
+                    "network.initial_std/max_std[{j}] = {initial}/{max}: need {MIN_STD} <= initial_std <= max_std <= 1000"
+                ));
+            }
         }
         Ok(())
     }
@@ -94,6 +111,13 @@ impl NetworkConfig {
 
     pub fn style_classes(&self) -> i64 {
         if self.style_conditioning { STYLE_CLASSES } else { 0 }
+    }
+
+    /// `log_std` ([.., A]) clamped per action into [ln MIN_STD, ln max_std]:
+    /// what the policy uses, and so what it exports.
+    pub fn clamp_log_std(&self, log_std: &Tensor) -> Tensor {
+        let bound = |values: [f32; 2]| Tensor::from_slice(&values.map(f32::ln)).to_device(log_std.device());
+        log_std.maximum(&bound([MIN_STD as f32; 2])).minimum(&bound(self.max_std))
     }
 }
 
@@ -250,11 +274,8 @@ pub struct GaussianPolicy {
     style_classes: i64,
     latent_codes: i64,
     bounds: ActionBounds,
+    network: NetworkConfig,
 }
-
-/// log σ stays in this range, so exploration can neither vanish nor explode.
-const LOG_STD_RANGE: (f64, f64) = (-5.0, 1.0);
-const INITIAL_LOG_STD: f64 = -0.5;
 
 impl GaussianPolicy {
     pub fn new(path: &nn::Path, shape: ObservationShape, config: &NetworkConfig) -> Self {
@@ -274,7 +295,9 @@ impl GaussianPolicy {
         let head_weight =
             mean.var("weight", &[branches, ACTION_WIDTH, last], nn::Init::Uniform { lo: -bound, up: bound });
         let head_bias = mean.var("bias", &[branches, ACTION_WIDTH], nn::Init::Const(0.0));
-        let log_std = heads.var("log_std", &[branches, ACTION_WIDTH], nn::Init::Const(INITIAL_LOG_STD));
+        let mut log_std = heads.var("log_std", &[branches, ACTION_WIDTH], nn::Init::Const(0.0));
+        let initial_log_std = Tensor::from_slice(&config.initial_std.map(f32::ln)).to_device(path.device());
+        tch::no_grad(|| log_std.copy_(&initial_log_std.expand([branches, ACTION_WIDTH], false)));
         Self {
             shape,
             encoder,
@@ -286,6 +309,7 @@ impl GaussianPolicy {
             style_classes: config.style_classes(),
             latent_codes: config.latent_codes,
             bounds: ActionBounds::new(config, path.device()),
+            network: config.clone(),
         }
     }
 
@@ -312,7 +336,7 @@ impl GaussianPolicy {
         let all = all.view([batch, self.branches, ACTION_WIDTH]) + &self.head_bias;
         let pick = branch.view([batch, 1, 1]).expand([batch, 1, ACTION_WIDTH], false);
         let raw = all.gather(1, &pick, false).squeeze_dim(1);
-        let log_std = self.log_std.index_select(0, &branch).clamp(LOG_STD_RANGE.0, LOG_STD_RANGE.1);
+        let log_std = self.network.clamp_log_std(&self.log_std.index_select(0, &branch));
         ActionDistribution { mean: self.bounds.squash(&raw), log_std }
     }
 }
@@ -421,6 +445,31 @@ mod tests {
             Tensor::zeros([batch], (Kind::Int64, Device::Cpu)),
             Tensor::from_slice(command),
         )
+    }
+
+    #[test]
+    fn log_std_starts_at_the_initial_std_and_stays_below_the_max() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let shape = ObservationShape { frames: 1, frame_len: 3 };
+        let config =
+            NetworkConfig { hidden: vec![4], initial_std: [0.5, 0.05], max_std: [1.0, 0.1], ..Default::default() };
+        let mut policy = GaussianPolicy::new(&vs.root(), shape, &config);
+        let (obs, style, latent, command) = input(2, shape.len(), &[0, 0]);
+        let log_std = |policy: &GaussianPolicy| {
+            let dist =
+                policy.forward(&PolicyInput { observation: &obs, style: &style, latent: &latent, command: &command });
+            Vec::<f32>::try_from(&dist.log_std.get(0)).unwrap()
+        };
+        let start = log_std(&policy);
+        assert!((start[0] - 0.5f32.ln()).abs() < 1e-6 && (start[1] - 0.05f32.ln()).abs() < 1e-6, "{start:?}");
+        tch::no_grad(|| {
+            let _ = policy.log_std.fill_(3.0);
+        });
+        let clamped = log_std(&policy);
+        assert!((clamped[0] - 1.0f32.ln()).abs() < 1e-6 && (clamped[1] - 0.1f32.ln()).abs() < 1e-6, "{clamped:?}");
+        // The export applies the same clamp to the raw variable.
+        let exported = Vec::<f32>::try_from(&config.clamp_log_std(&policy.log_std).get(0)).unwrap();
+        assert_eq!(exported, clamped);
     }
 
     #[test]

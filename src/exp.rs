@@ -52,13 +52,16 @@ enum ExpCommand {
     Checkpoint {
         id: String,
     },
-    /// Evaluate the newest weights on the test segment and print the table.
+    /// Evaluate the newest weights (or the best on validation) on the test segment and print the table.
     Evaluate {
         id: String,
         #[arg(long, value_delimiter = ',')]
         agents: Vec<u32>,
         #[arg(long, default_value_t = 0)]
         episodes: u32,
+        /// The run's best policy on validation instead of the newest.
+        #[arg(long)]
+        best: bool,
     },
     /// Follow the metrics as they are logged.
     Metrics {
@@ -104,8 +107,9 @@ pub fn run(args: ExpArgs) -> Result<()> {
                 let done = control.checkpoint_now(id(which)).await?.into_inner();
                 println!("checkpoint at iteration {}: {}", done.iteration, done.path);
             }
-            ExpCommand::Evaluate { id: which, agents, episodes } => {
-                let request = EvaluateRequest { id: which, scenario: String::new(), agent_counts: agents, episodes };
+            ExpCommand::Evaluate { id: which, agents, episodes, best } => {
+                let request =
+                    EvaluateRequest { id: which, scenario: String::new(), agent_counts: agents, episodes, best };
                 print_evaluation(&control.evaluate(request).await?.into_inner());
             }
             ExpCommand::Metrics { id: which } => {
@@ -135,7 +139,7 @@ pub fn state_name(status: &ExperimentStatus) -> &'static str {
 
 fn print_status(s: &ExperimentStatus) {
     println!(
-        "{} ({}): {} — iteration {}, policy v{}, {} agents/sim, {} env steps ({:.0}/s){}",
+        "{} ({}): {} — iteration {}, policy v{}, {} agents/sim, {} env steps ({:.0}/s){}{}",
         s.id,
         s.algorithm,
         state_name(s),
@@ -144,6 +148,11 @@ fn print_status(s: &ExperimentStatus) {
         s.controlled_agents,
         s.env_steps,
         s.env_steps_per_second,
+        if s.best_policy_version == 0 {
+            String::new()
+        } else {
+            format!(", best on validation v{} (loss {:.3})", s.best_policy_version, s.best_validation_loss)
+        },
         if s.error.is_empty() { String::new() } else { format!("; error: {}", s.error) }
     );
 }
@@ -151,7 +160,8 @@ fn print_status(s: &ExperimentStatus) {
 /// The evaluation table (rows with `agents` 0 are the expert oracle), in
 /// the shape of seed 000's Tables 3–6.
 pub fn print_evaluation(e: &EvaluateResponse) {
-    println!("evaluation of policy v{} on {}:", e.policy_version, e.scenario);
+    let which = if e.best_on_validation { " (the run's best on validation)" } else { "" };
+    println!("evaluation of policy v{}{which} on {}:", e.policy_version, e.scenario);
     let (oracle, rows): (Vec<_>, Vec<_>) = e.rows.iter().cloned().partition(|r| r.agents == 0);
     print!("{}", cusgail_actor::evaluate::table(&rows, oracle.first()));
     if !e.recording.is_empty() {

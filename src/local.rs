@@ -44,6 +44,10 @@ pub struct LocalArgs {
     /// Expert data of the test segment (generated if missing).
     #[arg(long)]
     test_data: Option<PathBuf>,
+    /// Held-out expert data of the training segment that picks the best
+    /// policy of the run (generated if missing; another seed than the training data).
+    #[arg(long)]
+    validation_data: Option<PathBuf>,
     /// Learner devices, e.g. cuda:0 (overrides the config's `devices`).
     #[arg(long)]
     devices: Option<String>,
@@ -120,19 +124,21 @@ pub fn run(args: LocalArgs) -> Result<()> {
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let train = args.train_data.clone().unwrap_or_else(|| out.join("data/merge-expert.mcap"));
     let test = args.test_data.clone().unwrap_or_else(|| out.join("data/offramp-expert.mcap"));
-    for path in [&train, &test] {
+    let validation = args.validation_data.clone().unwrap_or_else(|| out.join("data/merge-validation.mcap"));
+    for path in [&train, &test, &validation] {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
         }
     }
     ensure_data(&train, "merge", 10.0, 1)?;
     ensure_data(&test, "offramp", 5.0, 2)?;
+    ensure_data(&validation, "merge", 5.0, 3)?;
 
     let experiment = match &args.config {
         Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
         None => DEFAULT_EXPERIMENT.to_string(),
     };
-    let experiment = local_experiment(&experiment, &test, args.devices.as_deref())?;
+    let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref())?;
     let experiment_path = out.join("experiment.toml");
     std::fs::write(&experiment_path, &experiment)?;
 
@@ -260,8 +266,9 @@ async fn follow(
         }
     };
     bar.finish_with_message(format!("finished at iteration {}", status.iteration));
-    eprintln!("evaluating the final policy on the test segment…");
-    let evaluation = control.evaluate(EvaluateRequest { id: id.clone(), ..Default::default() }).await?.into_inner();
+    eprintln!("evaluating the run's policy (its best on validation, if validated) on the test segment…");
+    let request = EvaluateRequest { id: id.clone(), best: true, ..Default::default() };
+    let evaluation = control.evaluate(request).await?.into_inner();
     Ok((status, evaluation))
 }
 
@@ -312,11 +319,12 @@ fn rollout_batch(experiment: &str) -> Result<u64> {
 }
 
 /// The experiment TOML with local mode's test segment (and devices, if given).
-fn local_experiment(text: &str, test: &Path, devices: Option<&str>) -> Result<String> {
+fn local_experiment(text: &str, test: &Path, validation: &Path, devices: Option<&str>) -> Result<String> {
     let mut table: toml::Table = text.parse().context("the experiment config is not valid TOML")?;
     let evaluation = table.entry("evaluation").or_insert_with(|| toml::Value::Table(Default::default()));
     let toml::Value::Table(evaluation) = evaluation else { bail!("experiment: `evaluation` must be a table") };
     evaluation.insert("data".into(), toml::Value::String(test.display().to_string()));
+    evaluation.insert("validation_data".into(), toml::Value::String(validation.display().to_string()));
     if let Some(devices) = devices {
         table.insert("devices".into(), toml::Value::String(devices.into()));
     }

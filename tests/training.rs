@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{
-    ExperimentRef, ExperimentState, ExperimentStatus, ListExperimentsRequest, control_client::ControlClient,
+    EvaluateRequest, ExperimentRef, ExperimentState, ExperimentStatus, ListExperimentsRequest,
+    control_client::ControlClient,
 };
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
@@ -125,7 +126,13 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
         ],
         TOKEN,
     );
-    let experiment = write(dir.path(), "e2e.toml", EXPERIMENT);
+    // Validated (and evaluated) on the training data itself: this checks the
+    // mechanics of keeping the best policy, not generalisation.
+    let data = format!("{:?}", train.display().to_string());
+    let evaluation = format!(
+        "[evaluation]\ndata = {data}\nvalidation_data = {data}\nevery_iterations = 2\nagent_counts = [1, 2]\nepisodes = 1\n"
+    );
+    let experiment = write(dir.path(), "e2e.toml", &format!("{EXPERIMENT}{evaluation}"));
     let learner = common::start(
         common::binary("cusgail-learner"),
         &[
@@ -181,6 +188,13 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
             .await;
     let checkpoints: Vec<_> = std::fs::read_dir(&stopped.checkpoint_dir).unwrap().filter_map(|e| e.ok()).collect();
     assert!(checkpoints.len() >= 2, "checkpoints in {}", stopped.checkpoint_dir);
+    // Validation kept a best policy from the adversarial phase, and evaluation can pick it.
+    assert!(stopped.best_policy_version > 3 && stopped.best_validation_loss.is_finite(), "{stopped:?}");
+    assert!(dir.path().join("out/e2e/weights-best.pb").exists());
+    let request = EvaluateRequest { id: "e2e".into(), best: true, ..Default::default() };
+    let evaluated = control.evaluate(request).await.unwrap().into_inner();
+    assert!(evaluated.best_on_validation, "{evaluated:?}");
+    assert_eq!(evaluated.policy_version, stopped.best_policy_version);
     // The CLI client sees the same.
     let cli = Command::new(common::binary("cusgail"))
         .args(["exp", "--learner", &learner_url, "status", "e2e"])

@@ -2,26 +2,35 @@
 //! actors' own evaluation (`cusgail_actor::evaluate`: deterministic actions,
 //! every metric of design §5 per agent count, one implementation), run here
 //! on the published weights, with the oracle row of the expert data itself
-//! (agents = 0) and an MCAP recording of the rollouts for Foxglove.
+//! (agents = 0) and an MCAP recording of the rollouts for Foxglove; and the
+//! validation during training that keeps a run's best policy.
+
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use cusgail_actor::env::ExpertScenes;
 use cusgail_actor::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row};
 use cusgail_actor::policy::Policy;
 use cusgail_dataset::SceneRecorder;
-use cusgail_proto::cusgail::v1::{EvaluateRequest, EvaluateResponse, PolicyWeights};
+use cusgail_proto::cusgail::v1::{EvaluateRequest, EvaluateResponse, EvaluationRow, PolicyWeights};
+use prost::Message;
 
 use crate::run::{Experiment, write_atomically};
 
+/// Evaluates `latest`, or with `request.best` the best policy on
+/// validation when there is one.
 pub fn evaluate(
     experiment: &Experiment,
-    weights: &PolicyWeights,
+    latest: &PolicyWeights,
     request: &EvaluateRequest,
 ) -> anyhow::Result<EvaluateResponse> {
+    let best = if request.best { read_best(&experiment.out_dir)? } else { None };
+    let best_on_validation = best.is_some();
+    let weights = best.as_ref().unwrap_or(latest);
     let defaults = &experiment.config.evaluation;
     let data = if request.scenario.is_empty() { defaults.data.as_str() } else { request.scenario.as_str() };
     anyhow::ensure!(!data.is_empty(), "no test data: set evaluation.data in the experiment, or name a data set");
-    let scenes = ExpertScenes::load(std::path::Path::new(data)).with_context(|| format!("loading {data}"))?;
+    let scenes = ExpertScenes::load(Path::new(data)).with_context(|| format!("loading {data}"))?;
     let policy = Policy::from_weights(weights).context("the published weights do not load")?;
     let counts = if request.agent_counts.is_empty() { &defaults.agent_counts } else { &request.agent_counts };
     let config = EvalConfig {
@@ -45,5 +54,143 @@ pub fn evaluate(
         policy_version: weights.version,
         rows: rows.into_iter().chain(std::iter::once(oracle)).collect(),
         recording: recording.display().to_string(),
+        best_on_validation,
     })
+}
+
+/// The run's best policy on validation, if it has one.
+fn read_best(out_dir: &Path) -> anyhow::Result<Option<PolicyWeights>> {
+    let path = best_weights_path(out_dir);
+    match std::fs::read(&path) {
+        Ok(bytes) => PolicyWeights::decode(bytes.as_slice())
+            .map(Some)
+            .with_context(|| format!("{}: not an encoded PolicyWeights message", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
+/// Position RMSE at 10 s that weighs as much, in the validation loss, as
+/// every agent failing (colliding or leaving the road).
+pub const VALIDATION_RMSE_SCALE_M: f64 = 100.0;
+
+/// The validation loss of an evaluation table (lower is better): the mean
+/// over agent counts of
+///
+/// L = CR + off-road rate + RMSE@10 s / [`VALIDATION_RMSE_SCALE_M`]
+///
+/// so 10 m less position error at 10 s is worth 10 % fewer failing agents
+/// (the RMSE already holds failed agents where they ended). A count whose
+/// RMSE at 10 s is missing falls back to its episode RMSE; NaN when no row
+/// has either.
+pub fn validation_loss(rows: &[EvaluationRow]) -> f64 {
+    let per_count: Vec<f64> = rows
+        .iter()
+        .filter_map(|row| {
+            let rmse = row.rmse_at_horizon.last().copied().filter(|r| r.is_finite()).or(Some(row.rmse_episode))?;
+            rmse.is_finite().then(|| row.cr + row.off_road_rate + rmse / VALIDATION_RMSE_SCALE_M)
+        })
+        .collect();
+    if per_count.is_empty() { f64::NAN } else { per_count.iter().sum::<f64>() / per_count.len() as f64 }
+}
+
+/// Where the best policy of a run is kept, beside `weights-latest.pb`.
+pub fn best_weights_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("weights-best.pb")
+}
+
+/// The validation of an experiment's policies during training: the held-out
+/// scenes, loaded once, and the best policy so far.
+pub struct Validation {
+    scenes: ExpertScenes,
+    config: EvalConfig,
+    out_dir: PathBuf,
+    best: Option<(u64, f64)>,
+}
+
+/// One validation: its loss and the table's headline numbers, as scalars.
+pub struct Validated {
+    pub loss: f64,
+    pub improved: bool,
+    pub scalars: Vec<(String, f64)>,
+}
+
+impl Validation {
+    /// Loads `experiment`'s validation data; None when it has none. A best
+    /// policy left by an earlier run of the same experiment (resume) is
+    /// picked up with its loss.
+    pub fn load(experiment: &Experiment) -> anyhow::Result<Option<Self>> {
+        let settings = &experiment.config.evaluation;
+        if settings.every_iterations == 0 {
+            return Ok(None);
+        }
+        if settings.validation_data.is_empty() {
+            tracing::warn!("evaluation.every_iterations is set but evaluation.validation_data is not: no validation");
+            return Ok(None);
+        }
+        let data = &settings.validation_data;
+        let scenes = ExpertScenes::load(Path::new(data)).with_context(|| format!("loading validation data {data}"))?;
+        let config = EvalConfig {
+            agent_counts: settings.agent_counts.iter().map(|&a| a as usize).collect(),
+            episodes: settings.episodes as usize,
+            seed: experiment.config.seed,
+            ..Default::default()
+        };
+        let out_dir = experiment.out_dir.clone();
+        let best = match read_best(&out_dir)? {
+            Some(weights) => {
+                let rows = evaluate_policy(&Policy::from_weights(&weights)?, &scenes, &config, None)?;
+                Some((weights.version, validation_loss(&rows)))
+            }
+            None => None,
+        };
+        Ok(Some(Self { scenes, config, out_dir, best }))
+    }
+
+    /// The best policy so far: (version, validation loss).
+    pub fn best(&self) -> Option<(u64, f64)> {
+        self.best
+    }
+
+    /// Validates `weights`; when it beats the best so far, it becomes
+    /// `weights-best.pb` (written atomically).
+    pub fn validate(&mut self, weights: &PolicyWeights) -> anyhow::Result<Validated> {
+        let policy = Policy::from_weights(weights).context("the published weights do not load")?;
+        let rows = evaluate_policy(&policy, &self.scenes, &self.config, None)?;
+        let loss = validation_loss(&rows);
+        let improved = loss.is_finite() && self.best.is_none_or(|(_, best)| loss < best);
+        if improved {
+            write_atomically(&best_weights_path(&self.out_dir), &weights.encode_to_vec())?;
+            self.best = Some((weights.version, loss));
+        }
+        let mean = |field: fn(&EvaluationRow) -> f64| rows.iter().map(field).sum::<f64>() / rows.len().max(1) as f64;
+        let scalars = vec![
+            ("validation/loss".to_string(), loss),
+            ("validation/collision_rate".to_string(), mean(|r| r.cr)),
+            ("validation/off_road_rate".to_string(), mean(|r| r.off_road_rate)),
+            ("validation/rmse_10s".to_string(), mean(|r| r.rmse_at_horizon.last().copied().unwrap_or(f64::NAN))),
+        ];
+        Ok(Validated { loss, improved, scalars })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(cr: f64, off_road_rate: f64, rmse_10s: f64, rmse_episode: f64) -> EvaluationRow {
+        EvaluationRow { cr, off_road_rate, rmse_at_horizon: vec![1.0, rmse_10s], rmse_episode, ..Default::default() }
+    }
+
+    #[test]
+    fn validation_loss_weighs_failures_against_rmse() {
+        // (0.1 + 0.0 + 20 / 100) and (0.0 + 0.2 + 40 / 100), averaged
+        let loss = validation_loss(&[row(0.1, 0.0, 20.0, 5.0), row(0.0, 0.2, 40.0, 9.0)]);
+        assert!((loss - (0.3 + 0.6) / 2.0).abs() < 1e-12, "{loss}");
+        // no agent reached 10 s: the episode RMSE stands in
+        let loss = validation_loss(&[row(0.5, 0.5, f64::NAN, 30.0)]);
+        assert!((loss - 1.3).abs() < 1e-12, "{loss}");
+        assert!(validation_loss(&[]).is_nan());
+        assert!(validation_loss(&[row(0.0, 0.0, f64::NAN, f64::NAN)]).is_nan());
+    }
 }

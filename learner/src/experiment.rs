@@ -75,7 +75,8 @@ impl Default for RolloutConfig {
     }
 }
 
-/// `[evaluation]`: the test segment and how the table is made.
+/// `[evaluation]`: the test segment, how the table is made, and the
+/// validation that picks the best policy of a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvaluationConfig {
@@ -83,13 +84,24 @@ pub struct EvaluationConfig {
     pub data: String,
     pub agent_counts: Vec<u32>,
     pub episodes: u32,
-    /// Evaluate every this many iterations (0: only at the end and on request).
+    /// Held-out expert data of the *training* segment (MCAP) on which the
+    /// policy is validated; empty: no validation.
+    pub validation_data: String,
+    /// Validate every this many iterations once adversarial training has
+    /// begun, keeping the policy with the lowest validation loss as
+    /// `weights-best.pb` (0: never).
     pub every_iterations: u64,
 }
 
 impl Default for EvaluationConfig {
     fn default() -> Self {
-        Self { data: String::new(), agent_counts: vec![1, 5, 10, 20, 50, 100], episodes: 4, every_iterations: 0 }
+        Self {
+            data: String::new(),
+            agent_counts: vec![1, 5, 10, 20, 50, 100],
+            episodes: 10,
+            validation_data: String::new(),
+            every_iterations: 0,
+        }
     }
 }
 
@@ -232,6 +244,7 @@ mod tests {
             ("[rollout]\nbatchsize = 3", "batchsize"),
             ("devices = \"tpu:0\"", "devices"),
             ("[discriminator]\nbalance_penalty = -1.0", "discriminator.balance_penalty"),
+            ("[network]\ninitial_std = [3.0, 0.05]", "network.initial_std"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

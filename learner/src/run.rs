@@ -9,7 +9,10 @@
 //! 4. PPO epochs on the generator, then discriminator epochs (balance
 //!    penalty) on expert vs generated pairs;
 //! 5. publish the new weights (version + 1, with the curriculum's agent
-//!    count), log the diagnostics, checkpoint now and then.
+//!    count), log the diagnostics, checkpoint now and then;
+//! 6. every `evaluation.every_iterations`, validate the policy on held-out
+//!    data of the training segment and keep the best one (seed 001 picks
+//!    "the best model" of its run the same way).
 //!
 //! BC (and the optional warm start of the generator) replaces 1–4 by
 //! maximum-likelihood epochs on expert batches. Between iterations the loop
@@ -29,6 +32,7 @@ use tch::{Kind, Tensor};
 
 use crate::bc::ExpertBatch;
 use crate::discriminator::{PairBatch, generator_reward};
+use crate::evaluation::Validation;
 use crate::experiment::{Algorithm, ExperimentConfig};
 use crate::losses::Discount;
 use crate::nets::PolicyInput;
@@ -171,6 +175,7 @@ struct Loop<'a> {
     layout: StreamHeader,
     trainer: Trainer,
     events: EventWriter,
+    validation: Option<Validation>,
     started: Instant,
 }
 
@@ -195,7 +200,10 @@ impl<'a> Loop<'a> {
         };
         let events = EventWriter::create(&experiment.out_dir.join("tensorboard"))
             .with_context(|| format!("creating TensorBoard events under {}", experiment.out_dir.display()))?;
-        let mut this = Self { experiment, config, replay, hub, layout, trainer, events, started: Instant::now() };
+        let validation = Validation::load(experiment)?;
+        let mut this =
+            Self { experiment, config, replay, hub, layout, trainer, events, validation, started: Instant::now() };
+        this.note_best();
         if this.trainer.normalizer().count() == 0.0 {
             // Start the normaliser from the experts, so the first rollouts are
             // already seen on a sensible scale.
@@ -220,7 +228,7 @@ impl<'a> Loop<'a> {
                 break;
             }
             let started = Instant::now();
-            let scalars = if self.config.algorithm == Algorithm::Bc {
+            let mut scalars = if self.config.algorithm == Algorithm::Bc {
                 self.bc_iteration(false)?
             } else if iteration < self.config.bc_warm_start_iterations {
                 self.bc_iteration(true)?
@@ -231,7 +239,10 @@ impl<'a> Loop<'a> {
                 }
             };
             self.trainer.counters.iteration += 1;
-            self.publish()?;
+            let weights = self.publish()?;
+            if self.validation_due() {
+                scalars.extend(self.validate(&weights)?);
+            }
             self.report(scalars, started.elapsed().as_secs_f64())?;
             let every = self.config.checkpoint_every_iterations;
             if every > 0 && self.trainer.counters.iteration.is_multiple_of(every) {
@@ -401,8 +412,35 @@ impl<'a> Loop<'a> {
         ]))
     }
 
+    /// Whether the policy just published is validated: every
+    /// `evaluation.every_iterations`, once past the BC warm start.
+    fn validation_due(&self) -> bool {
+        let (every, iteration) = (self.config.evaluation.every_iterations, self.trainer.counters.iteration);
+        let adversarial = self.config.algorithm == Algorithm::Bc || iteration > self.config.bc_warm_start_iterations;
+        self.validation.is_some() && adversarial && iteration.is_multiple_of(every)
+    }
+
+    fn validate(&mut self, weights: &PolicyWeights) -> anyhow::Result<Vec<(String, f64)>> {
+        let validation = self.validation.as_mut().expect("validation_due checked it");
+        let validated = validation.validate(weights)?;
+        if validated.improved {
+            tracing::info!(version = weights.version, loss = validated.loss, "best policy on validation so far");
+        }
+        self.note_best();
+        Ok(validated.scalars)
+    }
+
+    /// Copies the best policy on validation into the status.
+    fn note_best(&self) {
+        if let Some((version, loss)) = self.validation.as_ref().and_then(Validation::best) {
+            let mut status = self.experiment.status.lock().unwrap();
+            status.best_policy_version = version;
+            status.best_validation_loss = loss;
+        }
+    }
+
     /// Publishes the trained policy as the next version.
-    fn publish(&mut self) -> anyhow::Result<()> {
+    fn publish(&mut self) -> anyhow::Result<Arc<PolicyWeights>> {
         self.trainer.counters.policy_version += 1;
         let version = self.trainer.counters.policy_version;
         let (stage, agents) = self.config.curriculum.at(self.trainer.counters.iteration);
@@ -415,11 +453,12 @@ impl<'a> Loop<'a> {
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
         write_atomically(&self.experiment.weights_path(), &weights.encode_to_vec())?;
-        self.hub.send_replace(Some(Arc::new(weights)));
+        let weights = Arc::new(weights);
+        self.hub.send_replace(Some(weights.clone()));
         let mut status = self.experiment.status.lock().unwrap();
         status.policy_version = version;
         status.controlled_agents = agents;
-        Ok(())
+        Ok(weights)
     }
 
     fn report(&mut self, mut scalars: Vec<(String, f64)>, iteration_s: f64) -> anyhow::Result<()> {

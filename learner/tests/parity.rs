@@ -57,7 +57,7 @@ fn check(network: NetworkConfig, shape: ObservationShape, batch: usize, seed: i6
     }
 }
 
-const SHAPE: ObservationShape = ObservationShape { frames: 3, frame_len: 70 };
+const SHAPE: ObservationShape = ObservationShape { frames: 3, frame_len: 71 };
 
 #[test]
 fn mlp_policy_agrees() {
@@ -83,5 +83,5 @@ fn temporal_gru_policy_agrees() {
     let network =
         NetworkConfig { gru_hidden: 32, cil: true, style_conditioning: true, hidden: vec![64], ..Default::default() };
     check(network, SHAPE, 50, 4);
-    check(NetworkConfig { gru_hidden: 16, ..Default::default() }, ObservationShape { frames: 1, frame_len: 70 }, 9, 5);
+    check(NetworkConfig { gru_hidden: 16, ..Default::default() }, ObservationShape { frames: 1, frame_len: 71 }, 9, 5);
 }

@@ -58,6 +58,7 @@ features! {
         LaneCount = "lane_count", "1", "Number of unrestricted lanes at this position";
         LaneIndex = "lane_index", "1", "Index of the current lane among them, 0 = rightmost (-1 on a restricted lane)";
         SpeedLimit = "speed_limit", "m/s", "Speed limit of the current lane";
+        SpeedLimitRatio = "speed_limit_ratio", "1", "Ego speed over that limit (drivers aim at a share of it, so this reads alike on any road)";
         LaneEnd = "lane_end_distance", "m", "Distance to where the current lane ends (capped at 500)";
         Curvature = "curvature", "1/m", "Curvature of the road, positive turning left";
         LeftLineSolid = "left_line_solid", "1", "1 if the line on the left may not be crossed";
@@ -191,7 +192,9 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
     };
     set(Feature::LaneCount, section.open_lanes as f64);
     set(Feature::LaneIndex, lane_index);
-    set(Feature::SpeedLimit, v.lane.map_or(road.default_speed_limit, |l| section.lanes[l].speed_limit));
+    let speed_limit = v.lane.map_or(road.default_speed_limit, |l| section.lanes[l].speed_limit);
+    set(Feature::SpeedLimit, speed_limit);
+    set(Feature::SpeedLimitRatio, m.speed / speed_limit);
     set(
         Feature::LaneEnd,
         lane.map_or(

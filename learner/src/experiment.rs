@@ -105,6 +105,17 @@ impl Default for EvaluationConfig {
     }
 }
 
+/// `[reward]`: RAIL's reward augmentation of the generator's imitation
+/// reward (`losses::augmented_reward`); 0 and 0 is pure GAIL.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// Subtracted on the step that ends in a collision.
+    pub collision_penalty: f32,
+    /// Subtracted on the step that leaves the drivable area.
+    pub off_road_penalty: f32,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExperimentConfig {
@@ -127,6 +138,7 @@ pub struct ExperimentConfig {
     pub curriculum: Curriculum,
     pub rollout: RolloutConfig,
     pub evaluation: EvaluationConfig,
+    pub reward: RewardConfig,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -148,6 +160,7 @@ impl Default for ExperimentConfig {
             curriculum: Curriculum::default(),
             rollout: RolloutConfig::default(),
             evaluation: EvaluationConfig::default(),
+            reward: RewardConfig::default(),
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -198,6 +211,13 @@ impl ExperimentConfig {
         if self.evaluation.agent_counts.iter().any(|&a| !(1..=100).contains(&a)) || self.evaluation.episodes == 0 {
             return Err("evaluation.agent_counts must be in 1..=100 and evaluation.episodes >= 1".into());
         }
+        for (key, penalty) in
+            [("collision_penalty", self.reward.collision_penalty), ("off_road_penalty", self.reward.off_road_penalty)]
+        {
+            if !(0.0..=1e6).contains(&penalty) {
+                return Err(format!("reward.{key} = {penalty}: must be in 0..=1e6 (0: no augmentation)"));
+            }
+        }
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
         }
@@ -245,6 +265,7 @@ mod tests {
             ("devices = \"tpu:0\"", "devices"),
             ("[discriminator]\nbalance_penalty = -1.0", "discriminator.balance_penalty"),
             ("[network]\ninitial_std = [3.0, 0.05]", "network.initial_std"),
+            ("[reward]\ncollision_penalty = -1.0", "reward.collision_penalty"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

@@ -190,6 +190,27 @@ pub fn gail_reward(logits: &Tensor) -> Tensor {
     logits.softplus()
 }
 
+/// RAIL's reward augmentation (Bhattacharyya et al., 2019: PS-GAIL with
+/// domain knowledge added to the reward): the imitation reward minus a
+/// penalty on the step that ended in a collision or off the road,
+///
+/// r' = r − λ_c·1[collision] − λ_o·1[off-road]
+///
+/// `reward`, `collided`, `off_road`: [B] each, flags 0 or 1 → [B].
+pub fn augmented_reward(
+    reward: &[f32],
+    collided: &[f32],
+    off_road: &[f32],
+    collision_penalty: f32,
+    off_road_penalty: f32,
+) -> Vec<f32> {
+    reward
+        .iter()
+        .zip(collided.iter().zip(off_road))
+        .map(|(&r, (&c, &o))| r - collision_penalty * c - off_road_penalty * o)
+        .collect()
+}
+
 /// Cus-GAIL's class-aware reward for a generated pair of an agent of style k:
 ///
 /// r = w(d)·softplus(log p_k(s, a) − log p_fake(s, a)),
@@ -308,6 +329,12 @@ mod tests {
             let d = 1.0 / (1.0 + (-x).exp());
             assert!((r + (1.0 - d).ln()).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn augmented_reward_penalises_only_the_terminal_events() {
+        let r = augmented_reward(&[0.5, 0.5, 0.5, 0.5], &[0.0, 1.0, 0.0, 1.0], &[0.0, 0.0, 1.0, 1.0], 10.0, 4.0);
+        assert_eq!(r, [0.5, -9.5, -3.5, -13.5]);
     }
 
     #[test]

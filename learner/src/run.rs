@@ -34,7 +34,7 @@ use crate::bc::ExpertBatch;
 use crate::discriminator::{PairBatch, generator_reward};
 use crate::evaluation::Validation;
 use crate::experiment::{Algorithm, ExperimentConfig};
-use crate::losses::Discount;
+use crate::losses::{Discount, augmented_reward};
 use crate::nets::PolicyInput;
 use crate::ppo::{RolloutBatch, advantages_by_agent};
 use crate::replay::Replay;
@@ -176,7 +176,14 @@ struct Loop<'a> {
     trainer: Trainer,
     events: EventWriter,
     validation: Option<Validation>,
+    indicators: Indicators,
     started: Instant,
+}
+
+/// Columns of the terminal indicator features within a frame.
+struct Indicators {
+    collision: usize,
+    off_road: usize,
 }
 
 impl<'a> Loop<'a> {
@@ -201,8 +208,23 @@ impl<'a> Loop<'a> {
         let events = EventWriter::create(&experiment.out_dir.join("tensorboard"))
             .with_context(|| format!("creating TensorBoard events under {}", experiment.out_dir.display()))?;
         let validation = Validation::load(experiment)?;
-        let mut this =
-            Self { experiment, config, replay, hub, layout, trainer, events, validation, started: Instant::now() };
+        let column = |name: &str| {
+            let features = &trainer.schema().features;
+            features.iter().position(|f| f.name == name).with_context(|| format!("the schema has no {name:?} feature"))
+        };
+        let indicators = Indicators { collision: column("collision")?, off_road: column("off_road")? };
+        let mut this = Self {
+            experiment,
+            config,
+            replay,
+            hub,
+            layout,
+            trainer,
+            events,
+            validation,
+            indicators,
+            started: Instant::now(),
+        };
         this.note_best();
         if this.trainer.normalizer().count() == 0.0 {
             // Start the normaliser from the experts, so the first rollouts are
@@ -355,7 +377,14 @@ impl<'a> Loop<'a> {
             let input = PolicyInput { observation: &observation, style: &style, latent: &latent, command: &command };
             self.trainer.actor_critic().value.forward(&input)
         });
-        let (rewards, values) = (to_vec(&reward), to_vec(&value));
+        let (mut rewards, values) = (to_vec(&reward), to_vec(&value));
+        let penalties = &self.config.reward;
+        if penalties.collision_penalty > 0.0 || penalties.off_road_penalty > 0.0 {
+            let flag = |column: usize| self.newest_frame_column(&rollout.observation, column);
+            let (collided, off_road) = (flag(self.indicators.collision), flag(self.indicators.off_road));
+            let (c, o) = (penalties.collision_penalty, penalties.off_road_penalty);
+            rewards = augmented_reward(&rewards, &collided, &off_road, c, o);
+        }
         let discount = Discount { gamma: self.config.ppo.gamma, lambda: self.config.ppo.gae_lambda };
         let (advantages, returns) = advantages_by_agent(&rollout, &rewards, &values, discount);
         let generator = RolloutBatch {
@@ -368,9 +397,14 @@ impl<'a> Loop<'a> {
             latent,
             command,
         };
-        let mut ppo = Default::default();
-        for _ in 0..self.config.ppo.epochs {
+        let (mut ppo, mut epochs) = (crate::ppo::PpoStats::default(), 0);
+        while epochs < self.config.ppo.epochs {
             ppo = self.trainer.ppo_epoch(&generator);
+            epochs += 1;
+            let target_kl = self.config.ppo.target_kl;
+            if target_kl > 0.0 && ppo.approx_kl > target_kl {
+                break;
+            }
         }
         let expert_batch = self.expert_batch(&expert);
         let pairs = PairBatch {
@@ -403,6 +437,7 @@ impl<'a> Loop<'a> {
             ("ppo/value_loss".into(), ppo.value_loss),
             ("ppo/entropy".into(), ppo.entropy),
             ("ppo/approx_kl".into(), ppo.approx_kl),
+            ("ppo/epochs".into(), epochs as f64),
             ("ppo/clip_fraction".into(), ppo.clip_fraction),
             ("ppo/explained_variance".into(), explained_variance(&values, &returns)),
             ("rollout/reward_mean".into(), reward_mean),
@@ -410,6 +445,13 @@ impl<'a> Loop<'a> {
             ("rollout/terminal_per_agent_episode".into(), terminal / agents.len().max(1) as f64),
             ("rollout/policy_lag".into(), lag),
         ]))
+    }
+
+    /// Feature `column` of every sample's newest frame in `observations` (raw, row-major).
+    fn newest_frame_column(&self, observations: &[f32], column: usize) -> Vec<f32> {
+        let frame = self.trainer.schema().features.len();
+        let width = frame * self.trainer.schema().history_frames.max(1) as usize;
+        observations.chunks_exact(width).map(|row| row[width - frame + column]).collect()
     }
 
     /// Whether the policy just published is validated: every

@@ -65,8 +65,8 @@ impl Default for NetworkConfig {
             cil: false,
             action_low: [-6.0, -0.5],
             action_high: [4.0, 0.5],
-            initial_std: [0.5, 0.05],
-            max_std: [2.0, 0.2],
+            initial_std: [0.5, 0.2],
+            max_std: [2.0, 0.4],
             value_hidden: vec![256, 256],
             discriminator_hidden: vec![256, 256],
         }

@@ -31,6 +31,9 @@ pub struct PpoConfig {
     pub value_coefficient: f64,
     pub entropy_coefficient: f64,
     pub normalize_advantages: bool,
+    /// Stop an update's epochs early once an epoch's mean approximate KL
+    /// to the behaviour policy exceeds this (CleanRL's `target_kl`; 0: off).
+    pub target_kl: f64,
 }
 
 impl Default for PpoConfig {
@@ -45,6 +48,7 @@ impl Default for PpoConfig {
             value_coefficient: 0.5,
             entropy_coefficient: 0.0,
             normalize_advantages: true,
+            target_kl: 0.0,
         }
     }
 }
@@ -60,6 +64,7 @@ impl PpoConfig {
             ((0.0..=1.0).contains(&self.gae_lambda), "ppo.gae_lambda must be in [0, 1]"),
             (self.value_coefficient >= 0.0, "ppo.value_coefficient must be >= 0"),
             (self.entropy_coefficient >= 0.0, "ppo.entropy_coefficient must be >= 0"),
+            (self.target_kl >= 0.0, "ppo.target_kl must be >= 0 (0 = no early stop)"),
         ];
         checks.iter().find(|(ok, _)| !ok).map_or(Ok(()), |(_, message)| Err(message.to_string()))
     }

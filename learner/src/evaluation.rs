@@ -36,7 +36,7 @@ pub fn evaluate(
     let config = EvalConfig {
         agent_counts: counts.iter().map(|&a| a as usize).collect(),
         episodes: if request.episodes == 0 { defaults.episodes } else { request.episodes } as usize,
-        seed: experiment.config.seed,
+        seed: experiment.config.evaluation.seed,
         ..Default::default()
     };
     let recording = experiment.out_dir.join(format!("evaluation-v{}.mcap", weights.version));
@@ -133,7 +133,7 @@ impl Validation {
         let config = EvalConfig {
             agent_counts: settings.agent_counts.iter().map(|&a| a as usize).collect(),
             episodes: settings.episodes as usize,
-            seed: experiment.config.seed,
+            seed: experiment.config.evaluation.seed,
             ..Default::default()
         };
         let out_dir = experiment.out_dir.clone();

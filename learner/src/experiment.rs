@@ -84,6 +84,9 @@ pub struct EvaluationConfig {
     pub data: String,
     pub agent_counts: Vec<u32>,
     pub episodes: u32,
+    /// Seed of the evaluated episodes (their starts and traffic), apart from
+    /// the training seed, so that runs with other seeds meet the same episodes.
+    pub seed: u64,
     /// Held-out expert data of the *training* segment (MCAP) on which the
     /// policy is validated; empty: no validation.
     pub validation_data: String,
@@ -99,6 +102,7 @@ impl Default for EvaluationConfig {
             data: String::new(),
             agent_counts: vec![1, 5, 10, 20, 50, 100],
             episodes: 10,
+            seed: 1,
             validation_data: String::new(),
             every_iterations: 0,
         }

@@ -228,6 +228,8 @@ async fn follow(
     bar.enable_steady_tick(Duration::from_millis(200));
     let mut updates = control.stream_metrics(ExperimentRef { id: id.clone() }).await?.into_inner();
     let mut stopping = false;
+    // Validation runs every few iterations; its last loss stays on the line.
+    let mut validation_loss = None;
     loop {
         tokio::select! {
             update = updates.message() => match update? {
@@ -245,6 +247,10 @@ async fn follow(
                         if let Some(v) = get(tag) {
                             message.push_str(&format!(" · {label} {v:.3}"));
                         }
+                    }
+                    validation_loss = get("validation/loss").or(validation_loss);
+                    if let Some(loss) = validation_loss {
+                        message.push_str(&format!(" · validation loss {loss:.3}"));
                     }
                     bar.set_message(message);
                 }

@@ -43,6 +43,15 @@ pub use prost_types;
 /// (including the well-known types they import).
 pub const DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptors.bin"));
 
+/// gRPC server reflection over [`DESCRIPTORS`], so stock clients (grpcurl,
+/// Python grpcio) can list and call every service of the contract.
+pub fn reflection_service() -> Result<
+    tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection>,
+    tonic_reflection::server::Error,
+> {
+    tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS).build_v1()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

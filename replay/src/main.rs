@@ -123,10 +123,7 @@ async fn serve(args: Args) -> Result<()> {
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ReplayServer<ReplayService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(cusgail_proto::DESCRIPTORS)
-        .build_v1()
-        .context("building the reflection service")?;
+    let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
     let guard = BearerToken::new(&token);
     let check = move |r| guard.check(r);
 

@@ -10,7 +10,7 @@ use cusgail_proto::cusgail::v1::{
 };
 use tch::{Device, Kind, Tensor};
 
-use crate::nets::{NetworkConfig, ObservationShape};
+use crate::nets::{LogStdRange, NetworkConfig, ObservationShape};
 use crate::normalizer::Normalizer;
 
 /// The policy's log σ variable, exported clamped as the learner uses it.
@@ -33,7 +33,11 @@ pub fn policy_weights(
     for (name, variable) in variables {
         let Some(name) = name.strip_prefix(prefix) else { continue };
         let values = tch::no_grad(|| {
-            let used = if name == POLICY_LOG_STD { network.clamp_log_std(variable) } else { variable.shallow_clone() };
+            let used = if name == POLICY_LOG_STD {
+                LogStdRange::new(network, variable.device()).clamp(variable)
+            } else {
+                variable.shallow_clone()
+            };
             used.to_device(Device::Cpu).to_kind(Kind::Float).contiguous()
         });
         let shape: Vec<u32> = values.size().iter().map(|&d| d as u32).collect();

@@ -112,12 +112,25 @@ impl NetworkConfig {
     pub fn style_classes(&self) -> i64 {
         if self.style_conditioning { STYLE_CLASSES } else { 0 }
     }
+}
 
-    /// `log_std` ([.., A]) clamped per action into [ln MIN_STD, ln max_std]:
-    /// what the policy uses, and so what it exports.
-    pub fn clamp_log_std(&self, log_std: &Tensor) -> Tensor {
-        let bound = |values: [f32; 2]| Tensor::from_slice(&values.map(f32::ln)).to_device(log_std.device());
-        log_std.maximum(&bound([MIN_STD as f32; 2])).minimum(&bound(self.max_std))
+/// The range log σ is clamped to per action, [ln MIN_STD, ln max_std]: what
+/// the policy uses, and so what it exports.
+#[derive(Debug)]
+pub struct LogStdRange {
+    low: Tensor,
+    high: Tensor,
+}
+
+impl LogStdRange {
+    pub fn new(config: &NetworkConfig, device: tch::Device) -> Self {
+        let bound = |values: [f32; 2]| Tensor::from_slice(&values.map(f32::ln)).to_device(device);
+        Self { low: bound([MIN_STD as f32; 2]), high: bound(config.max_std) }
+    }
+
+    /// `log_std` ([.., A]) clamped into the range.
+    pub fn clamp(&self, log_std: &Tensor) -> Tensor {
+        log_std.maximum(&self.low).minimum(&self.high)
     }
 }
 
@@ -274,7 +287,7 @@ pub struct GaussianPolicy {
     style_classes: i64,
     latent_codes: i64,
     bounds: ActionBounds,
-    network: NetworkConfig,
+    log_std_range: LogStdRange,
 }
 
 impl GaussianPolicy {
@@ -309,7 +322,7 @@ impl GaussianPolicy {
             style_classes: config.style_classes(),
             latent_codes: config.latent_codes,
             bounds: ActionBounds::new(config, path.device()),
-            network: config.clone(),
+            log_std_range: LogStdRange::new(config, path.device()),
         }
     }
 
@@ -336,7 +349,7 @@ impl GaussianPolicy {
         let all = all.view([batch, self.branches, ACTION_WIDTH]) + &self.head_bias;
         let pick = branch.view([batch, 1, 1]).expand([batch, 1, ACTION_WIDTH], false);
         let raw = all.gather(1, &pick, false).squeeze_dim(1);
-        let log_std = self.network.clamp_log_std(&self.log_std.index_select(0, &branch));
+        let log_std = self.log_std_range.clamp(&self.log_std.index_select(0, &branch));
         ActionDistribution { mean: self.bounds.squash(&raw), log_std }
     }
 }
@@ -468,7 +481,8 @@ mod tests {
         let clamped = log_std(&policy);
         assert!((clamped[0] - 1.0f32.ln()).abs() < 1e-6 && (clamped[1] - 0.1f32.ln()).abs() < 1e-6, "{clamped:?}");
         // The export applies the same clamp to the raw variable.
-        let exported = Vec::<f32>::try_from(&config.clamp_log_std(&policy.log_std).get(0)).unwrap();
+        let range = LogStdRange::new(&config, Device::Cpu);
+        let exported = Vec::<f32>::try_from(&range.clamp(&policy.log_std).get(0)).unwrap();
         assert_eq!(exported, clamped);
     }
 

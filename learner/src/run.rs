@@ -176,7 +176,8 @@ struct Loop<'a> {
     trainer: Trainer,
     events: EventWriter,
     validation: Option<Validation>,
-    indicators: Indicators,
+    /// Where RAIL's penalties read their events; None without penalties.
+    indicators: Option<Indicators>,
     started: Instant,
 }
 
@@ -212,7 +213,12 @@ impl<'a> Loop<'a> {
             let features = &trainer.schema().features;
             features.iter().position(|f| f.name == name).with_context(|| format!("the schema has no {name:?} feature"))
         };
-        let indicators = Indicators { collision: column("collision")?, off_road: column("off_road")? };
+        let penalties = &config.reward;
+        let indicators = if penalties.collision_penalty > 0.0 || penalties.off_road_penalty > 0.0 {
+            Some(Indicators { collision: column("collision")?, off_road: column("off_road")? })
+        } else {
+            None
+        };
         let mut this = Self {
             experiment,
             config,
@@ -378,11 +384,10 @@ impl<'a> Loop<'a> {
             self.trainer.actor_critic().value.forward(&input)
         });
         let (mut rewards, values) = (to_vec(&reward), to_vec(&value));
-        let penalties = &self.config.reward;
-        if penalties.collision_penalty > 0.0 || penalties.off_road_penalty > 0.0 {
+        if let Some(indicators) = &self.indicators {
             let flag = |column: usize| self.newest_frame_column(&rollout.observation, column);
-            let (collided, off_road) = (flag(self.indicators.collision), flag(self.indicators.off_road));
-            let (c, o) = (penalties.collision_penalty, penalties.off_road_penalty);
+            let (collided, off_road) = (flag(indicators.collision), flag(indicators.off_road));
+            let (c, o) = (self.config.reward.collision_penalty, self.config.reward.off_road_penalty);
             rewards = augmented_reward(&rewards, &collided, &off_road, c, o);
         }
         let discount = Discount { gamma: self.config.ppo.gamma, lambda: self.config.ppo.gae_lambda };

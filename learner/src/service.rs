@@ -140,6 +140,17 @@ impl ControlService {
         let found = if id.is_empty() { experiments.last() } else { experiments.iter().find(|e| e.id == id) };
         found.cloned().ok_or_else(|| Status::not_found(format!("no experiment {id:?}")))
     }
+
+    /// Applies `command` (pause, resume, stop) to the named experiment and answers with its status.
+    fn steer(
+        &self,
+        request: Request<ExperimentRef>,
+        command: fn(&Experiment),
+    ) -> Result<Response<ExperimentStatus>, Status> {
+        let experiment = self.find(&request.into_inner().id)?;
+        command(&experiment);
+        Ok(Response::new(experiment.status()))
+    }
 }
 
 /// The name, or the name with the first free `-N` suffix.
@@ -184,21 +195,15 @@ impl Control for ControlService {
     }
 
     async fn pause(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        let experiment = self.find(&request.into_inner().id)?;
-        experiment.pause();
-        Ok(Response::new(experiment.status()))
+        self.steer(request, Experiment::pause)
     }
 
     async fn resume(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        let experiment = self.find(&request.into_inner().id)?;
-        experiment.resume();
-        Ok(Response::new(experiment.status()))
+        self.steer(request, Experiment::resume)
     }
 
     async fn stop(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        let experiment = self.find(&request.into_inner().id)?;
-        experiment.stop();
-        Ok(Response::new(experiment.status()))
+        self.steer(request, Experiment::stop)
     }
 
     async fn checkpoint_now(&self, request: Request<ExperimentRef>) -> Result<Response<CheckpointNowResponse>, Status> {

@@ -287,7 +287,7 @@ mod tests {
         let env = EnvConfig { history_frames: history, horizon_steps: 30, ..EnvConfig::default() };
         let mut rollouts = Rollouts::new(scenes(), RolloutConfig { sims: 3, env, actor_id, seed: 4 });
         // Wild enough that some agents crash or leave the road before the horizon.
-        let policy = random_policy(history, 3.0, 5);
+        let policy = random_policy(history, 2.0, 5);
         let mut sink = FakeSink::default();
         sink.open(&cusgail_dataset::stream_header(history, "rollout")).unwrap();
         let (mut chunk, mut stepped) = (TrajectoryChunk::default(), 0);

@@ -31,7 +31,7 @@ pub struct BenchArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 512)]
     pub minibatch: usize,
-    /// History frames of the simulation's observation (71 features each).
+    /// History frames of the simulation's observation (72 features each).
     #[arg(long, default_value_t = 4)]
     pub frames: i64,
     /// libtorch intra-op threads for the training part (Python gets the same).

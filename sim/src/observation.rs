@@ -104,6 +104,7 @@ features! {
         TimeHeadway = "time_headway", "s", "Bumper gap to the leader over ego speed (capped at 10)";
         Gap = "gap", "m", "Bumper-to-bumper gap to the leader (sensing range if none)";
         TimeToCollision = "time_to_collision", "s", "Gap over closing speed when closing (capped at 10)";
+        RequiredDeceleration = "required_deceleration", "m/s²", "Braking that matches the leader's speed within the gap, closing²/(2·gap); 0 when not closing (capped at 9)";
         StoppingDistance = "stopping_distance", "m", "Minimum stopping distance v²/(2·9 m/s²)";
     }
     "command" {
@@ -251,6 +252,11 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
         direction * (along - sim.speed_along(l.index as usize))
     });
     set(Feature::TimeToCollision, if closing > 1e-3 { (gap / closing).min(MAX_TTC_S) } else { MAX_TTC_S });
+    // DRAC, the surrogate-safety measure: the braking a situation asks for,
+    // which reads alike at any speed and on any road (TTC alone does not
+    // tell 1 m/s² from 5 m/s²).
+    let required = if closing > 1e-3 { closing * closing / (2.0 * gap.max(0.1)) } else { 0.0 };
+    set(Feature::RequiredDeceleration, required.min(MAX_DECELERATION));
     set(Feature::StoppingDistance, m.speed * m.speed / (2.0 * MAX_DECELERATION));
 
     for (i, present) in section.signs_ahead.into_iter().enumerate() {
@@ -407,7 +413,7 @@ mod tests {
             sim.step();
         }
         let mut out = vec![0.0f32; OBSERVATION_LEN];
-        let mut with_front = 0;
+        let (mut with_front, mut closing_on_leader) = (0, 0);
         for i in 0..sim.vehicles().len() {
             observe(&sim, i, Terminal::default(), &mut out);
             assert!(out.iter().all(|x| x.is_finite()), "vehicle {i}: {out:?}");
@@ -423,10 +429,20 @@ mod tests {
                 assert_eq!(out[Feature::Gap as usize], leader.gap as f32);
                 let headway = (leader.gap / v.motion.speed).min(MAX_HEADWAY_S) as f32;
                 assert!((out[Feature::TimeHeadway as usize] - headway).abs() < 1e-4);
+                let closing = sim.speed_along(i) - sim.speed_along(leader.index as usize);
+                let required = out[Feature::RequiredDeceleration as usize] as f64;
+                if closing > 1e-3 {
+                    let drac = (closing * closing / (2.0 * leader.gap)).min(MAX_DECELERATION);
+                    assert!((required - drac).abs() < 1e-4 * drac.max(1.0), "vehicle {i}: {required} against {drac}");
+                    closing_on_leader += 1;
+                } else {
+                    assert_eq!(required, 0.0);
+                }
             }
             assert!(out[Feature::LeftEdge as usize] >= 0.0 && out[Feature::RightEdge as usize] >= 0.0);
         }
         assert!(with_front > sim.vehicles().len() / 2, "dense traffic: most vehicles have a leader");
+        assert!(closing_on_leader > 0, "some vehicles close in on their leader");
     }
 
     #[test]

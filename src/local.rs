@@ -51,6 +51,10 @@ pub struct LocalArgs {
     /// Learner devices, e.g. cuda:0 (overrides the config's `devices`).
     #[arg(long)]
     devices: Option<String>,
+    /// Training seed (overrides the config's `seed`; the evaluated episodes
+    /// follow `evaluation.seed`, so runs of different seeds meet the same ones).
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
 /// A child process, stopped (SIGTERM, then kill) when dropped.
@@ -138,7 +142,7 @@ pub fn run(args: LocalArgs) -> Result<()> {
         Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
         None => DEFAULT_EXPERIMENT.to_string(),
     };
-    let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref())?;
+    let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref(), args.seed)?;
     let experiment_path = out.join("experiment.toml");
     std::fs::write(&experiment_path, &experiment)?;
 
@@ -324,8 +328,15 @@ fn rollout_batch(experiment: &str) -> Result<u64> {
     Ok(table.get("rollout").and_then(|r| r.get("batch")).and_then(|b| b.as_integer()).unwrap_or(4096).max(1) as u64)
 }
 
-/// The experiment TOML with local mode's test segment (and devices, if given).
-fn local_experiment(text: &str, test: &Path, validation: &Path, devices: Option<&str>) -> Result<String> {
+/// The experiment TOML with local mode's test and validation data (and
+/// devices and seed, if given).
+fn local_experiment(
+    text: &str,
+    test: &Path,
+    validation: &Path,
+    devices: Option<&str>,
+    seed: Option<u64>,
+) -> Result<String> {
     let mut table: toml::Table = text.parse().context("the experiment config is not valid TOML")?;
     let evaluation = table.entry("evaluation").or_insert_with(|| toml::Value::Table(Default::default()));
     let toml::Value::Table(evaluation) = evaluation else { bail!("experiment: `evaluation` must be a table") };
@@ -334,5 +345,34 @@ fn local_experiment(text: &str, test: &Path, validation: &Path, devices: Option<
     if let Some(devices) = devices {
         table.insert("devices".into(), toml::Value::String(devices.into()));
     }
+    if let Some(seed) = seed {
+        let seed = i64::try_from(seed).context("--seed must fit TOML's 64-bit signed integers")?;
+        table.insert("seed".into(), toml::Value::Integer(seed));
+    }
     Ok(toml::to_string(&table)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn local_experiment_sets_the_data_and_only_the_overrides_given() {
+        let config = "name = \"x\"\nseed = 1\n[evaluation]\nseed = 1\nepisodes = 3\n";
+        let (test, validation) = (Path::new("t.mcap"), Path::new("v.mcap"));
+        let same: toml::Table = local_experiment(config, test, validation, None, None).unwrap().parse().unwrap();
+        assert_eq!(same["seed"].as_integer(), Some(1));
+        assert!(same.get("devices").is_none());
+        let evaluation = same["evaluation"].as_table().unwrap();
+        assert_eq!(evaluation["data"].as_str(), Some("t.mcap"));
+        assert_eq!(evaluation["validation_data"].as_str(), Some("v.mcap"));
+        assert_eq!(evaluation["episodes"].as_integer(), Some(3));
+
+        let changed: toml::Table =
+            local_experiment(config, test, validation, Some("cuda:0"), Some(4)).unwrap().parse().unwrap();
+        assert_eq!(changed["seed"].as_integer(), Some(4));
+        assert_eq!(changed["devices"].as_str(), Some("cuda:0"));
+        assert_eq!(changed["evaluation"]["seed"].as_integer(), Some(1), "the evaluated episodes stay");
+        assert!(local_experiment(config, test, validation, None, Some(u64::MAX)).is_err());
+    }
 }

@@ -1,0 +1,88 @@
+"""Summarises the runs of scripts/compare-bc-ps-gail.sh as Markdown.
+
+Reads OUT/<algorithm>-seed<N>/experiments/<algorithm>/evaluation-v*.json
+(what `cusgail local` writes at the end of a run) and prints one row per run,
+then the mean and median over seeds per agent count, for the collision rate
+(CR), the position RMSE at 10 s, TSR and the off-road rate.
+
+    python/compare_runs.py OUT
+"""
+
+import json
+import re
+import statistics
+import sys
+from pathlib import Path
+
+RUN = re.compile(r"(?P<algorithm>[a-z-]+)-seed(?P<seed>\d+)$")
+
+
+def fail(message):
+    print(f"compare_runs: {message}", file=sys.stderr)
+    sys.exit(1)
+
+
+def load_runs(out):
+    runs = []
+    for run_dir in sorted(out.iterdir()):
+        match = RUN.match(run_dir.name)
+        if not match:
+            continue
+        algorithm, seed = match["algorithm"], int(match["seed"])
+        found = sorted((run_dir / "experiments" / algorithm).glob("evaluation-v*.json"))
+        if not found:
+            print(f"compare_runs: {run_dir} has no evaluation yet, left out", file=sys.stderr)
+            continue
+        path = found[-1]
+        try:
+            report = json.loads(path.read_text())
+            rows = {row["agents"]: row for row in report["rows"]}
+            ten_s = report["rmse_horizons_s"].index(10.0)
+        except (OSError, ValueError, KeyError) as error:
+            fail(f"{path}: not an evaluation report ({error})")
+        version = path.stem.removeprefix("evaluation-")
+        runs.append((algorithm, seed, version, rows, ten_s))
+    if not runs:
+        fail(f"no evaluated runs under {out}")
+    return runs
+
+
+def per_count(rows, counts, value, digits):
+    return " / ".join(f"{value(rows[c]):.{digits}f}" for c in counts)
+
+
+def main():
+    if len(sys.argv) != 2:
+        fail("usage: compare_runs.py OUT")
+    runs = load_runs(Path(sys.argv[1]))
+    counts = sorted(set.intersection(*(set(rows) for _, _, _, rows, _ in runs)))
+    runs.sort(key=lambda r: (r[0] != "bc", r[0], r[1]))
+
+    axis = " / ".join(map(str, counts))
+    print(f"| run | best | CR at {axis} agents | RMSE@10s m | TSR | off-road |")
+    print("|---|---|---|---|---|---|")
+    for algorithm, seed, version, rows, ten_s in runs:
+        print(
+            f"| {algorithm}, seed {seed} | {version} "
+            f"| {per_count(rows, counts, lambda r: r['cr'], 3)} "
+            f"| {per_count(rows, counts, lambda r: r['rmse_at_horizon'][ten_s], 1)} "
+            f"| {per_count(rows, counts, lambda r: r['tsr'], 2)} "
+            f"| {per_count(rows, counts, lambda r: r['off_road_rate'], 2)} |"
+        )
+
+    print()
+    print("| over seeds | " + " | ".join(f"{c} agents" for c in counts) + " |")
+    print("|---|" + "---:|" * len(counts))
+    for algorithm in dict.fromkeys(r[0] for r in runs):
+        mine = [r for r in runs if r[0] == algorithm]
+        for name, key, digits in [("CR", "cr", 3), ("RMSE@10s m", None, 1)]:
+            for summary, reduce in [("mean", statistics.mean), ("median", statistics.median)]:
+                cells = []
+                for c in counts:
+                    values = [r[3][c][key] if key else r[3][c]["rmse_at_horizon"][r[4]] for r in mine]
+                    cells.append(f"{reduce(values):.{digits}f}")
+                print(f"| {algorithm}: {name} {summary} ({len(mine)} seeds) | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()

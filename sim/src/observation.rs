@@ -432,7 +432,7 @@ mod tests {
                 let closing = sim.speed_along(i) - sim.speed_along(leader.index as usize);
                 let required = out[Feature::RequiredDeceleration as usize] as f64;
                 if closing > 1e-3 {
-                    let drac = (closing * closing / (2.0 * leader.gap)).min(MAX_DECELERATION);
+                    let drac = (closing * closing / (2.0 * leader.gap.max(0.1))).min(MAX_DECELERATION);
                     assert!((required - drac).abs() < 1e-4 * drac.max(1.0), "vehicle {i}: {required} against {drac}");
                     closing_on_leader += 1;
                 } else {

@@ -71,7 +71,7 @@ def main():
         )
 
     print()
-    print("| over seeds | " + " | ".join(f"{c} agents" for c in counts) + " |")
+    print("| over seeds | " + " | ".join(f"{c} agent{'s' * (c != 1)}" for c in counts) + " |")
     print("|---|" + "---:|" * len(counts))
     for algorithm in dict.fromkeys(r[0] for r in runs):
         mine = [r for r in runs if r[0] == algorithm]

@@ -18,6 +18,8 @@ pub const SENSING_RANGE_M: f64 = 100.0;
 pub const MAX_HEADWAY_S: f64 = 10.0;
 pub const MAX_TTC_S: f64 = 10.0;
 pub const MAX_LANE_END_M: f64 = 500.0;
+/// Gap floor of the required deceleration, m: boxes that touch would read infinite.
+pub const DRAC_MIN_GAP_M: f64 = 0.1;
 
 /// One feature of the observation vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -255,7 +257,7 @@ pub fn observe(sim: &Simulation, index: usize, terminal: Terminal, out: &mut [f3
     // DRAC, the surrogate-safety measure: the braking a situation asks for,
     // which reads alike at any speed and on any road (TTC alone does not
     // tell 1 m/s² from 5 m/s²).
-    let required = if closing > 1e-3 { closing * closing / (2.0 * gap.max(0.1)) } else { 0.0 };
+    let required = if closing > 1e-3 { closing * closing / (2.0 * gap.max(DRAC_MIN_GAP_M)) } else { 0.0 };
     set(Feature::RequiredDeceleration, required.min(MAX_DECELERATION));
     set(Feature::StoppingDistance, m.speed * m.speed / (2.0 * MAX_DECELERATION));
 
@@ -432,7 +434,7 @@ mod tests {
                 let closing = sim.speed_along(i) - sim.speed_along(leader.index as usize);
                 let required = out[Feature::RequiredDeceleration as usize] as f64;
                 if closing > 1e-3 {
-                    let drac = (closing * closing / (2.0 * leader.gap.max(0.1))).min(MAX_DECELERATION);
+                    let drac = (closing * closing / (2.0 * leader.gap.max(DRAC_MIN_GAP_M))).min(MAX_DECELERATION);
                     assert!((required - drac).abs() < 1e-4 * drac.max(1.0), "vehicle {i}: {required} against {drac}");
                     closing_on_leader += 1;
                 } else {

@@ -1,6 +1,6 @@
 """Summarises the runs of scripts/compare-bc-ps-gail.sh as Markdown.
 
-Reads OUT/<algorithm>-seed<N>/experiments/<algorithm>/evaluation-v*.json
+Reads the newest OUT/<algorithm>-seed<N>/experiments/<algorithm>/evaluation-v*.json
 (what `cusgail local` writes at the end of a run) and prints one row per run,
 then the mean and median over seeds per agent count, for the collision rate
 (CR), the position RMSE at 10 s, TSR and the off-road rate.
@@ -29,11 +29,13 @@ def load_runs(out):
         if not match:
             continue
         algorithm, seed = match["algorithm"], int(match["seed"])
-        found = sorted((run_dir / "experiments" / algorithm).glob("evaluation-v*.json"))
+        found = list((run_dir / "experiments" / algorithm).glob("evaluation-v*.json"))
         if not found:
             print(f"compare_runs: {run_dir} has no evaluation yet, left out", file=sys.stderr)
             continue
-        path = found[-1]
+        # Local mode's closing evaluation is the last one written (an
+        # `exp evaluate` during the run leaves others, of other versions).
+        path = max(found, key=lambda p: p.stat().st_mtime_ns)
         try:
             report = json.loads(path.read_text())
             rows = {row["agents"]: row for row in report["rows"]}

@@ -31,7 +31,7 @@ for seed in "${seeds[@]}"; do
         echo "compare: $algorithm, seed $seed → $run" >&2
         target/release/cusgail local --config "experiments/$algorithm.toml" --seed "$seed" --actors $actors \
             --out "$run" --train-data "$data/merge-expert.mcap" \
-            --validation-data "$data/merge-validation.mcap" --test-data "$data/offramp-expert.mcap"
+            --validation-data "$data/arterial-validation.mcap" --test-data "$data/offramp-expert.mcap"
     done
 done
 .venv/bin/python python/compare_runs.py "$out"

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 pub enum DataCommand {
     /// Record the built-in expert drivers on a scenario into an MCAP data set.
     Generate {
-        /// Built-in scenario name (merge, offramp) or a scenario TOML file.
+        /// Built-in scenario name (merge, offramp, arterial) or a scenario TOML file.
         #[arg(long, default_value = "merge")]
         scenario: String,
         /// Recorded minutes (after the warm-up).

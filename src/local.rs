@@ -44,8 +44,9 @@ pub struct LocalArgs {
     /// Expert data of the test segment (generated if missing).
     #[arg(long)]
     test_data: Option<PathBuf>,
-    /// Held-out expert data of the training segment that picks the best
-    /// policy of the run (generated if missing; another seed than the training data).
+    /// Expert data of the validation segment (`arterial`: a third road, with
+    /// the test segment's kinds of hazard but not its layout) that picks the
+    /// best policy of the run (generated if missing).
     #[arg(long)]
     validation_data: Option<PathBuf>,
     /// Learner devices, e.g. cuda:0 (overrides the config's `devices`).
@@ -128,7 +129,7 @@ pub fn run(args: LocalArgs) -> Result<()> {
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
     let train = args.train_data.clone().unwrap_or_else(|| out.join("data/merge-expert.mcap"));
     let test = args.test_data.clone().unwrap_or_else(|| out.join("data/offramp-expert.mcap"));
-    let validation = args.validation_data.clone().unwrap_or_else(|| out.join("data/merge-validation.mcap"));
+    let validation = args.validation_data.clone().unwrap_or_else(|| out.join("data/arterial-validation.mcap"));
     for path in [&train, &test, &validation] {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
@@ -136,7 +137,8 @@ pub fn run(args: LocalArgs) -> Result<()> {
     }
     ensure_data(&train, "merge", 10.0, 1)?;
     ensure_data(&test, "offramp", 5.0, 2)?;
-    ensure_data(&validation, "merge", 5.0, 3)?;
+    // Seed 4: its 5 minutes hold no collision between expert drivers.
+    ensure_data(&validation, "arterial", 5.0, 4)?;
 
     let experiment = match &args.config {
         Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,

@@ -4,8 +4,10 @@
 //!
 //! Every error names the file, the key and the problem, e.g.
 //! `scenario "my.toml": lanes[2] ("ramp").to: must be greater than from (900 >= 300)`.
-//! Two scenarios are built in: `merge` (the training segment) and `offramp`
-//! (the test segment); see `sim/scenarios/`.
+//! Three scenarios are built in: `merge` (the training segment), `offramp`
+//! (the test segment) and `arterial` (the validation segment, which shares
+//! the test segment's kinds of hazard but not its layout); see
+//! `sim/scenarios/`.
 
 use crate::road::{
     Lane, LaneKind, LineColour, LineSpan, LineStyle, MAX_LANES, Piece, ReferenceLine, Road, Sign, SignClass, Signal,
@@ -15,8 +17,11 @@ use serde::Deserialize;
 use std::path::Path;
 
 /// The built-in scenarios: (name, TOML source).
-pub const BUILTIN: [(&str, &str); 2] =
-    [("merge", include_str!("../scenarios/merge.toml")), ("offramp", include_str!("../scenarios/offramp.toml"))];
+pub const BUILTIN: [(&str, &str); 3] = [
+    ("merge", include_str!("../scenarios/merge.toml")),
+    ("offramp", include_str!("../scenarios/offramp.toml")),
+    ("arterial", include_str!("../scenarios/arterial.toml")),
+];
 
 #[derive(Debug, thiserror::Error)]
 #[error("scenario {origin}: {message}")]
@@ -500,6 +505,14 @@ mod tests {
         assert!(offramp.road.lanes.iter().any(|l| l.kind == LaneKind::Exit));
         assert!(!offramp.road.signals.is_empty());
         assert_ne!(merge.source_hash(), offramp.source_hash());
+        // The validation segment has the test segment's hazards: a lane that
+        // ends mid-road, a slower zone, a signal.
+        let arterial = Scenario::load("arterial").unwrap();
+        assert!((arterial.road.length() - 1500.0).abs() < 1e-9);
+        assert!(arterial.road.lanes.iter().any(|l| l.kind == LaneKind::Driving && l.to < arterial.road.length()));
+        assert!(arterial.road.speed_limits.iter().any(|&(_, _, limit)| limit < arterial.road.default_speed_limit));
+        assert!(!arterial.road.signals.is_empty());
+        assert_ne!(arterial.source_hash(), offramp.source_hash());
     }
 
     fn error_of(text: &str) -> String {

@@ -108,10 +108,27 @@ fn start_service(name: &str, command: &mut Command, log: &Path) -> Result<(Proce
     Ok((process, format!("http://{address}")))
 }
 
-fn ensure_data(path: &Path, scenario: &str, minutes: f64, seed: u64) -> Result<()> {
+/// Expert data that local mode generates where the user gives none.
+struct DefaultData {
+    file: &'static str,
+    scenario: &'static str,
+    minutes: f64,
+    seed: u64,
+}
+
+const TRAINING_DATA: DefaultData = DefaultData { file: "merge-expert.mcap", scenario: "merge", minutes: 10.0, seed: 1 };
+const TEST_DATA: DefaultData = DefaultData { file: "offramp-expert.mcap", scenario: "offramp", minutes: 5.0, seed: 2 };
+/// A third road, so that the pick of a run's best policy sees the test
+/// road's kinds of hazard without seeing the test road; seed 4, since its
+/// 5 minutes hold no collision between expert drivers (seed 3's hold two).
+const VALIDATION_DATA: DefaultData =
+    DefaultData { file: "arterial-validation.mcap", scenario: "arterial", minutes: 5.0, seed: 4 };
+
+fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
     if path.exists() {
         return Ok(());
     }
+    let DefaultData { scenario, minutes, seed, .. } = *data;
     eprintln!("generating {minutes} minutes of expert data on {scenario} → {}", path.display());
     let scenario = cusgail_sim::scenario::Scenario::load(scenario)?;
     let options = cusgail_dataset::GenerateOptions { minutes, seed, warmup_s: 120.0, scene: false };
@@ -127,18 +144,18 @@ pub fn run(args: LocalArgs) -> Result<()> {
     let out = &args.out;
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
-    let train = args.train_data.clone().unwrap_or_else(|| out.join("data/merge-expert.mcap"));
-    let test = args.test_data.clone().unwrap_or_else(|| out.join("data/offramp-expert.mcap"));
-    let validation = args.validation_data.clone().unwrap_or_else(|| out.join("data/arterial-validation.mcap"));
+    let default_path = |data: &DefaultData| out.join("data").join(data.file);
+    let train = args.train_data.clone().unwrap_or_else(|| default_path(&TRAINING_DATA));
+    let test = args.test_data.clone().unwrap_or_else(|| default_path(&TEST_DATA));
+    let validation = args.validation_data.clone().unwrap_or_else(|| default_path(&VALIDATION_DATA));
     for path in [&train, &test, &validation] {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
         }
     }
-    ensure_data(&train, "merge", 10.0, 1)?;
-    ensure_data(&test, "offramp", 5.0, 2)?;
-    // Seed 4: its 5 minutes hold no collision between expert drivers.
-    ensure_data(&validation, "arterial", 5.0, 4)?;
+    ensure_data(&train, &TRAINING_DATA)?;
+    ensure_data(&test, &TEST_DATA)?;
+    ensure_data(&validation, &VALIDATION_DATA)?;
 
     let experiment = match &args.config {
         Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
@@ -376,5 +393,19 @@ mod tests {
         assert_eq!(changed["devices"].as_str(), Some("cuda:0"));
         assert_eq!(changed["evaluation"]["seed"].as_integer(), Some(1), "the evaluated episodes stay");
         assert!(local_experiment(config, test, validation, None, Some(u64::MAX)).is_err());
+    }
+
+    /// Expert drivers that crash into each other would teach crashing and
+    /// make the oracle row fail; every default data set is free of them.
+    #[test]
+    fn default_data_sets_hold_no_collision_between_experts() {
+        let dir = tempfile::tempdir().unwrap();
+        for data in [TRAINING_DATA, TEST_DATA, VALIDATION_DATA] {
+            let path = dir.path().join(data.file);
+            ensure_data(&path, &data).unwrap();
+            let summary = cusgail_dataset::Summary::of(&cusgail_dataset::read(&path).unwrap());
+            assert_eq!(summary.departures.get("collision"), None, "{}: {:?}", data.scenario, summary.departures);
+            assert!(summary.departures.get("reached_end").is_some_and(|&n| n > 50), "{:?}", summary.departures);
+        }
     }
 }

@@ -1,8 +1,7 @@
 """Which validation data picks a run's best policy? Evaluates every distinct
 policy version in a folder of `PolicyWeights` files on several data sets and
-prints, per version, the validation loss of each (the learner's: mean over
-agent counts of CR + off-road rate + RMSE@10 s / 100) and its collision
-rates, then how well each set's loss ranks the versions as the reference set
+prints, per version, the validation loss of each (the learner's, which
+`cusgail-actor evaluate --json` reports) and its collision rates, then how well each set's loss ranks the versions as the reference set
 (the test segment) does (Spearman's rho) and which version each would pick.
 
 Keep the versions of a local-mode run by copying its weights-latest.pb now
@@ -26,24 +25,15 @@ import pathlib
 import subprocess
 
 ACTOR = "target/release/cusgail-actor"
-RMSE_SCALE_M = 100.0  # learner::evaluation::VALIDATION_RMSE_SCALE_M
-
-
-def validation_loss(rows):
-    losses = []
-    for row in rows:
-        rmse = row["rmse_at_horizon"][-1] if row["rmse_at_horizon"] else math.nan
-        if not math.isfinite(rmse):
-            rmse = row["rmse_episode"]
-        if math.isfinite(rmse):
-            losses.append(row["cr"] + row["off_road_rate"] + rmse / RMSE_SCALE_M)
-    return sum(losses) / len(losses) if losses else math.nan
 
 
 def evaluate(weights, data, agents, episodes):
     command = [ACTOR, "evaluate", "--weights", str(weights), "--data", data, "--agents", agents,
                "--episodes", str(episodes), "--json"]
-    return json.loads(subprocess.run(command, capture_output=True, check=True, text=True).stdout)
+    report = json.loads(subprocess.run(command, capture_output=True, check=True, text=True).stdout)
+    if report["validation_loss"] is None:  # no row had an RMSE
+        report["validation_loss"] = math.nan
+    return report
 
 
 def ranks(values):
@@ -84,9 +74,9 @@ def main():
         cells = []
         for name, result in results.items():
             rates = "/".join(f"{row['cr']:.2f}" for row in result["rows"])
-            cells.append(f"{name} L={validation_loss(result['rows']):.3f} CR={rates}")
+            cells.append(f"{name} L={result['validation_loss']:.3f} CR={rates}")
         print(f"v{version:<6}", " | ".join(cells), flush=True)
-        versions.append((version, {name: validation_loss(r["rows"]) for name, r in results.items()}))
+        versions.append((version, {name: r["validation_loss"] for name, r in results.items()}))
 
     reference = sets[0][0]
     truth = [losses[reference] for _, losses in versions]

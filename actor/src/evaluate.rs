@@ -250,9 +250,34 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
     out
 }
 
+/// Position RMSE at 10 s that weighs as much, in the validation loss, as
+/// every agent failing (colliding or leaving the road).
+pub const VALIDATION_RMSE_SCALE_M: f64 = 100.0;
+
+/// The validation loss of an evaluation table (lower is better): the mean
+/// over agent counts of
+///
+/// L = CR + off-road rate + RMSE@10 s / [`VALIDATION_RMSE_SCALE_M`]
+///
+/// so 10 m less position error at 10 s is worth 10 % fewer failing agents
+/// (the RMSE already holds failed agents where they ended). A count whose
+/// RMSE at 10 s is missing falls back to its episode RMSE; NaN when no row
+/// has either.
+pub fn validation_loss(rows: &[EvaluationRow]) -> f64 {
+    let per_count: Vec<f64> = rows
+        .iter()
+        .filter_map(|row| {
+            let rmse = row.rmse_at_horizon.last().copied().filter(|r| r.is_finite()).or(Some(row.rmse_episode))?;
+            rmse.is_finite().then(|| row.cr + row.off_road_rate + rmse / VALIDATION_RMSE_SCALE_M)
+        })
+        .collect();
+    if per_count.is_empty() { f64::NAN } else { per_count.iter().sum::<f64>() / per_count.len() as f64 }
+}
+
 /// The rows and the oracle as JSON (`{"rmse_horizons_s": [...], "rows":
-/// [...], "oracle": {...}}`, each row's `rmse_at_horizon` in the order of
-/// `rmse_horizons_s`), missing values as `null`.
+/// [...], "oracle": {...}, "validation_loss": ...}`, each row's
+/// `rmse_at_horizon` in the order of `rmse_horizons_s`), missing values as
+/// `null`.
 pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_json::Value {
     let number = |v: f64| if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null };
     let object = |r: &EvaluationRow| {
@@ -275,6 +300,7 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
         "rmse_horizons_s": RMSE_HORIZONS_S,
         "rows": rows.iter().map(object).collect::<Vec<_>>(),
         "oracle": oracle.map(object),
+        "validation_loss": number(validation_loss(rows)),
     })
 }
 
@@ -322,6 +348,26 @@ mod tests {
             mcap::MessageStream::new(&bytes).unwrap().map(|m| m.unwrap().channel.topic.clone()).collect();
         assert!(topics.iter().all(|t| t == cusgail_dataset::topics::SCENE));
         assert!(topics.len() > 1 + 2 * 2 * 10, "{} scene messages", topics.len());
+    }
+
+    fn row_of(cr: f64, off_road_rate: f64, rmse_10s: f64, rmse_episode: f64) -> EvaluationRow {
+        EvaluationRow { cr, off_road_rate, rmse_at_horizon: vec![1.0, rmse_10s], rmse_episode, ..Default::default() }
+    }
+
+    #[test]
+    fn validation_loss_weighs_failures_against_rmse() {
+        // (0.1 + 0.0 + 20 / 100) and (0.0 + 0.2 + 40 / 100), averaged
+        let loss = validation_loss(&[row_of(0.1, 0.0, 20.0, 5.0), row_of(0.0, 0.2, 40.0, 9.0)]);
+        assert!((loss - (0.3 + 0.6) / 2.0).abs() < 1e-12, "{loss}");
+        // no agent reached 10 s: the episode RMSE stands in
+        let loss = validation_loss(&[row_of(0.5, 0.5, f64::NAN, 30.0)]);
+        assert!((loss - 1.3).abs() < 1e-12, "{loss}");
+        assert!(validation_loss(&[]).is_nan());
+        assert!(validation_loss(&[row_of(0.0, 0.0, f64::NAN, f64::NAN)]).is_nan());
+        // and the JSON report carries it
+        let report = json(&[row_of(0.1, 0.0, 20.0, 5.0)], None);
+        assert!((report["validation_loss"].as_f64().unwrap() - 0.3).abs() < 1e-12, "{report}");
+        assert!(json(&[], None)["validation_loss"].is_null());
     }
 
     #[test]

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use cusgail_actor::env::ExpertScenes;
-use cusgail_actor::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row};
+use cusgail_actor::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row, validation_loss};
 use cusgail_actor::policy::Policy;
 use cusgail_dataset::SceneRecorder;
 use cusgail_proto::cusgail::v1::{EvaluateRequest, EvaluateResponse, EvaluationRow, PolicyWeights};
@@ -68,30 +68,6 @@ fn read_best(out_dir: &Path) -> anyhow::Result<Option<PolicyWeights>> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
     }
-}
-
-/// Position RMSE at 10 s that weighs as much, in the validation loss, as
-/// every agent failing (colliding or leaving the road).
-pub const VALIDATION_RMSE_SCALE_M: f64 = 100.0;
-
-/// The validation loss of an evaluation table (lower is better): the mean
-/// over agent counts of
-///
-/// L = CR + off-road rate + RMSE@10 s / [`VALIDATION_RMSE_SCALE_M`]
-///
-/// so 10 m less position error at 10 s is worth 10 % fewer failing agents
-/// (the RMSE already holds failed agents where they ended). A count whose
-/// RMSE at 10 s is missing falls back to its episode RMSE; NaN when no row
-/// has either.
-pub fn validation_loss(rows: &[EvaluationRow]) -> f64 {
-    let per_count: Vec<f64> = rows
-        .iter()
-        .filter_map(|row| {
-            let rmse = row.rmse_at_horizon.last().copied().filter(|r| r.is_finite()).or(Some(row.rmse_episode))?;
-            rmse.is_finite().then(|| row.cr + row.off_road_rate + rmse / VALIDATION_RMSE_SCALE_M)
-        })
-        .collect();
-    if per_count.is_empty() { f64::NAN } else { per_count.iter().sum::<f64>() / per_count.len() as f64 }
 }
 
 /// Where the best policy of a run is kept, beside `weights-latest.pb`.
@@ -171,26 +147,5 @@ impl Validation {
             ("validation/rmse_10s".to_string(), mean(|r| r.rmse_at_horizon.last().copied().unwrap_or(f64::NAN))),
         ];
         Ok(Validated { loss, improved, scalars })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn row(cr: f64, off_road_rate: f64, rmse_10s: f64, rmse_episode: f64) -> EvaluationRow {
-        EvaluationRow { cr, off_road_rate, rmse_at_horizon: vec![1.0, rmse_10s], rmse_episode, ..Default::default() }
-    }
-
-    #[test]
-    fn validation_loss_weighs_failures_against_rmse() {
-        // (0.1 + 0.0 + 20 / 100) and (0.0 + 0.2 + 40 / 100), averaged
-        let loss = validation_loss(&[row(0.1, 0.0, 20.0, 5.0), row(0.0, 0.2, 40.0, 9.0)]);
-        assert!((loss - (0.3 + 0.6) / 2.0).abs() < 1e-12, "{loss}");
-        // no agent reached 10 s: the episode RMSE stands in
-        let loss = validation_loss(&[row(0.5, 0.5, f64::NAN, 30.0)]);
-        assert!((loss - 1.3).abs() < 1e-12, "{loss}");
-        assert!(validation_loss(&[]).is_nan());
-        assert!(validation_loss(&[row(0.0, 0.0, f64::NAN, f64::NAN)]).is_nan());
     }
 }

@@ -2,24 +2,49 @@
 //! expert data if it is missing, then starts `cusgail-replay` (expert table,
 //! iceoryx2 ingest), `cusgail-learner` (training the experiment) and N
 //! `cusgail-actor`s as child processes on 127.0.0.1, shows progress, and
-//! ends with the evaluation table on the test segment. Ctrl-C stops the
-//! experiment after a checkpoint, then the processes.
+//! ends with the evaluation table on the test segment.
+//!
+//! The lifecycle: the experiment file is validated (by the learner's own
+//! `check`) before any data is generated or process started. Children run
+//! in process groups of their own and die with local mode
+//! ([`ChildProcess`]). SIGINT (a terminal's Ctrl-C) stops the experiment
+//! after a checkpoint and evaluates it; SIGTERM and SIGHUP do the same but
+//! give the evaluation at most [`EVALUATION_DEADLINE`]; then the children
+//! stop in order (actors, learner, replay) and local mode exits 0. A second
+//! signal while stopping stops every child at once (exit 128 + signal). A
+//! child that dies unexpectedly ends the run with one line saying which,
+//! how, and the end of its log.
 
-use std::io::{BufRead, BufReader};
-// Children get process groups of their own: a terminal's Ctrl-C reaches only
-// local mode, which stops them in order (experiment first, with a checkpoint).
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, ExitCode, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use cusgail_proto::cusgail::v1::{EvaluateRequest, ExperimentRef, ExperimentState};
+use cusgail_proto::cusgail::v1::{
+    EvaluateRequest, EvaluateResponse, ExperimentRef, ExperimentState, ExperimentStatus, MetricsUpdate,
+};
+use cusgail_proto::signal::{StopSignal, StopSignals};
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::process::{ChildProcess, random_token, sibling};
 
 /// The experiment local mode trains when no `--config` is given.
 const DEFAULT_EXPERIMENT: &str = include_str!("../experiments/ps-gail.toml");
+
+/// How long the evaluation may take after SIGTERM or SIGHUP (which usually
+/// come from something that will not wait long: a closing terminal,
+/// systemd, a CI runner); after it, the run ends with its checkpoint only.
+pub const EVALUATION_DEADLINE: Duration = Duration::from_secs(20);
+
+/// How long each kind of child gets to stop cleanly before it is killed;
+/// the learner and replay write checkpoints.
+const ACTOR_GRACE: Duration = Duration::from_secs(15);
+const SERVICE_GRACE: Duration = Duration::from_secs(70);
+/// After a second stop signal: everything at once, killed after this.
+const HURRY_GRACE: Duration = Duration::from_secs(2);
+/// How long a service may take to print `listening on ADDR`.
+const START_TIMEOUT: Duration = Duration::from_secs(600);
 
 #[derive(Args)]
 pub struct LocalArgs {
@@ -58,52 +83,17 @@ pub struct LocalArgs {
     seed: Option<u64>,
 }
 
-/// A child process, stopped (SIGTERM, then kill) when dropped.
-struct Process {
-    name: String,
-    child: Child,
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            // SIGTERM first: replay and actors shut down cleanly on it.
-            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-            for _ in 0..50 {
-                if let Ok(Some(_)) = self.child.try_wait() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            tracing::warn!(process = %self.name, "did not stop on SIGTERM; killing it");
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-/// The workspace binary `name` beside this executable.
-fn sibling(name: &str) -> Result<PathBuf> {
-    let exe = std::env::current_exe().context("locating the cusgail executable")?;
-    let path = exe.with_file_name(name);
-    if !path.exists() {
-        bail!("{} is missing: build the workspace (cargo build --release --workspace)", path.display());
-    }
-    Ok(path)
-}
-
-/// Starts a service that prints `listening on ADDR` first; returns it and ADDR.
-fn start_service(name: &str, command: &mut Command, log: &Path) -> Result<(Process, String)> {
+/// Starts a service that prints `listening on ADDR` first; returns it and
+/// its address as a URL.
+fn start_service(name: &str, command: &mut Command, log: &Path) -> Result<(ChildProcess, String)> {
     let log_file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-    let mut child =
-        command.stdout(Stdio::piped()).stderr(log_file).spawn().with_context(|| format!("starting {name}"))?;
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line)?;
-    let process = Process { name: name.into(), child };
+    command.stdout(Stdio::piped()).stderr(log_file);
+    let mut process = ChildProcess::spawn(name, command, Some(log))?;
+    let line = process.first_line(START_TIMEOUT)?;
     let address = line
         .trim()
         .strip_prefix("listening on ")
-        .with_context(|| format!("{name} did not start; see {}", log.display()))?
+        .with_context(|| format!("{name} printed {line:?} instead of `listening on ADDR`; see {}", log.display()))?
         .to_string();
     Ok((process, format!("http://{address}")))
 }
@@ -128,6 +118,9 @@ fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
     if path.exists() {
         return Ok(());
     }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let DefaultData { scenario, minutes, seed, .. } = *data;
     eprintln!("generating {minutes} minutes of expert data on {scenario} → {}", path.display());
     let scenario = cusgail_sim::scenario::Scenario::load(scenario)?;
@@ -137,33 +130,37 @@ fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
     Ok(())
 }
 
-pub fn run(args: LocalArgs) -> Result<()> {
+pub fn run(args: LocalArgs) -> Result<ExitCode> {
     if args.actors == 0 || args.sims == 0 || args.history_frames == 0 {
         bail!("--actors, --sims and --history-frames must be at least 1");
     }
+    let binaries = [sibling("cusgail-replay")?, sibling("cusgail-learner")?, sibling("cusgail-actor")?];
+    let [replay_binary, learner_binary, actor_binary] = &binaries;
     let out = &args.out;
     let logs = out.join("logs");
     std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+
+    // Everything the learner would refuse is refused before minutes of data
+    // generation: the user's file as written, then with local mode's changes.
+    let experiment = match &args.config {
+        Some(path) => {
+            check_experiment(learner_binary, path)?;
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?
+        }
+        None => DEFAULT_EXPERIMENT.to_string(),
+    };
     let default_path = |data: &DefaultData| out.join("data").join(data.file);
     let train = args.train_data.clone().unwrap_or_else(|| default_path(&TRAINING_DATA));
     let test = args.test_data.clone().unwrap_or_else(|| default_path(&TEST_DATA));
     let validation = args.validation_data.clone().unwrap_or_else(|| default_path(&VALIDATION_DATA));
-    for path in [&train, &test, &validation] {
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir)?;
-        }
-    }
-    ensure_data(&train, &TRAINING_DATA)?;
-    ensure_data(&test, &TEST_DATA)?;
-    ensure_data(&validation, &VALIDATION_DATA)?;
-
-    let experiment = match &args.config {
-        Some(path) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
-        None => DEFAULT_EXPERIMENT.to_string(),
-    };
     let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref(), args.seed)?;
     let experiment_path = out.join("experiment.toml");
-    std::fs::write(&experiment_path, &experiment)?;
+    std::fs::write(&experiment_path, &experiment).with_context(|| format!("writing {}", experiment_path.display()))?;
+    check_experiment(learner_binary, &experiment_path)?;
+
+    for (path, data) in [(&train, &TRAINING_DATA), (&test, &TEST_DATA), (&validation, &VALIDATION_DATA)] {
+        ensure_data(path, data)?;
+    }
 
     let token = random_token()?;
     let token_path = out.join("token");
@@ -175,9 +172,15 @@ pub fn run(args: LocalArgs) -> Result<()> {
     let replay_toml = replay_toml(&train, args.history_frames, &out.join("replay-checkpoints"), &shm_service, batch);
     std::fs::write(&replay_config, replay_toml)?;
 
+    let runtime = tokio::runtime::Runtime::new()?;
+    // From here on a stop signal no longer kills local mode: it is handled.
+    let mut signals = runtime.block_on(forward_signals())?;
+    let mut children = Children::default();
+    // Children are spawned here, on the main thread, which lives as long as
+    // local mode (their death signal follows the thread that forked them).
     let (replay, replay_address) = start_service(
         "replay",
-        Command::new(sibling("cusgail-replay")?)
+        Command::new(replay_binary)
             .args(["--config"])
             .arg(&replay_config)
             .args(["--token-file"])
@@ -185,9 +188,10 @@ pub fn run(args: LocalArgs) -> Result<()> {
             .args(["--listen", "127.0.0.1:0"]),
         &logs.join("replay.log"),
     )?;
+    children.services.push(replay);
     let (learner, learner_address) = start_service(
         "learner",
-        Command::new(sibling("cusgail-learner")?)
+        Command::new(learner_binary)
             .args(["serve", "--replay", &replay_address, "--listen", "127.0.0.1:0", "--token-file"])
             .arg(&token_path)
             .arg("--out")
@@ -196,11 +200,13 @@ pub fn run(args: LocalArgs) -> Result<()> {
             .arg(&experiment_path),
         &logs.join("learner.log"),
     )?;
-    let mut actors = Vec::new();
+    // Stopped before replay: the learner's last iteration may still sample.
+    children.services.insert(0, learner);
     for k in 0..args.actors {
         let log = logs.join(format!("actor-{k}.log"));
-        let log_file = std::fs::File::create(&log)?;
-        let child = Command::new(sibling("cusgail-actor")?)
+        let log_file = std::fs::File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+        let mut command = Command::new(actor_binary);
+        command
             .args(["run", "--learner", &learner_address, "--replay", &replay_address, "--transport", "shm"])
             .args(["--shm-service", &shm_service])
             .arg("--data")
@@ -210,11 +216,8 @@ pub fn run(args: LocalArgs) -> Result<()> {
             .arg("--token-file")
             .arg(&token_path)
             .stdout(Stdio::null())
-            .stderr(log_file)
-            .process_group(0)
-            .spawn()
-            .context("starting an actor")?;
-        actors.push(Process { name: format!("actor-{k}"), child });
+            .stderr(log_file);
+        children.actors.push(ChildProcess::spawn(format!("actor-{k}"), &mut command, Some(&log))?);
     }
     eprintln!(
         "local mode: replay {replay_address}, learner {learner_address}, {} actors × {} sims; logs in {}",
@@ -223,92 +226,361 @@ pub fn run(args: LocalArgs) -> Result<()> {
         logs.display()
     );
 
-    let runtime = tokio::runtime::Runtime::new()?;
-    let result = runtime.block_on(follow(&learner_address, &token));
-    drop(actors);
-    drop(learner);
-    drop(replay);
-    let (status, evaluation) = result?;
-    crate::exp::print_evaluation(&evaluation);
-    println!("\noutputs:");
-    println!("  checkpoints:  {}", status.checkpoint_dir);
-    println!("  TensorBoard:  tensorboard --logdir {}", out.join("experiments").display());
-    println!("  weights:      {}", out.join("experiments").join(&status.id).join("weights-latest.pb").display());
-    println!("  logs:         {}", logs.display());
+    let outcome = runtime.block_on(supervise(&learner_address, &token, &mut children, &mut signals));
+    match outcome {
+        Ok(Finished { status, evaluation }) => {
+            match &evaluation {
+                Ok(evaluation) => crate::exp::print_evaluation(evaluation),
+                Err(skipped) => say(&format!("no evaluation: {skipped}")),
+            }
+            say("\noutputs:");
+            say(&format!("  checkpoints:  {}", status.checkpoint_dir));
+            say(&format!("  TensorBoard:  tensorboard --logdir {}", out.join("experiments").display()));
+            let weights = out.join("experiments").join(&status.id);
+            say(&format!("  weights:      {}", weights.join("weights-latest.pb").display()));
+            say(&format!("  logs:         {}", logs.display()));
+            children.stop_in_order(&signals.hurry);
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(Ended::Aborted(signal)) => {
+            eprintln_lossy(&format!("{}: stopping every process now", signal.name()));
+            children.stop_at_once();
+            Ok(ExitCode::from(128 + signal_number(signal) as u8))
+        }
+        Err(Ended::Failed(error)) => {
+            children.stop_in_order(&signals.hurry);
+            Err(error)
+        }
+    }
+}
+
+/// Prints a line to stdout, ignoring a closed terminal (after SIGHUP the
+/// run still stops cleanly even though nobody reads it).
+fn say(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stdout(), "{line}");
+}
+
+fn signal_number(signal: StopSignal) -> libc::c_int {
+    match signal {
+        StopSignal::Interrupt => libc::SIGINT,
+        StopSignal::Terminate => libc::SIGTERM,
+        StopSignal::Hangup => libc::SIGHUP,
+    }
+}
+
+/// Runs `cusgail-learner check` on an experiment file: its error, naming
+/// the file and the key, becomes local mode's.
+fn check_experiment(learner: &Path, experiment: &Path) -> Result<()> {
+    let checked = Command::new(learner)
+        .args(["check", "--experiment"])
+        .arg(experiment)
+        .stdin(Stdio::null())
+        .output()
+        .context("running cusgail-learner check")?;
+    if !checked.status.success() {
+        let stderr = String::from_utf8_lossy(&checked.stderr);
+        let message = stderr.lines().rev().find_map(|l| l.strip_prefix("error: ")).unwrap_or(stderr.trim());
+        bail!("{message}");
+    }
     Ok(())
 }
 
-/// Shows progress until the experiment ends (or Ctrl-C stops it), then
-/// evaluates its final policy on the test segment.
-async fn follow(
-    learner: &str,
-    token: &str,
-) -> Result<(cusgail_proto::cusgail::v1::ExperimentStatus, cusgail_proto::cusgail::v1::EvaluateResponse)> {
-    let mut control = crate::exp::connect(learner, token).await?;
-    let status = control.get_status(ExperimentRef::default()).await?.into_inner();
-    let id = status.id.clone();
-    let bar = ProgressBar::new_spinner().with_style(ProgressStyle::with_template("{spinner} [{elapsed}] {msg}")?);
-    bar.enable_steady_tick(Duration::from_millis(200));
-    let mut updates = control.stream_metrics(ExperimentRef { id: id.clone() }).await?.into_inner();
-    let mut stopping = false;
-    // Validation runs every few iterations; its last loss stays on the line.
-    let mut validation_loss = None;
+/// Local mode's children: the services (learner, then replay) and the actors.
+#[derive(Default)]
+struct Children {
+    services: Vec<ChildProcess>,
+    actors: Vec<ChildProcess>,
+}
+
+impl Children {
+    fn all(&mut self) -> impl Iterator<Item = &mut ChildProcess> {
+        self.actors.iter_mut().chain(self.services.iter_mut())
+    }
+
+    /// The first child that has exited, as an error that says which and how.
+    fn check(&mut self) -> Result<()> {
+        for child in self.all() {
+            if let Some(status) = child.try_exited() {
+                bail!("the {} process (pid {}) {}", child.name(), child.pid(), child.death(status));
+            }
+        }
+        Ok(())
+    }
+
+    /// Actors first (they flush their last samples), then the learner (its
+    /// checkpoint), then replay (its checkpoint), each with SIGTERM; a stop
+    /// signal meanwhile (`hurry`) turns the rest into [`Self::stop_at_once`].
+    /// One that died already was reported as the run's error.
+    fn stop_in_order(&mut self, hurry: &std::sync::atomic::AtomicBool) {
+        let mut actors: Vec<&mut ChildProcess> = self.actors.iter_mut().filter_map(still_running).collect();
+        for actor in actors.iter_mut() {
+            actor.signal(libc::SIGTERM);
+        }
+        let mut stopped: Vec<_> = actors.into_iter().map(|actor| stop_watching(actor, ACTOR_GRACE, hurry)).collect();
+        for service in self.services.iter_mut().filter_map(still_running) {
+            service.signal(libc::SIGTERM);
+            stopped.push(stop_watching(service, SERVICE_GRACE, hurry));
+        }
+        for (name, status, killed) in stopped {
+            if killed || !status.success() {
+                let how = if killed { "was killed after its grace period".to_string() } else { status.to_string() };
+                tracing::warn!(process = %name, "did not stop cleanly: {how}");
+            }
+        }
+    }
+
+    /// Every child at once: SIGTERM, then SIGKILL after [`HURRY_GRACE`].
+    fn stop_at_once(&mut self) {
+        for child in self.all() {
+            child.signal(libc::SIGTERM);
+        }
+        for child in self.all() {
+            child.wait_or_kill(HURRY_GRACE);
+        }
+    }
+}
+
+fn still_running(child: &mut ChildProcess) -> Option<&mut ChildProcess> {
+    child.try_exited().is_none().then_some(child)
+}
+
+/// Waits for `child` up to `grace`, or up to [`HURRY_GRACE`] once `hurry` is
+/// set; its name, status and whether it had to be killed.
+fn stop_watching(
+    child: &mut ChildProcess,
+    grace: Duration,
+    hurry: &std::sync::atomic::AtomicBool,
+) -> (String, std::process::ExitStatus, bool) {
+    let deadline = std::time::Instant::now() + grace;
+    loop {
+        if let Some(status) = child.try_exited() {
+            return (child.name().to_string(), status, false);
+        }
+        if hurry.load(std::sync::atomic::Ordering::SeqCst) || std::time::Instant::now() >= deadline {
+            let (status, killed) = child.wait_or_kill(HURRY_GRACE);
+            return (child.name().to_string(), status, killed);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Stop signals as they arrive, and a flag that is set by every one after
+/// the supervision loop has ended (the children's stop then hurries).
+struct Signals {
+    received: tokio::sync::mpsc::UnboundedReceiver<StopSignal>,
+    hurry: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+async fn forward_signals() -> Result<Signals> {
+    let mut handlers = StopSignals::install().context("installing the signal handlers")?;
+    let (sender, received) = tokio::sync::mpsc::unbounded_channel();
+    let hurry = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let hurry_flag = hurry.clone();
+    tokio::spawn(async move {
+        loop {
+            let signal = handlers.next().await;
+            if sender.send(signal).is_err() {
+                hurry_flag.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+        }
+    });
+    Ok(Signals { received, hurry })
+}
+
+/// How a run that did not finish normally ended.
+enum Ended {
+    /// A second stop signal: stop everything now.
+    Aborted(StopSignal),
+    Failed(anyhow::Error),
+}
+
+impl From<anyhow::Error> for Ended {
+    fn from(error: anyhow::Error) -> Self {
+        Self::Failed(error)
+    }
+}
+
+/// A run that ended by itself or by a requested stop.
+struct Finished {
+    status: ExperimentStatus,
+    /// The table, or why there is none.
+    evaluation: std::result::Result<EvaluateResponse, String>,
+}
+
+/// What came first while waiting for some work.
+enum Watched<T> {
+    Done(T),
+    Signal(StopSignal),
+}
+
+/// Runs `work` while watching the stop signals and the children: a child's
+/// exit, or an error of `work` explained by a child's exit, ends the run
+/// with that child's report.
+async fn watching<T>(
+    children: &mut Children,
+    signals: &mut Signals,
+    work: impl std::future::Future<Output = Result<T>>,
+) -> std::result::Result<Watched<T>, Ended> {
+    let mut every = tokio::time::interval(Duration::from_millis(250));
+    tokio::pin!(work);
     loop {
         tokio::select! {
-            update = updates.message() => match update? {
-                Some(update) => {
-                    let get = |tag: &str| update.scalars.iter().find(|s| s.tag == tag).map(|s| s.value);
-                    let mut message = format!("iteration {}", update.iteration);
-                    for (tag, label) in [
-                        ("perf/env_steps_per_s", "env steps/s"),
-                        ("curriculum/controlled_agents", "agents/sim"),
-                        ("discriminator/accuracy", "D accuracy"),
-                        ("rollout/reward_mean", "reward"),
-                        ("rollout/terminal_per_agent_episode", "crashes/episode"),
-                        ("bc/action_rmse", "BC action RMSE"),
-                    ] {
-                        if let Some(v) = get(tag) {
-                            message.push_str(&format!(" · {label} {v:.3}"));
-                        }
+            done = &mut work => return match done {
+                Ok(value) => Ok(Watched::Done(value)),
+                Err(error) => {
+                    // A dying service breaks its connections a moment
+                    // before it can be reaped: wait a little for its status.
+                    for _ in 0..20 {
+                        children.check()?;
+                        tokio::time::sleep(Duration::from_millis(100)).await;
                     }
-                    validation_loss = get("validation/loss").or(validation_loss);
-                    if let Some(loss) = validation_loss {
-                        message.push_str(&format!(" · validation loss {loss:.3}"));
-                    }
-                    bar.set_message(message);
+                    Err(error.into())
                 }
-                None => break,
             },
-            _ = tokio::signal::ctrl_c(), if !stopping => {
-                bar.suspend(|| eprintln!("Ctrl-C: stopping the experiment after a checkpoint"));
-                control.stop(ExperimentRef { id: id.clone() }).await?;
-                stopping = true;
+            Some(signal) = signals.received.recv() => return Ok(Watched::Signal(signal)),
+            _ = every.tick() => children.check()?,
+        }
+    }
+}
+
+/// Follows the experiment until it ends by itself or a stop signal stops it
+/// (after a checkpoint), showing progress, then evaluates the run's policy
+/// on the test segment.
+async fn supervise(
+    learner: &str,
+    token: &str,
+    children: &mut Children,
+    signals: &mut Signals,
+) -> std::result::Result<Finished, Ended> {
+    let mut control = match watching(children, signals, crate::exp::connect(learner, token)).await? {
+        Watched::Done(control) => control,
+        Watched::Signal(signal) => return Err(Ended::Aborted(signal)),
+    };
+    let mut stop_signal: Option<StopSignal> = None;
+    let status = rpc(children, signals, &mut stop_signal, control.get_status(ExperimentRef::default())).await?;
+    let id = ExperimentRef { id: status.id.clone() };
+    let bar = ProgressBar::new_spinner()
+        .with_style(ProgressStyle::with_template("{spinner} [{elapsed}] {msg}").expect("a valid template"));
+    bar.enable_steady_tick(Duration::from_millis(200));
+    let mut updates = rpc(children, signals, &mut stop_signal, control.stream_metrics(id.clone())).await?;
+    let mut line = ProgressLine::default();
+    loop {
+        let next = async { updates.message().await.context("the learner's metrics stream") };
+        match watching(children, signals, next).await? {
+            Watched::Done(Some(update)) => bar.set_message(line.show(&update)),
+            Watched::Done(None) => break,
+            Watched::Signal(signal) => {
+                if stop_signal.is_some() {
+                    bar.abandon();
+                    return Err(Ended::Aborted(signal));
+                }
+                let message = format!(
+                    "{}: stopping the experiment after a checkpoint, then {} (again: stop at once)",
+                    signal.name(),
+                    if signal == StopSignal::Interrupt {
+                        "the evaluation".to_string()
+                    } else {
+                        format!("the evaluation if it takes under {} s", EVALUATION_DEADLINE.as_secs())
+                    }
+                );
+                bar.suspend(|| eprintln_lossy(&message));
+                stop_signal = Some(signal);
+                rpc(children, signals, &mut stop_signal, control.stop(id.clone())).await?;
             }
         }
     }
     let status = loop {
-        let status = control.get_status(ExperimentRef { id: id.clone() }).await?.into_inner();
+        let status = rpc(children, signals, &mut stop_signal, control.get_status(id.clone())).await?;
         match ExperimentState::try_from(status.state) {
             Ok(ExperimentState::Stopped) => break status,
-            Ok(ExperimentState::Failed) => bail!("the experiment failed: {}", status.error),
+            Ok(ExperimentState::Failed) => {
+                return Err(anyhow::anyhow!("the experiment failed: {}", status.error).into());
+            }
             _ => tokio::time::sleep(Duration::from_millis(200)).await,
         }
     };
     bar.finish_with_message(format!("finished at iteration {}", status.iteration));
-    eprintln!("evaluating the run's policy (its best on validation, if validated) on the test segment…");
-    let request = EvaluateRequest { id: id.clone(), best: true, ..Default::default() };
-    let evaluation = control.evaluate(request).await?.into_inner();
-    Ok((status, evaluation))
+    eprintln_lossy("evaluating the run's policy (its best on validation, if validated) on the test segment…");
+    let request = EvaluateRequest { id: id.id.clone(), best: true, ..Default::default() };
+    let deadline = match stop_signal {
+        Some(StopSignal::Terminate | StopSignal::Hangup) => EVALUATION_DEADLINE,
+        _ => Duration::MAX,
+    };
+    let evaluate = async {
+        match tokio::time::timeout(deadline, control.evaluate(request)).await {
+            Ok(answer) => Ok(Ok(answer.context("evaluating")?.into_inner())),
+            Err(_) => Ok(Err(format!(
+                "it did not finish within {} s of {}; the checkpoint holds the run",
+                deadline.as_secs(),
+                stop_signal.map_or("the stop", StopSignal::name)
+            ))),
+        }
+    };
+    let evaluation = match watching(children, signals, evaluate).await? {
+        Watched::Done(evaluation) => evaluation,
+        Watched::Signal(signal) if stop_signal.is_some() => return Err(Ended::Aborted(signal)),
+        Watched::Signal(signal) => {
+            Err(format!("{} during the evaluation; the checkpoint holds the run", signal.name()))
+        }
+    };
+    Ok(Finished { status, evaluation })
 }
 
-/// A fresh bearer token; a failure to read randomness is an error, never a
-/// guessable token.
-fn random_token() -> Result<String> {
-    let mut bytes = [0u8; 24];
-    std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut bytes))
-        .context("reading /dev/urandom for the run's token")?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+/// A control call under [`watching`]. A stop signal meanwhile is noted as
+/// the stop request (the caller stops the experiment next), or aborts if
+/// one came before.
+async fn rpc<T>(
+    children: &mut Children,
+    signals: &mut Signals,
+    stop_signal: &mut Option<StopSignal>,
+    call: impl std::future::Future<Output = std::result::Result<tonic::Response<T>, tonic::Status>>,
+) -> std::result::Result<T, Ended> {
+    let call = async { call.await.map(tonic::Response::into_inner).context("the learner's control service") };
+    tokio::pin!(call);
+    loop {
+        match watching(children, signals, &mut call).await? {
+            Watched::Done(value) => return Ok(value),
+            Watched::Signal(signal) if stop_signal.is_some() => return Err(Ended::Aborted(signal)),
+            Watched::Signal(signal) => *stop_signal = Some(signal),
+        }
+    }
+}
+
+fn eprintln_lossy(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
+/// The progress line: iteration and the run's main figures, with the last
+/// validation loss kept (validation runs every few iterations).
+#[derive(Default)]
+struct ProgressLine {
+    validation_loss: Option<f64>,
+}
+
+impl ProgressLine {
+    fn show(&mut self, update: &MetricsUpdate) -> String {
+        let get = |tag: &str| update.scalars.iter().find(|s| s.tag == tag).map(|s| s.value);
+        let mut message = format!("iteration {}", update.iteration);
+        for (tag, label) in [
+            ("perf/env_steps_per_s", "env steps/s"),
+            ("curriculum/controlled_agents", "agents/sim"),
+            ("discriminator/accuracy", "D accuracy"),
+            ("rollout/reward_mean", "reward"),
+            ("rollout/terminal_per_agent_episode", "crashes/episode"),
+            ("bc/action_rmse", "BC action RMSE"),
+        ] {
+            if let Some(v) = get(tag) {
+                message.push_str(&format!(" · {label} {v:.3}"));
+            }
+        }
+        self.validation_loss = get("validation/loss").or(self.validation_loss);
+        if let Some(loss) = self.validation_loss {
+            message.push_str(&format!(" · validation loss {loss:.3}"));
+        }
+        message
+    }
 }
 
 fn write_private(path: &Path, text: &str) -> Result<()> {

@@ -5,9 +5,11 @@ mod bench;
 mod data;
 mod exp;
 mod local;
+mod process;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use std::process::ExitCode;
 
 #[derive(Parser)]
 #[command(name = "cusgail", version, about = "Human-like driving from trajectory data with GAIL, PS-GAIL and Cus-GAIL")]
@@ -30,23 +32,25 @@ enum Command {
     Bench(bench::BenchCommand),
 }
 
-fn main() -> std::process::ExitCode {
+fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: local mode and containers send logs to files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
-    let result: Result<()> = match cli.command {
+    let result: Result<ExitCode> = match cli.command {
         Command::Local(args) => local::run(args),
-        Command::Exp(args) => exp::run(args),
-        Command::Data(command) => data::run(command),
-        Command::Bench(command) => bench::run(command),
+        Command::Exp(args) => exp::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Data(command) => data::run(command).map(|()| ExitCode::SUCCESS),
+        Command::Bench(command) => bench::run(command).map(|()| ExitCode::SUCCESS),
     };
     match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            ExitCode::FAILURE
         }
     }
 }

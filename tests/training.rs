@@ -216,3 +216,72 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
     std::fs::write(&path, text).unwrap();
     path
 }
+
+/// Sends SIGTERM to `child` and waits up to `within` for its exit status.
+fn terminate(child: &mut Child, within: Duration) -> std::process::ExitStatus {
+    // SAFETY: kill(2) on our own child, not yet reaped.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let deadline = Instant::now() + within;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(Instant::now() < deadline, "no exit within {within:?} of SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// SIGTERM to each service while an actor holds its long-lived streams
+/// (the learner's weights watch, replay's insert stream): each checkpoints,
+/// ends the streams and exits 0 promptly; then the actor exits 0 too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", "1");
+    let replay_checkpoints = dir.path().join("replay-checkpoints");
+    let mut replay = common::start(
+        common::binary("cusgail-replay"),
+        &[
+            "--expert",
+            train.to_str().unwrap(),
+            "--config",
+            write(dir.path(), "replay.toml", REPLAY_CONFIG).to_str().unwrap(),
+            "--checkpoint-dir",
+            replay_checkpoints.to_str().unwrap(),
+        ],
+        TOKEN,
+    );
+    let experiment = write(dir.path(), "e2e.toml", EXPERIMENT);
+    let out = dir.path().join("out");
+    let args = ["serve", "--replay", &format!("http://{}", replay.address), "--out", out.to_str().unwrap()];
+    let mut learner = common::start(
+        common::binary("cusgail-learner"),
+        &args.into_iter().chain(["--experiment", experiment.to_str().unwrap()]).collect::<Vec<_>>(),
+        TOKEN,
+    );
+    let mut actor = actor(&format!("http://{}", learner.address), &format!("http://{}", replay.address), &train, 1);
+    let mut control = control(&learner.address, TOKEN).await;
+    let running = wait_for(&mut control, "5 iterations", Duration::from_secs(240), |s| s.iteration >= 5).await;
+    drop(control);
+
+    let status = terminate(&mut learner.child, Duration::from_secs(60));
+    assert_eq!(status.code(), Some(0), "the learner's exit on SIGTERM");
+    let newest = std::fs::read_dir(out.join("e2e/checkpoints"))
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("checkpoint-")?.parse::<u64>().ok())
+        .max()
+        .expect("a checkpoint");
+    assert!(
+        newest >= running.iteration,
+        "the stop's checkpoint ({newest}) is at or after iteration {}",
+        running.iteration
+    );
+
+    let status = terminate(&mut replay.child, Duration::from_secs(60));
+    assert_eq!(status.code(), Some(0), "replay's exit on SIGTERM");
+    let written = std::fs::read_dir(&replay_checkpoints).unwrap().filter_map(|e| e.ok()).count();
+    assert!(written >= 1, "replay's final checkpoint");
+
+    let status = terminate(&mut actor, Duration::from_secs(30));
+    assert_eq!(status.code(), Some(0), "the actor's exit on SIGTERM");
+}

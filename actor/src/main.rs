@@ -13,11 +13,12 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use cusgail_actor::Policy;
 use cusgail_actor::env::ExpertScenes;
 use cusgail_actor::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
-use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run, shutdown_signal};
+use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run};
 use cusgail_dataset::SceneRecorder;
 use cusgail_proto::auth::load_token;
 use cusgail_proto::cusgail::v1::PolicyWeights;
 use cusgail_proto::prost::Message;
+use cusgail_proto::signal::{StopSignals, exit_after, stop_requested};
 use cusgail_sim::traffic::DT;
 use std::path::PathBuf;
 
@@ -118,6 +119,8 @@ fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: local mode and containers send logs to files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let result = match Cli::parse().command {
         Command::Run(args) => run_actor(args),
@@ -138,6 +141,10 @@ fn horizon_steps(seconds: f64) -> Result<usize> {
     }
     Ok((seconds / DT).round() as usize)
 }
+
+/// How long a stopping actor may take to send its last chunk and close its
+/// stream.
+const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(10);
 
 fn run_actor(args: RunArgs) -> Result<()> {
     let transport = match args.transport {
@@ -164,10 +171,13 @@ fn run_actor(args: RunArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("starting the tokio runtime")?;
+    // SIGINT, SIGTERM or SIGHUP: stop stepping, send the last chunk, close
+    // the stream (what replay acknowledged is kept), exit 0.
+    let signals = runtime.block_on(async { StopSignals::install() }).context("installing the signal handlers")?;
     let (stop_sender, stop) = tokio::sync::watch::channel(false);
     runtime.spawn(async move {
-        shutdown_signal().await;
-        tracing::info!("stopping");
+        stop_requested(signals).await;
+        exit_after(STOP_DEADLINE, "cusgail-actor");
         let _ = stop_sender.send(true);
     });
     run(config, &runtime, stop)

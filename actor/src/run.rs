@@ -18,6 +18,7 @@
 use crate::env::{EnvConfig, ExpertScenes, check_policy};
 use crate::policy::Policy;
 use crate::rollout::{RolloutConfig, Rollouts};
+use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
 use cusgail_proto::auth::Bearer;
@@ -185,7 +186,10 @@ impl Replay<'_> {
             Transport::Grpc { endpoint } => {
                 Box::new(GrpcSink::connect(self.runtime.handle().clone(), endpoint, &self.config.token)?)
             }
-            Transport::Shm { service } => Box::new(ShmSink::new(service)?),
+            Transport::Shm { service } => {
+                let stop = self.stop.clone();
+                Box::new(ShmSink::with_delivery_deadline(service, DELIVERY_DEADLINE, move || *stop.borrow())?)
+            }
         };
         sink.open(&self.header)?;
         Ok(sink)
@@ -230,23 +234,6 @@ impl Replay<'_> {
                 Ok(sent) => tracing::info!(chunks = sent.chunks, samples = sent.samples, "stream finished"),
                 Err(error) => tracing::warn!("replay: {error}"),
             }
-        }
-    }
-}
-
-/// Returns at SIGTERM or Ctrl-C.
-pub async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-        Ok(mut terminate) => {
-            tokio::select! {
-                _ = ctrl_c => {}
-                _ = terminate.recv() => {}
-            }
-        }
-        Err(error) => {
-            tracing::warn!(%error, "cannot watch SIGTERM; Ctrl-C still stops the actor");
-            let _ = ctrl_c.await;
         }
     }
 }

@@ -46,12 +46,17 @@ impl ShmSink {
     /// Opens (or creates) replay's ingest services named `service` (replay's
     /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher.
     pub fn new(service: &str) -> Result<Self, SinkError> {
-        Self::with_delivery_deadline(service, DELIVERY_DEADLINE)
+        Self::with_delivery_deadline(service, DELIVERY_DEADLINE, || false)
     }
 
     /// Like [`Self::new`], failing a `send` that replay has not made room
-    /// for within `deadline`.
-    pub fn with_delivery_deadline(service: &str, deadline: Duration) -> Result<Self, SinkError> {
+    /// for within `deadline`, or as soon as `give_up` says so (a stopping
+    /// actor does not wait for a replay that no longer makes room).
+    pub fn with_delivery_deadline(
+        service: &str,
+        deadline: Duration,
+        give_up: impl Fn() -> bool + Send + 'static,
+    ) -> Result<Self, SinkError> {
         let name = ServiceName::new(service).map_err(|e| failed("invalid service name", service, format!("{e:?}")))?;
         let node = NodeBuilder::new()
             // The actor handles its own signals.
@@ -91,7 +96,7 @@ impl ShmSink {
             // dead-node cleanup, and the actor must get an error to act on.
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time > deadline {
+                if info.elapsed_time > deadline || give_up() {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     BackpressureAction::Retry
@@ -173,7 +178,7 @@ mod tests {
     fn a_replay_that_stops_taking_messages_makes_send_fail_after_the_deadline() {
         let service = unique_service("stalled");
         let deadline = Duration::from_millis(200);
-        let mut sink = ShmSink::with_delivery_deadline(&service, deadline).unwrap();
+        let mut sink = ShmSink::with_delivery_deadline(&service, deadline, || false).unwrap();
         let node =
             NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
         let pubsub =

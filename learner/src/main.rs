@@ -3,13 +3,18 @@
 //! ```text
 //! cusgail-learner serve --replay http://127.0.0.1:50051 [--listen 127.0.0.1:50052] [--token-file FILE]
 //!                       [--out DIR] [--experiment FILE.toml]
+//! cusgail-learner check --experiment FILE.toml
 //! cusgail-learner bench [--json] ...
 //! ```
 //!
 //! `serve` hosts the `Weights` and `Control` services (and health and
 //! reflection, all behind the bearer token), binds to loopback unless told
 //! otherwise, prints `listening on ADDR` once it serves, and starts the
-//! experiment of `--experiment` right away if one is given.
+//! experiment of `--experiment` right away if one is given. On SIGINT,
+//! SIGTERM or SIGHUP it refuses new experiments, lets the running one finish
+//! its iteration and write its checkpoint, ends the weights and metrics
+//! streams, and exits 0 (within [`STOP_DEADLINE`], or exits 1). `check`
+//! validates an experiment file and prints the error that `serve` would.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -17,9 +22,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use cusgail_learner::experiment::ExperimentConfig;
-use cusgail_learner::service::{ControlService, LearnerContext, WeightsService};
+use cusgail_learner::service::{Closing, ControlService, LearnerContext, WeightsService};
 use cusgail_proto::auth::{BearerToken, load_token};
 use cusgail_proto::cusgail::v1::{control_server::ControlServer, weights_server::WeightsServer};
+use cusgail_proto::signal::{StopSignals, exit_after, stop_requested};
 use tonic::service::interceptor::InterceptedService;
 
 #[derive(Parser)]
@@ -33,6 +39,11 @@ struct Cli {
 enum Command {
     /// Serve the Weights and Control services and train experiments.
     Serve(ServeArgs),
+    /// Validate an experiment file (keys, values) without training it.
+    Check {
+        #[arg(long)]
+        experiment: PathBuf,
+    },
     /// Samples/s of the PPO and discriminator updates beside Python PyTorch,
     /// and of the actors' pure-Rust inference beside libtorch.
     Bench(cusgail_learner::bench::BenchArgs),
@@ -59,39 +70,55 @@ struct ServeArgs {
     max_message_bytes: usize,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: local mode and containers send logs to files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    match Cli::parse().command {
+    let result = match Cli::parse().command {
         Command::Bench(args) => cusgail_learner::bench::run(&args),
+        Command::Check { experiment } => load_experiment(&experiment).map(|config| {
+            println!("experiment {}: {} is valid", experiment.display(), config.algorithm.name());
+        }),
         Command::Serve(args) => {
-            let runtime = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
-            runtime.block_on(serve(args))
+            tokio::runtime::Runtime::new().context("starting the tokio runtime").and_then(|r| r.block_on(serve(args)))
+        }
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
         }
     }
 }
 
+fn load_experiment(path: &std::path::Path) -> anyhow::Result<ExperimentConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    ExperimentConfig::from_toml(&text, &path.display().to_string()).map_err(anyhow::Error::msg)
+}
+
+/// How long a stopping learner may take: the iteration in flight, the
+/// checkpoint, and the server's last responses.
+const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
+
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let token = load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
-    let experiment = match &args.experiment {
-        Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            Some(ExperimentConfig::from_toml(&text, &path.display().to_string()).map_err(anyhow::Error::msg)?)
-        }
-        None => None,
-    };
+    let experiment = args.experiment.as_deref().map(load_experiment).transpose()?;
     let hub = tokio::sync::watch::channel(None).0;
+    let closing = Closing::new(false);
     let context = LearnerContext {
         replay_endpoint: args.replay.clone(),
         token: token.clone(),
         out_root: args.out.clone(),
         hub: hub.clone(),
         runtime: tokio::runtime::Handle::current(),
+        closing: closing.clone(),
     };
     let control = ControlService::new(context);
     let listener =
@@ -103,7 +130,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
     let guard = BearerToken::new(&token);
     let check = move |r| guard.check(r);
-    let weights = WeightsServer::new(WeightsService::new(hub)).max_encoding_message_size(args.max_message_bytes);
+    let weights =
+        WeightsServer::new(WeightsService::new(hub, closing.clone())).max_encoding_message_size(args.max_message_bytes);
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     if let Some(config) = experiment {
         let control = control.clone();
@@ -111,27 +139,29 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             .await?
             .map_err(|s| anyhow::anyhow!("{}", s.message()))?;
     }
+    let signals = StopSignals::install().context("installing the signal handlers")?;
     println!("listening on {address}");
     tracing::info!(%address, "learner serving");
     let stopping = control.clone();
+    // The streams end and new experiments are refused at once; the running
+    // experiment stops after its checkpoint while the server still answers
+    // status calls; then the server drains.
+    let shutdown = async move {
+        stop_requested(signals).await;
+        exit_after(STOP_DEADLINE, "cusgail-learner");
+        closing.send_replace(true);
+        if let Err(error) = tokio::task::spawn_blocking(move || stopping.stop_all_and_wait()).await {
+            tracing::error!(%error, "stopping the experiments");
+        }
+    };
     tonic::transport::Server::builder()
         .add_service(InterceptedService::new(ControlServer::new(control), check.clone()))
         .add_service(InterceptedService::new(weights, check.clone()))
         .add_service(InterceptedService::new(health_service, check.clone()))
         .add_service(InterceptedService::new(reflection, check))
-        .serve_with_incoming_shutdown(incoming, shutdown_signal())
+        .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .context("serving")?;
-    // Ctrl-C or SIGTERM: the running experiment checkpoints, then stops.
-    tokio::task::spawn_blocking(move || stopping.stop_all_and_wait()).await?;
+    tracing::info!("stopped");
     Ok(())
-}
-
-async fn shutdown_signal() {
-    let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("installing a SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate.recv() => {}
-    }
 }

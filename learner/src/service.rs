@@ -19,15 +19,27 @@ use crate::run::{Experiment, WeightsHub};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
+/// Set once the process stops: long-lived streams (weights watch,
+/// metrics) end and new experiments are refused, so that the server's
+/// graceful shutdown never waits on its clients.
+pub type Closing = tokio::sync::watch::Sender<bool>;
+
+/// Resolves once `closing` is set.
+async fn closed(closing: &Closing) {
+    let mut receiver = closing.subscribe();
+    let _ = receiver.wait_for(|closing| *closing).await;
+}
+
 /// Serves the newest weights from the hub the training loop publishes into.
 #[derive(Clone)]
 pub struct WeightsService {
     hub: WeightsHub,
+    closing: Closing,
 }
 
 impl WeightsService {
-    pub fn new(hub: WeightsHub) -> Self {
-        Self { hub }
+    pub fn new(hub: WeightsHub, closing: Closing) -> Self {
+        Self { hub, closing }
     }
 }
 
@@ -43,18 +55,25 @@ impl Weights for WeightsService {
     async fn watch(&self, request: Request<WeightsRequest>) -> Result<Response<Self::WatchStream>, Status> {
         let mut after = request.into_inner().after_version;
         let mut receiver = self.hub.subscribe();
+        let closing = self.closing.clone();
         let stream = channel_stream(move |tx| async move {
-            loop {
-                let newest = receiver.borrow_and_update().clone();
-                if let Some(weights) = newest.filter(|w| w.version > after) {
-                    after = weights.version;
-                    if tx.send(Ok((*weights).clone())).await.is_err() {
+            let follow = async {
+                loop {
+                    let newest = receiver.borrow_and_update().clone();
+                    if let Some(weights) = newest.filter(|w| w.version > after) {
+                        after = weights.version;
+                        if tx.send(Ok((*weights).clone())).await.is_err() {
+                            return;
+                        }
+                    }
+                    if receiver.changed().await.is_err() {
                         return;
                     }
                 }
-                if receiver.changed().await.is_err() {
-                    return;
-                }
+            };
+            tokio::select! {
+                _ = follow => {}
+                _ = closed(&closing) => {}
             }
         });
         Ok(Response::new(stream))
@@ -82,6 +101,7 @@ pub struct LearnerContext {
     pub out_root: PathBuf,
     pub hub: WeightsHub,
     pub runtime: tokio::runtime::Handle,
+    pub closing: Closing,
 }
 
 #[derive(Clone)]
@@ -97,6 +117,9 @@ impl ControlService {
 
     /// Validates `config`, then trains it on a thread of its own.
     pub fn start(&self, config: ExperimentConfig) -> Result<Arc<Experiment>, Status> {
+        if *self.context.closing.borrow() {
+            return Err(Status::unavailable("the learner is stopping"));
+        }
         // Connect before taking the registry's lock: no network wait under it.
         let replay = crate::replay::Replay::connect(
             self.context.runtime.clone(),
@@ -246,21 +269,28 @@ impl Control for ControlService {
     ) -> Result<Response<Self::StreamMetricsStream>, Status> {
         let experiment = self.find(&request.into_inner().id)?;
         let mut updates = experiment.metrics.subscribe();
+        let closing = self.context.closing.clone();
         let stream = channel_stream(move |tx| async move {
-            loop {
-                // Wake up now and then to notice that the experiment ended.
-                match tokio::time::timeout(std::time::Duration::from_secs(1), updates.recv()).await {
-                    Ok(Ok(update)) => {
-                        if tx.send(Ok(update)).await.is_err() {
-                            return;
+            let follow = async {
+                loop {
+                    // Wake up now and then to notice that the experiment ended.
+                    match tokio::time::timeout(std::time::Duration::from_secs(1), updates.recv()).await {
+                        Ok(Ok(update)) => {
+                            if tx.send(Ok(update)).await.is_err() {
+                                return;
+                            }
                         }
+                        // A slow reader skips what it missed.
+                        Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => {}
+                        Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => return,
+                        Err(_) if experiment.is_finished() => return,
+                        Err(_) => {}
                     }
-                    // A slow reader skips what it missed.
-                    Ok(Err(tokio::sync::broadcast::error::RecvError::Lagged(_))) => {}
-                    Ok(Err(tokio::sync::broadcast::error::RecvError::Closed)) => return,
-                    Err(_) if experiment.is_finished() => return,
-                    Err(_) => {}
                 }
+            };
+            tokio::select! {
+                _ = follow => {}
+                _ = closed(&closing) => {}
             }
         });
         Ok(Response::new(stream))

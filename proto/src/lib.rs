@@ -35,6 +35,7 @@ pub mod tensorboard {
 
 pub mod auth;
 pub mod shm;
+pub mod signal;
 
 pub use prost;
 pub use prost_types;

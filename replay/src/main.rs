@@ -45,6 +45,8 @@ async fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        // Colours only on a terminal: local mode and containers send logs to files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match serve(Args::parse()).await {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -76,6 +78,10 @@ fn load_expert(state: &mut State, files: &[PathBuf], history_frames: usize) -> R
     tracing::info!(samples, files = files.len(), "expert table loaded");
     Ok(())
 }
+
+/// How long replay may take from a stop signal to its exit: open streams
+/// finishing, the shared-memory ingest closing and the final checkpoint.
+const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
 
 async fn serve(args: Args) -> Result<()> {
     let mut config = match &args.config {
@@ -135,6 +141,8 @@ async fn serve(args: Args) -> Result<()> {
     let listener =
         tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("cannot bind {}", config.listen))?;
     let address = listener.local_addr()?;
+    let stopping = service.clone();
+    let final_checkpoint = config.checkpoint_dir.is_some().then(|| service.clone());
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
@@ -142,6 +150,7 @@ async fn serve(args: Args) -> Result<()> {
     // HTTP/2 window updates and the last segment of each message, and gRPC
     // inserts ran several times slower on loopback.
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let signals = cusgail_proto::signal::StopSignals::install().context("installing the signal handlers")?;
     println!("listening on {address}");
     tracing::info!(%address, "replay serving");
     tonic::transport::Server::builder()
@@ -149,12 +158,22 @@ async fn serve(args: Args) -> Result<()> {
         .add_service(tonic::service::interceptor::InterceptedService::new(health_service, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check))
         .serve_with_incoming_shutdown(incoming, async {
-            let _ = tokio::signal::ctrl_c().await;
+            cusgail_proto::signal::stop_requested(signals).await;
+            cusgail_proto::signal::exit_after(STOP_DEADLINE, "cusgail-replay");
+            stopping.close_streams();
         })
         .await
         .context("serving")?;
+    // New connections are refused from here on; the last samples are taken
+    // in before the final checkpoint.
     if let Some(shm) = shm {
         shm.stop()?;
+    }
+    let holds_data = |service: &ReplayService| service.state().lock().map(|s| s.header.is_some()).unwrap_or(false);
+    if let Some(service) = final_checkpoint.filter(holds_data) {
+        let written =
+            service.checkpoint_now().await.map_err(|s| anyhow::anyhow!("final checkpoint: {}", s.message()))?;
+        tracing::info!(path = %written.path, samples = written.samples, "final checkpoint written");
     }
     Ok(())
 }

@@ -163,6 +163,9 @@ pub struct ReplayService {
     snapshot: Arc<Mutex<Snapshot>>,
     /// Messages refused since start, any transport (`InfoResponse.refused`).
     refused: Arc<AtomicU64>,
+    /// Set when the process stops: open insert and sample streams end, so
+    /// that the server's graceful shutdown does not wait on its clients.
+    closing: tokio::sync::watch::Sender<bool>,
 }
 
 impl ReplayService {
@@ -174,7 +177,21 @@ impl ReplayService {
             sampled: Arc::new(Notify::new()),
             snapshot: Arc::new(Mutex::new(Snapshot { at: Instant::now(), counts: [(0, 0); 3] })),
             refused: Arc::new(AtomicU64::new(0)),
+            closing: tokio::sync::watch::Sender::new(false),
         }
+    }
+
+    /// Ends every open stream with UNAVAILABLE (what an insert stream sent
+    /// before stays stored) and refuses new ones.
+    pub fn close_streams(&self) {
+        self.closing.send_replace(true);
+    }
+
+    /// Resolves once [`Self::close_streams`] was called.
+    async fn closed(&self) -> Status {
+        let mut closing = self.closing.subscribe();
+        let _ = closing.wait_for(|closing| *closing).await;
+        Status::unavailable("replay is stopping")
     }
 
     pub fn state(&self) -> &Arc<Mutex<State>> {
@@ -193,6 +210,31 @@ impl ReplayService {
             .await
             .map_err(|e| Status::internal(format!("checkpoint task failed: {e}")))?;
         written.map_err(|e| Status::internal(e.to_string()))
+    }
+
+    /// The chunks of one insert stream, after its header.
+    async fn insert_stream(&self, mut stream: Streaming<InsertRequest>) -> Result<InsertResponse, Status> {
+        let header = match stream.message().await? {
+            Some(InsertRequest { item: Some(Item::Header(h)) }) => h,
+            _ => return Err(self.refuse(Status::invalid_argument("an insert stream must open with a StreamHeader"))),
+        };
+        let table = self.open_stream(&header)?;
+        let mut response = InsertResponse::default();
+        while let Some(message) = stream.message().await? {
+            let chunk = match message.item {
+                Some(Item::Chunk(c)) => c,
+                _ => {
+                    let index = response.chunks + 1;
+                    return Err(
+                        self.refuse(Status::invalid_argument(format!("message {index} of the stream is not a chunk")))
+                    );
+                }
+            };
+            self.insert_chunk(&table, response.chunks, &chunk).await?;
+            response.chunks += 1;
+            response.samples += chunk.samples as u64;
+        }
+        Ok(response)
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
@@ -323,28 +365,10 @@ fn table_name(header: &StreamHeader, allowed: &[&str]) -> Result<String, Status>
 #[tonic::async_trait]
 impl Replay for ReplayService {
     async fn insert(&self, request: Request<Streaming<InsertRequest>>) -> Result<Response<InsertResponse>, Status> {
-        let mut stream = request.into_inner();
-        let header = match stream.message().await? {
-            Some(InsertRequest { item: Some(Item::Header(h)) }) => h,
-            _ => return Err(self.refuse(Status::invalid_argument("an insert stream must open with a StreamHeader"))),
-        };
-        let table = self.open_stream(&header)?;
-        let mut response = InsertResponse::default();
-        while let Some(message) = stream.message().await? {
-            let chunk = match message.item {
-                Some(Item::Chunk(c)) => c,
-                _ => {
-                    let index = response.chunks + 1;
-                    return Err(
-                        self.refuse(Status::invalid_argument(format!("message {index} of the stream is not a chunk")))
-                    );
-                }
-            };
-            self.insert_chunk(&table, response.chunks, &chunk).await?;
-            response.chunks += 1;
-            response.samples += chunk.samples as u64;
+        tokio::select! {
+            inserted = self.insert_stream(request.into_inner()) => inserted.map(Response::new),
+            closed = self.closed() => Err(closed),
         }
-        Ok(Response::new(response))
     }
 
     type SampleStream = ReceiverStream<Result<SampleBatch, Status>>;
@@ -372,8 +396,10 @@ impl Replay for ReplayService {
         tokio::spawn(async move {
             let mut sent = 0u32;
             while request.batches == 0 || sent < request.batches {
-                let batch =
-                    service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout).await;
+                let batch = tokio::select! {
+                    batch = service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout) => batch,
+                    closed = service.closed() => Err(closed),
+                };
                 let failed = batch.is_err();
                 if tx.send(batch).await.is_err() || failed {
                     break;

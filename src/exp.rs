@@ -163,7 +163,7 @@ pub fn print_evaluation(e: &EvaluateResponse) {
     let which = if e.best_on_validation { " (the run's best on validation)" } else { "" };
     println!("evaluation of policy v{}{which} on {}:", e.policy_version, e.scenario);
     let (oracle, rows): (Vec<_>, Vec<_>) = e.rows.iter().cloned().partition(|r| r.agents == 0);
-    print!("{}", cusgail_actor::evaluate::table(&rows, oracle.first()));
+    print!("{}", cusgail_policy::evaluate::table(&rows, oracle.first()));
     if !e.recording.is_empty() {
         println!("recording of the evaluation rollouts (open in Foxglove): {}", e.recording);
     }

@@ -1,21 +1,13 @@
-//! `cusgail-actor`: the actors' side of the system.
+//! `cusgail-actor`: the actor process's side of the system.
 //!
-//! An actor steps its microsimulations, chooses its vehicles' actions with
-//! the learner's latest policy, and streams what they did (observations,
-//! actions, log-probabilities, flags, ids, style, command, policy version) to
-//! replay as `TrajectoryChunk`s. The binary `cusgail-actor` is [`run`] (that
-//! loop) and [`evaluate`] (the metric tables); the library is:
-//!
-//! - [`env`]: episodes on a data set's expert scenes, PS-GAIL style: N
-//!   recorded vehicles handed to the policy, the rest to expert drivers.
-//! - [`rollout`]: E envs stepped with one batched forward pass, and the
-//!   chunks of their samples with each agent's segment contiguous.
-//! - [`evaluate`]: the micro and macro metrics of a policy per agent count,
-//!   beside the oracle row of the expert data.
-//! - [`policy`]: batched pure-Rust inference of the policy network from the
-//!   learner's `PolicyWeights` ([`Policy`]), and Gaussian action sampling.
-//!
-//! and the [`SampleSink`] trait with its two transports, which replay treats
+//! An actor steps its microsimulations ([`cusgail_policy::rollout`]),
+//! chooses its vehicles' actions with the learner's latest policy, and
+//! streams what they did (observations, actions, log-probabilities, flags,
+//! ids, style, command, policy version) to replay as `TrajectoryChunk`s. The
+//! binary `cusgail-actor` is [`run`] (that loop: weights watched from the
+//! learner, samples to replay) and `evaluate` (the metric tables of
+//! [`cusgail_policy::evaluate`]); the library is [`run`] and the
+//! [`SampleSink`] trait with its two transports, which replay treats
 //! identically (the same handshake, checks, refusals and back-pressure):
 //!
 //! - [`GrpcSink`]: client streaming to `Replay/Insert`, from any host.
@@ -30,22 +22,16 @@
 //! What this crate must not do: link libtorch or any other tensor runtime
 //! (policy inference in actors is pure Rust; libtorch belongs to the learner
 //! alone), depend on `cusgail-replay` or the learner (actors share only the
-//! wire contract in `cusgail-proto` with them), serve anything (actors are
-//! clients), or interpret observations beyond the indicator flags a terminal
-//! step sets: it sends what the simulation observed.
+//! wire contract in `cusgail-proto` with them), or serve anything (actors
+//! are clients).
 
-pub mod env;
-pub mod evaluate;
+#![forbid(unsafe_code)]
+
 mod grpc;
-pub mod policy;
-pub mod rollout;
 pub mod run;
 mod shm;
-#[cfg(test)]
-mod testing;
 
 pub use grpc::GrpcSink;
-pub use policy::{Policy, PolicyError, PolicyInput, PolicyOutput, Scratch};
 pub use shm::ShmSink;
 
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};

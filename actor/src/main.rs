@@ -10,11 +10,11 @@
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use cusgail_actor::Policy;
-use cusgail_actor::env::ExpertScenes;
-use cusgail_actor::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
 use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run};
 use cusgail_dataset::SceneRecorder;
+use cusgail_policy::Policy;
+use cusgail_policy::env::ExpertScenes;
+use cusgail_policy::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
 use cusgail_proto::auth::load_token;
 use cusgail_proto::cusgail::v1::PolicyWeights;
 use cusgail_proto::prost::Message;

@@ -15,12 +15,12 @@
 //! because a peer is away: only bad configuration or incompatible weights
 //! stop it.
 
-use crate::env::{EnvConfig, ExpertScenes, check_policy};
-use crate::policy::Policy;
-use crate::rollout::{RolloutConfig, Rollouts};
 use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
+use cusgail_policy::Policy;
+use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy};
+use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
 use cusgail_proto::cusgail::v1::{PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest};
@@ -301,7 +301,7 @@ pub fn latest_weights(runtime: &Runtime, learner: &str, token: &str) -> Result<P
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{dataset, random_weights};
+    use cusgail_policy::testing::{dataset, random_weights};
     use cusgail_proto::auth::BearerToken;
     use cusgail_proto::cusgail::v1::replay_server::{Replay as ReplayRpc, ReplayServer};
     use cusgail_proto::cusgail::v1::weights_server::{Weights, WeightsServer};

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use cusgail_actor::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Scratch};
+use cusgail_policy::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Scratch};
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 

@@ -1,5 +1,5 @@
 //! The evaluation table of an experiment's policy on the test segment: the
-//! actors' own evaluation (`cusgail_actor::evaluate`: deterministic actions,
+//! actors' own evaluation (`cusgail_policy::evaluate`: deterministic actions,
 //! every metric of design §5 per agent count, one implementation), run here
 //! on the published weights, with the oracle row of the expert data itself
 //! (agents = 0) and an MCAP recording of the rollouts for Foxglove; and the
@@ -8,10 +8,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use cusgail_actor::env::ExpertScenes;
-use cusgail_actor::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row, validation_loss};
-use cusgail_actor::policy::Policy;
 use cusgail_dataset::SceneRecorder;
+use cusgail_policy::env::ExpertScenes;
+use cusgail_policy::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row, validation_loss};
+use cusgail_policy::policy::Policy;
 use cusgail_proto::cusgail::v1::{EvaluateRequest, EvaluateResponse, EvaluationRow, PolicyWeights};
 use prost::Message;
 

@@ -1,11 +1,11 @@
-//! The actors' pure-Rust forward pass (`cusgail_actor::policy`) computes what
+//! The actors' pure-Rust forward pass (`cusgail_policy::policy`) computes what
 //! the learner's libtorch policy computes, from the exported weights alone:
 //! random batches through both agree within 1e-5 for every branch, with and
 //! without the GRU, style and latent conditioning.
 
-use cusgail_actor::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Scratch};
 use cusgail_learner::nets::{NetworkConfig, ObservationShape, PolicyInput};
 use cusgail_learner::trainer::{Trainer, TrainerConfig};
+use cusgail_policy::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Scratch};
 use tch::{Device, Kind, Tensor};
 
 fn check(network: NetworkConfig, shape: ObservationShape, batch: usize, seed: i64) {

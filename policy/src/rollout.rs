@@ -253,33 +253,7 @@ impl<'s> Rollouts<'s> {
 mod tests {
     use super::*;
     use crate::testing::{random_policy, scenes};
-    use crate::{SampleSink, Sent, SinkError};
-    use cusgail_proto::cusgail::v1::StreamHeader;
     use cusgail_sim::observation::{Feature, OBSERVATION_LEN};
-
-    /// A sink that keeps what it is sent.
-    #[derive(Default)]
-    struct FakeSink {
-        header: Option<StreamHeader>,
-        chunks: Vec<TrajectoryChunk>,
-    }
-
-    impl SampleSink for FakeSink {
-        fn open(&mut self, header: &StreamHeader) -> Result<(), SinkError> {
-            self.header = Some(header.clone());
-            Ok(())
-        }
-
-        fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError> {
-            self.chunks.push(chunk.clone());
-            Ok(())
-        }
-
-        fn finish(&mut self) -> Result<Sent, SinkError> {
-            let samples = self.chunks.iter().map(|c| c.samples as u64).sum();
-            Ok(Sent { chunks: self.chunks.len() as u64, samples })
-        }
-    }
 
     #[test]
     fn chunks_hold_each_agents_samples_contiguously_with_their_flags() {
@@ -288,23 +262,21 @@ mod tests {
         let mut rollouts = Rollouts::new(scenes(), RolloutConfig { sims: 3, env, actor_id, seed: 4 });
         // Wild enough that some agents crash or leave the road before the horizon.
         let policy = random_policy(history, 2.0, 5);
-        let mut sink = FakeSink::default();
-        sink.open(&cusgail_dataset::stream_header(history, "rollout")).unwrap();
-        let (mut chunk, mut stepped) = (TrajectoryChunk::default(), 0);
+        let (mut chunk, mut chunks, mut stepped) = (TrajectoryChunk::default(), Vec::new(), 0);
         for step in 1..=100 {
             stepped += rollouts.step(&policy, 4).unwrap();
             if step % chunk_steps == 0 && rollouts.take_chunk(&mut chunk) {
-                sink.send(&chunk).unwrap();
+                chunks.push(chunk.clone());
             }
         }
         assert!(!rollouts.take_chunk(&mut chunk), "100 steps are 4 whole chunks");
-        let sent = sink.finish().unwrap();
-        assert_eq!((sent.chunks, sent.samples), (4, stepped as u64));
+        let samples: usize = chunks.iter().map(|c| c.samples as usize).sum();
+        assert_eq!((chunks.len(), samples), (4, stepped));
 
         let width = history * OBSERVATION_LEN;
         let mut ended = std::collections::HashSet::new();
         let (mut done, mut truncated) = (0, 0);
-        for c in &sink.chunks {
+        for c in &chunks {
             let n = c.samples as usize;
             assert_eq!(c.observation.len(), n * width);
             assert_eq!(c.action.len(), 2 * n);
@@ -339,7 +311,7 @@ mod tests {
         assert!(done > 0 && truncated > 0, "{done} done, {truncated} truncated");
         // Every episode ends at the 30-step horizon at the latest, so over 100
         // steps each env started at least 4 episodes.
-        let episodes: std::collections::HashSet<u64> = sink.chunks.iter().flat_map(|c| c.episode_id.clone()).collect();
+        let episodes: std::collections::HashSet<u64> = chunks.iter().flat_map(|c| c.episode_id.clone()).collect();
         assert!(episodes.len() >= 3 * 4, "{} episodes", episodes.len());
     }
 }

@@ -124,7 +124,7 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
         Rollouts::new(&scenes, RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed });
     let mut header = cusgail_dataset::stream_header(config.history_frames, "rollout");
     header.sender = config.actor_id;
-    let mut replay = Replay { runtime, config: &config, header, sink: None, stop: stop.clone() };
+    let mut replay = ReconnectingSink { runtime, config: &config, header, sink: None, stop: stop.clone() };
 
     let mut chunk = TrajectoryChunk::default();
     let (mut steps, mut samples) = (0u64, 0u64);
@@ -172,7 +172,7 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
 }
 
 /// The sink to replay, reopened when it fails.
-struct Replay<'a> {
+struct ReconnectingSink<'a> {
     runtime: &'a Runtime,
     config: &'a RunConfig,
     header: StreamHeader,
@@ -180,7 +180,7 @@ struct Replay<'a> {
     stop: watch::Receiver<bool>,
 }
 
-impl Replay<'_> {
+impl ReconnectingSink<'_> {
     fn open(&self) -> Result<Box<dyn SampleSink>> {
         let mut sink: Box<dyn SampleSink> = match &self.config.transport {
             Transport::Grpc { endpoint } => {

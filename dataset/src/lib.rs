@@ -18,6 +18,7 @@
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
+pub mod atomic;
 mod generate;
 mod read;
 mod samples;

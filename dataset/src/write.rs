@@ -1,11 +1,12 @@
-//! Atomic MCAP writing: data sets with their channels, and scene recordings.
+//! MCAP writing: data sets with their channels, and scene recordings,
+//! each file written atomically ([`crate::atomic`]).
 
+use crate::atomic::AtomicFile;
 use crate::{DatasetError, topics};
 use cusgail_proto::DESCRIPTORS;
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Channel ids of the data-set topics.
 pub(crate) struct Channels {
@@ -27,23 +28,18 @@ impl Channels {
     }
 }
 
-/// Writes into `<dest>.tmp` and renames onto `dest` only in [`Self::finish`];
-/// dropped unfinished, it removes the temporary file.
+/// An MCAP file that appears at its destination only in [`Self::finish`];
+/// dropped unfinished, it leaves the destination untouched.
 pub(crate) struct McapWriter {
-    writer: Option<mcap::Writer<BufWriter<File>>>,
-    temporary: PathBuf,
-    destination: PathBuf,
+    writer: mcap::Writer<BufWriter<AtomicFile>>,
+    destination: std::path::PathBuf,
     sequence: u32,
     buffer: Vec<u8>,
 }
 
 impl McapWriter {
     pub fn create(destination: &Path) -> Result<Self, DatasetError> {
-        let mut name =
-            destination.file_name().ok_or_else(|| DatasetError::io(destination, "is not a file path"))?.to_owned();
-        name.push(".tmp");
-        let temporary = destination.with_file_name(name);
-        let file = File::create(&temporary).map_err(|e| DatasetError::io(&temporary, format!("cannot create: {e}")))?;
+        let file = AtomicFile::create(destination).map_err(|e| DatasetError::io(destination, e))?;
         // Single-threaded compression and a fixed library string: the same
         // seed must give the same bytes on every machine.
         let options = mcap::WriteOptions::new()
@@ -51,25 +47,17 @@ impl McapWriter {
             .compression_threads(0)
             .profile("cusgail")
             .library(concat!("cusgail-dataset ", env!("CARGO_PKG_VERSION")));
-        let writer = options.create(BufWriter::new(file)).map_err(|e| DatasetError::io(&temporary, e))?;
-        Ok(Self {
-            writer: Some(writer),
-            temporary,
-            destination: destination.to_path_buf(),
-            sequence: 0,
-            buffer: Vec::new(),
-        })
+        let writer = options.create(BufWriter::new(file)).map_err(|e| DatasetError::io(destination, e))?;
+        Ok(Self { writer, destination: destination.to_path_buf(), sequence: 0, buffer: Vec::new() })
     }
 
     /// Adds a protobuf channel on `topic` carrying `message` (a full name in
     /// [`DESCRIPTORS`]), with the whole descriptor set as its schema.
     pub fn channel(&mut self, topic: &str, message: &str) -> Result<u16, DatasetError> {
-        let writer = self.writer.as_mut().expect("writer is open until finish");
-        let schema =
-            writer.add_schema(message, "protobuf", DESCRIPTORS).map_err(|e| DatasetError::io(&self.temporary, e))?;
-        writer
-            .add_channel(schema, topic, "protobuf", &BTreeMap::new())
-            .map_err(|e| DatasetError::io(&self.temporary, e))
+        let schema = (self.writer.add_schema(message, "protobuf", DESCRIPTORS))
+            .map_err(|e| DatasetError::io(&self.destination, e))?;
+        (self.writer.add_channel(schema, topic, "protobuf", &BTreeMap::new()))
+            .map_err(|e| DatasetError::io(&self.destination, e))
     }
 
     /// Writes one message stamped with simulation time `time` (s).
@@ -84,27 +72,14 @@ impl McapWriter {
             publish_time: nanos,
         };
         self.sequence += 1;
-        let writer = self.writer.as_mut().expect("writer is open until finish");
-        writer.write_to_known_channel(&header, &self.buffer).map_err(|e| DatasetError::io(&self.temporary, e))
+        (self.writer.write_to_known_channel(&header, &self.buffer)).map_err(|e| DatasetError::io(&self.destination, e))
     }
 
     /// Completes the file and moves it into place.
     pub fn finish(mut self) -> Result<(), DatasetError> {
-        let mut writer = self.writer.take().expect("finish is called once");
-        writer.finish().map_err(|e| DatasetError::io(&self.temporary, e))?;
-        let file = writer.into_inner().into_inner().map_err(|e| DatasetError::io(&self.temporary, e.error()))?;
-        file.sync_all().map_err(|e| DatasetError::io(&self.temporary, e))?;
-        std::fs::rename(&self.temporary, &self.destination)
-            .map_err(|e| DatasetError::io(&self.destination, format!("cannot move the finished file into place: {e}")))
-    }
-}
-
-impl Drop for McapWriter {
-    fn drop(&mut self) {
-        if let Some(writer) = self.writer.take() {
-            // Unfinished: never leave a partial file behind (the destination is untouched).
-            drop(writer);
-            let _ = std::fs::remove_file(&self.temporary);
-        }
+        let destination = self.destination;
+        self.writer.finish().map_err(|e| DatasetError::io(&destination, e))?;
+        let file = self.writer.into_inner().into_inner().map_err(|e| DatasetError::io(&destination, e.error()))?;
+        file.commit().map_err(|e| DatasetError::io(&destination, e))
     }
 }

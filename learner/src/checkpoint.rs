@@ -1,13 +1,14 @@
 //! Checkpoint files: `<dir>/checkpoint-<iteration>/` holding `tensors.ot`
 //! (every variable and optimiser moment, libtorch's format) and
 //! `state.json` (config, counters, normaliser, shuffler). A checkpoint is
-//! written into a temporary directory, synced and renamed into place, so a
+//! written atomically (`cusgail_dataset::atomic::AtomicDir`), so a
 //! crash never leaves a half-written one under the final name; reading takes
 //! the newest that loads, reporting any newer one that does not.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use cusgail_dataset::atomic::AtomicDir;
 use tch::Tensor;
 
 #[derive(Debug, thiserror::Error)]
@@ -32,27 +33,16 @@ pub fn write(
         let path = path.to_path_buf();
         move |source| CheckpointError::Io { path, source }
     };
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let name = format!("{PREFIX}{iteration:010}");
-    let tmp = dir.join(format!(".{name}.tmp"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir(&tmp).map_err(io(&tmp))?;
-    let tensors_path = tmp.join("tensors.ot");
+    let target = dir.join(format!("{PREFIX}{iteration:010}"));
+    let written = AtomicDir::create(&target).map_err(io(dir))?;
+    let tensors_path = written.path().join("tensors.ot");
     let cpu: Vec<(String, Tensor)> =
         tensors.iter().map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu).contiguous())).collect();
     Tensor::save_multi(&cpu, &tensors_path)
         .map_err(|source| CheckpointError::Save { path: tensors_path.clone(), source })?;
-    let state_path = tmp.join("state.json");
+    let state_path = written.path().join("state.json");
     std::fs::write(&state_path, state).map_err(io(&state_path))?;
-    for file in [&tensors_path, &state_path] {
-        std::fs::File::open(file).and_then(|f| f.sync_all()).map_err(io(file))?;
-    }
-    let target = dir.join(&name);
-    if target.exists() {
-        std::fs::remove_dir_all(&target).map_err(io(&target))?;
-    }
-    std::fs::rename(&tmp, &target).map_err(io(&target))?;
-    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io(dir))?;
+    written.commit().map_err(io(&target))?;
     Ok(target)
 }
 

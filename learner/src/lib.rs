@@ -10,10 +10,12 @@
 //!   clipping; [`normalizer`]: running observation statistics.
 //! - [`trainer`]: the learner's whole state, its weights export
 //!   ([`export`]) and checkpoints ([`checkpoint`]).
-//! - [`experiment`]: the TOML experiment config; [`run`]: the training loop
-//!   of one experiment; [`service`]: the `Weights` and `Control` gRPC
-//!   services; [`replay`]: the client of replay; [`evaluation`]: the
-//!   evaluation table on the test segment; [`tensorboard`]: event files.
+//! - [`experiment`]: the TOML experiment config; [`handle`]: a running
+//!   experiment as the control service steers it; [`run`]: the training
+//!   loop of one experiment; [`service`]: the `Weights` and `Control` gRPC
+//!   services; [`replay`]: the client of replay; [`validation`]: the
+//!   validation that keeps a run's best policy, and the evaluation table on
+//!   the test segment; [`tensorboard`]: event files.
 //!
 //! What this crate must not do: define wire formats (the weights manifest
 //! is `cusgail_proto`'s `PolicyWeights`), or reach into the actors: they get
@@ -23,9 +25,9 @@ pub mod bc;
 pub mod bench;
 pub mod checkpoint;
 pub mod discriminator;
-pub mod evaluation;
 pub mod experiment;
 pub mod export;
+pub mod handle;
 pub mod losses;
 pub mod nets;
 pub mod normalizer;
@@ -38,3 +40,4 @@ pub mod service;
 pub mod shuffle;
 pub mod tensorboard;
 pub mod trainer;
+pub mod validation;

@@ -12,7 +12,7 @@ use tonic::transport::Channel;
 
 type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
-pub struct Replay {
+pub struct ReplayConnection {
     runtime: Handle,
     client: Client,
 }
@@ -26,7 +26,7 @@ pub struct Batch {
     pub policy_lag_mean: f64,
 }
 
-impl Replay {
+impl ReplayConnection {
     pub fn connect(runtime: Handle, endpoint: &str, token: &str) -> anyhow::Result<Self> {
         let bearer = Bearer::new(token).map_err(anyhow::Error::msg)?;
         let endpoint = endpoint.to_string();

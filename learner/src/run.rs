@@ -20,137 +20,31 @@
 //! checkpoint now.
 
 use std::path::PathBuf;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use cusgail_proto::cusgail::v1::{
-    ExperimentState, ExperimentStatus, MetricsUpdate, PolicyWeights, Scalar, StreamHeader, TrajectoryChunk,
+    ExperimentState, MetricsUpdate, PolicyWeights, Scalar, StreamHeader, TrajectoryChunk,
 };
 use prost::Message;
 use tch::{Kind, Tensor};
 
 use crate::bc::ExpertBatch;
 use crate::discriminator::{PairBatch, generator_reward};
-use crate::evaluation::Validation;
 use crate::experiment::{Algorithm, ExperimentConfig};
+use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
 use crate::losses::{Discount, augmented_reward};
 use crate::nets::PolicyInput;
 use crate::ppo::{RolloutBatch, advantages_by_agent};
-use crate::replay::Replay;
+use crate::replay::ReplayConnection;
 use crate::tensorboard::EventWriter;
 use crate::trainer::Trainer;
-
-/// The newest policy weights, shared between the training loop (the only
-/// writer) and the weights service.
-pub type WeightsHub = tokio::sync::watch::Sender<Option<Arc<PolicyWeights>>>;
-
-/// A checkpoint asked for by the control service, answered with its path.
-type CheckpointReply = std::sync::mpsc::Sender<Result<(PathBuf, u64), String>>;
-
-#[derive(Default)]
-struct Commands {
-    paused: bool,
-    stop: bool,
-    checkpoints: Vec<CheckpointReply>,
-}
-
-/// One experiment: its configuration, where its outputs go, and the state
-/// that the control service reads and steers.
-pub struct Experiment {
-    pub id: String,
-    pub config: ExperimentConfig,
-    pub out_dir: PathBuf,
-    status: Mutex<ExperimentStatus>,
-    commands: Mutex<Commands>,
-    changed: Condvar,
-    pub metrics: tokio::sync::broadcast::Sender<MetricsUpdate>,
-}
-
-impl Experiment {
-    pub fn new(id: String, config: ExperimentConfig, out_dir: PathBuf) -> Arc<Self> {
-        let status = ExperimentStatus {
-            id: id.clone(),
-            name: config.name.clone(),
-            algorithm: config.algorithm.name().to_string(),
-            state: ExperimentState::Starting as i32,
-            started_at_unix_s: unix_now(),
-            checkpoint_dir: out_dir.join("checkpoints").display().to_string(),
-            ..Default::default()
-        };
-        Arc::new(Self {
-            id,
-            config,
-            out_dir,
-            status: Mutex::new(status),
-            commands: Mutex::default(),
-            changed: Condvar::new(),
-            metrics: tokio::sync::broadcast::channel(256).0,
-        })
-    }
-
-    pub fn status(&self) -> ExperimentStatus {
-        self.status.lock().unwrap().clone()
-    }
-
-    pub fn state(&self) -> ExperimentState {
-        ExperimentState::try_from(self.status.lock().unwrap().state).unwrap_or(ExperimentState::Unspecified)
-    }
-
-    pub fn is_finished(&self) -> bool {
-        matches!(self.state(), ExperimentState::Stopped | ExperimentState::Failed)
-    }
-
-    fn set_state(&self, state: ExperimentState) {
-        self.status.lock().unwrap().state = state as i32;
-    }
-
-    pub fn pause(&self) {
-        self.command(|c| c.paused = true);
-    }
-
-    pub fn resume(&self) {
-        self.command(|c| c.paused = false);
-    }
-
-    /// Asks the loop to stop after a last checkpoint.
-    pub fn stop(&self) {
-        self.command(|c| c.stop = true);
-        if !self.is_finished() {
-            self.set_state(ExperimentState::Stopping);
-        }
-    }
-
-    /// Asks for a checkpoint at the next iteration boundary.
-    pub fn request_checkpoint(&self) -> std::sync::mpsc::Receiver<Result<(PathBuf, u64), String>> {
-        let (tx, rx) = std::sync::mpsc::channel();
-        self.command(|c| c.checkpoints.push(tx));
-        rx
-    }
-
-    fn command(&self, change: impl FnOnce(&mut Commands)) {
-        change(&mut self.commands.lock().unwrap());
-        self.changed.notify_all();
-    }
-
-    fn stop_requested(&self) -> bool {
-        self.commands.lock().unwrap().stop
-    }
-
-    /// Where the newest published weights are written (what `cusgail-actor
-    /// evaluate --weights` reads).
-    pub fn weights_path(&self) -> PathBuf {
-        self.out_dir.join("weights-latest.pb")
-    }
-}
-
-fn unix_now() -> f64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
-}
+use crate::validation::Validation;
 
 /// Runs `experiment` to its end (iterations, duration or stop), then marks
 /// it stopped, or failed with the error.
-pub fn run(experiment: Arc<Experiment>, replay: Replay, hub: WeightsHub) {
+pub fn run(experiment: Arc<ExperimentHandle>, replay: ReplayConnection, hub: WeightsHub) {
     let result = Loop::start(&experiment, replay, hub).and_then(|mut l| l.run());
     let mut status = experiment.status.lock().unwrap();
     match result {
@@ -168,9 +62,9 @@ pub fn run(experiment: Arc<Experiment>, replay: Replay, hub: WeightsHub) {
 const SAMPLE_WAIT: Duration = Duration::from_secs(2);
 
 struct Loop<'a> {
-    experiment: &'a Experiment,
+    experiment: &'a ExperimentHandle,
     config: &'a ExperimentConfig,
-    replay: Replay,
+    replay: ReplayConnection,
     hub: WeightsHub,
     layout: StreamHeader,
     trainer: Trainer,
@@ -188,7 +82,7 @@ struct Indicators {
 }
 
 impl<'a> Loop<'a> {
-    fn start(experiment: &'a Experiment, replay: Replay, hub: WeightsHub) -> anyhow::Result<Self> {
+    fn start(experiment: &'a ExperimentHandle, replay: ReplayConnection, hub: WeightsHub) -> anyhow::Result<Self> {
         let config = &experiment.config;
         let layout = wait_for_layout(experiment, &replay)?;
         let schema = layout.schema.clone().context("replay's layout has no observation schema")?;
@@ -499,7 +393,7 @@ impl<'a> Loop<'a> {
         };
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
-        write_atomically(&self.experiment.weights_path(), &weights.encode_to_vec())?;
+        cusgail_dataset::atomic::write_file(&self.experiment.weights_path(), &weights.encode_to_vec())?;
         let weights = Arc::new(weights);
         self.hub.send_replace(Some(weights.clone()));
         let mut status = self.experiment.status.lock().unwrap();
@@ -543,7 +437,7 @@ impl<'a> Loop<'a> {
 }
 
 /// Waits until replay holds data (its layout is known), or stop.
-fn wait_for_layout(experiment: &Experiment, replay: &Replay) -> anyhow::Result<StreamHeader> {
+fn wait_for_layout(experiment: &ExperimentHandle, replay: &ReplayConnection) -> anyhow::Result<StreamHeader> {
     loop {
         if let Some(layout) = replay.layout()? {
             return Ok(layout);
@@ -574,15 +468,4 @@ fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     let d_mean = diff.iter().sum::<f64>() / n;
     let d_var = diff.iter().map(|d| (d - d_mean).powi(2)).sum::<f64>() / n;
     if r_var > 0.0 { 1.0 - d_var / r_var } else { 0.0 }
-}
-
-/// Writes `bytes` to `path` through a temporary file and a rename.
-pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
 }

@@ -15,7 +15,7 @@ use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
 use crate::experiment::ExperimentConfig;
-use crate::run::{Experiment, WeightsHub};
+use crate::handle::{ExperimentHandle, WeightsHub};
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
@@ -107,7 +107,7 @@ pub struct LearnerContext {
 #[derive(Clone)]
 pub struct ControlService {
     context: LearnerContext,
-    experiments: Arc<Mutex<Vec<Arc<Experiment>>>>,
+    experiments: Arc<Mutex<Vec<Arc<ExperimentHandle>>>>,
 }
 
 impl ControlService {
@@ -116,12 +116,12 @@ impl ControlService {
     }
 
     /// Validates `config`, then trains it on a thread of its own.
-    pub fn start(&self, config: ExperimentConfig) -> Result<Arc<Experiment>, Status> {
+    pub fn start(&self, config: ExperimentConfig) -> Result<Arc<ExperimentHandle>, Status> {
         if *self.context.closing.borrow() {
             return Err(Status::unavailable("the learner is stopping"));
         }
         // Connect before taking the registry's lock: no network wait under it.
-        let replay = crate::replay::Replay::connect(
+        let replay = crate::replay::ReplayConnection::connect(
             self.context.runtime.clone(),
             &self.context.replay_endpoint,
             &self.context.token,
@@ -136,7 +136,7 @@ impl ControlService {
         }
         let id = unique_id(&config.name, &experiments);
         let out_dir = self.context.out_root.join(&id);
-        let experiment = Experiment::new(id, config, out_dir);
+        let experiment = ExperimentHandle::new(id, config, out_dir);
         let (run, hub) = (experiment.clone(), self.context.hub.clone());
         std::thread::Builder::new()
             .name(format!("train-{}", experiment.id))
@@ -158,7 +158,7 @@ impl ControlService {
         }
     }
 
-    fn find(&self, id: &str) -> Result<Arc<Experiment>, Status> {
+    fn find(&self, id: &str) -> Result<Arc<ExperimentHandle>, Status> {
         let experiments = self.experiments.lock().unwrap();
         let found = if id.is_empty() { experiments.last() } else { experiments.iter().find(|e| e.id == id) };
         found.cloned().ok_or_else(|| Status::not_found(format!("no experiment {id:?}")))
@@ -168,7 +168,7 @@ impl ControlService {
     fn steer(
         &self,
         request: Request<ExperimentRef>,
-        command: fn(&Experiment),
+        command: fn(&ExperimentHandle),
     ) -> Result<Response<ExperimentStatus>, Status> {
         let experiment = self.find(&request.into_inner().id)?;
         command(&experiment);
@@ -177,7 +177,7 @@ impl ControlService {
 }
 
 /// The name, or the name with the first free `-N` suffix.
-fn unique_id(name: &str, experiments: &[Arc<Experiment>]) -> String {
+fn unique_id(name: &str, experiments: &[Arc<ExperimentHandle>]) -> String {
     let taken = |id: &str| experiments.iter().any(|e| e.id == id);
     if !taken(name) {
         return name.to_string();
@@ -218,15 +218,15 @@ impl Control for ControlService {
     }
 
     async fn pause(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, Experiment::pause)
+        self.steer(request, ExperimentHandle::pause)
     }
 
     async fn resume(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, Experiment::resume)
+        self.steer(request, ExperimentHandle::resume)
     }
 
     async fn stop(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, Experiment::stop)
+        self.steer(request, ExperimentHandle::stop)
     }
 
     async fn checkpoint_now(&self, request: Request<ExperimentRef>) -> Result<Response<CheckpointNowResponse>, Status> {
@@ -254,7 +254,7 @@ impl Control for ControlService {
             .filter(|w| w.experiment == experiment.id)
             .ok_or_else(|| Status::failed_precondition("the experiment has published no weights yet"))?;
         let response =
-            tokio::task::spawn_blocking(move || crate::evaluation::evaluate(&experiment, &weights, &request))
+            tokio::task::spawn_blocking(move || crate::validation::evaluate_request(&experiment, &weights, &request))
                 .await
                 .map_err(|e| Status::internal(e.to_string()))?
                 .map_err(|e| Status::invalid_argument(format!("{e:#}")))?;

@@ -5,11 +5,14 @@
 //! layout (`/replay/layout`, a `StreamHeader`) and each table's samples in
 //! order (`/replay/<table>`, `TrajectoryChunk`s of up to 4096 samples), then
 //! `/replay/end` with the sample counts, so a file cut short anywhere is
-//! recognised as incomplete. Files are written to `.tmp` and renamed, so a
-//! crash mid-write never hides the previous good checkpoint.
+//! recognised as incomplete. Files are written atomically
+//! (`cusgail_dataset::atomic`), so a crash mid-write never hides the
+//! previous good checkpoint.
 
-use crate::service::{EXPERT, GENERATED, ROLLOUT, State, layout_of};
+use crate::state::{State, Table, layout_of};
+use crate::store::ChunkError;
 use crate::store::Store;
+use cusgail_dataset::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1::{CheckpointResponse, StreamHeader, TrajectoryChunk};
 use cusgail_proto::prost::Message;
 use std::collections::BTreeMap;
@@ -44,7 +47,7 @@ fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
 /// A copy of the tables taken under the lock, so writing does not hold it.
 pub struct Snapshot {
     header: Option<StreamHeader>,
-    tables: [(&'static str, Option<Store>); 3],
+    tables: [(Table, Option<Store>); 3],
 }
 
 impl Snapshot {
@@ -52,9 +55,9 @@ impl Snapshot {
         Self {
             header: state.header.clone(),
             tables: [
-                (EXPERT, state.expert.as_ref().map(|t| t.store().clone())),
-                (ROLLOUT, state.rollout.as_ref().map(|t| t.store().clone())),
-                (GENERATED, state.generated.as_ref().map(|t| t.store().clone())),
+                (Table::Expert, state.expert.as_ref().map(|t| t.store().clone())),
+                (Table::Rollout, state.rollout.as_ref().map(|t| t.store().clone())),
+                (Table::Generated, state.generated.as_ref().map(|t| t.store().clone())),
             ],
         }
     }
@@ -65,21 +68,13 @@ pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, Checkpo
     std::fs::create_dir_all(dir).map_err(|e| fail(dir, format!("cannot create the directory: {e}")))?;
     let millis = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis());
     let path = dir.join(format!("replay-{millis:016}.mcap"));
-    let temporary = path.with_extension("mcap.tmp");
-    let result = write_file(state, &temporary).and_then(|samples| {
-        std::fs::rename(&temporary, &path).map_err(|e| fail(&path, format!("cannot move into place: {e}")))?;
-        Ok(samples)
-    });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&temporary);
-    }
-    let samples = result?;
+    let samples = write_file(state, &path)?;
     prune(dir);
     Ok(CheckpointResponse { path: path.display().to_string(), samples })
 }
 
 fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
-    let file = std::fs::File::create(path).map_err(|e| fail(path, format!("cannot create: {e}")))?;
+    let file = AtomicFile::create(path).map_err(|e| fail(path, e))?;
     let mut writer = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Lz4))
         .create(BufWriter::new(file))
@@ -93,8 +88,8 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
     let end = channel(END_TOPIC, "cusgail.v1.CheckpointResponse")?;
     let tables = &state.tables;
     let mut ids = Vec::new();
-    for (name, _) in tables {
-        ids.push(channel(&format!("/replay/{name}"), "cusgail.v1.TrajectoryChunk")?);
+    for (table, _) in tables {
+        ids.push(channel(&table_topic(*table), "cusgail.v1.TrajectoryChunk")?);
     }
     let mut sequence = 0u32;
     let mut put = |channel_id: u16, message: &dyn Fn() -> Vec<u8>| {
@@ -121,7 +116,7 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
     put(end, &|| CheckpointResponse { path: String::new(), samples }.encode_to_vec())?;
     writer.finish().map_err(|e| fail(path, e))?;
     let file = writer.into_inner().into_inner().map_err(|e| fail(path, e.error()))?;
-    file.sync_all().map_err(|e| fail(path, e))?;
+    file.commit().map_err(|e| fail(path, e))?;
     Ok(samples)
 }
 
@@ -146,12 +141,35 @@ fn prune(dir: &Path) {
     }
 }
 
+fn table_topic(table: Table) -> String {
+    format!("/replay/{}", table.name())
+}
+
 /// What a checkpoint holds.
 pub struct Restored {
     pub path: PathBuf,
     pub header: StreamHeader,
-    pub tables: BTreeMap<String, Vec<TrajectoryChunk>>,
+    pub tables: BTreeMap<Table, Vec<TrajectoryChunk>>,
     pub samples: u64,
+}
+
+impl Restored {
+    /// Rebuilds `state`'s tables from this checkpoint.
+    pub fn restore_into(&self, state: &mut State) -> Result<(), ChunkError> {
+        state.adopt(&self.header);
+        let none = Vec::new();
+        let chunks = |table: Table| self.tables.get(&table).unwrap_or(&none);
+        if !chunks(Table::Expert).is_empty() {
+            state.set_expert(&self.header, chunks(Table::Expert))?;
+        }
+        for chunk in chunks(Table::Rollout) {
+            state.rollout.as_mut().expect("adopted above").insert(chunk)?;
+        }
+        for chunk in chunks(Table::Generated) {
+            state.generated.as_mut().expect("adopted above").insert(chunk)?;
+        }
+        Ok(())
+    }
 }
 
 /// Reads one checkpoint completely, or says what is wrong with it.
@@ -159,7 +177,7 @@ pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
     let stream = mcap::MessageStream::new(&bytes).map_err(|e| fail(path, format!("not a readable MCAP file: {e}")))?;
     let (mut header, mut end) = (None, None);
-    let mut tables: BTreeMap<String, Vec<TrajectoryChunk>> = BTreeMap::new();
+    let mut tables: BTreeMap<Table, Vec<TrajectoryChunk>> = BTreeMap::new();
     for message in stream {
         let message = message.map_err(|e| fail(path, format!("truncated or corrupt: {e}")))?;
         let data = &*message.data;
@@ -170,7 +188,8 @@ pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
             LAYOUT_TOPIC => header = Some(StreamHeader::decode(data).map_err(corrupt)?),
             END_TOPIC => end = Some(CheckpointResponse::decode(data).map_err(corrupt)?),
             topic => {
-                let table = topic.trim_start_matches("/replay/").to_string();
+                let name = topic.strip_prefix("/replay/").unwrap_or(topic);
+                let table = Table::parse(name, &Table::ALL).map_err(|e| fail(path, format!("topic {topic}: {e}")))?;
                 tables.entry(table).or_default().push(TrajectoryChunk::decode(data).map_err(corrupt)?);
             }
         }

@@ -2,7 +2,7 @@
 //! the key.
 
 use crate::rate_limiter::RateLimiter;
-use crate::service::TablesConfig;
+use crate::state::TablesConfig;
 use crate::tables::ExpertSampling;
 use serde::Deserialize;
 use std::net::SocketAddr;

@@ -1,7 +1,7 @@
 //! `cusgail-replay`: the sample service between actors and the learner.
 //!
-//! Tables (`expert`, `rollout`, `generated`) hold samples column by column
-//! and serve batches; a samples-per-insert [`rate_limiter`] keeps actors and
+//! Tables (`expert`, `rollout`, `generated`: [`state::Table`]) hold samples
+//! column by column and serve batches; a samples-per-insert [`rate_limiter`] keeps actors and
 //! learner in step; [`service`] is the gRPC face (schema handshake, guard
 //! rails, blocking sampling), [`shm`] the same ingest over iceoryx2 shared
 //! memory for actors on this host, [`checkpoint`] writes and restores the
@@ -14,5 +14,6 @@ pub mod config;
 pub mod rate_limiter;
 pub mod service;
 pub mod shm;
+pub mod state;
 pub mod store;
 pub mod tables;

@@ -15,8 +15,9 @@ use cusgail_proto::auth::{BearerToken, load_token};
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
-use cusgail_replay::service::{ReplayService, State};
+use cusgail_replay::service::ReplayService;
 use cusgail_replay::shm::ShmIngest;
+use cusgail_replay::state::State;
 use std::path::PathBuf;
 use tonic::transport::server::TcpIncoming;
 
@@ -70,7 +71,7 @@ fn load_expert(state: &mut State, files: &[PathBuf], history_frames: usize) -> R
     let header = cusgail_dataset::stream_header(history_frames, "");
     if let Some(expected) = &state.header {
         anyhow::ensure!(
-            cusgail_replay::service::layout_of(expected) == cusgail_replay::service::layout_of(&header),
+            cusgail_replay::state::layout_of(expected) == cusgail_replay::state::layout_of(&header),
             "the expert data's layout differs from the checkpoint's"
         );
     }
@@ -102,7 +103,7 @@ async fn serve(args: Args) -> Result<()> {
             tracing::warn!(%error, "skipping a bad checkpoint; trying an older one");
         }
         if let Some(restored) = restored {
-            state.restore(&restored).with_context(|| format!("restoring {}", restored.path.display()))?;
+            restored.restore_into(&mut state).with_context(|| format!("restoring {}", restored.path.display()))?;
             tracing::info!(path = %restored.path.display(), samples = restored.samples, "restored checkpoint");
         }
     }

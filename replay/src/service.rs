@@ -6,9 +6,9 @@
 //! `Insert` and the shared-memory subscriber ([`crate::shm`]) both call
 //! them, so both transports check, refuse, count and wait identically.
 
-use crate::rate_limiter::RateLimiter;
-use crate::store::{ChunkError, Layout};
-use crate::tables::{ExpertSampling, ExpertTable, GeneratedTable, IndexRng, Lag, RolloutTable};
+use crate::state::{State, Table};
+use crate::store::ChunkError;
+use crate::tables::Lag;
 use cusgail_proto::cusgail::v1::{
     self as pb, InsertRequest, InsertResponse, SampleBatch, SampleRequest, StreamHeader, TableInfo, TrajectoryChunk,
     insert_request::Item, replay_server::Replay,
@@ -20,96 +20,6 @@ use std::time::{Duration, Instant};
 use tokio::sync::{Notify, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
-
-pub const EXPERT: &str = "expert";
-pub const ROLLOUT: &str = "rollout";
-pub const GENERATED: &str = "generated";
-
-/// Sizes and policies of the tables.
-#[derive(Clone, Debug)]
-pub struct TablesConfig {
-    pub rollout_capacity: usize,
-    pub max_policy_lag: u64,
-    pub rollout_limiter: RateLimiter,
-    pub generated_capacity: usize,
-    pub expert_sampling: ExpertSampling,
-    pub seed: u64,
-}
-
-/// Everything the service holds, behind one lock (operations are short:
-/// copies of a batch at most).
-pub struct State {
-    /// The layout every stream must match; fixed by the expert data or the
-    /// first stream.
-    pub header: Option<StreamHeader>,
-    pub expert: Option<ExpertTable>,
-    pub rollout: Option<RolloutTable>,
-    pub generated: Option<GeneratedTable>,
-    rng: IndexRng,
-    /// Policy lag of every rollout sample served so far.
-    lag: Lag,
-    /// Samples served from the expert table (it is static, so only these count).
-    expert_sampled: u64,
-    config: TablesConfig,
-}
-
-impl State {
-    pub fn new(config: TablesConfig) -> Self {
-        Self {
-            header: None,
-            expert: None,
-            rollout: None,
-            generated: None,
-            rng: IndexRng::new(config.seed),
-            lag: Lag::NONE,
-            expert_sampled: 0,
-            config,
-        }
-    }
-
-    /// Fixes the layout and creates the rollout and generated tables for it.
-    pub fn adopt(&mut self, header: &StreamHeader) {
-        let layout = layout_of(header);
-        let c = &self.config;
-        self.rollout = Some(RolloutTable::new(layout, c.rollout_capacity, c.max_policy_lag, c.rollout_limiter));
-        self.generated = Some(GeneratedTable::new(layout, c.generated_capacity));
-        self.header = Some(StreamHeader { sender: 0, table: String::new(), ..header.clone() });
-    }
-
-    /// Rebuilds the tables from a checkpoint.
-    pub fn restore(&mut self, restored: &crate::checkpoint::Restored) -> Result<(), ChunkError> {
-        self.adopt(&restored.header);
-        let none = Vec::new();
-        let chunks = |name: &str| restored.tables.get(name).unwrap_or(&none);
-        if !chunks(EXPERT).is_empty() {
-            self.set_expert(&restored.header, chunks(EXPERT))?;
-        }
-        for chunk in chunks(ROLLOUT) {
-            self.rollout.as_mut().expect("adopted above").insert(chunk)?;
-        }
-        for chunk in chunks(GENERATED) {
-            self.generated.as_mut().expect("adopted above").insert(chunk)?;
-        }
-        Ok(())
-    }
-
-    pub fn set_expert(&mut self, header: &StreamHeader, chunks: &[TrajectoryChunk]) -> Result<usize, ChunkError> {
-        let table = ExpertTable::new(layout_of(header), chunks, self.config.expert_sampling)?;
-        let n = table.len();
-        if self.header.is_none() {
-            self.adopt(header);
-        }
-        self.expert = Some(table);
-        Ok(n)
-    }
-}
-
-pub fn layout_of(header: &StreamHeader) -> Layout {
-    let schema = header.schema.as_ref();
-    let features = schema.map_or(0, |s| s.features.len());
-    let frames = schema.map_or(1, |s| s.history_frames.max(1) as usize);
-    Layout { observation_len: features * frames, action_width: header.action_width as usize }
-}
 
 /// Refuses a stream whose layout differs from the table's.
 fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Status> {
@@ -230,7 +140,7 @@ impl ReplayService {
                     );
                 }
             };
-            self.insert_chunk(&table, response.chunks, &chunk).await?;
+            self.insert_chunk(table, response.chunks, &chunk).await?;
             response.chunks += 1;
             response.samples += chunk.samples as u64;
         }
@@ -254,8 +164,8 @@ impl ReplayService {
 
     /// Opens an insert stream: checks the table and the header against (or
     /// adopts it as) the layout, and returns the table to insert into.
-    pub fn open_stream(&self, header: &StreamHeader) -> Result<String, Status> {
-        let table = table_name(header, &[ROLLOUT, GENERATED]).map_err(|e| self.refuse(e))?;
+    pub fn open_stream(&self, header: &StreamHeader) -> Result<Table, Status> {
+        let table = table_of(header, &[Table::Rollout, Table::Generated]).map_err(|e| self.refuse(e))?;
         self.handshake(header).map_err(|e| self.refuse(e))?;
         Ok(table)
     }
@@ -279,18 +189,21 @@ impl ReplayService {
 
     /// Inserts chunk `index` of a stream into `table` (as returned by
     /// [`Self::open_stream`]), waiting while the rate limiter says so.
-    pub async fn insert_chunk(&self, table: &str, index: u64, chunk: &TrajectoryChunk) -> Result<(), Status> {
+    pub async fn insert_chunk(&self, table: Table, index: u64, chunk: &TrajectoryChunk) -> Result<(), Status> {
         loop {
             let mut wake = pin!(self.sampled.notified());
             wake.as_mut().enable();
             {
                 let mut state = self.lock();
                 let result = match table {
-                    ROLLOUT => {
+                    Table::Rollout => {
                         let rollout = state.rollout.as_mut().expect("tables exist after the handshake");
                         if !rollout.may_insert(chunk.samples as u64) { None } else { Some(rollout.insert(chunk)) }
                     }
-                    _ => Some(state.generated.as_mut().expect("tables exist after the handshake").insert(chunk)),
+                    Table::Generated => {
+                        Some(state.generated.as_mut().expect("tables exist after the handshake").insert(chunk))
+                    }
+                    Table::Expert => unreachable!("open_stream refuses inserts into the expert table"),
                 };
                 if let Some(result) = result {
                     result.map_err(|e| self.refuse(chunk_status(index, e)))?;
@@ -303,7 +216,7 @@ impl ReplayService {
     }
 
     /// One batch from `table`, waiting up to `timeout` for enough samples.
-    async fn next_batch(&self, table: &str, n: usize, version: u64, timeout: Duration) -> Result<SampleBatch, Status> {
+    async fn next_batch(&self, table: Table, n: usize, version: u64, timeout: Duration) -> Result<SampleBatch, Status> {
         let deadline = tokio::time::Instant::now() + timeout;
         loop {
             let mut wake = pin!(self.inserted.notified());
@@ -312,21 +225,23 @@ impl ReplayService {
                 let mut state = self.lock();
                 let state = &mut *state;
                 let found = match table {
-                    EXPERT => match &state.expert {
+                    Table::Expert => match &state.expert {
                         Some(expert) => {
                             state.expert_sampled += n as u64;
                             expert.sample(n, &mut state.rng).map(|s| (s, None))
                         }
                         None => return Err(Status::failed_precondition("no expert data is loaded")),
                     },
-                    ROLLOUT => {
+                    Table::Rollout => {
                         let taken = state.rollout.as_mut().and_then(|r| r.take(n, version));
                         // Even a failed take drops stale samples, which makes
                         // room: inserts held back by the rate limiter re-check.
                         self.sampled.notify_waiters();
                         taken.map(|(s, lag)| (s, Some(lag)))
                     }
-                    _ => state.generated.as_mut().and_then(|g| g.sample(n, &mut state.rng)).map(|s| (s, None)),
+                    Table::Generated => {
+                        state.generated.as_mut().and_then(|g| g.sample(n, &mut state.rng)).map(|s| (s, None))
+                    }
                 };
                 if let Some((samples, lag)) = found {
                     let lag = lag.unwrap_or(Lag::NONE);
@@ -342,7 +257,8 @@ impl ReplayService {
             }
             if tokio::time::timeout_at(deadline, wake).await.is_err() {
                 return Err(Status::deadline_exceeded(format!(
-                    "no batch of {n} from `{table}` within {} ms",
+                    "no batch of {n} from `{}` within {} ms",
+                    table.name(),
                     timeout.as_millis()
                 )));
             }
@@ -350,16 +266,9 @@ impl ReplayService {
     }
 }
 
-fn table_name(header: &StreamHeader, allowed: &[&str]) -> Result<String, Status> {
-    if allowed.contains(&header.table.as_str()) {
-        Ok(header.table.clone())
-    } else {
-        Err(Status::invalid_argument(format!(
-            "unknown table {:?}; this call takes {}",
-            header.table,
-            allowed.join(", ")
-        )))
-    }
+/// The table a header names, parsed once at the edge.
+fn table_of(header: &StreamHeader, allowed: &[Table]) -> Result<Table, Status> {
+    Table::parse(&header.table, allowed).map_err(Status::invalid_argument)
 }
 
 #[tonic::async_trait]
@@ -377,7 +286,7 @@ impl Replay for ReplayService {
         let request = request.into_inner();
         let header =
             request.header.clone().ok_or_else(|| Status::invalid_argument("a sample request needs a StreamHeader"))?;
-        let table = table_name(&header, &[EXPERT, ROLLOUT, GENERATED])?;
+        let table = table_of(&header, &Table::ALL)?;
         {
             let state = self.lock();
             let expected =
@@ -397,7 +306,7 @@ impl Replay for ReplayService {
             let mut sent = 0u32;
             while request.batches == 0 || sent < request.batches {
                 let batch = tokio::select! {
-                    batch = service.next_batch(&table, request.batch_size as usize, request.policy_version, timeout) => batch,
+                    batch = service.next_batch(table, request.batch_size as usize, request.policy_version, timeout) => batch,
                     closed = service.closed() => Err(closed),
                 };
                 let failed = batch.is_err();
@@ -412,36 +321,31 @@ impl Replay for ReplayService {
 
     async fn info(&self, _: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
         let state = self.lock();
-        let counts = [
-            (0, state.expert_sampled),
-            state.rollout.as_ref().map_or((0, 0), |r| (r.inserts, r.samples)),
-            state.generated.as_ref().map_or((0, 0), |g| (g.inserts, g.samples)),
-        ];
+        let counts = state.counts();
         let mut snapshot = self.snapshot.lock().unwrap_or_else(|p| p.into_inner());
         let elapsed = snapshot.at.elapsed().as_secs_f64().max(1e-9);
-        let rate = |k: usize| {
-            (
-                (counts[k].0 - snapshot.counts[k].0) as f64 / elapsed,
-                (counts[k].1 - snapshot.counts[k].1) as f64 / elapsed,
-            )
+        // (inserts/s, samples/s) of `table` since the last Info.
+        let rate = |table: Table| {
+            let (now, before) = (counts[table as usize], snapshot.counts[table as usize]);
+            ((now.0 - before.0) as f64 / elapsed, (now.1 - before.1) as f64 / elapsed)
         };
         let lag = state.lag;
         let mut tables = Vec::new();
         if let Some(e) = &state.expert {
             tables.push(TableInfo {
-                name: EXPERT.into(),
+                name: Table::Expert.name().into(),
                 size: e.len() as u64,
                 capacity: e.len() as u64,
                 inserted: e.len() as u64,
                 sampled: state.expert_sampled,
-                samples_per_second: rate(0).1,
+                samples_per_second: rate(Table::Expert).1,
                 ..Default::default()
             });
         }
         if let Some(r) = &state.rollout {
-            let (ins, smp) = rate(1);
+            let (ins, smp) = rate(Table::Rollout);
             tables.push(TableInfo {
-                name: ROLLOUT.into(),
+                name: Table::Rollout.name().into(),
                 size: r.len() as u64,
                 capacity: state.config.rollout_capacity as u64,
                 inserted: r.inserts,
@@ -455,9 +359,9 @@ impl Replay for ReplayService {
             });
         }
         if let Some(g) = &state.generated {
-            let (ins, smp) = rate(2);
+            let (ins, smp) = rate(Table::Generated);
             tables.push(TableInfo {
-                name: GENERATED.into(),
+                name: Table::Generated.name().into(),
                 size: g.len() as u64,
                 capacity: state.config.generated_capacity as u64,
                 inserted: g.inserts,

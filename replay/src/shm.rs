@@ -23,6 +23,7 @@
 //! tokio runtime that serves gRPC.
 
 use crate::service::ReplayService;
+use crate::state::Table;
 use anyhow::{Context, Result, anyhow};
 use cusgail_proto::cusgail::v1::TrajectoryChunk;
 use cusgail_proto::shm::{self, Message};
@@ -196,7 +197,7 @@ impl Waiter {
     fn insert(
         &self,
         replay: &ReplayService,
-        table: &str,
+        table: Table,
         index: u64,
         chunk: &TrajectoryChunk,
     ) -> Option<Result<(), Status>> {
@@ -213,7 +214,7 @@ impl Waiter {
 /// Where one publisher's stream stands.
 enum State {
     /// Its header was accepted: chunks go into `table`.
-    Open { table: String },
+    Open { table: Table },
     /// Its header was refused for `reason`; chunks are refused until a
     /// header is accepted.
     Refused { reason: String },
@@ -279,7 +280,7 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
                 // The header's refusal was logged at warn; its chunks' are noise.
                 tracing::debug!(%publisher, index, %reason, "refused a chunk of a refused shared-memory stream");
             }
-            State::Open { table } => match waiter.insert(&self.replay, table, index, chunk) {
+            State::Open { table } => match waiter.insert(&self.replay, *table, index, chunk) {
                 Some(Ok(())) => {}
                 Some(Err(status)) => {
                     stream.refused += 1;
@@ -315,7 +316,7 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
 mod tests {
     use super::*;
     use crate::rate_limiter::RateLimiter;
-    use crate::service::{State as Tables, TablesConfig};
+    use crate::state::{State as Tables, TablesConfig};
     use crate::store::tests::chunk;
     use crate::tables::ExpertSampling;
     use cusgail_proto::cusgail::v1::{

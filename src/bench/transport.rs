@@ -6,7 +6,7 @@
 //! fresh `cusgail-replay` (the binary next to this one) on 127.0.0.1 with a
 //! random bearer token, shared-memory ingest on a service name of its own and
 //! a rollout table of up to [`TABLE_SAMPLES`] samples whose inserts wait only
-//! while it is full of unserved samples (see [`Replay::start`]): producers
+//! while it is full of unserved samples (see [`ReplayProcess::start`]): producers
 //! are never held back by a sampling ratio, and nothing is overwritten.
 //! K producer processes — this binary again, as the hidden
 //! `bench transport-producer` — each build one chunk of realistic samples
@@ -263,7 +263,7 @@ fn measure(
 ) -> Result<(Run, f64)> {
     let total = args.producers as u64 * chunks * u64::from(args.chunk);
     eprintln!("{}: {} producers × {} samples", name(transport), args.producers, chunks * u64::from(args.chunk));
-    let replay = Replay::start(&binaries.replay, total)?;
+    let replay = ReplayProcess::start(&binaries.replay, total)?;
     let mut producers = Vec::with_capacity(args.producers);
     for k in 0..args.producers {
         producers.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, k as u32 + 1)?);
@@ -375,14 +375,14 @@ impl Drop for Process {
 
 /// A `cusgail-replay` serving on loopback, with shared-memory ingest and a
 /// token of its own.
-struct Replay {
+struct ReplayProcess {
     process: Process,
     address: String,
     service: String,
     token: String,
 }
 
-impl Replay {
+impl ReplayProcess {
     /// Starts replay for a run of `samples`. Its rollout table holds them
     /// all, up to [`TABLE_SAMPLES`]; beyond, inserts wait while the table is
     /// full of unserved samples — a samples-per-insert ratio of 1 with the
@@ -456,7 +456,7 @@ struct Producer {
 impl Producer {
     fn start(
         binary: &std::path::Path,
-        replay: &Replay,
+        replay: &ReplayProcess,
         transport: Transport,
         chunks: u64,
         chunk: u32,
@@ -645,7 +645,7 @@ impl tonic::service::Interceptor for Bearer {
 
 /// A connection of its own to replay, with flow-control windows large
 /// enough for several batches in flight.
-async fn connect(replay: &Replay) -> Result<InterceptedService<Channel, Bearer>> {
+async fn connect(replay: &ReplayProcess) -> Result<InterceptedService<Channel, Bearer>> {
     let address = &replay.address;
     let channel = Endpoint::from_shared(format!("http://{address}"))?
         .tcp_nodelay(true)
@@ -658,7 +658,7 @@ async fn connect(replay: &Replay) -> Result<InterceptedService<Channel, Bearer>>
     Ok(InterceptedService::new(channel, bearer))
 }
 
-async fn client(replay: &Replay) -> Result<Client> {
+async fn client(replay: &ReplayProcess) -> Result<Client> {
     Ok(ReplayClient::new(connect(replay).await?))
 }
 
@@ -734,7 +734,7 @@ fn plan(total: u64, batch: u32, streams: usize) -> Vec<(u32, u32)> {
 
 /// Opens the consumer's sample streams on the rollout table.
 async fn open_streams(
-    replay: &Replay,
+    replay: &ReplayProcess,
     total: u64,
     batch: u32,
     streams: usize,

@@ -9,18 +9,19 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use cusgail_dataset::SceneRecorder;
+use cusgail_dataset::atomic::write_file;
 use cusgail_policy::env::ExpertScenes;
 use cusgail_policy::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row, validation_loss};
 use cusgail_policy::policy::Policy;
 use cusgail_proto::cusgail::v1::{EvaluateRequest, EvaluateResponse, EvaluationRow, PolicyWeights};
 use prost::Message;
 
-use crate::run::{Experiment, write_atomically};
+use crate::handle::ExperimentHandle;
 
-/// Evaluates `latest`, or with `request.best` the best policy on
-/// validation when there is one.
-pub fn evaluate(
-    experiment: &Experiment,
+/// Answers `Control/Evaluate`: evaluates `latest`, or with `request.best`
+/// the best policy on validation when there is one.
+pub fn evaluate_request(
+    experiment: &ExperimentHandle,
     latest: &PolicyWeights,
     request: &EvaluateRequest,
 ) -> anyhow::Result<EvaluateResponse> {
@@ -45,7 +46,7 @@ pub fn evaluate(
     recorder.finish()?;
     let oracle = oracle_row(&scenes, &config);
     let table = json(&rows, Some(&oracle));
-    write_atomically(
+    write_file(
         &experiment.out_dir.join(format!("evaluation-v{}.json", weights.version)),
         &serde_json::to_vec_pretty(&table).expect("serialisable"),
     )?;
@@ -95,7 +96,7 @@ impl Validation {
     /// Loads `experiment`'s validation data; None when it has none. A best
     /// policy left by an earlier run of the same experiment (resume) is
     /// picked up with its loss.
-    pub fn load(experiment: &Experiment) -> anyhow::Result<Option<Self>> {
+    pub fn load(experiment: &ExperimentHandle) -> anyhow::Result<Option<Self>> {
         let settings = &experiment.config.evaluation;
         if settings.every_iterations == 0 {
             return Ok(None);
@@ -136,7 +137,7 @@ impl Validation {
         let loss = validation_loss(&rows);
         let improved = loss.is_finite() && self.best.is_none_or(|(_, best)| loss < best);
         if improved {
-            write_atomically(&best_weights_path(&self.out_dir), &weights.encode_to_vec())?;
+            write_file(&best_weights_path(&self.out_dir), &weights.encode_to_vec())?;
             self.best = Some((weights.version, loss));
         }
         let mean = |field: fn(&EvaluationRow) -> f64| rows.iter().map(field).sum::<f64>() / rows.len().max(1) as f64;

@@ -274,12 +274,52 @@ fn share(value: f64, key: &str) -> Result<(), String> {
     check((0.0..=1.0).contains(&value), || key.to_string(), || format!("must be between 0 and 1, got {value}"))
 }
 
+/// Validates `file` and builds its scenario; the first problem found is the error.
 fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
     check(!file.name.trim().is_empty(), || "name".into(), || "must not be empty".into())?;
+    let road = build_road(&file)?;
+    let entries = build_entries(&file.entries, &road.lanes)?;
+    check_styles(&file.styles)?;
+    check_behaviours(&file.behaviours)?;
+    let wrong_way_lanes = wrong_way_lanes(&file.behaviours, &road.lanes)?;
+    check_vehicle_sizes(&file.vehicles)?;
+    Ok(Scenario {
+        name: file.name,
+        description: file.description,
+        road,
+        demand: Demand {
+            entries,
+            styles: file.styles,
+            behaviours: file.behaviours,
+            vehicles: file.vehicles,
+            wrong_way_lanes,
+        },
+        source: source.to_string(),
+    })
+}
+
+/// Whether `s` lies on a road of `length`.
+fn on_road(s: f64, length: f64) -> bool {
+    s.is_finite() && (0.0..=length).contains(&s)
+}
+
+/// The road: reference line, lanes, speed limits, signs, signals and zones.
+fn build_road(file: &ScenarioFile) -> Result<Road, String> {
     finite_positive(file.speed_limit, "speed_limit")?;
-    check(!file.reference.is_empty(), || "reference".into(), || "needs at least one piece".into())?;
-    let mut pieces = Vec::with_capacity(file.reference.len());
-    for (i, p) in file.reference.iter().enumerate() {
+    let reference = build_reference(&file.reference)?;
+    let length = reference.length();
+    let lanes = build_lanes(&file.lanes, length)?;
+    let speed_limits = build_speed_limits(&file.speed_limits, length)?;
+    let signs = build_signs(&file.signs, length)?;
+    let signals = build_signals(&file.signals, length)?;
+    let zones = build_zones(&file.zones, length)?;
+    Ok(Road { reference, lanes, default_speed_limit: file.speed_limit, speed_limits, signs, signals, zones })
+}
+
+fn build_reference(specs: &[PieceSpec]) -> Result<ReferenceLine, String> {
+    check(!specs.is_empty(), || "reference".into(), || "needs at least one piece".into())?;
+    let mut pieces = Vec::with_capacity(specs.len());
+    for (i, p) in specs.iter().enumerate() {
         finite_positive(p.length, &format!("reference[{i}].length"))?;
         let curvature = match p.radius {
             None => 0.0,
@@ -294,53 +334,63 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         };
         pieces.push(Piece { length: p.length, curvature });
     }
-    let reference = ReferenceLine::new(&pieces);
-    let length = reference.length();
-    let within = |s: f64| s.is_finite() && (0.0..=length).contains(&s);
+    Ok(ReferenceLine::new(&pieces))
+}
 
-    check(!file.lanes.is_empty(), || "lanes".into(), || "needs at least one lane".into())?;
-    check(file.lanes.len() <= MAX_LANES, || "lanes".into(), || format!("at most {MAX_LANES} lanes are supported"))?;
-    let mut lanes = Vec::with_capacity(file.lanes.len());
-    for (i, l) in file.lanes.iter().enumerate() {
-        let key = |field: &str| format!("lanes[{i}] ({:?}).{field}", l.id);
-        check(!l.id.is_empty(), || format!("lanes[{i}].id"), || "must not be empty".into())?;
-        check(file.lanes[..i].iter().all(|o| o.id != l.id), || key("id"), || "is used by an earlier lane".into())?;
-        check(l.center.is_finite(), || key("center"), || "must be a number".into())?;
-        finite_positive(l.width, &key("width"))?;
-        let to = l.to.unwrap_or(length);
-        check(within(l.from), || key("from"), || format!("must lie on the road, 0..={length}, got {}", l.from))?;
-        check(within(to), || key("to"), || format!("must lie on the road, 0..={length}, got {to}"))?;
-        check(to > l.from, || key("to"), || format!("must be greater than from ({to} <= {})", l.from))?;
-        if let Some(v) = l.speed_limit {
-            finite_positive(v, &key("speed_limit"))?;
-        }
-        let spans = |specs: &[LineSpec], side: &str| -> Result<Vec<LineSpan>, String> {
-            specs
-                .iter()
-                .enumerate()
-                .map(|(j, sp)| {
-                    let (a, b) = (sp.from.unwrap_or(l.from), sp.to.unwrap_or(to));
-                    check(
-                        b > a,
-                        || key(&format!("{side}[{j}]")),
-                        || format!("to must be greater than from ({b} <= {a})"),
-                    )?;
-                    Ok(LineSpan { from: a, to: b, style: sp.style, colour: sp.colour })
-                })
-                .collect()
-        };
-        lanes.push(Lane {
-            id: l.id.clone(),
-            kind: l.kind,
-            center: l.center,
-            width: l.width,
-            from: l.from,
-            to,
-            speed_limit: l.speed_limit,
-            left_line: spans(&l.left_line, "left_line")?,
-            right_line: spans(&l.right_line, "right_line")?,
-        });
+/// The lanes of a road of `length`, sorted by centre (right to left); no
+/// two may overlap.
+fn build_lanes(specs: &[LaneSpec], length: f64) -> Result<Vec<Lane>, String> {
+    check(!specs.is_empty(), || "lanes".into(), || "needs at least one lane".into())?;
+    check(specs.len() <= MAX_LANES, || "lanes".into(), || format!("at most {MAX_LANES} lanes are supported"))?;
+    let mut lanes = Vec::with_capacity(specs.len());
+    for (i, l) in specs.iter().enumerate() {
+        lanes.push(build_lane(i, l, &specs[..i], length)?);
     }
+    check_lanes_disjoint(&lanes)?;
+    lanes.sort_by(|a, b| a.center.total_cmp(&b.center));
+    Ok(lanes)
+}
+
+/// Lane `i` of the file, `l`, listed after the lanes `earlier`.
+fn build_lane(i: usize, l: &LaneSpec, earlier: &[LaneSpec], length: f64) -> Result<Lane, String> {
+    let key = |field: &str| format!("lanes[{i}] ({:?}).{field}", l.id);
+    check(!l.id.is_empty(), || format!("lanes[{i}].id"), || "must not be empty".into())?;
+    check(earlier.iter().all(|o| o.id != l.id), || key("id"), || "is used by an earlier lane".into())?;
+    check(l.center.is_finite(), || key("center"), || "must be a number".into())?;
+    finite_positive(l.width, &key("width"))?;
+    let to = l.to.unwrap_or(length);
+    check(on_road(l.from, length), || key("from"), || format!("must lie on the road, 0..={length}, got {}", l.from))?;
+    check(on_road(to, length), || key("to"), || format!("must lie on the road, 0..={length}, got {to}"))?;
+    check(to > l.from, || key("to"), || format!("must be greater than from ({to} <= {})", l.from))?;
+    if let Some(v) = l.speed_limit {
+        finite_positive(v, &key("speed_limit"))?;
+    }
+    let spans = |specs: &[LineSpec], side: &str| -> Result<Vec<LineSpan>, String> {
+        specs
+            .iter()
+            .enumerate()
+            .map(|(j, sp)| {
+                let (a, b) = (sp.from.unwrap_or(l.from), sp.to.unwrap_or(to));
+                check(b > a, || key(&format!("{side}[{j}]")), || format!("to must be greater than from ({b} <= {a})"))?;
+                Ok(LineSpan { from: a, to: b, style: sp.style, colour: sp.colour })
+            })
+            .collect()
+    };
+    Ok(Lane {
+        id: l.id.clone(),
+        kind: l.kind,
+        center: l.center,
+        width: l.width,
+        from: l.from,
+        to,
+        speed_limit: l.speed_limit,
+        left_line: spans(&l.left_line, "left_line")?,
+        right_line: spans(&l.right_line, "right_line")?,
+    })
+}
+
+/// Refuses two lanes that share a stretch of road and overlap across it.
+fn check_lanes_disjoint(lanes: &[Lane]) -> Result<(), String> {
     for (i, a) in lanes.iter().enumerate() {
         for b in &lanes[i + 1..] {
             let overlap_s = a.from < b.to && b.from < a.to;
@@ -352,35 +402,42 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
             )?;
         }
     }
-    lanes.sort_by(|a, b| a.center.total_cmp(&b.center));
-    let lane_index = |id: &str, key: String| -> Result<usize, String> {
-        lanes.iter().position(|l| l.id == id).ok_or_else(|| {
-            format!(
-                "{key}: no lane {id:?}; lanes are {}",
-                lanes.iter().map(|l| l.id.as_str()).collect::<Vec<_>>().join(", ")
-            )
-        })
-    };
+    Ok(())
+}
 
+/// (from, to, limit) of each speed limit.
+fn build_speed_limits(specs: &[SpeedLimitSpec], length: f64) -> Result<Vec<(f64, f64, f64)>, String> {
     let mut speed_limits = Vec::new();
-    for (i, p) in file.speed_limits.iter().enumerate() {
+    for (i, p) in specs.iter().enumerate() {
         finite_positive(p.limit, &format!("speed_limits[{i}].limit"))?;
         check(
-            within(p.from) && within(p.to) && p.to > p.from,
+            on_road(p.from, length) && on_road(p.to, length) && p.to > p.from,
             || format!("speed_limits[{i}]"),
             || format!("from..to must be an interval on the road 0..={length}, got {}..{}", p.from, p.to),
         )?;
         speed_limits.push((p.from, p.to, p.limit));
     }
+    Ok(speed_limits)
+}
+
+fn build_signs(specs: &[SignSpec], length: f64) -> Result<Vec<Sign>, String> {
     let mut signs = Vec::new();
-    for (i, g) in file.signs.iter().enumerate() {
-        check(within(g.s), || format!("signs[{i}].s"), || format!("must lie on the road, 0..={length}, got {}", g.s))?;
+    for (i, g) in specs.iter().enumerate() {
+        check(
+            on_road(g.s, length),
+            || format!("signs[{i}].s"),
+            || format!("must lie on the road, 0..={length}, got {}", g.s),
+        )?;
         signs.push(Sign { s: g.s, class: g.class, name: g.name.clone() });
     }
+    Ok(signs)
+}
+
+fn build_signals(specs: &[SignalSpec], length: f64) -> Result<Vec<Signal>, String> {
     let mut signals = Vec::new();
-    for (i, g) in file.signals.iter().enumerate() {
+    for (i, g) in specs.iter().enumerate() {
         check(
-            within(g.s),
+            on_road(g.s, length),
             || format!("signals[{i}].s"),
             || format!("must lie on the road, 0..={length}, got {}", g.s),
         )?;
@@ -390,49 +447,75 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         check(g.offset.is_finite(), || format!("signals[{i}].offset"), || "must be a number".into())?;
         signals.push(Signal { s: g.s, green: g.green, yellow: g.yellow, red: g.red, offset: g.offset });
     }
+    Ok(signals)
+}
+
+fn build_zones(specs: &[ZoneSpec], length: f64) -> Result<Vec<Zone>, String> {
     let mut zones = Vec::new();
-    for (i, z) in file.zones.iter().enumerate() {
+    for (i, z) in specs.iter().enumerate() {
         check(
-            within(z.from) && within(z.to) && z.to > z.from,
+            on_road(z.from, length) && on_road(z.to, length) && z.to > z.from,
             || format!("zones[{i}]"),
             || format!("from..to must be an interval on the road 0..={length}, got {}..{}", z.from, z.to),
         )?;
         zones.push(Zone { kind: z.kind, from: z.from, to: z.to });
     }
-    check(!file.entries.is_empty(), || "entries".into(), || "needs at least one traffic entry".into())?;
-    let mut entries = Vec::new();
-    for (i, e) in file.entries.iter().enumerate() {
-        let lane = lane_index(&e.lane, format!("entries[{i}].lane"))?;
-        check(
-            lanes[lane].kind != LaneKind::Restricted,
-            || format!("entries[{i}].lane"),
-            || "traffic cannot enter on a restricted lane".into(),
-        )?;
-        check(
-            e.flow.is_finite() && e.flow >= 0.0 && e.flow <= 3600.0,
-            || format!("entries[{i}].flow"),
-            || format!("must be vehicles per hour in 0..=3600 for one lane, got {}", e.flow),
-        )?;
-        share(e.exit_share, &format!("entries[{i}].exit_share"))?;
-        let exit_lane = match &e.exit_lane {
-            Some(id) => {
-                let x = lane_index(id, format!("entries[{i}].exit_lane"))?;
-                check(
-                    lanes[x].kind == LaneKind::Exit,
-                    || format!("entries[{i}].exit_lane"),
-                    || format!("lane {id:?} is not of kind \"exit\""),
-                )?;
-                Some(x)
-            }
-            None => {
-                check(e.exit_share == 0.0, || format!("entries[{i}].exit_share"), || "needs an exit_lane".into())?;
-                None
-            }
-        };
-        entries.push(Entry { lane, rate: e.flow / 3600.0, exit_lane, exit_share: e.exit_share });
-    }
+    Ok(zones)
+}
 
-    let st = &file.styles;
+/// The index in `lanes` of the lane `id`, which the file names at `key`.
+fn lane_index(lanes: &[Lane], id: &str, key: String) -> Result<usize, String> {
+    lanes.iter().position(|l| l.id == id).ok_or_else(|| {
+        format!(
+            "{key}: no lane {id:?}; lanes are {}",
+            lanes.iter().map(|l| l.id.as_str()).collect::<Vec<_>>().join(", ")
+        )
+    })
+}
+
+/// The traffic entries, on the (sorted) `lanes`.
+fn build_entries(specs: &[EntrySpec], lanes: &[Lane]) -> Result<Vec<Entry>, String> {
+    check(!specs.is_empty(), || "entries".into(), || "needs at least one traffic entry".into())?;
+    let mut entries = Vec::new();
+    for (i, e) in specs.iter().enumerate() {
+        entries.push(build_entry(i, e, lanes)?);
+    }
+    Ok(entries)
+}
+
+/// Entry `i` of the file, `e`.
+fn build_entry(i: usize, e: &EntrySpec, lanes: &[Lane]) -> Result<Entry, String> {
+    let lane = lane_index(lanes, &e.lane, format!("entries[{i}].lane"))?;
+    check(
+        lanes[lane].kind != LaneKind::Restricted,
+        || format!("entries[{i}].lane"),
+        || "traffic cannot enter on a restricted lane".into(),
+    )?;
+    check(
+        e.flow.is_finite() && e.flow >= 0.0 && e.flow <= 3600.0,
+        || format!("entries[{i}].flow"),
+        || format!("must be vehicles per hour in 0..=3600 for one lane, got {}", e.flow),
+    )?;
+    share(e.exit_share, &format!("entries[{i}].exit_share"))?;
+    let exit_lane = match &e.exit_lane {
+        Some(id) => {
+            let x = lane_index(lanes, id, format!("entries[{i}].exit_lane"))?;
+            check(
+                lanes[x].kind == LaneKind::Exit,
+                || format!("entries[{i}].exit_lane"),
+                || format!("lane {id:?} is not of kind \"exit\""),
+            )?;
+            Some(x)
+        }
+        None => {
+            check(e.exit_share == 0.0, || format!("entries[{i}].exit_share"), || "needs an exit_lane".into())?;
+            None
+        }
+    };
+    Ok(Entry { lane, rate: e.flow / 3600.0, exit_lane, exit_share: e.exit_share })
+}
+
+fn check_styles(st: &StyleMix) -> Result<(), String> {
     for (field, v) in [("conservative", st.conservative), ("normal", st.normal), ("aggressive", st.aggressive)] {
         share(v, &format!("styles.{field}"))?;
     }
@@ -446,8 +529,10 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
         (0.0..=0.5).contains(&st.variation),
         || "styles.variation".into(),
         || format!("must be between 0 and 0.5, got {}", st.variation),
-    )?;
-    let b = &file.behaviours;
+    )
+}
+
+fn check_behaviours(b: &BehaviourRates) -> Result<(), String> {
     for (field, v) in [
         ("overtaking", b.overtaking),
         ("cutting_in", b.cutting_in),
@@ -461,13 +546,22 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
             || format!("rare behaviours are rates between 0 and 0.5, got {v}"),
         )?;
     }
+    Ok(())
+}
+
+/// The restricted lanes, where wrong-way vehicles enter; there must be one
+/// if any vehicle drives the wrong way.
+fn wrong_way_lanes(b: &BehaviourRates, lanes: &[Lane]) -> Result<Vec<usize>, String> {
     let wrong_way_lanes: Vec<usize> = (0..lanes.len()).filter(|&i| lanes[i].kind == LaneKind::Restricted).collect();
     check(
         b.wrong_way == 0.0 || !wrong_way_lanes.is_empty(),
         || "behaviours.wrong_way".into(),
         || "needs a lane of kind \"restricted\" (a shoulder) where wrong-way vehicles can enter".into(),
     )?;
-    let v = &file.vehicles;
+    Ok(wrong_way_lanes)
+}
+
+fn check_vehicle_sizes(v: &VehicleSizes) -> Result<(), String> {
     for (field, [lo, hi]) in [("length", v.length), ("width", v.width)] {
         check(
             lo.is_finite() && lo > 0.5 && hi >= lo && hi < 30.0,
@@ -475,20 +569,7 @@ fn build(file: ScenarioFile, source: &str) -> Result<Scenario, String> {
             || format!("must be [min, max] metres with 0.5 < min <= max < 30, got [{lo}, {hi}]"),
         )?;
     }
-
-    Ok(Scenario {
-        name: file.name,
-        description: file.description,
-        road: Road { reference, lanes, default_speed_limit: file.speed_limit, speed_limits, signs, signals, zones },
-        demand: Demand {
-            entries,
-            styles: file.styles,
-            behaviours: file.behaviours,
-            vehicles: file.vehicles,
-            wrong_way_lanes,
-        },
-        source: source.to_string(),
-    })
+    Ok(())
 }
 
 #[cfg(test)]

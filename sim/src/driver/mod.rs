@@ -7,6 +7,11 @@
 //! MOBIL (Kesting et al. 2007): change when
 //! `ã_c − a_c + p·(ã_n − a_n + ã_o − a_o) > Δa_th ± a_bias` and the new
 //! follower's braking `ã_n ≥ −b_safe`.
+//!
+//! This file holds the styles, parameters, IDM and labels; `decisions.rs`
+//! applies them to the scene of a [`crate::traffic::Simulation`] each step.
+
+pub(crate) mod decisions;
 
 use crate::rng::Rng;
 

@@ -89,7 +89,7 @@ fn start_service(name: &str, command: &mut Command, log: &Path) -> Result<(Child
     let log_file = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
     command.stdout(Stdio::piped()).stderr(log_file);
     let mut process = ChildProcess::spawn(name, command, Some(log))?;
-    let line = process.first_line(START_TIMEOUT)?;
+    let line = process.read_line(START_TIMEOUT)?;
     let address = line
         .trim()
         .strip_prefix("listening on ")

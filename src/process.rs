@@ -6,7 +6,7 @@
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdout, Command, ExitStatus};
+use std::process::{Child, ChildStdin, ChildStdout, Command, ExitStatus};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -41,6 +41,8 @@ pub struct ChildProcess {
     child: Child,
     /// Where its stderr goes, for reports of its death.
     log: Option<PathBuf>,
+    /// Its stdout, once read from (when piped).
+    stdout: Option<BufReader<ChildStdout>>,
     /// Its status, once reaped.
     exited: Option<ExitStatus>,
 }
@@ -71,8 +73,9 @@ impl ChildProcess {
                 Ok(())
             })
         };
-        let child = command.spawn().with_context(|| format!("starting {name}"))?;
-        Ok(Self { name, child, log: log.map(Path::to_path_buf), exited: None })
+        let mut child = command.spawn().with_context(|| format!("starting {name}"))?;
+        let stdout = child.stdout.take().map(BufReader::new);
+        Ok(Self { name, child, log: log.map(Path::to_path_buf), stdout, exited: None })
     }
 
     pub fn name(&self) -> &str {
@@ -83,8 +86,8 @@ impl ChildProcess {
         self.child.id()
     }
 
-    pub fn take_stdout(&mut self) -> Option<ChildStdout> {
-        self.child.stdout.take()
+    pub fn take_stdin(&mut self) -> Option<ChildStdin> {
+        self.child.stdin.take()
     }
 
     /// Its exit status if it has exited (reaping it), without waiting.
@@ -126,22 +129,26 @@ impl ChildProcess {
         self.wait_or_kill(grace)
     }
 
-    /// Reads its first line of stdout, waiting at most `timeout` (a child that
-    /// prints nothing cannot hang the caller); on failure the error says how
-    /// the child ended.
-    pub fn first_line(&mut self, timeout: Duration) -> Result<String> {
-        let stdout = self.take_stdout().with_context(|| format!("{}: stdout is not piped", self.name))?;
+    /// Reads the next line of its stdout, waiting at most `timeout` (a
+    /// child that prints nothing cannot hang the caller); when it closed its
+    /// stdout instead, the error says how the child ended.
+    pub fn read_line(&mut self, timeout: Duration) -> Result<String> {
+        let mut stdout = self.stdout.take().with_context(|| format!("{}: stdout is not piped", self.name))?;
         let (tx, rx) = std::sync::mpsc::channel();
         std::thread::spawn(move || {
             let mut line = String::new();
-            let _ = tx.send(BufReader::new(stdout).read_line(&mut line).map(|_| line));
+            let read = stdout.read_line(&mut line).map(|_| line);
+            let _ = tx.send((read, stdout));
         });
         match rx.recv_timeout(timeout) {
-            Ok(Ok(line)) if !line.is_empty() => Ok(line),
+            Ok((Ok(line), stdout)) if !line.is_empty() => {
+                self.stdout = Some(stdout);
+                Ok(line)
+            }
             Ok(_) => {
                 // It closed its stdout: give it a moment to exit, then report.
                 let status = self.wait_or_kill(Duration::from_secs(2)).0;
-                bail!("{} did not start: {}", self.name, self.death(status))
+                bail!("{} ended before printing: {}", self.name, self.death(status))
             }
             Err(_) => bail!("{} printed nothing within {} s{}", self.name, timeout.as_secs(), self.log_note()),
         }
@@ -224,12 +231,14 @@ mod tests {
     }
 
     #[test]
-    fn first_line_of_a_child_that_dies_says_how() {
+    fn lines_are_read_in_turn_and_a_child_that_dies_says_how() {
         let mut command = Command::new("sh");
-        command.args(["-c", "exit 7"]).stdout(Stdio::piped());
+        command.args(["-c", "echo one; echo two; exit 7"]).stdout(Stdio::piped());
         let mut child = ChildProcess::spawn("quitter", &mut command, None).unwrap();
-        let error = child.first_line(Duration::from_secs(10)).unwrap_err().to_string();
-        assert_eq!(error, "quitter did not start: exited with code 7");
+        assert_eq!(child.read_line(Duration::from_secs(10)).unwrap(), "one\n");
+        assert_eq!(child.read_line(Duration::from_secs(10)).unwrap(), "two\n");
+        let error = child.read_line(Duration::from_secs(10)).unwrap_err().to_string();
+        assert_eq!(error, "quitter ended before printing: exited with code 7");
     }
 
     #[test]

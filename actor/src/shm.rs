@@ -3,6 +3,7 @@
 use crate::{SampleSink, Sent, SinkError};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 use cusgail_proto::shm::{self, ShmError};
+use cusgail_proto::shm_service::IngestServices;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
@@ -57,35 +58,9 @@ impl ShmSink {
         deadline: Duration,
         give_up: impl Fn() -> bool + Send + 'static,
     ) -> Result<Self, SinkError> {
-        let name = ServiceName::new(service).map_err(|e| failed("invalid service name", service, format!("{e:?}")))?;
-        let node = NodeBuilder::new()
-            // The actor handles its own signals.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| failed("cannot create an iceoryx2 node", service, e))?;
-        // The same settings as replay's subscriber (replay/src/shm.rs): the
-        // first to open creates the service, and iceoryx2 refuses the other
-        // if they differ.
-        let pubsub = node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .payload_alignment(Alignment::new(shm::ALIGNMENT).expect("a power of two"))
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(shm::SUBSCRIBER_BUFFER)
-            .max_publishers(shm::MAX_PUBLISHERS)
-            .max_subscribers(shm::MAX_SUBSCRIBERS)
-            .max_nodes(shm::MAX_NODES)
-            .open_or_create()
-            .map_err(|e| failed("cannot open the publish-subscribe service", service, e))?;
-        let events = node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(shm::MAX_PUBLISHERS)
-            .max_listeners(shm::MAX_SUBSCRIBERS)
-            .max_nodes(shm::MAX_NODES)
-            .open_or_create()
-            .map_err(|e| failed("cannot open the event service", service, e))?;
-        let publisher = pubsub
+        let IngestServices { messages, events, node } =
+            cusgail_proto::shm_service::open(service).map_err(SinkError::Shm)?;
+        let publisher = messages
             .publisher_builder()
             .initial_max_slice_len(INITIAL_MESSAGE_BYTES)
             // Chunks vary in size; the default (static) strategy would refuse

@@ -35,6 +35,8 @@ pub mod tensorboard {
 
 pub mod auth;
 pub mod shm;
+#[cfg(feature = "iceoryx2")]
+pub mod shm_service;
 pub mod signal;
 
 pub use prost;

@@ -27,6 +27,7 @@ use crate::state::Table;
 use anyhow::{Context, Result, anyhow};
 use cusgail_proto::cusgail::v1::TrajectoryChunk;
 use cusgail_proto::shm::{self, Message};
+use cusgail_proto::shm_service::IngestServices;
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
@@ -103,31 +104,8 @@ impl Ports {
     /// Opens both services with the settings of [`cusgail_proto::shm`],
     /// which every publisher uses too (iceoryx2 refuses a mismatch).
     fn open(name: &ServiceName) -> Result<Self> {
-        let node = NodeBuilder::new()
-            // Replay handles its own signals (ctrl-c stops the server).
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow!("cannot create the iceoryx2 node: {e}"))?;
-        let alignment = Alignment::new(shm::ALIGNMENT).expect("a power of two");
-        let pubsub = node
-            .service_builder(name)
-            .publish_subscribe::<[u8]>()
-            .payload_alignment(alignment)
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(shm::SUBSCRIBER_BUFFER)
-            .max_publishers(shm::MAX_PUBLISHERS)
-            .max_subscribers(shm::MAX_SUBSCRIBERS)
-            .max_nodes(shm::MAX_NODES)
-            .open_or_create()
-            .map_err(|e| anyhow!("cannot open the publish-subscribe service {name}: {e}"))?;
-        let events = node
-            .service_builder(name)
-            .event()
-            .max_notifiers(shm::MAX_PUBLISHERS)
-            .max_listeners(shm::MAX_SUBSCRIBERS)
-            .max_nodes(shm::MAX_NODES)
-            .open_or_create()
-            .map_err(|e| anyhow!("cannot open the event service {name}: {e}"))?;
+        let IngestServices { messages: pubsub, events, node } =
+            cusgail_proto::shm_service::open(name.as_str()).map_err(anyhow::Error::msg)?;
         let subscriber = pubsub
             .subscriber_builder()
             .buffer_size(shm::SUBSCRIBER_BUFFER)

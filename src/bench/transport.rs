@@ -31,9 +31,11 @@
 //! returns once replay stored it) and how long the consumer took after the
 //! last producer was done; a long tail means the way out is the limit.
 
-use anyhow::{Context, Result, anyhow, bail, ensure};
+use crate::process::{ChildProcess, random_token};
+use anyhow::{Context, Result, anyhow, ensure};
 use clap::{Args, ValueEnum};
 use cusgail_actor::{GrpcSink, SampleSink, ShmSink};
+use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{
     InfoRequest, InfoResponse, SampleBatch, SampleRequest, StreamHeader, TrajectoryChunk, replay_client::ReplayClient,
 };
@@ -43,10 +45,9 @@ use cusgail_sim::traffic::{DT, Simulation};
 use prost::Message as _;
 use prost::bytes::Buf as _;
 use serde::{Deserialize, Serialize};
-use std::hash::{BuildHasher, RandomState};
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::PathBuf;
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::process::{ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::codegen::http::uri::PathAndQuery;
@@ -330,53 +331,10 @@ fn check_info(info: &InfoResponse, total: u64) -> Result<()> {
     Ok(())
 }
 
-/// A child process that is stopped (SIGINT, then SIGKILL after a while) and
-/// reaped when dropped, on every path.
-struct Process {
-    child: Child,
-    what: String,
-}
-
-impl Process {
-    fn spawn(command: &mut Command, what: String) -> Result<Self> {
-        let child = command.spawn().with_context(|| format!("cannot start {what}"))?;
-        Ok(Self { child, what })
-    }
-
-    /// Stops the process as ctrl-c would and waits for it to exit.
-    fn interrupt(&mut self) -> Result<std::process::ExitStatus> {
-        if let Some(status) = self.child.try_wait()? {
-            return Ok(status);
-        }
-        let pid = libc::pid_t::try_from(self.child.id()).context("process id out of range")?;
-        // SAFETY: kill(2) with a valid signal on our own child, which is not
-        // reaped yet (try_wait above), so the id still names it.
-        unsafe { libc::kill(pid, libc::SIGINT) };
-        let deadline = Instant::now() + START_TIMEOUT;
-        while Instant::now() < deadline {
-            if let Some(status) = self.child.try_wait()? {
-                return Ok(status);
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        self.child.kill()?;
-        self.child.wait()?;
-        bail!("{} did not stop within {} s of SIGINT and was killed", self.what, START_TIMEOUT.as_secs())
-    }
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        if let Err(error) = self.interrupt() {
-            eprintln!("warning: {error:#}");
-        }
-    }
-}
-
 /// A `cusgail-replay` serving on loopback, with shared-memory ingest and a
 /// token of its own.
 struct ReplayProcess {
-    process: Process,
+    process: ChildProcess,
     address: String,
     service: String,
     token: String,
@@ -389,7 +347,7 @@ impl ReplayProcess {
     /// whole table as slack, which never binds while the consumer keeps up,
     /// and keeps replay's memory bounded however long the run.
     fn start(binary: &std::path::Path, samples: u64) -> Result<Self> {
-        let token = random_token();
+        let token = random_token()?;
         let service = format!("cusgail/bench/transport/{}-{token}", std::process::id());
         let dir = tempfile::tempdir().context("cannot create a temporary directory for replay's configuration")?;
         let config = dir.path().join("replay.toml");
@@ -409,9 +367,8 @@ impl ReplayProcess {
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(Stdio::piped());
-        let mut process = Process::spawn(&mut command, format!("{}", binary.display()))?;
-        let stdout = BufReader::new(process.child.stdout.take().expect("piped stdout"));
-        let line = read_line_within(stdout, START_TIMEOUT).context("waiting for replay's `listening on` line")?.0;
+        let mut process = ChildProcess::spawn("replay", &mut command, None)?;
+        let line = process.read_line(START_TIMEOUT).context("waiting for replay's `listening on` line")?;
         let address = line
             .trim()
             .strip_prefix("listening on ")
@@ -421,36 +378,17 @@ impl ReplayProcess {
     }
 
     fn stop(mut self) -> Result<()> {
-        let status = self.process.interrupt()?;
+        let (status, killed) = self.process.stop(libc::SIGTERM, START_TIMEOUT);
+        ensure!(!killed, "replay did not stop within {} s of SIGTERM and was killed", START_TIMEOUT.as_secs());
         ensure!(status.success(), "replay exited with {status}");
         Ok(())
     }
 }
 
-/// Reads one line of a child's output on a thread of its own, so that a
-/// child that prints nothing cannot hang the bench; returns it with the reader.
-fn read_line_within(mut reader: BufReader<ChildStdout>, timeout: Duration) -> Result<(String, BufReader<ChildStdout>)> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let mut line = String::new();
-        let read = reader.read_line(&mut line).map(|_| (line, reader));
-        let _ = tx.send(read);
-    });
-    match rx.recv_timeout(timeout) {
-        Ok(read) => {
-            let (line, reader) = read.context("reading the child's output")?;
-            ensure!(!line.is_empty(), "the process ended before printing it");
-            Ok((line, reader))
-        }
-        Err(_) => bail!("nothing within {} s", timeout.as_secs()),
-    }
-}
-
 /// A producer process, started and waiting for its start signal.
 struct Producer {
-    process: Process,
+    process: ChildProcess,
     stdin: Option<ChildStdin>,
-    stdout: Option<BufReader<ChildStdout>>,
 }
 
 impl Producer {
@@ -476,19 +414,16 @@ impl Producer {
             .env("RUST_LOG", "warn")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped());
-        let mut process = Process::spawn(&mut command, format!("producer {actor_id}"))?;
-        let stdin = process.child.stdin.take();
-        let stdout = process.child.stdout.take().map(BufReader::new);
-        Ok(Self { process, stdin, stdout })
+        let mut process = ChildProcess::spawn(format!("producer {actor_id}"), &mut command, None)?;
+        let stdin = process.take_stdin();
+        Ok(Self { process, stdin })
     }
 
     /// Waits until the producer has opened its stream.
     fn ready(&mut self) -> Result<()> {
-        let stdout = self.stdout.take().expect("ready is called once");
-        let (line, reader) = read_line_within(stdout, START_TIMEOUT)
-            .with_context(|| format!("waiting for {} to be ready", self.process.what))?;
-        ensure!(line.trim() == "ready", "{} printed {line:?} instead of `ready`", self.process.what);
-        self.stdout = Some(reader);
+        let name = self.process.name().to_string();
+        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("waiting for {name} to be ready"))?;
+        ensure!(line.trim() == "ready", "{name} printed {line:?} instead of `ready`");
         Ok(())
     }
 
@@ -497,27 +432,22 @@ impl Producer {
         let stdin = self.stdin.as_mut().expect("piped stdin");
         writeln!(stdin, "go")
             .and_then(|()| stdin.flush())
-            .with_context(|| format!("cannot start {}", self.process.what))
+            .with_context(|| format!("cannot start {}", self.process.name()))
     }
 
     /// The producer's exit status, if it has exited.
-    fn exited(&mut self) -> Result<Option<std::process::ExitStatus>> {
-        self.process.child.try_wait().with_context(|| format!("waiting for {}", self.process.what))
+    fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        self.process.try_exited()
     }
 
     /// Reads the producer's report, then lets it exit (closes its input)
     /// and waits for it.
     fn finish(mut self) -> Result<ProducerReport> {
-        let what = self.process.what.clone();
-        let mut line = String::new();
-        self.stdout
-            .take()
-            .expect("ready was called")
-            .read_line(&mut line)
-            .with_context(|| format!("reading {what}'s report"))?;
+        let what = self.process.name().to_string();
+        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("reading {what}'s report"))?;
         drop(self.stdin.take());
-        let status = self.process.child.wait()?;
-        ensure!(status.success(), "{what} exited with {status}");
+        let (status, killed) = self.process.wait_or_kill(START_TIMEOUT);
+        ensure!(!killed && status.success(), "{what} exited with {status}");
         serde_json::from_str(&line).with_context(|| format!("{what} printed {line:?} instead of its report"))
     }
 }
@@ -527,12 +457,9 @@ impl Producer {
 async fn first_exit(producers: &mut [Producer]) -> anyhow::Error {
     loop {
         for producer in producers.iter_mut() {
-            match producer.exited() {
-                Ok(None) => {}
-                Ok(Some(status)) => {
-                    return anyhow!("{} exited ({status}) before the consumer had every sample", producer.process.what);
-                }
-                Err(error) => return error,
+            if let Some(status) = producer.exited() {
+                let name = producer.process.name();
+                return anyhow!("{name} exited ({status}) before the consumer had every sample");
             }
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
@@ -632,17 +559,6 @@ fn payload_bytes(c: &TrajectoryChunk) -> u64 {
 
 type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
-/// Adds `authorization: Bearer <token>` to every request.
-#[derive(Clone)]
-struct Bearer(tonic::metadata::MetadataValue<tonic::metadata::Ascii>);
-
-impl tonic::service::Interceptor for Bearer {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        request.metadata_mut().insert("authorization", self.0.clone());
-        Ok(request)
-    }
-}
-
 /// A connection of its own to replay, with flow-control windows large
 /// enough for several batches in flight.
 async fn connect(replay: &ReplayProcess) -> Result<InterceptedService<Channel, Bearer>> {
@@ -654,7 +570,7 @@ async fn connect(replay: &ReplayProcess) -> Result<InterceptedService<Channel, B
         .connect()
         .await
         .with_context(|| format!("cannot connect to replay at {address}"))?;
-    let bearer = Bearer(format!("Bearer {}", replay.token).parse().context("the token is not valid in a gRPC header")?);
+    let bearer = Bearer::new(&replay.token).map_err(anyhow::Error::msg)?;
     Ok(InterceptedService::new(channel, bearer))
 }
 
@@ -786,12 +702,6 @@ async fn drain(streams: Vec<tonic::Streaming<SampleBatch>>) -> Result<(u64, Inst
         last = last.max(at);
     }
     Ok((samples, last))
-}
-
-/// A token for one run: 128 bits from the standard library's randomly keyed hasher.
-fn random_token() -> String {
-    let (a, b) = (RandomState::new().hash_one(0u8), RandomState::new().hash_one(1u8));
-    format!("{a:016x}{b:016x}")
 }
 
 /// The UTC date of a Unix time, YYYY-MM-DD (Hinnant's civil-from-days).

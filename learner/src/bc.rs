@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
+use crate::epoch::run_epoch;
 use crate::losses::bc_negative_log_likelihood;
 use crate::nets::{GaussianPolicy, PolicyInput};
 use crate::optim::AdamConfig;
@@ -64,18 +65,21 @@ pub fn bc_epoch<M: Send>(
     config: &BcConfig,
     shuffler: &mut Shuffler,
 ) -> BcStats {
-    let mut stats = BcStats::default();
-    for minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
-        let report = model.step(&minibatch, |model, shard| {
+    let minibatches = batch.shuffled_minibatches(config.minibatch, shuffler);
+    let means = run_epoch(
+        model,
+        minibatches,
+        |_| {},
+        |model, shard| {
             let distribution = policy_of(model).forward(&input(shard));
             (bc_negative_log_likelihood(&distribution, &shard.action), ())
-        });
-        stats.negative_log_likelihood += report.loss;
-        stats.minibatches += 1;
+        },
+    );
+    BcStats {
+        negative_log_likelihood: means.loss,
+        action_rmse: action_rmse(policy_of(model.model()), batch),
+        minibatches: means.minibatches,
     }
-    stats.negative_log_likelihood /= stats.minibatches.max(1) as f64;
-    stats.action_rmse = action_rmse(policy_of(model.model()), batch);
-    stats
 }
 
 /// √E[(μ(s) − a_E)²] over all samples and action components.

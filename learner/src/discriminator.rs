@@ -7,7 +7,8 @@
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::losses::{DiscriminatorDiagnostics, dc_discriminator_loss, dc_reward, gail_discriminator_loss, gail_reward};
+use crate::epoch::run_epoch;
+use crate::losses::{dc_discriminator_loss, dc_reward, dc_unknown_style_reward, gail_discriminator_loss, gail_reward};
 use crate::nets::{DC_CLASSES, Discriminator};
 use crate::optim::AdamConfig;
 use crate::parallel::Replicated;
@@ -115,10 +116,12 @@ pub fn discriminator_epoch(
     config: &DiscriminatorConfig,
     shuffler: &mut Shuffler,
 ) -> DiscriminatorStats {
-    let mut stats = DiscriminatorStats::default();
-    for minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
-        let len = minibatch.expert_observation.size()[0];
-        let report = discriminator.step(&minibatch, |d, shard| {
+    let minibatches = batch.shuffled_minibatches(config.minibatch, shuffler);
+    let means = run_epoch(
+        discriminator,
+        minibatches,
+        |_| {},
+        |d, shard| {
             let expert = d.forward(&shard.expert_observation, &shard.expert_action);
             let generated = d.forward(&shard.generated_observation, &shard.generated_action);
             if d.classes == 1 {
@@ -126,36 +129,20 @@ pub fn discriminator_epoch(
             } else {
                 dc_discriminator_loss(&expert, &shard.expert_style, &generated, config.balance_penalty)
             }
-        });
-        for (share, d) in &report.shards {
-            accumulate(&mut stats, *share, d);
-        }
-        stats.loss += report.loss;
-        stats.grad_norm += report.grad_norm;
-        stats.minibatches += 1;
-        stats.pairs += len as usize;
+        },
+    );
+    let d = &means.diagnostics;
+    DiscriminatorStats {
+        loss: means.loss,
+        cross_entropy: d.cross_entropy,
+        penalty: d.penalty,
+        d_expert: d.d_expert,
+        d_generated: d.d_generated,
+        accuracy: d.accuracy,
+        grad_norm: means.grad_norm,
+        minibatches: means.minibatches,
+        pairs: means.rows,
     }
-    let m = stats.minibatches.max(1) as f64;
-    for value in [
-        &mut stats.loss,
-        &mut stats.cross_entropy,
-        &mut stats.penalty,
-        &mut stats.d_expert,
-        &mut stats.d_generated,
-        &mut stats.accuracy,
-        &mut stats.grad_norm,
-    ] {
-        *value /= m;
-    }
-    stats
-}
-
-fn accumulate(stats: &mut DiscriminatorStats, share: f64, d: &DiscriminatorDiagnostics) {
-    stats.cross_entropy += share * d.cross_entropy;
-    stats.penalty += share * d.penalty;
-    stats.d_expert += share * d.d_expert;
-    stats.d_generated += share * d.d_generated;
-    stats.accuracy += share * d.accuracy;
 }
 
 /// The generator's reward for generated pairs: −log(1 − D) for GAIL; for DC
@@ -178,8 +165,6 @@ pub fn generator_reward(
         let known = style.gt(0);
         let class_aware =
             dc_reward(&logits, &style.clamp_min(1), centre_distance, config.centre_scale, config.centre_min_weight);
-        let p_fake = logits.softmax(-1, tch::Kind::Float).select(1, 0);
-        let unknown = -(p_fake.clamp_min(1e-8)).log();
-        class_aware.where_self(&known, &unknown)
+        class_aware.where_self(&known, &dc_unknown_style_reward(&logits))
     })
 }

@@ -5,7 +5,8 @@
 //!   the history frames, the value network, the discriminators (binary and
 //!   DC), InfoGAIL's posterior.
 //! - [`losses`]: every loss and reward, one function each, with its equation.
-//! - [`ppo`], [`discriminator`], [`bc`]: one epoch of each update.
+//! - [`ppo`], [`discriminator`], [`bc`]: one epoch of each update, on the
+//!   shared skeleton of [`epoch`].
 //! - [`parallel`]: data parallelism over devices; [`optim`]: Adam with
 //!   clipping; [`normalizer`]: running observation statistics.
 //! - [`trainer`]: the learner's whole state, its weights export
@@ -25,6 +26,7 @@ pub mod bc;
 pub mod bench;
 pub mod checkpoint;
 pub mod discriminator;
+pub mod epoch;
 pub mod experiment;
 pub mod export;
 pub mod handle;

@@ -167,6 +167,16 @@ pub struct DiscriminatorDiagnostics {
     pub accuracy: f64,
 }
 
+impl crate::epoch::Diagnostics for DiscriminatorDiagnostics {
+    fn add_weighted(&mut self, weight: f64, other: &Self) {
+        self.cross_entropy += weight * other.cross_entropy;
+        self.penalty += weight * other.penalty;
+        self.d_expert += weight * other.d_expert;
+        self.d_generated += weight * other.d_generated;
+        self.accuracy += weight * other.accuracy;
+    }
+}
+
 impl DiscriminatorDiagnostics {
     fn of(cross_entropy: &Tensor, penalty: &Tensor, d_expert: &Tensor, d_generated: &Tensor) -> Self {
         tch::no_grad(|| {
@@ -235,6 +245,13 @@ pub fn dc_reward(
     let weight =
         min_weight + (1.0 - min_weight) * (centre_distance.square() / (-2.0 * centre_scale * centre_scale)).exp();
     weight * (log_p_style - log_p_fake).softplus()
+}
+
+/// DC's reward for a pair whose style is unknown (style 0): GAIL's
+/// −log(1 − D) with D = 1 − p_fake, the probability of any expert class,
+/// i.e. r = −log p_fake(s, a). `logits` [B, 4].
+pub fn dc_unknown_style_reward(logits: &Tensor) -> Tensor {
+    -(logits.softmax(-1, Kind::Float).select(1, 0).clamp_min(1e-8)).log()
 }
 
 /// InfoGAIL's variational mutual-information term (Li et al. 2017, eq. 4):

@@ -10,6 +10,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
+use crate::epoch::{Diagnostics, run_epoch};
 use crate::losses::{SurrogateDiagnostics, entropy_bonus, ppo_clipped_surrogate, value_loss};
 use crate::nets::{ActorCritic, PolicyInput};
 use crate::optim::AdamConfig;
@@ -100,11 +101,23 @@ pub struct PpoStats {
     pub samples: usize,
 }
 
+/// What one shard of a step reports.
+#[derive(Default)]
 struct ShardStats {
     policy_loss: f64,
     value_loss: f64,
     entropy: f64,
     surrogate: SurrogateDiagnostics,
+}
+
+impl Diagnostics for ShardStats {
+    fn add_weighted(&mut self, weight: f64, other: &Self) {
+        self.policy_loss += weight * other.policy_loss;
+        self.value_loss += weight * other.value_loss;
+        self.entropy += weight * other.entropy;
+        self.surrogate.approx_kl += weight * other.surrogate.approx_kl;
+        self.surrogate.clip_fraction += weight * other.surrogate.clip_fraction;
+    }
 }
 
 /// One epoch: every sample of `batch` once, in shuffled minibatches.
@@ -114,61 +127,49 @@ pub fn ppo_epoch(
     config: &PpoConfig,
     shuffler: &mut Shuffler,
 ) -> PpoStats {
-    let mut stats = PpoStats::default();
-    for mut minibatch in batch.shuffled_minibatches(config.minibatch, shuffler) {
-        let len = minibatch.observation.size()[0];
-        if config.normalize_advantages && len > 1 {
+    let normalize = |minibatch: &mut RolloutBatch| {
+        if config.normalize_advantages && minibatch.advantage.size()[0] > 1 {
             let a = &minibatch.advantage;
             minibatch.advantage = (a - a.mean(Kind::Float)) / (a.std(true) + 1e-8);
         }
-        let report = actor_critic.step(&minibatch, |model, shard| {
-            let input = PolicyInput {
-                observation: &shard.observation,
-                style: &shard.style,
-                latent: &shard.latent,
-                command: &shard.command,
-            };
-            let distribution = model.policy.forward(&input);
-            let (policy_loss, surrogate) = ppo_clipped_surrogate(
-                &distribution.log_prob(&shard.action),
-                &shard.old_log_prob,
-                &shard.advantage,
-                config.clip,
-            );
-            let value_loss = value_loss(&model.value.forward(&input), &shard.returns);
-            let entropy = entropy_bonus(&distribution);
-            let loss = &policy_loss + config.value_coefficient * &value_loss - config.entropy_coefficient * &entropy;
-            let stats = ShardStats {
-                policy_loss: policy_loss.double_value(&[]),
-                value_loss: value_loss.double_value(&[]),
-                entropy: entropy.double_value(&[]),
-                surrogate,
-            };
-            (loss, stats)
-        });
-        for (share, s) in &report.shards {
-            stats.policy_loss += share * s.policy_loss;
-            stats.value_loss += share * s.value_loss;
-            stats.entropy += share * s.entropy;
-            stats.approx_kl += share * s.surrogate.approx_kl;
-            stats.clip_fraction += share * s.surrogate.clip_fraction;
-        }
-        stats.grad_norm += report.grad_norm;
-        stats.minibatches += 1;
-        stats.samples += len as usize;
+    };
+    let minibatches = batch.shuffled_minibatches(config.minibatch, shuffler);
+    let means = run_epoch(actor_critic, minibatches, normalize, |model, shard| {
+        let input = PolicyInput {
+            observation: &shard.observation,
+            style: &shard.style,
+            latent: &shard.latent,
+            command: &shard.command,
+        };
+        let distribution = model.policy.forward(&input);
+        let (policy_loss, surrogate) = ppo_clipped_surrogate(
+            &distribution.log_prob(&shard.action),
+            &shard.old_log_prob,
+            &shard.advantage,
+            config.clip,
+        );
+        let value_loss = value_loss(&model.value.forward(&input), &shard.returns);
+        let entropy = entropy_bonus(&distribution);
+        let loss = &policy_loss + config.value_coefficient * &value_loss - config.entropy_coefficient * &entropy;
+        let stats = ShardStats {
+            policy_loss: policy_loss.double_value(&[]),
+            value_loss: value_loss.double_value(&[]),
+            entropy: entropy.double_value(&[]),
+            surrogate,
+        };
+        (loss, stats)
+    });
+    let shards = &means.diagnostics;
+    PpoStats {
+        policy_loss: shards.policy_loss,
+        value_loss: shards.value_loss,
+        entropy: shards.entropy,
+        approx_kl: shards.surrogate.approx_kl,
+        clip_fraction: shards.surrogate.clip_fraction,
+        grad_norm: means.grad_norm,
+        minibatches: means.minibatches,
+        samples: means.rows,
     }
-    let m = stats.minibatches.max(1) as f64;
-    for value in [
-        &mut stats.policy_loss,
-        &mut stats.value_loss,
-        &mut stats.entropy,
-        &mut stats.approx_kl,
-        &mut stats.clip_fraction,
-        &mut stats.grad_norm,
-    ] {
-        *value /= m;
-    }
-    stats
 }
 
 /// GAE over a batch of rollout samples as replay serves them: rows of many

@@ -563,16 +563,17 @@ impl ProgressLine {
     fn show(&mut self, update: &MetricsUpdate) -> String {
         let get = |tag: &str| update.scalars.iter().find(|s| s.tag == tag).map(|s| s.value);
         let mut message = format!("iteration {}", update.iteration);
-        for (tag, label) in [
-            ("perf/env_steps_per_s", "env steps/s"),
-            ("curriculum/controlled_agents", "agents/sim"),
-            ("discriminator/accuracy", "D accuracy"),
-            ("rollout/reward_mean", "reward"),
-            ("rollout/terminal_per_agent_episode", "crashes/episode"),
-            ("bc/action_rmse", "BC action RMSE"),
+        // (tag, label, decimals): counts and rates as integers.
+        for (tag, label, decimals) in [
+            ("perf/env_steps_per_s", "env steps/s", 0),
+            ("curriculum/controlled_agents", "agents/sim", 0),
+            ("discriminator/accuracy", "D accuracy", 3),
+            ("rollout/reward_mean", "reward", 3),
+            ("rollout/terminal_per_agent_episode", "crashes/episode", 3),
+            ("bc/action_rmse", "BC action RMSE", 3),
         ] {
             if let Some(v) = get(tag) {
-                message.push_str(&format!(" · {label} {v:.3}"));
+                message.push_str(&format!(" · {label} {v:.decimals$}"));
             }
         }
         self.validation_loss = get("validation/loss").or(self.validation_loss);
@@ -665,6 +666,33 @@ mod tests {
         assert_eq!(changed["devices"].as_str(), Some("cuda:0"));
         assert_eq!(changed["evaluation"]["seed"].as_integer(), Some(1), "the evaluated episodes stay");
         assert!(local_experiment(config, test, validation, None, Some(u64::MAX)).is_err());
+    }
+
+    #[test]
+    fn the_progress_line_shows_counts_as_integers_and_keeps_the_validation_loss() {
+        let update = |iteration, scalars: &[(&str, f64)]| MetricsUpdate {
+            iteration,
+            scalars: scalars
+                .iter()
+                .map(|&(tag, value)| cusgail_proto::cusgail::v1::Scalar { tag: tag.into(), value })
+                .collect(),
+            ..Default::default()
+        };
+        let mut line = ProgressLine::default();
+        let first = update(
+            7,
+            &[
+                ("perf/env_steps_per_s", 7130.285),
+                ("curriculum/controlled_agents", 5.0),
+                ("discriminator/accuracy", 0.81234),
+                ("validation/loss", 1.5),
+            ],
+        );
+        assert_eq!(
+            line.show(&first),
+            "iteration 7 · env steps/s 7130 · agents/sim 5 · D accuracy 0.812 · validation loss 1.500"
+        );
+        assert_eq!(line.show(&update(8, &[])), "iteration 8 · validation loss 1.500");
     }
 
     /// Expert drivers that crash into each other would teach crashing and

@@ -18,32 +18,11 @@ use std::time::{Duration, Instant};
 
 /// A small PS-GAIL that checkpoints every few iterations and evaluates one
 /// episode with one agent.
-const EXPERIMENT: &str = r#"
-name = "lifecycle"
-algorithm = "ps-gail"
-iterations = 0
-bc_warm_start_iterations = 2
-checkpoint_every_iterations = 5
-[curriculum]
-agents = [1, 2]
-iterations_per_stage = 2
-[rollout]
-batch = 256
-[evaluation]
-agent_counts = [1]
-episodes = 1
-[network]
-hidden = [32]
-value_hidden = [32]
-discriminator_hidden = [32]
-[ppo]
-epochs = 1
-minibatch = 128
-[discriminator]
-minibatch = 128
-[bc]
-minibatch = 128
-"#;
+fn experiment_toml() -> String {
+    let keys = "name = \"lifecycle\"\nalgorithm = \"ps-gail\"\niterations = 0\nbc_warm_start_iterations = 2\n";
+    let evaluation = "[evaluation]\nagent_counts = [1]\nepisodes = 1\n";
+    format!("{keys}checkpoint_every_iterations = 5\n{}{evaluation}", common::SMALL_PS_GAIL_TABLES)
+}
 
 /// One run at a time: local mode uses every core it gets.
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -60,7 +39,7 @@ fn inputs() -> &'static Inputs {
     INPUTS.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let experiment = dir.path().join("lifecycle.toml");
-        std::fs::write(&experiment, EXPERIMENT).unwrap();
+        std::fs::write(&experiment, experiment_toml()).unwrap();
         let data = ["merge", "offramp", "arterial"].map(|scenario| {
             let out = dir.path().join(format!("{scenario}.mcap"));
             let status = Command::new(common::binary("cusgail"))

@@ -42,31 +42,11 @@ fn generate(dir: &Path, name: &str, scenario: &str, minutes: &str) -> std::path:
 const REPLAY_CONFIG: &str = "[expert]\nhistory_frames = 2\n\
     [rollout]\nmax_policy_lag = 2\nsamples_per_insert = 1.0\nmin_size = 256\nerror_buffer = 256.0\n";
 
-/// A small, quick PS-GAIL: tiny networks, small batches, a curriculum of
-/// 1 then 2 agents, trained until stopped.
-const EXPERIMENT: &str = r#"
-name = "e2e"
-algorithm = "ps-gail"
-iterations = 0
-bc_warm_start_iterations = 3
-checkpoint_every_iterations = 2
-[curriculum]
-agents = [1, 2]
-iterations_per_stage = 2
-[rollout]
-batch = 256
-[network]
-hidden = [32]
-value_hidden = [32]
-discriminator_hidden = [32]
-[ppo]
-epochs = 1
-minibatch = 128
-[discriminator]
-minibatch = 128
-[bc]
-minibatch = 128
-"#;
+/// A small, quick PS-GAIL, trained until stopped.
+fn experiment_toml() -> String {
+    let keys = "name = \"e2e\"\nalgorithm = \"ps-gail\"\niterations = 0\nbc_warm_start_iterations = 3\n";
+    format!("{keys}checkpoint_every_iterations = 2\n{}", common::SMALL_PS_GAIL_TABLES)
+}
 
 fn actor(learner: &str, replay: &str, data: &Path, id: u32) -> Child {
     Command::new(common::binary("cusgail-actor"))
@@ -132,7 +112,7 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
     let evaluation = format!(
         "[evaluation]\ndata = {data}\nvalidation_data = {data}\nevery_iterations = 2\nagent_counts = [1, 2]\nepisodes = 1\n"
     );
-    let experiment = write(dir.path(), "e2e.toml", &format!("{EXPERIMENT}{evaluation}"));
+    let experiment = write(dir.path(), "e2e.toml", &format!("{}{evaluation}", experiment_toml()));
     let learner = common::start(
         common::binary("cusgail-learner"),
         &[
@@ -251,7 +231,7 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
         ],
         TOKEN,
     );
-    let experiment = write(dir.path(), "e2e.toml", EXPERIMENT);
+    let experiment = write(dir.path(), "e2e.toml", &experiment_toml());
     let out = dir.path().join("out");
     let args = ["serve", "--replay", &format!("http://{}", replay.address), "--out", out.to_str().unwrap()];
     let mut learner = common::start(

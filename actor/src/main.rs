@@ -8,6 +8,8 @@
 //! (`run`, `evaluate`). The token comes from `--token-file` or
 //! `CUSGAIL_TOKEN`. Nothing is bound: actors are clients.
 
+#![forbid(unsafe_code)]
+
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run};

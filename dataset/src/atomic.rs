@@ -41,11 +41,9 @@ pub struct AtomicFile {
 }
 
 impl AtomicFile {
-    /// Starts writing `destination` (its directory is created if missing).
+    /// Starts writing `destination`, whose directory must exist (a
+    /// mistyped directory is an error, never created silently).
     pub fn create(destination: &Path) -> std::io::Result<Self> {
-        if let Some(dir) = destination.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| at(dir, "cannot create the directory", e))?;
-        }
         let temporary = temporary_of(destination)?;
         let file = File::create(&temporary).map_err(|e| at(&temporary, "cannot create", e))?;
         Ok(Self { file: Some(file), temporary, destination: destination.to_path_buf() })
@@ -113,10 +111,8 @@ pub struct AtomicDir {
 }
 
 impl AtomicDir {
+    /// Starts filling `destination`, whose parent directory must exist.
     pub fn create(destination: &Path) -> std::io::Result<Self> {
-        if let Some(dir) = destination.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| at(dir, "cannot create the directory", e))?;
-        }
         let temporary = temporary_of(destination)?;
         // A leftover of a crash mid-write is garbage by construction.
         let _ = std::fs::remove_dir_all(&temporary);
@@ -159,7 +155,8 @@ mod tests {
     #[test]
     fn a_file_appears_whole_on_commit_and_not_at_all_when_dropped() {
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("sub/out.bin");
+        let path = dir.path().join("out.bin");
+        assert!(write_file(&dir.path().join("no/such/dir/x"), b"").is_err(), "directories are not made up");
         write_file(&path, b"old").unwrap();
         let mut file = AtomicFile::create(&path).unwrap();
         file.write_all(b"new, half").unwrap();

@@ -18,6 +18,8 @@
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
+#![forbid(unsafe_code)]
+
 pub mod atomic;
 mod generate;
 mod read;

@@ -33,6 +33,7 @@ pub fn write(
         let path = path.to_path_buf();
         move |source| CheckpointError::Io { path, source }
     };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
     let target = dir.join(format!("{PREFIX}{iteration:010}"));
     let written = AtomicDir::create(&target).map_err(io(dir))?;
     let tensors_path = written.path().join("tensors.ot");

@@ -87,8 +87,9 @@ pub struct EvaluationConfig {
     /// Seed of the evaluated episodes (their starts and traffic), apart from
     /// the training seed, so that runs with other seeds meet the same episodes.
     pub seed: u64,
-    /// Held-out expert data of the *training* segment (MCAP) on which the
-    /// policy is validated; empty: no validation.
+    /// Expert data (MCAP) on which the policy is validated, held out from
+    /// training and test (local mode uses a third road, `arterial`); empty:
+    /// no validation.
     pub validation_data: String,
     /// Validate every this many iterations once adversarial training has
     /// begun, keeping the policy with the lowest validation loss as

@@ -22,6 +22,8 @@
 //! is `cusgail_proto`'s `PolicyWeights`), or reach into the actors: they get
 //! only the manifest.
 
+#![forbid(unsafe_code)]
+
 pub mod bc;
 pub mod bench;
 pub mod checkpoint;

@@ -16,6 +16,8 @@
 //! streams, and exits 0 (within [`STOP_DEADLINE`], or exits 1). `check`
 //! validates an experiment file and prints the error that `serve` would.
 
+#![forbid(unsafe_code)]
+
 use std::net::SocketAddr;
 use std::path::PathBuf;
 

@@ -10,9 +10,10 @@
 //!    penalty) on expert vs generated pairs;
 //! 5. publish the new weights (version + 1, with the curriculum's agent
 //!    count), log the diagnostics, checkpoint now and then;
-//! 6. every `evaluation.every_iterations`, validate the policy on held-out
-//!    data of the training segment and keep the best one (seed 001 picks
-//!    "the best model" of its run the same way).
+//! 6. every `evaluation.every_iterations`, validate the policy on the
+//!    validation data (held out from training and test; in local mode a
+//!    third road) and keep the best one (seed 001 picks "the best model" of
+//!    its run the same way).
 //!
 //! BC (and the optional warm start of the generator) replaces 1–4 by
 //! maximum-likelihood epochs on expert batches. Between iterations the loop

@@ -12,6 +12,8 @@
 //! [`shm`] is the one format not written in `.proto`: the columnar layout of
 //! samples on the shared-memory ingest path, versioned and documented there.
 
+#![forbid(unsafe_code)]
+
 /// Cusgail's own messages, version 1.
 pub mod cusgail {
     // Generated: prost keeps a oneof's messages inline (InsertRequest holds

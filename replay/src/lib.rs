@@ -9,6 +9,8 @@
 //! stores and serves samples: it checks their schema, shapes and values, and
 //! never interprets observations beyond that.
 
+#![forbid(unsafe_code)]
+
 pub mod checkpoint;
 pub mod config;
 pub mod rate_limiter;

@@ -9,6 +9,8 @@
 //! = true` it also takes samples from actors on this host over shared
 //! memory (the service named by `shm.service`).
 
+#![forbid(unsafe_code)]
+
 use anyhow::{Context, Result};
 use clap::Parser;
 use cusgail_proto::auth::{BearerToken, load_token};

@@ -7,8 +7,9 @@
 //! actions from any trajectory; [`metrics`] is the one implementation of the
 //! papers' micro and macro metrics.
 //!
-//! This crate knows nothing of networks, transports, files or libtorch: seed
-//! and scenario in, bit-identical traffic out.
+//! This crate knows nothing of networks, transports, protobuf or libtorch
+//! and writes no file (the one file it reads is a scenario TOML): seed and
+//! scenario in, bit-identical traffic out.
 //!
 //! ```
 //! use cusgail_sim::{scenario::Scenario, traffic::Simulation};
@@ -17,6 +18,8 @@
 //! for _ in 0..600 { sim.step(); }          // one simulated minute
 //! assert!(!sim.vehicles().is_empty());
 //! ```
+
+#![forbid(unsafe_code)]
 
 pub mod driver;
 pub mod kinematics;

@@ -74,3 +74,25 @@ pub fn small_header(table: &str, hash: u64) -> StreamHeader {
         table: table.into(),
     }
 }
+
+/// The tables of a small, quick PS-GAIL: tiny networks, small batches, a
+/// curriculum of 1 then 2 agents. Tests put their own top-level keys (name,
+/// checkpoint period, ...) before it and tables of their own after it.
+pub const SMALL_PS_GAIL_TABLES: &str = r#"
+[curriculum]
+agents = [1, 2]
+iterations_per_stage = 2
+[rollout]
+batch = 256
+[network]
+hidden = [32]
+value_hidden = [32]
+discriminator_hidden = [32]
+[ppo]
+epochs = 1
+minibatch = 128
+[discriminator]
+minibatch = 128
+[bc]
+minibatch = 128
+"#;

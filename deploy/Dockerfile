@@ -1,7 +1,17 @@
-# The Cusgail binaries on the local Debian base (deploy/base-image.sh).
-# Built by deploy/build.sh after `cargo build --release --workspace`.
-FROM cusgail/base:bookworm
-COPY target/release/cusgail target/release/cusgail-replay /usr/local/bin/
+# Cusgail's images on the local Debian base (deploy/base-image.sh), from what
+# deploy/build.sh stages in target/deploy: `runtime` holds every binary but
+# the learner (replay, actors, the CLI: data jobs, healthchecks, `exp`);
+# `learner` adds cusgail-learner and exactly the shared libraries it links
+# (libtorch and the CUDA runtime of PyTorch's wheel, found by ldd; cuDNN's
+# libraries too, which it loads at run time) — no Python.
+FROM cusgail/base:bookworm AS runtime
+COPY target/deploy/bin/cusgail target/deploy/bin/cusgail-replay target/deploy/bin/cusgail-actor /usr/local/bin/
 RUN useradd --system --create-home cusgail && mkdir -p /data && chown cusgail /data
 USER cusgail
 WORKDIR /data
+
+FROM runtime AS learner
+COPY target/deploy/libtorch/ /opt/libtorch/
+COPY target/deploy/bin/cusgail-learner /usr/local/bin/
+# The binary's rpath names the build machine's .venv; here the libraries are in one folder.
+ENV LD_LIBRARY_PATH=/opt/libtorch

@@ -1,13 +1,28 @@
 #!/usr/bin/env bash
-# Builds the `cusgail:local` image: release binaries, the local base image,
-# then the image itself; writes deploy/token (the bearer token the services
-# share) if it is missing.
+# Builds the images `cusgail:local` (replay, actors, the CLI) and
+# `cusgail-learner:local` (plus the learner and the libraries it links):
+# release binaries of the whole workspace, the local base image, then the
+# images. Writes deploy/token (the bearer token the services share, mounted
+# into the containers as a secret file, never put into an image) if missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release --locked --bin cusgail --bin cusgail-replay
+scripts/setup.sh
+cargo build --release --locked --workspace --bins
+stage=target/deploy
+rm -rf "$stage" && mkdir -p "$stage/bin" "$stage/libtorch"
+cp target/release/cusgail target/release/cusgail-replay target/release/cusgail-actor target/release/cusgail-learner "$stage/bin/"
+# Every shared library the learner resolves from PyTorch's wheel (.venv), and
+# cuDNN's siblings, which it opens at run time and ldd cannot see.
+ldd target/release/cusgail-learner | awk '$3 ~ /\.venv/ {print $3}' | while read -r lib; do
+    cp -L "$lib" "$stage/libtorch/"
+done
+cudnn=$(.venv/bin/python -c 'import nvidia.cudnn, os; print(os.path.join(list(nvidia.cudnn.__path__)[0], "lib"))')
+cp -L "$cudnn"/libcudnn*.so.* "$stage/libtorch/"
+echo "learner libraries: $(du -sh "$stage/libtorch" | cut -f1)"
 deploy/base-image.sh
-docker build -q -f deploy/Dockerfile -t cusgail:local . >/dev/null
+docker build -q -f deploy/Dockerfile --target runtime -t cusgail:local . >/dev/null
+docker build -q -f deploy/Dockerfile --target learner -t cusgail-learner:local . >/dev/null
 # Readable by the unprivileged service user in the containers: the token
 # guards the network, the host's users are trusted.
 [ -s deploy/token ] || { head -c 24 /dev/urandom | base64 > deploy/token; chmod 644 deploy/token; }
-echo "built cusgail:local"
+docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep -E '^cusgail(-learner)?:local '

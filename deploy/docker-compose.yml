@@ -1,33 +1,88 @@
-# One host: the expert data set and the replay service (the learner and the
-# actors join when they land). Inside the compose network replay listens on
-# all interfaces so other containers reach it; on the host it is published
-# on loopback only. Every RPC needs the bearer token in deploy/token.
+# One host: the expert data job, replay, the learner and the actors (scale
+# them with `--scale actor=N`), built by deploy/build.sh. Inside the compose
+# network the services listen on all interfaces so that the others reach
+# them; on the host, replay and the learner's Control are published on
+# loopback only. Every RPC, health checks included, needs the bearer token
+# in deploy/token, mounted as a secret file.
 #
-#   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d
+#   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d --scale actor=2
+#   cusgail exp --learner http://127.0.0.1:50052 --token-file deploy/token start deploy/ps-gail.toml
 version: "2.4"
 
 volumes:
   data:
 
+x-token: &token ./token:/run/secrets/token:ro
+
 services:
   expert-data:
     image: cusgail:local
     volumes: [data:/data]
-    command: ["sh", "-c", "test -s /data/merge-expert.mcap || cusgail data generate --scenario merge --minutes 10 --seed 1 --out /data/merge-expert.mcap"]
+    # Training (merge), test (offramp) and validation (arterial) data, as local mode makes them.
+    command:
+      - sh
+      - -c
+      - >-
+        test -s /data/merge-expert.mcap || cusgail data generate --scenario merge --minutes 10 --seed 1 --no-scene --out /data/merge-expert.mcap;
+        test -s /data/offramp-expert.mcap || cusgail data generate --scenario offramp --minutes 5 --seed 2 --no-scene --out /data/offramp-expert.mcap;
+        test -s /data/arterial-validation.mcap || cusgail data generate --scenario arterial --minutes 5 --seed 4 --no-scene --out /data/arterial-validation.mcap
 
   replay:
     image: cusgail:local
     depends_on:
       expert-data:
         condition: service_completed_successfully
-    volumes:
-      - data:/data
-      - ./token:/run/secrets/token:ro
+    volumes: [data:/data, *token, ./replay.toml:/etc/cusgail/replay.toml:ro]
     ports: ["127.0.0.1:50051:50051"]
+    command: [cusgail-replay, --config=/etc/cusgail/replay.toml, --listen=0.0.0.0:50051, --token-file=/run/secrets/token]
+    healthcheck:
+      test: [CMD, cusgail, health, "http://127.0.0.1:50051", --token-file=/run/secrets/token]
+      interval: 10s
+      timeout: 6s
+      retries: 3
+      start_period: 60s
+    # It writes a final checkpoint on SIGTERM (up to 60 s).
+    stop_grace_period: 70s
+    restart: unless-stopped
+
+  learner:
+    image: cusgail-learner:local
+    depends_on:
+      replay:
+        condition: service_healthy
+    volumes: [data:/data, *token]
+    ports: ["127.0.0.1:50052:50052"]
     command:
-      - cusgail-replay
-      - --listen=0.0.0.0:50051
+      - cusgail-learner
+      - serve
+      - --replay=http://replay:50051
+      - --listen=0.0.0.0:50052
       - --token-file=/run/secrets/token
-      - --expert=/data/merge-expert.mcap
-      - --checkpoint-dir=/data/replay
+      - --out=/data/experiments
+    healthcheck:
+      test: [CMD, cusgail, health, "http://127.0.0.1:50052", --token-file=/run/secrets/token]
+      interval: 10s
+      timeout: 6s
+      retries: 3
+      start_period: 30s
+    # The iteration in flight and a checkpoint on SIGTERM (up to 60 s).
+    stop_grace_period: 70s
+    restart: unless-stopped
+
+  actor:
+    image: cusgail:local
+    depends_on:
+      learner:
+        condition: service_healthy
+    volumes: [data:/data, *token]
+    # Each replica takes its actor id (its samples' and episodes' id) from
+    # its container's hostname, so `--scale actor=N` needs no numbering.
+    command:
+      - sh
+      - -c
+      - >-
+        exec cusgail-actor run --learner http://learner:50052 --replay http://replay:50051 --transport grpc
+        --data /data/merge-expert.mcap --sims 4 --history-frames 4 --token-file /run/secrets/token
+        --actor-id $$(( $$(cksum < /etc/hostname | cut -d ' ' -f 1) % 16777216 ))
+    stop_grace_period: 15s
     restart: unless-stopped

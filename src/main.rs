@@ -4,6 +4,7 @@
 mod bench;
 mod data;
 mod exp;
+mod health;
 mod local;
 mod process;
 
@@ -27,6 +28,8 @@ enum Command {
     /// Expert trajectory data sets (MCAP).
     #[command(subcommand)]
     Data(data::DataCommand),
+    /// Whether a Cusgail service serves (gRPC health, with the token): a container healthcheck.
+    Health(health::HealthArgs),
     /// Benchmarks, each beside the peer a user would pick instead.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -43,6 +46,7 @@ fn main() -> ExitCode {
     let result: Result<ExitCode> = match cli.command {
         Command::Local(args) => local::run(args),
         Command::Exp(args) => exp::run(args).map(|()| ExitCode::SUCCESS),
+        Command::Health(args) => health::run(args).map(|()| ExitCode::SUCCESS),
         Command::Data(command) => data::run(command).map(|()| ExitCode::SUCCESS),
         Command::Bench(command) => bench::run(command).map(|()| ExitCode::SUCCESS),
     };

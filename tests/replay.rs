@@ -269,3 +269,25 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
     let again = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
     assert_eq!(again.samples, 512);
 }
+
+/// `cusgail health`, the containers' healthcheck: SERVING with the token,
+/// a clear error (and exit 1) without it or with a wrong one.
+#[test]
+fn cusgail_health_reports_serving_only_with_the_token() {
+    let replay = replay();
+    let address = format!("http://{}", replay.address);
+    let health = |token: &str| {
+        std::process::Command::new(common::binary("cusgail"))
+            .args(["health", &address, "--service", "cusgail.v1.Replay"])
+            .env("CUSGAIL_TOKEN", token)
+            .output()
+            .unwrap()
+    };
+    let serving = health(TOKEN);
+    assert!(serving.status.success(), "{}", String::from_utf8_lossy(&serving.stderr));
+    assert_eq!(String::from_utf8_lossy(&serving.stdout).trim(), format!("{address}: SERVING"));
+    let refused = health("wrong");
+    assert_eq!(refused.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("health check") && stderr.contains("token"), "{stderr}");
+}

@@ -294,6 +294,21 @@ mod tests {
     }
 
     #[test]
+    fn the_clusters_experiment_is_the_default_one_with_the_clusters_data() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let load = |path: &str| {
+            ExperimentConfig::from_toml(&std::fs::read_to_string(root.join(path)).unwrap(), path).unwrap()
+        };
+        let (default, cluster) = (load("experiments/ps-gail.toml"), load("deploy/ps-gail.toml"));
+        assert_eq!(cluster.evaluation.data, "/data/offramp-expert.mcap");
+        assert_eq!(cluster.evaluation.validation_data, "/data/arterial-validation.mcap");
+        let mut same = cluster.clone();
+        same.evaluation.data = default.evaluation.data.clone();
+        same.evaluation.validation_data = default.evaluation.validation_data.clone();
+        assert_eq!(same, default, "deploy/ps-gail.toml drifted from experiments/ps-gail.toml");
+    }
+
+    #[test]
     fn curriculum_advances_and_stays_at_the_last_stage() {
         let c = Curriculum { agents: vec![1, 5, 10], iterations_per_stage: 10 };
         assert_eq!(c.at(0), (0, 1));

@@ -296,9 +296,8 @@ mod tests {
     #[test]
     fn the_clusters_experiment_is_the_default_one_with_the_clusters_data() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let load = |path: &str| {
-            ExperimentConfig::from_toml(&std::fs::read_to_string(root.join(path)).unwrap(), path).unwrap()
-        };
+        let load =
+            |path: &str| ExperimentConfig::from_toml(&std::fs::read_to_string(root.join(path)).unwrap(), path).unwrap();
         let (default, cluster) = (load("experiments/ps-gail.toml"), load("deploy/ps-gail.toml"));
         assert_eq!(cluster.evaluation.data, "/data/offramp-expert.mcap");
         assert_eq!(cluster.evaluation.validation_data, "/data/arterial-validation.mcap");

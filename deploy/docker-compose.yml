@@ -5,8 +5,11 @@
 # loopback only. Every RPC, health checks included, needs the bearer token
 # in deploy/token, mounted as a secret file.
 #
+# The learner starts deploy/ps-gail.toml itself, and resumes it from its
+# newest checkpoint whenever it (re)starts.
+#
 #   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d --scale actor=2
-#   cusgail exp --learner http://127.0.0.1:50052 --token-file deploy/token start deploy/ps-gail.toml
+#   cusgail exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail
 version: "2.4"
 
 volumes:
@@ -50,7 +53,7 @@ services:
     depends_on:
       replay:
         condition: service_healthy
-    volumes: [data:/data, *token]
+    volumes: [data:/data, *token, ./ps-gail.toml:/etc/cusgail/experiment.toml:ro]
     ports: ["127.0.0.1:50052:50052"]
     command:
       - cusgail-learner
@@ -59,6 +62,7 @@ services:
       - --listen=0.0.0.0:50052
       - --token-file=/run/secrets/token
       - --out=/data/experiments
+      - --experiment=/etc/cusgail/experiment.toml
     healthcheck:
       test: [CMD, cusgail, health, "http://127.0.0.1:50052", --token-file=/run/secrets/token]
       interval: 10s

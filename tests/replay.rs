@@ -291,3 +291,22 @@ fn cusgail_health_reports_serving_only_with_the_token() {
     let stderr = String::from_utf8_lossy(&refused.stderr);
     assert!(stderr.contains("health check") && stderr.contains("token"), "{stderr}");
 }
+
+/// Stock clients that speak only `grpc.reflection.v1alpha` (PyPI's
+/// `grpcio-reflection`) list the services too, with the token.
+#[test]
+fn a_stock_v1alpha_reflection_client_lists_the_services() {
+    let replay = replay();
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let python = std::env::var_os("CUSGAIL_PYTHON")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| repo.join(".venv/bin/python"));
+    let output = std::process::Command::new(&python)
+        .arg(repo.join("python/reflection_check.py"))
+        .args([&replay.address, TOKEN])
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e} (scripts/setup.sh makes .venv)", python.display()));
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let services: Vec<String> = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(services.iter().any(|s| s == "cusgail.v1.Replay"), "{services:?}");
+}

@@ -130,6 +130,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     health.set_serving::<ControlServer<ControlService>>().await;
     health.set_serving::<WeightsServer<WeightsService>>().await;
     let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
+    let reflection_v1alpha =
+        cusgail_proto::reflection_service_v1alpha().context("building the v1alpha reflection service")?;
     let guard = BearerToken::new(&token);
     let check = move |r| guard.check(r);
     let weights =
@@ -160,7 +162,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         .add_service(InterceptedService::new(ControlServer::new(control), check.clone()))
         .add_service(InterceptedService::new(weights, check.clone()))
         .add_service(InterceptedService::new(health_service, check.clone()))
-        .add_service(InterceptedService::new(reflection, check))
+        .add_service(InterceptedService::new(reflection, check.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, check))
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .context("serving")?;

@@ -61,6 +61,8 @@ pub fn run(experiment: Arc<ExperimentHandle>, replay: ReplayConnection, hub: Wei
 /// How long one sampling call waits for a full batch: short, so that stop
 /// and pause are obeyed promptly while actors are slow or gone.
 const SAMPLE_WAIT: Duration = Duration::from_secs(2);
+/// How long to wait before asking an unavailable replay again.
+const REPLAY_RETRY: Duration = Duration::from_secs(1);
 
 struct Loop<'a> {
     experiment: &'a ExperimentHandle,
@@ -74,6 +76,8 @@ struct Loop<'a> {
     /// Where RAIL's penalties read their events; None without penalties.
     indicators: Option<Indicators>,
     started: Instant,
+    /// Environment steps already counted when this run started (a resume).
+    env_steps_at_start: u64,
 }
 
 /// Columns of the terminal indicator features within a frame.
@@ -125,7 +129,9 @@ impl<'a> Loop<'a> {
             validation,
             indicators,
             started: Instant::now(),
+            env_steps_at_start: 0,
         };
+        this.env_steps_at_start = this.trainer.counters.env_steps;
         this.note_best();
         if this.trainer.normalizer().count() == 0.0 {
             // Start the normaliser from the experts, so the first rollouts are
@@ -219,6 +225,13 @@ impl<'a> Loop<'a> {
             Ok(batch) => Ok(Some(batch)),
             Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
                 tracing::info!(table, samples, "waiting for samples from replay");
+                Ok(None)
+            }
+            // Replay restarting (a crash, a redeploy): the channel reconnects
+            // by itself once it serves again; meanwhile stop is obeyed.
+            Err(status) if status.code() == tonic::Code::Unavailable => {
+                tracing::warn!(table, "replay is unavailable ({}); retrying", status.message());
+                std::thread::sleep(REPLAY_RETRY);
                 Ok(None)
             }
             Err(status) => Err(anyhow::anyhow!("sampling {samples} from replay's {table} table: {status}")),
@@ -400,13 +413,18 @@ impl<'a> Loop<'a> {
         let mut status = self.experiment.status.lock().unwrap();
         status.policy_version = version;
         status.controlled_agents = agents;
+        // From the first publication on, also after a resume, the status
+        // names the iteration the weights come from.
+        status.iteration = self.trainer.counters.iteration;
+        status.env_steps = self.trainer.counters.env_steps;
         Ok(weights)
     }
 
     fn report(&mut self, mut scalars: Vec<(String, f64)>, iteration_s: f64) -> anyhow::Result<()> {
         let counters = self.trainer.counters.clone();
         let elapsed = self.started.elapsed().as_secs_f64();
-        let steps_per_s = counters.env_steps as f64 / elapsed.max(1e-9);
+        // This run's rate: a resumed experiment's earlier steps do not count.
+        let steps_per_s = (counters.env_steps - self.env_steps_at_start) as f64 / elapsed.max(1e-9);
         scalars.push(("perf/env_steps_per_s".into(), steps_per_s));
         scalars.push(("perf/iteration_s".into(), iteration_s));
         scalars.push(("curriculum/controlled_agents".into(), self.experiment.status().controlled_agents as f64));

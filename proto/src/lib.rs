@@ -57,6 +57,16 @@ pub fn reflection_service() -> Result<
     tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS).build_v1()
 }
 
+/// The same reflection as `grpc.reflection.v1alpha`, which many stock
+/// clients still speak (PyPI's `grpcio-reflection`, older grpcurl and
+/// grpcui builds); every server serves both.
+pub fn reflection_service_v1alpha() -> Result<
+    tonic_reflection::server::v1alpha::ServerReflectionServer<impl tonic_reflection::server::v1alpha::ServerReflection>,
+    tonic_reflection::server::Error,
+> {
+    tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS).build_v1alpha()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

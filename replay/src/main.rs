@@ -133,6 +133,8 @@ async fn serve(args: Args) -> Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ReplayServer<ReplayService>>().await;
     let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
+    let reflection_v1alpha =
+        cusgail_proto::reflection_service_v1alpha().context("building the v1alpha reflection service")?;
     let guard = BearerToken::new(&token);
     let check = move |r| guard.check(r);
 
@@ -159,7 +161,8 @@ async fn serve(args: Args) -> Result<()> {
     tonic::transport::Server::builder()
         .add_service(tonic::service::interceptor::InterceptedService::new(replay, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(health_service, check.clone()))
-        .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check))
+        .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check.clone()))
+        .add_service(tonic::service::interceptor::InterceptedService::new(reflection_v1alpha, check))
         .serve_with_incoming_shutdown(incoming, async {
             cusgail_proto::signal::stop_requested(signals).await;
             cusgail_proto::signal::exit_after(STOP_DEADLINE, "cusgail-replay");

@@ -1,0 +1,98 @@
+#!/usr/bin/env bash
+# The compose cluster under faults, step by step with timings: an experiment
+# advances; `docker kill` of an actor, of replay and of the learner, each
+# survived (restart policy, checkpoints, reconnects); `down` and `up` resume
+# the experiment. Each step asserts on `cusgail exp status`, not on sleeps.
+# Needs docker and docker-compose; run by .ci/run where they work.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+project=${CUSGAIL_CLUSTER_PROJECT:-cusgail-test-$$}
+compose=(docker-compose -p "$project" -f deploy/docker-compose.yml)
+cli=target/release/cusgail
+started=$(date +%s)
+step() { printf '\033[1mcluster test [%3ds]:\033[0m %s\n' $(( $(date +%s) - started )) "$*"; }
+cleanup() { [ -n "${CUSGAIL_KEEP_CLUSTER:-}" ] || "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true; }
+trap cleanup EXIT
+
+iteration() {
+    "$cli" exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail 2>/dev/null |
+        sed -n 's/.*: running — iteration \([0-9]*\),.*/\1/p'
+}
+# Waits up to $2 s until the iteration exceeds $1; prints it.
+advances_past() {
+    local floor=$1 limit=$2 deadline=$(( $(date +%s) + $2 )) now
+    while [ "$(date +%s)" -lt "$deadline" ]; do
+        now=$(iteration || true)
+        if [ -n "$now" ] && [ "$now" -gt "$floor" ]; then echo "$now"; return 0; fi
+        sleep 1
+    done
+    echo "the iteration did not pass $floor within $limit s" >&2
+    "${compose[@]}" ps >&2; "${compose[@]}" logs --tail 20 >&2
+    return 1
+}
+container() { "${compose[@]}" ps -q "$1" | awk "NR == 1"; }
+# kill -9 of a container's process from the host: a crash, which the
+# restart policy answers (`docker kill` counts as a manual stop instead).
+crash() { kill -9 "$(docker inspect -f '{{.State.Pid}}' "$1")"; }
+restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
+# Waits up to 120 s until container $1 restarted after $2 restarts and, if
+# it has a healthcheck, is healthy again.
+restarted() {
+    local deadline=$(( $(date +%s) + 120 ))
+    while [ "$(date +%s)" -lt "$deadline" ]; do
+        if [ "$(restarts "$1")" -gt "$2" ] &&
+            docker inspect -f '{{if .State.Health}}{{.State.Health.Status}}{{else}}healthy{{end}}' "$1" | grep -q '^healthy$'; then
+            return 0
+        fi
+        sleep 1
+    done
+    echo "container $1 did not restart and become healthy within 120 s" >&2; return 1
+}
+
+step "building the images"
+deploy/build.sh >/dev/null
+step "up: replay, learner, 2 actors"
+"${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
+now=$(advances_past 4 300); step "training: iteration $now"
+
+actor=$(container actor); count=$(restarts "$actor")
+before=$(iteration); crash "$actor"
+now=$(advances_past "$before" 10); step "kill -9 an actor at iteration $before: still advancing within 10 s (iteration $now)"
+restarted "$actor" "$count"; step "the actor was restarted"
+
+replay=$(container replay); count=$(restarts "$replay")
+crash "$replay"
+restarted "$replay" "$count"
+before=$(iteration)
+now=$(advances_past "$before" 180); step "kill -9 replay: restarted and healthy at iteration $before, advancing again (iteration $now)"
+
+# The first iteration a (re)started learner reports running: where it resumed.
+resumed_at() {
+    local deadline=$(( $(date +%s) + 240 )) now
+    while [ "$(date +%s)" -lt "$deadline" ]; do
+        now=$(iteration || true)
+        if [ -n "$now" ]; then echo "$now"; return 0; fi
+        sleep 1
+    done
+    echo "the learner did not come back within 240 s" >&2; return 1
+}
+# The checkpoint period of deploy/ps-gail.toml.
+period=25
+learner=$(container learner); count=$(restarts "$learner")
+before=$(iteration); crash "$learner"
+restarted "$learner" "$count"
+first=$(resumed_at)
+[ "$first" -ge $(( before - period )) ] || { echo "the learner resumed at iteration $first; it was at $before" >&2; exit 1; }
+now=$(advances_past "$first" 120)
+step "kill -9 the learner at iteration $before: restarted, resumed at $first (checkpoints every $period), advancing ($now)"
+
+before=$(iteration)
+"${compose[@]}" stop >/dev/null 2>&1
+stopped=$(docker inspect -f '{{.Name}} {{.State.ExitCode}}' $("${compose[@]}" ps -q) | grep -v expert-data | awk '$2 != 0')
+[ -z "$stopped" ] || { echo "containers that did not exit 0 on stop: $stopped" >&2; exit 1; }
+step "stop: every container exited 0"
+"${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
+first=$(resumed_at)
+[ "$first" -ge "$before" ] || { echo "after down and up the experiment resumed at $first, before $before" >&2; exit 1; }
+now=$(advances_past "$first" 120); step "up again: the experiment resumed at iteration $first and advances ($now)"
+step "passed"

@@ -118,11 +118,20 @@ fn names_under(dir: &Path, names: &mut Vec<String>) {
 #[test]
 fn every_path_named_in_the_architecture_exists() {
     let text = architecture();
+    // Build outputs (`/target`, `/out`, ...) are named as what a command
+    // makes, not as what the tree holds.
+    let ignored: Vec<String> = std::fs::read_to_string(root().join(".gitignore"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| l.strip_prefix('/'))
+        .map(|l| format!("{}/", l.trim_end_matches('/')))
+        .collect();
     let top: Vec<String> = std::fs::read_dir(root())
         .unwrap()
         .filter_map(|e| e.ok())
         .filter(|e| e.path().is_dir())
         .map(|e| format!("{}/", e.file_name().to_string_lossy()))
+        .filter(|dir| !ignored.contains(dir))
         .collect();
     let (mut missing, mut checked) = (Vec::new(), 0);
     // The crate whose section a name appears in: `### `sim/` ...` headings.

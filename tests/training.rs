@@ -151,21 +151,21 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
     wait_for(&mut control, "progress after kill -9", Duration::from_secs(120), |s| s.iteration >= before + 3).await;
 
     // Pause holds the iteration count; resume lets it advance again.
-    control.pause(ExperimentRef { id: "e2e".into() }).await.unwrap();
-    let paused =
-        wait_for(&mut control, "paused", Duration::from_secs(60), |s| s.state == ExperimentState::Paused as i32).await;
+    // Pause answers once the pause holds.
+    let paused = control.pause(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
+    assert_eq!(paused.state, ExperimentState::Paused as i32, "{paused:?}");
     tokio::time::sleep(Duration::from_secs(2)).await;
     assert_eq!(status(&mut control).await.iteration, paused.iteration, "no iteration while paused");
     let checkpoint = control.checkpoint_now(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
     assert!(Path::new(&checkpoint.path).join("tensors.ot").exists(), "{checkpoint:?}");
-    control.resume(ExperimentRef { id: "e2e".into() }).await.unwrap();
+    let resumed = control.resume(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
+    assert_eq!(resumed.state, ExperimentState::Running as i32, "{resumed:?}");
     wait_for(&mut control, "progress after resume", Duration::from_secs(120), |s| s.iteration > paused.iteration).await;
 
     // Stop: a last checkpoint, then stopped.
-    control.stop(ExperimentRef { id: "e2e".into() }).await.unwrap();
-    let stopped =
-        wait_for(&mut control, "stopped", Duration::from_secs(60), |s| s.state == ExperimentState::Stopped as i32)
-            .await;
+    // Stop answers once stopped, after the last checkpoint.
+    let stopped = control.stop(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
+    assert_eq!(stopped.state, ExperimentState::Stopped as i32, "{stopped:?}");
     let checkpoints: Vec<_> = std::fs::read_dir(&stopped.checkpoint_dir).unwrap().filter_map(|e| e.ok()).collect();
     assert!(checkpoints.len() >= 2, "checkpoints in {}", stopped.checkpoint_dir);
     // Validation kept a best policy from the adversarial phase, and evaluation can pick it.

@@ -7,9 +7,9 @@ use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 
 use cusgail_proto::cusgail::v1::{
-    CheckpointNowResponse, EvaluateRequest, EvaluateResponse, ExperimentRef, ExperimentStatus, ListExperimentsRequest,
-    ListExperimentsResponse, MetricsUpdate, PolicyWeights, StartExperimentRequest, WeightsRequest,
-    control_server::Control, weights_server::Weights,
+    CheckpointNowResponse, EvaluateRequest, EvaluateResponse, ExperimentRef, ExperimentState, ExperimentStatus,
+    ListExperimentsRequest, ListExperimentsResponse, MetricsUpdate, PolicyWeights, StartExperimentRequest,
+    WeightsRequest, control_server::Control, weights_server::Weights,
 };
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
@@ -164,17 +164,31 @@ impl ControlService {
         found.cloned().ok_or_else(|| Status::not_found(format!("no experiment {id:?}")))
     }
 
-    /// Applies `command` (pause, resume, stop) to the named experiment and answers with its status.
-    fn steer(
+    /// Applies `command` (pause, resume, stop) to the named experiment and
+    /// answers once it holds: the state is one of `reached` (or the
+    /// experiment has ended), or [`STEER_WAIT`] has passed (the loop obeys
+    /// between iterations; one waiting for samples obeys when they come).
+    async fn steer(
         &self,
         request: Request<ExperimentRef>,
         command: fn(&ExperimentHandle),
+        reached: &[ExperimentState],
     ) -> Result<Response<ExperimentStatus>, Status> {
         let experiment = self.find(&request.into_inner().id)?;
         command(&experiment);
+        let deadline = tokio::time::Instant::now() + STEER_WAIT;
+        while !reached.contains(&experiment.state())
+            && !experiment.is_finished()
+            && tokio::time::Instant::now() < deadline
+        {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
         Ok(Response::new(experiment.status()))
     }
 }
+
+/// How long Pause, Resume and Stop wait for the state they ask for.
+const STEER_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
 
 /// The name, or the name with the first free `-N` suffix.
 fn unique_id(name: &str, experiments: &[Arc<ExperimentHandle>]) -> String {
@@ -218,15 +232,15 @@ impl Control for ControlService {
     }
 
     async fn pause(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, ExperimentHandle::pause)
+        self.steer(request, ExperimentHandle::pause, &[ExperimentState::Paused]).await
     }
 
     async fn resume(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, ExperimentHandle::resume)
+        self.steer(request, ExperimentHandle::resume, &[ExperimentState::Running]).await
     }
 
     async fn stop(&self, request: Request<ExperimentRef>) -> Result<Response<ExperimentStatus>, Status> {
-        self.steer(request, ExperimentHandle::stop)
+        self.steer(request, ExperimentHandle::stop, &[ExperimentState::Stopped]).await
     }
 
     async fn checkpoint_now(&self, request: Request<ExperimentRef>) -> Result<Response<CheckpointNowResponse>, Status> {

@@ -66,33 +66,34 @@ restarted "$replay" "$count"
 before=$(iteration)
 now=$(advances_past "$before" 180); step "kill -9 replay: restarted and healthy at iteration $before, advancing again (iteration $now)"
 
-# The first iteration a (re)started learner reports running: where it resumed.
+# The iteration the learner container $1 resumed its experiment at, from its
+# log since $2 (its `resumed … iteration=N` line); waits up to 240 s.
 resumed_at() {
-    local deadline=$(( $(date +%s) + 240 )) now
+    local deadline=$(( $(date +%s) + 240 )) at
     while [ "$(date +%s)" -lt "$deadline" ]; do
-        now=$(iteration || true)
-        if [ -n "$now" ]; then echo "$now"; return 0; fi
+        at=$(docker logs --since "$2" "$1" 2>&1 | sed -n 's/.* resumed .*iteration=\([0-9]*\).*/\1/p' | tail -n 1)
+        if [ -n "$at" ]; then echo "$at"; return 0; fi
         sleep 1
     done
-    echo "the learner did not come back within 240 s" >&2; return 1
+    echo "the learner did not resume within 240 s" >&2; return 1
 }
 # The checkpoint period of deploy/ps-gail.toml.
 period=25
 learner=$(container learner); count=$(restarts "$learner")
-before=$(iteration); crash "$learner"
+before=$(iteration); since=$(date -u +%Y-%m-%dT%H:%M:%S); crash "$learner"
 restarted "$learner" "$count"
-first=$(resumed_at)
+first=$(resumed_at "$learner" "$since")
 [ "$first" -ge $(( before - period )) ] || { echo "the learner resumed at iteration $first; it was at $before" >&2; exit 1; }
 now=$(advances_past "$first" 120)
 step "kill -9 the learner at iteration $before: restarted, resumed at $first (checkpoints every $period), advancing ($now)"
 
-before=$(iteration)
+before=$(iteration); since=$(date -u +%Y-%m-%dT%H:%M:%S)
 "${compose[@]}" stop >/dev/null 2>&1
 stopped=$(docker inspect -f '{{.Name}} {{.State.ExitCode}}' $("${compose[@]}" ps -q) | grep -v expert-data | awk '$2 != 0')
 [ -z "$stopped" ] || { echo "containers that did not exit 0 on stop: $stopped" >&2; exit 1; }
 step "stop: every container exited 0"
 "${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
-first=$(resumed_at)
+first=$(resumed_at "$(container learner)" "$since")
 [ "$first" -ge "$before" ] || { echo "after down and up the experiment resumed at $first, before $before" >&2; exit 1; }
 now=$(advances_past "$first" 120); step "up again: the experiment resumed at iteration $first and advances ($now)"
 step "passed"

@@ -227,6 +227,7 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     );
 
     let outcome = runtime.block_on(supervise(&learner_address, &token, &mut children, &mut signals));
+    let hurry = signals.into_hurry();
     match outcome {
         Ok(Finished { status, evaluation }) => {
             match &evaluation {
@@ -239,7 +240,7 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
             let weights = out.join("experiments").join(&status.id);
             say(&format!("  weights:      {}", weights.join("weights-latest.pb").display()));
             say(&format!("  logs:         {}", logs.display()));
-            children.stop_in_order(&signals.hurry);
+            children.stop_in_order(&hurry);
             Ok(ExitCode::SUCCESS)
         }
         Err(Ended::Aborted(signal)) => {
@@ -248,7 +249,7 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
             Ok(ExitCode::from(128 + signal_number(signal) as u8))
         }
         Err(Ended::Failed(error)) => {
-            children.stop_in_order(&signals.hurry);
+            children.stop_in_order(&hurry);
             Err(error)
         }
     }
@@ -365,11 +366,23 @@ fn stop_watching(
     }
 }
 
-/// Stop signals as they arrive, and a flag that is set by every one after
-/// the supervision loop has ended (the children's stop then hurries).
+/// Stop signals as they arrive, and a flag that is set by every one once
+/// the supervision loop has ended ([`Self::into_hurry`]): the children's
+/// stop then hurries.
 struct Signals {
     received: tokio::sync::mpsc::UnboundedReceiver<StopSignal>,
     hurry: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Signals {
+    /// Stops delivering signals to the supervision loop: from here on each
+    /// sets the hurry flag, as does one that came since the loop ended.
+    fn into_hurry(mut self) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+        if self.received.try_recv().is_ok() {
+            self.hurry.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        self.hurry
+    }
 }
 
 async fn forward_signals() -> Result<Signals> {
@@ -453,11 +466,10 @@ async fn supervise(
     children: &mut Children,
     signals: &mut Signals,
 ) -> std::result::Result<Finished, Ended> {
-    let mut control = match watching(children, signals, crate::exp::connect(learner, token)).await? {
-        Watched::Done(control) => control,
-        Watched::Signal(signal) => return Err(Ended::Aborted(signal)),
-    };
+    // A stop signal during any call before the metrics loop is noted there
+    // and sent by it; a second one aborts.
     let mut stop_signal: Option<StopSignal> = None;
+    let mut control = noting_stop(children, signals, &mut stop_signal, crate::exp::connect(learner, token)).await?;
     let status = rpc(children, signals, &mut stop_signal, control.get_status(ExperimentRef::default())).await?;
     let id = ExperimentRef { id: status.id.clone() };
     let bar = ProgressBar::new_spinner()
@@ -465,29 +477,32 @@ async fn supervise(
     bar.enable_steady_tick(Duration::from_millis(200));
     let mut updates = rpc(children, signals, &mut stop_signal, control.stream_metrics(id.clone())).await?;
     let mut line = ProgressLine::default();
+    // Whether the stop asked for (a signal during any call so far) was sent.
+    let mut stop_sent = false;
     loop {
+        if let Some(signal) = stop_signal.filter(|_| !stop_sent) {
+            let message = format!(
+                "{}: stopping the experiment after a checkpoint, then {} (again: stop at once)",
+                signal.name(),
+                if signal == StopSignal::Interrupt {
+                    "the evaluation".to_string()
+                } else {
+                    format!("the evaluation if it takes under {} s", EVALUATION_DEADLINE.as_secs())
+                }
+            );
+            bar.suspend(|| eprintln_lossy(&message));
+            stop_sent = true;
+            rpc(children, signals, &mut stop_signal, control.stop(id.clone())).await?;
+        }
         let next = async { updates.message().await.context("the learner's metrics stream") };
         match watching(children, signals, next).await? {
             Watched::Done(Some(update)) => bar.set_message(line.show(&update)),
             Watched::Done(None) => break,
-            Watched::Signal(signal) => {
-                if stop_signal.is_some() {
-                    bar.abandon();
-                    return Err(Ended::Aborted(signal));
-                }
-                let message = format!(
-                    "{}: stopping the experiment after a checkpoint, then {} (again: stop at once)",
-                    signal.name(),
-                    if signal == StopSignal::Interrupt {
-                        "the evaluation".to_string()
-                    } else {
-                        format!("the evaluation if it takes under {} s", EVALUATION_DEADLINE.as_secs())
-                    }
-                );
-                bar.suspend(|| eprintln_lossy(&message));
-                stop_signal = Some(signal);
-                rpc(children, signals, &mut stop_signal, control.stop(id.clone())).await?;
+            Watched::Signal(signal) if stop_signal.is_some() => {
+                bar.abandon();
+                return Err(Ended::Aborted(signal));
             }
+            Watched::Signal(signal) => stop_signal = Some(signal),
         }
     }
     let status = loop {
@@ -527,9 +542,26 @@ async fn supervise(
     Ok(Finished { status, evaluation })
 }
 
-/// A control call under [`watching`]. A stop signal meanwhile is noted as
-/// the stop request (the caller stops the experiment next), or aborts if
-/// one came before.
+/// `work` under [`watching`], to its end. A stop signal meanwhile is noted
+/// as the stop request (the metrics loop of [`supervise`] sends it), or
+/// aborts if one came before.
+async fn noting_stop<T>(
+    children: &mut Children,
+    signals: &mut Signals,
+    stop_signal: &mut Option<StopSignal>,
+    work: impl std::future::Future<Output = Result<T>>,
+) -> std::result::Result<T, Ended> {
+    tokio::pin!(work);
+    loop {
+        match watching(children, signals, &mut work).await? {
+            Watched::Done(value) => return Ok(value),
+            Watched::Signal(signal) if stop_signal.is_some() => return Err(Ended::Aborted(signal)),
+            Watched::Signal(signal) => *stop_signal = Some(signal),
+        }
+    }
+}
+
+/// A control call under [`noting_stop`].
 async fn rpc<T>(
     children: &mut Children,
     signals: &mut Signals,
@@ -537,14 +569,7 @@ async fn rpc<T>(
     call: impl std::future::Future<Output = std::result::Result<tonic::Response<T>, tonic::Status>>,
 ) -> std::result::Result<T, Ended> {
     let call = async { call.await.map(tonic::Response::into_inner).context("the learner's control service") };
-    tokio::pin!(call);
-    loop {
-        match watching(children, signals, &mut call).await? {
-            Watched::Done(value) => return Ok(value),
-            Watched::Signal(signal) if stop_signal.is_some() => return Err(Ended::Aborted(signal)),
-            Watched::Signal(signal) => *stop_signal = Some(signal),
-        }
-    }
+    noting_stop(children, signals, stop_signal, call).await
 }
 
 fn eprintln_lossy(line: &str) {

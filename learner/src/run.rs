@@ -431,12 +431,8 @@ impl<'a> Loop<'a> {
         let step = counters.iteration as i64;
         let pairs: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
         self.events.scalars(step, &pairs)?;
-        {
-            let mut status = self.experiment.status.lock().unwrap();
-            status.iteration = counters.iteration;
-            status.env_steps = counters.env_steps;
-            status.env_steps_per_second = steps_per_s;
-        }
+        // Iteration and env steps went into the status with the weights (publish).
+        self.experiment.status.lock().unwrap().env_steps_per_second = steps_per_s;
         let line: Vec<String> = scalars.iter().map(|(t, v)| format!("{t}={v:.4}")).collect();
         tracing::info!(experiment = %self.experiment.id, iteration = counters.iteration, "{}", line.join(" "));
         let _ = self.experiment.metrics.send(MetricsUpdate {

@@ -122,8 +122,9 @@ async fn serve(args: Args) -> Result<()> {
             ticks.tick().await;
             loop {
                 ticks.tick().await;
-                let has_data = periodic.state().lock().map(|s| s.header.is_some()).unwrap_or(false);
-                if has_data && let Err(error) = periodic.checkpoint_now().await {
+                if periodic.holds_data()
+                    && let Err(error) = periodic.checkpoint_now().await
+                {
                     tracing::error!(%error, "periodic checkpoint failed");
                 }
             }
@@ -175,8 +176,7 @@ async fn serve(args: Args) -> Result<()> {
     if let Some(shm) = shm {
         shm.stop()?;
     }
-    let holds_data = |service: &ReplayService| service.state().lock().map(|s| s.header.is_some()).unwrap_or(false);
-    if let Some(service) = final_checkpoint.filter(holds_data) {
+    if let Some(service) = final_checkpoint.filter(ReplayService::holds_data) {
         let written =
             service.checkpoint_now().await.map_err(|s| anyhow::anyhow!("final checkpoint: {}", s.message()))?;
         tracing::info!(path = %written.path, samples = written.samples, "final checkpoint written");

@@ -108,6 +108,11 @@ impl ReplayService {
         &self.state
     }
 
+    /// Whether replay holds anything to checkpoint (its layout is known).
+    pub fn holds_data(&self) -> bool {
+        self.lock().header.is_some()
+    }
+
     /// Writes a checkpoint now (the tables are copied under the lock and
     /// written without it).
     pub async fn checkpoint_now(&self) -> Result<pb::CheckpointResponse, Status> {

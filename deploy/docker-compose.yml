@@ -21,14 +21,18 @@ services:
   expert-data:
     image: cusgail:local
     volumes: [data:/data]
-    # Training (merge), test (offramp) and validation (arterial) data, as local mode makes them.
+    # Training (merge), test (offramp) and validation (arterial) data, as local
+    # mode makes them, with the training data's driver classifier on all three.
     command:
       - sh
       - -c
       - >-
         test -s /data/merge-expert.mcap || cusgail data generate --scenario merge --minutes 10 --seed 1 --no-scene --out /data/merge-expert.mcap;
         test -s /data/offramp-expert.mcap || cusgail data generate --scenario offramp --minutes 5 --seed 2 --no-scene --out /data/offramp-expert.mcap;
-        test -s /data/arterial-validation.mcap || cusgail data generate --scenario arterial --minutes 5 --seed 4 --no-scene --out /data/arterial-validation.mcap
+        test -s /data/arterial-validation.mcap || cusgail data generate --scenario arterial --minutes 5 --seed 4 --no-scene --out /data/arterial-validation.mcap;
+        cusgail data styles /data/merge-expert.mcap > /dev/null 2>&1 || cusgail data classify /data/merge-expert.mcap;
+        cusgail data classify /data/offramp-expert.mcap --model-from /data/merge-expert.mcap;
+        cusgail data classify /data/arterial-validation.mcap --model-from /data/merge-expert.mcap
 
   replay:
     image: cusgail:local

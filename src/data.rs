@@ -2,10 +2,12 @@
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
+use cusgail_dataset::styles::{self, FitOptions, StyleModel, StyleReport};
 use cusgail_dataset::{GenerateOptions, Summary};
 use cusgail_sim::scenario::Scenario;
+use cusgail_sim::style::StyleFeature;
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -37,6 +39,36 @@ pub enum DataCommand {
     },
     /// Print the observation vector's table (Markdown).
     Schema,
+    /// Run the driver classifier (k-means over per-moment style features) on
+    /// a data set and store each vehicle's style in it.
+    Classify {
+        file: PathBuf,
+        /// Label with the classifier stored in this (training) data set
+        /// instead of fitting one on FILE.
+        #[arg(long)]
+        model_from: Option<PathBuf>,
+        /// Style features to cluster, comma-separated (`paper` for the
+        /// paper's eight); default: steady_time_headway.
+        #[arg(long, value_delimiter = ',')]
+        features: Vec<String>,
+        /// Length of a moment, s.
+        #[arg(long, default_value_t = 3.0)]
+        window_s: f64,
+        /// Time between moments, s.
+        #[arg(long, default_value_t = 1.0)]
+        stride_s: f64,
+        /// Seeds k-means' initialisations.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Score a data set's driver-style classification against the
+    /// simulator's ground truth: confusion matrix, accuracy per class and
+    /// overall, moments that disagree with their vehicle's label.
+    Styles {
+        file: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(command: DataCommand) -> Result<()> {
@@ -87,5 +119,80 @@ pub fn run(command: DataCommand) -> Result<()> {
             print!("{}", cusgail_sim::observation::markdown_table());
             Ok(())
         }
+        DataCommand::Classify { file, model_from, features, window_s, stride_s, seed } => {
+            let fit = fit_options(&features, window_s, stride_s, seed)?;
+            classify(&file, model_from.as_deref(), &fit)?;
+            let report = StyleReport::of(&cusgail_dataset::read(&file)?).context("the classification just written")?;
+            println!("{report}");
+            Ok(())
+        }
+        DataCommand::Styles { file, json } => {
+            let data = cusgail_dataset::read(&file)?;
+            let Some(report) = StyleReport::of(&data) else {
+                bail!(
+                    "{}: no driver-style classification; run `cusgail data classify {}` first",
+                    file.display(),
+                    file.display()
+                );
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).context("encoding the report")?);
+            } else {
+                println!("{report}");
+            }
+            Ok(())
+        }
     }
+}
+
+fn fit_options(features: &[String], window_s: f64, stride_s: f64, seed: u64) -> Result<FitOptions> {
+    let frames = |seconds: f64, flag: &str| -> Result<usize> {
+        let frames = (seconds / cusgail_sim::traffic::DT).round();
+        if !(seconds.is_finite() && (1.0..=36_000.0).contains(&frames)) {
+            bail!("{flag} must be between 0.1 and 3600 s, got {seconds}");
+        }
+        Ok(frames as usize)
+    };
+    let mut options = FitOptions {
+        window_frames: frames(window_s, "--window-s")?,
+        stride_frames: frames(stride_s, "--stride-s")?,
+        seed,
+        ..FitOptions::default()
+    };
+    if !features.is_empty() {
+        options.features = Vec::new();
+        for name in features {
+            match (name.as_str(), StyleFeature::from_name(name)) {
+                ("paper", _) => options.features.extend(StyleFeature::paper()),
+                (_, Some(feature)) => options.features.push(feature),
+                _ => bail!(
+                    "--features: unknown style feature {name:?}; known: paper, {}",
+                    StyleFeature::ALL.map(StyleFeature::name).join(", ")
+                ),
+            }
+        }
+    }
+    Ok(options)
+}
+
+/// Classifies the data set at `file` (fitting on it, or with the model
+/// stored in `model_from`) and stores the labels in it.
+pub fn classify(file: &Path, model_from: Option<&Path>, options: &FitOptions) -> Result<()> {
+    let data = cusgail_dataset::read(file)?;
+    let origin = file.display().to_string();
+    let classification = match model_from {
+        None => styles::fit(&data, &origin, options)?,
+        Some(source) => {
+            let trained = cusgail_dataset::read(source)?;
+            let model = trained.styles.and_then(|s| s.model).with_context(|| {
+                format!(
+                    "{}: no driver classifier to label with; run `cusgail data classify` on it first",
+                    source.display()
+                )
+            })?;
+            StyleModel::from_proto(&model).map_err(anyhow::Error::msg)?.classify(&data, &origin)?
+        }
+    };
+    styles::write_classification(file, &classification)?;
+    Ok(())
 }

@@ -130,6 +130,30 @@ fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
     Ok(())
 }
 
+/// Gives every data set the driver classifier's styles: fitted on the
+/// training data where it has none, and that model's labels on the others
+/// (relabelled if they carry another model's).
+fn ensure_classified(train: &Path, others: &[&Path]) -> Result<()> {
+    let model_of = |path: &Path| -> Result<Option<cusgail_proto::cusgail::v1::StyleModel>> {
+        Ok(cusgail_dataset::read(path)?.styles.and_then(|s| s.model))
+    };
+    let model = match model_of(train)? {
+        Some(model) => model,
+        None => {
+            eprintln!("classifying driver styles of {} (k-means)", train.display());
+            crate::data::classify(train, None, &Default::default())?;
+            model_of(train)?.context("the classification just written")?
+        }
+    };
+    for &other in others {
+        if model_of(other)?.as_ref() != Some(&model) {
+            eprintln!("labelling driver styles of {} with the classifier of {}", other.display(), train.display());
+            crate::data::classify(other, Some(train), &Default::default())?;
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: LocalArgs) -> Result<ExitCode> {
     if args.actors == 0 || args.sims == 0 || args.history_frames == 0 {
         bail!("--actors, --sims and --history-frames must be at least 1");
@@ -161,6 +185,7 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     for (path, data) in [(&train, &TRAINING_DATA), (&test, &TEST_DATA), (&validation, &VALIDATION_DATA)] {
         ensure_data(path, data)?;
     }
+    ensure_classified(&train, &[&test, &validation])?;
 
     let token = random_token()?;
     let token_path = out.join("token");

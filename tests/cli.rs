@@ -84,16 +84,67 @@ fn official_python_readers_decode_the_file() {
     );
     let dir = tempfile::tempdir().unwrap();
     let file = generate(dir.path(), "m.mcap", "merge", 2, 0.5);
+    let classified = cusgail(&["data", "classify", file.to_str().unwrap()]);
+    assert!(classified.status.success(), "classify failed: {}", stderr(&classified));
     let output = Command::new(&python).arg(repo.join("python/check_dataset.py")).arg(&file).output().unwrap();
     assert!(output.status.success(), "python reader failed: {}", stderr(&output));
     let read: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let info = info_json(&file);
     assert_eq!(read["topics"]["/cusgail/frames"], 300);
+    assert_eq!(read["topics"]["/cusgail/styles"], 1, "the driver classifier's labels decode too");
     assert_eq!(read["topics"]["/cusgail/vehicles"], info["vehicles"]);
     assert_eq!(read["vehicle_frames"], info["vehicle_frames"]);
     assert_eq!(read["scene_cubes"], info["vehicle_frames"], "one box per vehicle per frame");
     assert!(read["scene_lines"].as_u64().unwrap() > 5, "the road is drawn");
     assert_eq!(read["info"]["features"].as_u64().unwrap() as usize, cusgail_sim::observation::OBSERVATION_LEN);
+}
+
+/// `cusgail data classify` fits the driver classifier on training data and
+/// labels other data with it; `cusgail data styles` scores it against the
+/// simulator's ground truth.
+#[test]
+fn classify_labels_data_sets_and_styles_scores_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", 5, 2.0);
+    let test = generate(dir.path(), "test.mcap", "offramp", 6, 1.0);
+    let (train_path, test_path) = (train.to_str().unwrap(), test.to_str().unwrap());
+    let vehicles = info_json(&train)["vehicles"].as_u64().unwrap();
+    assert_clean_failure(&cusgail(&["data", "styles", train_path]), "run `cusgail data classify");
+    assert_clean_failure(
+        &cusgail(&["data", "classify", test_path, "--model-from", train_path]),
+        "no driver classifier to label with",
+    );
+    assert_clean_failure(&cusgail(&["data", "classify", train_path, "--features", "shoe_size"]), "shoe_size");
+    assert_clean_failure(&cusgail(&["data", "classify", train_path, "--window-s", "0"]), "--window-s");
+
+    let fitted = cusgail(&["data", "classify", train_path]);
+    assert!(fitted.status.success(), "classify failed: {}", stderr(&fitted));
+    assert!(String::from_utf8_lossy(&fitted.stdout).contains("accuracy"));
+    let styles = |file: &str| -> serde_json::Value {
+        let output = cusgail(&["data", "styles", "--json", file]);
+        assert!(output.status.success(), "styles failed: {}", stderr(&output));
+        serde_json::from_slice(&output.stdout).unwrap()
+    };
+    let report = styles(train_path);
+    let confusion: u64 = report["confusion"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap())
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(confusion, vehicles, "every vehicle is labelled and scored");
+    let accuracy = report["accuracy"].as_f64().unwrap();
+    assert!(accuracy > 0.5, "k-means recovers more than the majority style: {report}");
+    assert!(report["moments"].as_u64().unwrap() > vehicles);
+
+    let labelled = cusgail(&["data", "classify", test_path, "--model-from", train_path]);
+    assert!(labelled.status.success(), "classify --model-from failed: {}", stderr(&labelled));
+    let on_test = styles(test_path);
+    assert_eq!(on_test["fitted_on"], report["fitted_on"], "the test data carries the training data's classifier");
+    assert!(on_test["fitted_on"].as_str().unwrap().starts_with("merge seed 5"));
+    // The data themselves are intact.
+    assert_eq!(info_json(&test)["frames"], 600);
 }
 
 fn assert_clean_failure(output: &Output, expected: &str) {

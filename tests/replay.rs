@@ -229,6 +229,10 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
         .output()
         .unwrap();
     assert!(generated.status.success(), "{}", String::from_utf8_lossy(&generated.stderr));
+    // Driver styles come from the classifier stored in the data set.
+    let classified =
+        std::process::Command::new(common::binary("cusgail")).args(["data", "classify"]).arg(&data).output().unwrap();
+    assert!(classified.status.success(), "{}", String::from_utf8_lossy(&classified.stderr));
     let checkpoints = dir.path().join("checkpoints");
     let mut server = common::start(
         common::binary("cusgail-replay"),

@@ -51,6 +51,8 @@ fn chunk(first: u32, n: u32) -> TrajectoryChunk {
         command: ks.clone().map(|k| k % 6).collect(),
         policy_version: vec![VERSION; n as usize],
         actor_id: vec![7; n as usize],
+        style_distance: ks.clone().map(|k| k as f32 / 16.0).collect(),
+        latent: ks.clone().map(|k| k % 3).collect(),
     }
 }
 
@@ -71,6 +73,8 @@ fn concatenated(chunks: &[TrajectoryChunk]) -> TrajectoryChunk {
         all.command.extend(&c.command);
         all.policy_version.extend(&c.policy_version);
         all.actor_id.extend(&c.actor_id);
+        all.style_distance.extend(&c.style_distance);
+        all.latent.extend(&c.latent);
     }
     all
 }

@@ -19,7 +19,7 @@ use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
-use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy};
+use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
@@ -111,7 +111,9 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
     };
     weights.mark_unchanged();
     check_policy(&current.policy, config.history_frames).context("the learner's first weights")?;
+    check_styles(&current.policy, &scenes).with_context(|| format!("expert scenes {}", config.data.display()))?;
     let latent_codes = current.policy.architecture().latent_codes;
+    let style_conditioned = current.policy.architecture().style_classes > 0;
     tracing::info!(version = current.policy.version(), controlled = current.controlled_agents, "weights received");
 
     let env = EnvConfig {
@@ -119,6 +121,8 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
         horizon_steps: config.horizon_steps,
         latent_codes,
         record: false,
+        // DC's reward weighs each sample by its distance from its style's centre.
+        style_distance: style_conditioned,
     };
     let mut rollouts =
         Rollouts::new(&scenes, RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed });
@@ -138,6 +142,9 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
                 Err(error) => tracing::error!(version, "refusing weights: {error}"),
                 Ok(()) if next.policy.architecture().latent_codes != latent_codes => {
                     tracing::error!(version, "refusing weights: the number of latent codes changed");
+                }
+                Ok(()) if (next.policy.architecture().style_classes > 0) != style_conditioned => {
+                    tracing::error!(version, "refusing weights: style conditioning changed");
                 }
                 Ok(()) => {
                     tracing::debug!(version, controlled = next.controlled_agents, "new weights");

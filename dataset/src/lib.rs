@@ -9,12 +9,14 @@
 //! | [`topics::FRAMES`] | `cusgail.v1.Frame` | every step (10 Hz) |
 //! | [`topics::VEHICLES`] | `cusgail.v1.VehicleInfo` | when a vehicle leaves, or at the end |
 //! | [`topics::SCENE`] | `foxglove.SceneUpdate` | the road once, then the traffic every step |
+//! | [`topics::STYLES`] | `cusgail.v1.StyleClassification` | once, last, after `cusgail data classify` |
 //!
 //! [`generate()`] records the built-in expert drivers on a scenario;
 //! [`read()`] loads and checks a file; [`Summary`] describes one;
 //! [`expert_samples()`] turns one into (observation, action, style, command)
 //! samples by observing every recorded scene; [`SceneRecorder`] writes the
-//! Foxglove scene alone, for recordings of simulated traffic.
+//! Foxglove scene alone, for recordings of simulated traffic; [`styles`] is
+//! the driver classifier (k-means over style features).
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
@@ -25,6 +27,7 @@ mod generate;
 mod read;
 mod samples;
 mod scene;
+pub mod styles;
 mod summary;
 mod write;
 
@@ -40,6 +43,7 @@ pub mod topics {
     pub const FRAMES: &str = "/cusgail/frames";
     pub const VEHICLES: &str = "/cusgail/vehicles";
     pub const SCENE: &str = "/foxglove/scene";
+    pub const STYLES: &str = "/cusgail/styles";
 }
 
 /// Version of the layout above; readers refuse other versions.

@@ -11,6 +11,17 @@ pub struct Dataset {
     pub info: pb::DatasetInfo,
     pub frames: Vec<pb::Frame>,
     pub vehicles: Vec<pb::VehicleInfo>,
+    /// The driver classifier's labels, once `cusgail data classify` ran.
+    pub styles: Option<pb::StyleClassification>,
+}
+
+impl Dataset {
+    /// The driver classifier's style (1..=3) per vehicle; None for a data
+    /// set that has not been classified.
+    pub fn classified_styles(&self) -> Option<std::collections::HashMap<u32, u32>> {
+        let styles = self.styles.as_ref()?;
+        Some(styles.vehicle_id.iter().zip(&styles.style).map(|(&id, &s)| (id, s as u32)).collect())
+    }
 }
 
 /// Reads and validates a data set. Errors name the file and what is wrong:
@@ -22,6 +33,7 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
     let mut info = None;
     let mut frames = Vec::new();
     let mut vehicles = Vec::new();
+    let mut styles = None;
     for message in stream {
         let message = message.map_err(|e| DatasetError::format(path, format!("{e} (truncated or corrupt?)")))?;
         let topic = message.channel.topic.as_str();
@@ -29,6 +41,7 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
             topics::DATASET => "cusgail.v1.DatasetInfo",
             topics::FRAMES => "cusgail.v1.Frame",
             topics::VEHICLES => "cusgail.v1.VehicleInfo",
+            topics::STYLES => "cusgail.v1.StyleClassification",
             _ => continue,
         };
         let schema = message.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("none");
@@ -44,7 +57,22 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
                 check_columns(&frame).map_err(|e| DatasetError::format(path, e))?;
                 frames.push(frame);
             }
-            _ => vehicles.push(pb::VehicleInfo::decode(&*message.data).map_err(bad)?),
+            topics::VEHICLES => vehicles.push(pb::VehicleInfo::decode(&*message.data).map_err(bad)?),
+            _ => {
+                let classification = pb::StyleClassification::decode(&*message.data).map_err(bad)?;
+                let model = classification.model.as_ref().ok_or_else(|| {
+                    DatasetError::format(path, format!("{}: a classification without its model", topics::STYLES))
+                })?;
+                crate::styles::StyleModel::from_proto(model)
+                    .map_err(|e| DatasetError::format(path, format!("{}: {e}", topics::STYLES)))?;
+                let n = classification.vehicle_id.len();
+                let columns =
+                    [classification.style.len(), classification.moments.len(), classification.agreeing_moments.len()];
+                if columns.iter().any(|&c| c != n) {
+                    return Err(DatasetError::format(path, format!("{}: columns of unequal length", topics::STYLES)));
+                }
+                styles = Some(classification);
+            }
         }
     }
     let info = info
@@ -58,7 +86,7 @@ pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
             ),
         ));
     }
-    Ok(Dataset { info, frames, vehicles })
+    Ok(Dataset { info, frames, vehicles, styles })
 }
 
 fn check_columns(f: &pb::Frame) -> Result<(), String> {

@@ -1,6 +1,7 @@
 //! Expert samples: every recorded vehicle-frame of a data set as the policy
 //! would see it — the observation computed on the recorded scene, the action
-//! derived by inverse kinematics, the ground-truth style and the CIL command —
+//! derived by inverse kinematics, the driver classifier's style (0 where the
+//! data set is not classified) and the CIL command —
 //! for behaviour cloning, the discriminator and replay's expert table.
 
 use crate::DatasetError;
@@ -49,6 +50,7 @@ pub fn expert_samples(
     let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
         .map_err(|e| bad(e.to_string()))?;
     let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
+    let styles = data.classified_styles().unwrap_or_default();
     // A track's last frame is the one before it departs, which is a step
     // before its recorded departure time (or the recording's last frame).
     let mut last_frame: HashMap<u32, usize> = HashMap::new();
@@ -93,7 +95,7 @@ pub fn expert_samples(
             chunk.truncated.push(last && !(terminal.collision || terminal.off_road));
             chunk.agent_id.push(id);
             chunk.episode_id.push(id as u64);
-            chunk.style.push(label.style as u32);
+            chunk.style.push(styles.get(&id).copied().unwrap_or(0));
             let v = &sim.vehicles()[k];
             chunk.command.push(scenario.road.road_type(v.lane, v.motion.s) as u32);
             chunk.samples += 1;
@@ -169,7 +171,15 @@ mod tests {
         let frame = &data.frames[0];
         assert_eq!((first.action[0], first.action[1]), (frame.acceleration[0], frame.yaw_rate[0]));
         assert_eq!(first.agent_id[0], frame.vehicle_id[0]);
-        assert!(chunks.iter().flat_map(|c| &c.style).all(|s| (1..=3).contains(s)));
+        // Unclassified data: no style; once classified, the classifier's.
+        assert!(chunks.iter().flat_map(|c| &c.style).all(|&s| s == 0));
+        let mut classified = data.clone();
+        classified.styles = Some(crate::styles::fit(&data, "d.mcap", &Default::default()).unwrap());
+        let styles = classified.classified_styles().unwrap();
+        let chunks = expert_samples(&classified, "d.mcap", history).unwrap();
+        for chunk in &chunks {
+            assert!(chunk.agent_id.iter().zip(&chunk.style).all(|(id, &s)| styles[id] == s && (1..=3).contains(&s)));
+        }
         let commands: std::collections::BTreeSet<u32> = chunks.iter().flat_map(|c| c.command.iter().copied()).collect();
         assert!(commands.len() >= 3, "main, diverge, merge or signal approach all appear: {commands:?}");
         // Every track ends exactly once, in its last frame: done for a collision

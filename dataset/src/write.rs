@@ -62,9 +62,16 @@ impl McapWriter {
 
     /// Writes one message stamped with simulation time `time` (s).
     pub fn write(&mut self, channel: u16, time: f64, message: &impl prost::Message) -> Result<(), DatasetError> {
-        self.buffer.clear();
-        message.encode(&mut self.buffer).expect("a Vec grows as needed");
-        let nanos = (time * 1e9).round() as u64;
+        let mut buffer = std::mem::take(&mut self.buffer);
+        buffer.clear();
+        message.encode(&mut buffer).expect("a Vec grows as needed");
+        let written = self.write_encoded(channel, (time * 1e9).round() as u64, &buffer);
+        self.buffer = buffer;
+        written
+    }
+
+    /// Writes one encoded message stamped `nanos` (simulation time, ns).
+    fn write_encoded(&mut self, channel: u16, nanos: u64, data: &[u8]) -> Result<(), DatasetError> {
         let header = mcap::records::MessageHeader {
             channel_id: channel,
             sequence: self.sequence,
@@ -72,7 +79,7 @@ impl McapWriter {
             publish_time: nanos,
         };
         self.sequence += 1;
-        (self.writer.write_to_known_channel(&header, &self.buffer)).map_err(|e| DatasetError::io(&self.destination, e))
+        (self.writer.write_to_known_channel(&header, data)).map_err(|e| DatasetError::io(&self.destination, e))
     }
 
     /// Completes the file and moves it into place.
@@ -82,4 +89,40 @@ impl McapWriter {
         let file = self.writer.into_inner().into_inner().map_err(|e| DatasetError::io(&destination, e.error()))?;
         file.commit().map_err(|e| DatasetError::io(&destination, e))
     }
+}
+
+/// Rewrites the MCAP file at `path` with every message kept as it was except
+/// those on `topic`, which give way to `message` (schema `schema`), written
+/// last. Atomic: the file is replaced only once the new one is complete.
+pub(crate) fn rewrite_with(
+    path: &Path,
+    topic: &str,
+    schema: &str,
+    message: &impl prost::Message,
+) -> Result<(), DatasetError> {
+    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, format!("cannot read: {e}")))?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| DatasetError::format(path, e))?;
+    let mut writer = McapWriter::create(path)?;
+    let mut channels: BTreeMap<u16, u16> = BTreeMap::new();
+    let mut last = 0;
+    for kept in stream {
+        let kept = kept.map_err(|e| DatasetError::format(path, format!("{e} (truncated or corrupt?)")))?;
+        last = last.max(kept.log_time);
+        if kept.channel.topic == topic {
+            continue;
+        }
+        let id = match channels.get(&kept.channel.id) {
+            Some(&id) => id,
+            None => {
+                let name = kept.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default();
+                let id = writer.channel(&kept.channel.topic, &name)?;
+                channels.insert(kept.channel.id, id);
+                id
+            }
+        };
+        writer.write_encoded(id, kept.log_time, &kept.data)?;
+    }
+    let id = writer.channel(topic, schema)?;
+    writer.write_encoded(id, last, &message.encode_to_vec())?;
+    writer.finish()
 }

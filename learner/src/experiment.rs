@@ -21,8 +21,7 @@ pub enum Algorithm {
     Gail,
     /// Parameter-shared GAIL with a curriculum over the number of agents.
     PsGail,
-    /// PS-GAIL with DC (style classes, style-conditioned policy) and CIL
-    /// (one policy branch per road-type command).
+    /// PS-GAIL with Cus-GAIL's parts, each switched in `[cus_gail]`.
     CusGail,
 }
 
@@ -110,6 +109,27 @@ impl Default for EvaluationConfig {
     }
 }
 
+/// `[cus_gail]`: which of Cus-GAIL's parts are on (the seed's ablation,
+/// Table 5: +DC, +DC+CIL). Only for `algorithm = "cus-gail"`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CusGailConfig {
+    /// DC: the driver classifier's styles condition the policy and value,
+    /// the discriminator tells fake from each style, and the reward weighs
+    /// a sample by its distance from its style's centre. Needs classified
+    /// expert data (`cusgail data classify`).
+    pub driver_classes: bool,
+    /// CIL: one policy branch per prior-knowledge command; a sample trains
+    /// only its command's branch.
+    pub cil: bool,
+}
+
+impl Default for CusGailConfig {
+    fn default() -> Self {
+        Self { driver_classes: true, cil: true }
+    }
+}
+
 /// `[reward]`: RAIL's reward augmentation of the generator's imitation
 /// reward (`losses::augmented_reward`); 0 and 0 is pure GAIL.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -144,6 +164,8 @@ pub struct ExperimentConfig {
     pub rollout: RolloutConfig,
     pub evaluation: EvaluationConfig,
     pub reward: RewardConfig,
+    /// Cus-GAIL's switches; refused for other algorithms.
+    pub cus_gail: Option<CusGailConfig>,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -166,6 +188,7 @@ impl Default for ExperimentConfig {
             rollout: RolloutConfig::default(),
             evaluation: EvaluationConfig::default(),
             reward: RewardConfig::default(),
+            cus_gail: None,
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -177,9 +200,18 @@ impl Default for ExperimentConfig {
 impl ExperimentConfig {
     /// Parses and validates; `origin` names the text in errors (a path).
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, String> {
+        let table: toml::Table = toml::from_str(text).map_err(|e| format!("experiment {origin}: {e}"))?;
+        let network = table.get("network").and_then(toml::Value::as_table);
+        for (key, switch) in [("style_conditioning", "driver_classes"), ("cil", "cil")] {
+            if network.is_some_and(|n| n.contains_key(key)) {
+                return Err(format!(
+                    "experiment {origin}: network.{key} is set by Cus-GAIL's switch `[cus_gail] {switch}`; remove it"
+                ));
+            }
+        }
         let mut config: Self = toml::from_str(text).map_err(|e| format!("experiment {origin}: {e}"))?;
-        config.apply_algorithm();
         config.validate().map_err(|e| format!("experiment {origin}: {e}"))?;
+        config.apply_algorithm();
         Ok(config)
     }
 
@@ -190,9 +222,18 @@ impl ExperimentConfig {
             Algorithm::Gail => self.curriculum.agents = vec![1],
             Algorithm::PsGail => {}
             Algorithm::CusGail => {
-                self.network.style_conditioning = true;
-                self.network.cil = true;
+                let parts = self.cus_gail.get_or_insert_with(CusGailConfig::default);
+                self.network.style_conditioning = parts.driver_classes;
+                self.network.cil = parts.cil;
             }
+        }
+    }
+
+    /// Cus-GAIL's switches in effect (all off for other algorithms).
+    pub fn parts(&self) -> CusGailConfig {
+        match self.algorithm {
+            Algorithm::CusGail => self.cus_gail.clone().unwrap_or_default(),
+            _ => CusGailConfig { driver_classes: false, cil: false },
         }
     }
 
@@ -223,6 +264,18 @@ impl ExperimentConfig {
                 return Err(format!("reward.{key} = {penalty}: must be in 0..=1e6 (0: no augmentation)"));
             }
         }
+        if self.cus_gail.is_some() && self.algorithm != Algorithm::CusGail {
+            return Err(format!(
+                "cus_gail: Cus-GAIL's switches apply only to algorithm = \"cus-gail\" (this is {:?})",
+                self.algorithm.name()
+            ));
+        }
+        if self.network.latent_codes > 0 {
+            return Err(format!(
+                "network.latent_codes = {}: latent codes belong to InfoGAIL, which is not selectable yet",
+                self.network.latent_codes
+            ));
+        }
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
         }
@@ -235,7 +288,7 @@ impl ExperimentConfig {
             ppo: self.ppo.clone(),
             discriminator: self.discriminator.clone(),
             bc: self.bc.clone(),
-            discriminator_kind: Some(if self.algorithm == Algorithm::CusGail {
+            discriminator_kind: Some(if self.parts().driver_classes {
                 DiscriminatorKind::DriverClasses
             } else {
                 DiscriminatorKind::Binary
@@ -256,6 +309,16 @@ mod tests {
         let cus = ExperimentConfig::from_toml("algorithm = \"cus-gail\"", "t").unwrap();
         assert!(cus.network.cil && cus.network.style_conditioning);
         assert_eq!(cus.trainer().discriminator_kind, Some(DiscriminatorKind::DriverClasses));
+        // The ablation: +DC alone, and neither (PS-GAIL's networks).
+        let dc = ExperimentConfig::from_toml("algorithm = \"cus-gail\"\n[cus_gail]\ncil = false", "t").unwrap();
+        assert!(!dc.network.cil && dc.network.style_conditioning);
+        assert_eq!(dc.trainer().discriminator_kind, Some(DiscriminatorKind::DriverClasses));
+        let text = "algorithm = \"cus-gail\"\n[cus_gail]\ncil = false\ndriver_classes = false";
+        let none = ExperimentConfig::from_toml(text, "t").unwrap();
+        assert!(!none.network.cil && !none.network.style_conditioning);
+        assert_eq!(none.trainer().discriminator_kind, Some(DiscriminatorKind::Binary));
+        let ps = ExperimentConfig::from_toml("", "t").unwrap();
+        assert!(!ps.network.cil && !ps.network.style_conditioning && !ps.parts().driver_classes);
         let gail = ExperimentConfig::from_toml("algorithm = \"gail\"", "t").unwrap();
         assert_eq!(gail.curriculum.agents, [1]);
     }
@@ -271,6 +334,9 @@ mod tests {
             ("[discriminator]\nbalance_penalty = -1.0", "discriminator.balance_penalty"),
             ("[network]\ninitial_std = [3.0, 0.05]", "network.initial_std"),
             ("[reward]\ncollision_penalty = -1.0", "reward.collision_penalty"),
+            ("algorithm = \"ps-gail\"\n[cus_gail]\ncil = true", "cus_gail"),
+            ("[network]\ncil = true", "cil"),
+            ("[network]\nlatent_codes = 2", "network.latent_codes"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

@@ -35,11 +35,13 @@ pub struct NetworkConfig {
     /// Temporal generator: hidden size of a GRU over the history frames
     /// (0: an MLP over the stacked frames).
     pub gru_hidden: i64,
-    /// Condition the policy and value on the driver style (one-hot).
+    /// Condition the policy and value on the driver style (one-hot); set
+    /// by `[cus_gail] driver_classes` (experiments refuse it in `[network]`).
     pub style_conditioning: bool,
     /// InfoGAIL latent codes per agent episode (0: none).
     pub latent_codes: i64,
-    /// CIL: one policy branch per road-type command.
+    /// CIL: one policy branch per command; set by `[cus_gail] cil`
+    /// (experiments refuse it in `[network]`).
     pub cil: bool,
     /// Bounds of (acceleration, yaw rate) that the policy mean stays within.
     pub action_low: [f32; 2],

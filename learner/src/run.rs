@@ -278,7 +278,21 @@ impl<'a> Loop<'a> {
         let latent = Tensor::zeros([n], (Kind::Int64, device));
 
         // Rewards from the discriminator, values from the critic, then GAE.
-        let distance = Tensor::zeros([n], (Kind::Float, device));
+        // DC weighs each sample by its distance from its style's centre,
+        // which the actors measure over the agent's recent moment.
+        let driver_classes = self.config.parts().driver_classes;
+        if driver_classes && rollout.style_distance.len() != rollout.samples as usize {
+            bail!(
+                "DC needs each rollout sample's distance from its style's centre, but actor {} sent none: \
+                 its expert scenes are not classified or it predates DC",
+                rollout.actor_id.first().copied().unwrap_or(0)
+            );
+        }
+        let distance = if driver_classes {
+            Tensor::from_slice(&rollout.style_distance).to_device(device)
+        } else {
+            Tensor::zeros([n], (Kind::Float, device))
+        };
         let reward = generator_reward(
             self.trainer.discriminator(),
             &observation,
@@ -319,11 +333,18 @@ impl<'a> Loop<'a> {
                 break;
             }
         }
+        if driver_classes && let Some(i) = expert.style.iter().position(|s| !(1..=3).contains(s)) {
+            bail!(
+                "DC's discriminator needs every expert sample's driver style, but expert sample {i} has style {}: \
+                 classify the training data (`cusgail data classify FILE`) and restart replay",
+                expert.style[i]
+            );
+        }
         let expert_batch = self.expert_batch(&expert);
         let pairs = PairBatch {
             expert_observation: expert_batch.observation,
             expert_action: expert_batch.action,
-            expert_style: expert_batch.style.clamp(1, 3),
+            expert_style: expert_batch.style,
             generated_observation: observation,
             generated_action: action,
         };
@@ -340,24 +361,40 @@ impl<'a> Loop<'a> {
         let reward_mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n.max(1) as f64;
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
-        Ok(Some(vec![
-            ("discriminator/d_expert".into(), discriminator.d_expert),
-            ("discriminator/d_generated".into(), discriminator.d_generated),
-            ("discriminator/accuracy".into(), discriminator.accuracy),
-            ("discriminator/balance_penalty".into(), discriminator.penalty),
-            ("discriminator/cross_entropy".into(), discriminator.cross_entropy),
-            ("ppo/policy_loss".into(), ppo.policy_loss),
-            ("ppo/value_loss".into(), ppo.value_loss),
-            ("ppo/entropy".into(), ppo.entropy),
-            ("ppo/approx_kl".into(), ppo.approx_kl),
-            ("ppo/epochs".into(), epochs as f64),
-            ("ppo/clip_fraction".into(), ppo.clip_fraction),
-            ("ppo/explained_variance".into(), explained_variance(&values, &returns)),
-            ("rollout/reward_mean".into(), reward_mean),
-            ("rollout/reward_std".into(), reward_std),
-            ("rollout/terminal_per_agent_episode".into(), terminal / agents.len().max(1) as f64),
-            ("rollout/policy_lag".into(), lag),
-        ]))
+        let mut scalars = Vec::new();
+        if driver_classes {
+            // What DC trains on: each style's share of the expert batch, and
+            // how far the generated samples lie from their styles' centres.
+            for (k, name) in cusgail_dataset::styles::STYLE_NAMES.iter().enumerate() {
+                let share = expert.style.iter().filter(|&&s| s as usize == k + 1).count() as f64;
+                scalars.push((format!("dc/expert_share_{name}"), share / expert.samples.max(1) as f64));
+            }
+            let distance_mean = rollout.style_distance.iter().map(|&d| d as f64).sum::<f64>() / n.max(1) as f64;
+            scalars.push(("dc/style_distance_mean".into(), distance_mean));
+        }
+        Ok(Some(
+            [
+                ("discriminator/d_expert".into(), discriminator.d_expert),
+                ("discriminator/d_generated".into(), discriminator.d_generated),
+                ("discriminator/accuracy".into(), discriminator.accuracy),
+                ("discriminator/balance_penalty".into(), discriminator.penalty),
+                ("discriminator/cross_entropy".into(), discriminator.cross_entropy),
+                ("ppo/policy_loss".into(), ppo.policy_loss),
+                ("ppo/value_loss".into(), ppo.value_loss),
+                ("ppo/entropy".into(), ppo.entropy),
+                ("ppo/approx_kl".into(), ppo.approx_kl),
+                ("ppo/epochs".into(), epochs as f64),
+                ("ppo/clip_fraction".into(), ppo.clip_fraction),
+                ("ppo/explained_variance".into(), explained_variance(&values, &returns)),
+                ("rollout/reward_mean".into(), reward_mean),
+                ("rollout/reward_std".into(), reward_std),
+                ("rollout/terminal_per_agent_episode".into(), terminal / agents.len().max(1) as f64),
+                ("rollout/policy_lag".into(), lag),
+            ]
+            .into_iter()
+            .chain(scalars)
+            .collect(),
+        ))
     }
 
     /// Feature `column` of every sample's newest frame in `observations` (raw, row-major).

@@ -20,6 +20,7 @@
 //! expert samples do.
 
 use crate::policy::{Policy, PolicyInput};
+use cusgail_dataset::styles::StyleModel;
 use cusgail_dataset::{Dataset, DatasetError, recorded_vehicle};
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::driver::RareBehaviours;
@@ -27,9 +28,10 @@ use cusgail_sim::metrics::FrameSample;
 use cusgail_sim::observation::{Feature, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
 use cusgail_sim::rng::Rng;
 use cusgail_sim::scenario::Scenario;
+use cusgail_sim::style::{StyleFrame, moment_features, style_frame};
 use cusgail_sim::traffic::{DT, DepartureReason, RecordedVehicle, Simulation};
 use cusgail_sim::vehicle::Action;
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::ops::Range;
 use std::path::Path;
 
@@ -85,6 +87,9 @@ pub struct ExpertScenes {
     frames: Vec<pb::Frame>,
     labels: HashMap<u32, pb::VehicleInfo>,
     tracks: HashMap<u32, Track>,
+    /// The driver classifier's style per vehicle and its model, if the
+    /// data set is classified.
+    styles: Option<(HashMap<u32, u32>, StyleModel)>,
 }
 
 /// Where an episode starts and whom the policy drives.
@@ -117,6 +122,10 @@ impl ExpertScenes {
         }
         let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
             .map_err(|e| bad(e.to_string()))?;
+        let styles = match (data.classified_styles(), data.styles.as_ref().and_then(|s| s.model.as_ref())) {
+            (Some(styles), Some(model)) => Some((styles, StyleModel::from_proto(model).map_err(bad)?)),
+            _ => None,
+        };
         let labels: HashMap<u32, pb::VehicleInfo> = data.vehicles.into_iter().map(|v| (v.id, v)).collect();
         let mut tracks: HashMap<u32, Track> = HashMap::new();
         for (f, frame) in data.frames.iter().enumerate() {
@@ -131,7 +140,7 @@ impl ExpertScenes {
                 track.columns.push(k as u32);
             }
         }
-        Ok(Self { scenario, frames: data.frames, labels, tracks })
+        Ok(Self { scenario, frames: data.frames, labels, tracks, styles })
     }
 
     pub fn scenario(&self) -> &Scenario {
@@ -158,9 +167,15 @@ impl ExpertScenes {
         })
     }
 
-    /// The style label (1..=3) of vehicle `id`.
+    /// The driver classifier's style (1..=3) of vehicle `id`; 0 where the
+    /// data set is not classified (the ground truth is never used here).
     fn style(&self, id: u32) -> u32 {
-        self.labels[&id].style as u32
+        self.styles.as_ref().and_then(|(styles, _)| styles.get(&id).copied()).unwrap_or(0)
+    }
+
+    /// The driver classifier, if the data set is classified.
+    pub fn style_model(&self) -> Option<&StyleModel> {
+        self.styles.as_ref().map(|(_, model)| model)
     }
 
     /// Picks a start frame uniformly among those whose tracks can last
@@ -243,6 +258,19 @@ pub enum PolicyMismatch {
     FrameLength { policy: u32 },
     #[error("the policy stacks {policy} history frames; these envs are set up for {ours}")]
     HistoryFrames { policy: u32, ours: usize },
+    #[error(
+        "the policy drives as a driver style, but the expert scenes have no driver-style classification: \
+         run `cusgail data classify` on them (with `--model-from` the training data for other data sets)"
+    )]
+    Unclassified,
+}
+
+/// Checks that the scenes give every agent a style if `policy` needs one.
+pub fn check_styles(policy: &Policy, scenes: &ExpertScenes) -> Result<(), PolicyMismatch> {
+    if policy.architecture().style_classes > 0 && scenes.style_model().is_none() {
+        return Err(PolicyMismatch::Unclassified);
+    }
+    Ok(())
 }
 
 /// Checks that `policy` reads the observations these envs write with
@@ -282,11 +310,20 @@ pub struct EnvConfig {
     pub latent_codes: u32,
     /// Keep each agent's path, controls and frames for the metrics.
     pub record: bool,
+    /// Measure each agent's distance from its style's centre (DC); needs
+    /// classified expert scenes.
+    pub style_distance: bool,
 }
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        Self { history_frames: 4, horizon_steps: DEFAULT_HORIZON_STEPS, latent_codes: 0, record: false }
+        Self {
+            history_frames: 4,
+            horizon_steps: DEFAULT_HORIZON_STEPS,
+            latent_codes: 0,
+            record: false,
+            style_distance: false,
+        }
     }
 }
 
@@ -296,6 +333,9 @@ pub struct Batch {
     /// Rows × history frames × [`OBSERVATION_LEN`].
     pub observations: Vec<f32>,
     pub styles: Vec<u32>,
+    /// Distance of each agent's last moment from its style's centre
+    /// (driver classifier units); empty unless [`EnvConfig::style_distance`].
+    pub style_distances: Vec<f32>,
     /// Empty unless the policy has latent codes.
     pub latents: Vec<u32>,
     pub commands: Vec<u32>,
@@ -306,6 +346,7 @@ impl Batch {
     pub fn clear(&mut self) {
         self.observations.clear();
         self.styles.clear();
+        self.style_distances.clear();
         self.latents.clear();
         self.commands.clear();
         self.agent_ids.clear();
@@ -371,13 +412,16 @@ pub struct AgentRecord {
 #[derive(Clone, Debug)]
 pub struct Agent {
     pub id: u32,
-    /// Style label of its recorded driver, 1..=3.
+    /// The driver classifier's style of its recorded driver, 1..=3 (0 on
+    /// unclassified data).
     pub style: u32,
     pub latent: u32,
     /// Its index in the simulation's vehicles while it drives.
     index: Option<usize>,
     pub end: Option<AgentEnd>,
     history: History,
+    /// Its last moment's style frames (with [`EnvConfig::style_distance`]).
+    style_window: VecDeque<StyleFrame>,
     pub record: AgentRecord,
 }
 
@@ -401,6 +445,10 @@ impl<'s> Env<'s> {
     /// `seed`; it holds no episode until [`Self::reset`].
     pub fn new(scenes: &'s ExpertScenes, config: EnvConfig, seed: u64) -> Self {
         assert!(config.history_frames >= 1, "a history holds at least the current frame");
+        assert!(
+            !config.style_distance || scenes.style_model().is_some(),
+            "style distances need classified expert scenes (checked by the caller)"
+        );
         Self {
             scenes,
             config,
@@ -459,6 +507,7 @@ impl<'s> Env<'s> {
                 index: None,
                 end: None,
                 history: History::new(self.config.history_frames),
+                style_window: VecDeque::new(),
                 record: AgentRecord::default(),
             });
         }
@@ -502,6 +551,16 @@ impl<'s> Env<'s> {
             batch.observations.resize(row + stacked, 0.0);
             agent.history.stacked(&mut batch.observations[row..]);
             batch.styles.push(agent.style);
+            if self.config.style_distance {
+                let model = self.scenes.style_model().expect("checked in Env::new");
+                if agent.style_window.len() == model.window_frames() {
+                    agent.style_window.pop_front();
+                }
+                agent.style_window.push_back(style_frame(&self.sim, index));
+                let moment = moment_features(agent.style_window.make_contiguous());
+                let distance = if agent.style == 0 { 0.0 } else { model.distance(&moment, agent.style) };
+                batch.style_distances.push(distance as f32);
+            }
             if self.config.latent_codes > 0 {
                 batch.latents.push(agent.latent);
             }
@@ -619,15 +678,22 @@ mod tests {
     #[test]
     fn replaying_the_experts_controls_keeps_agents_on_their_tracks() {
         let scenes = scenes();
-        let config = EnvConfig { history_frames: 1, horizon_steps: 50, record: true, ..EnvConfig::default() };
+        let config =
+            EnvConfig { history_frames: 1, horizon_steps: 50, record: true, style_distance: true, ..EnvConfig::default() };
         let mut env = Env::new(scenes, config, 4);
         env.reset(5, &mut Rng::new(5));
         let start = env.start_frame();
         let experts: Vec<ExpertWindow> = env.agents().iter().map(|a| scenes.expert_window(a.id, start, 50)).collect();
         let (mut batch, mut actions, mut results) = (Batch::default(), Vec::new(), Vec::new());
+        let classified = &scenes.styles.as_ref().expect("the fixture is classified").0;
         while !env.finished() {
             batch.clear();
             env.observe(&mut batch);
+            // Each agent drives as its recorded driver's classified style, and
+            // its distance from that style's centre is measured every step.
+            assert_eq!(batch.style_distances.len(), batch.len());
+            assert!(batch.style_distances.iter().all(|d| d.is_finite() && *d >= 0.0));
+            assert!(batch.agent_ids.iter().zip(&batch.styles).all(|(id, s)| classified[id] == *s));
             actions.clear();
             for &id in &batch.agent_ids {
                 let a = env.agents().iter().position(|a| a.id == id).unwrap();

@@ -10,7 +10,7 @@
 //! `cusgail_sim::metrics`, once).
 
 use crate::env::{
-    AgentEnd, Batch, Env, EnvConfig, ExpertScenes, ExpertWindow, PolicyMismatch, StepResult, check_policy,
+    AgentEnd, Batch, Env, EnvConfig, ExpertScenes, ExpertWindow, PolicyMismatch, StepResult, check_policy, check_styles,
 };
 use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, deterministic};
 use cusgail_dataset::{DatasetError, SceneRecorder, VehicleBox};
@@ -85,11 +85,13 @@ pub fn evaluate(
 ) -> Result<Vec<EvaluationRow>, EvaluateError> {
     let architecture = policy.architecture();
     check_policy(policy, architecture.frames as usize)?;
+    check_styles(policy, scenes)?;
     let env_config = EnvConfig {
         history_frames: architecture.frames as usize,
         horizon_steps: config.horizon_steps,
         latent_codes: architecture.latent_codes,
         record: true,
+        style_distance: false,
     };
     let (mut batch, mut scratch, mut output) = (Batch::default(), Scratch::new(), PolicyOutput::default());
     let (mut actions, mut log_probs, mut results) = (Vec::new(), Vec::new(), Vec::<StepResult>::new());

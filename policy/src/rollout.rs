@@ -31,6 +31,10 @@ pub struct Sample<'a> {
     pub result: StepResult,
     pub episode_id: u64,
     pub style: u32,
+    /// Distance from the style's centre (DC), if measured.
+    pub style_distance: Option<f32>,
+    /// The agent's latent code (InfoGAIL), if the policy has codes.
+    pub latent: Option<u32>,
     pub command: u32,
     pub policy_version: u64,
 }
@@ -46,6 +50,8 @@ struct Segment {
     done: Vec<bool>,
     truncated: Vec<bool>,
     style: Vec<u32>,
+    style_distance: Vec<f32>,
+    latent: Vec<u32>,
     command: Vec<u32>,
     policy_version: Vec<u64>,
 }
@@ -58,6 +64,8 @@ impl Segment {
         self.done.clear();
         self.truncated.clear();
         self.style.clear();
+        self.style_distance.clear();
+        self.latent.clear();
         self.command.clear();
         self.policy_version.clear();
     }
@@ -96,6 +104,8 @@ impl ChunkBuilder {
         segment.done.push(sample.result.done);
         segment.truncated.push(sample.result.truncated);
         segment.style.push(sample.style);
+        segment.style_distance.extend(sample.style_distance);
+        segment.latent.extend(sample.latent);
         segment.command.push(sample.command);
         segment.policy_version.push(sample.policy_version);
         self.samples += 1;
@@ -118,6 +128,9 @@ impl ChunkBuilder {
             chunk.agent_id.extend(std::iter::repeat_n(segment.agent_id, n));
             chunk.episode_id.extend(std::iter::repeat_n(segment.episode_id, n));
             chunk.style.extend_from_slice(&segment.style);
+            // Every sample of an actor has them, or none.
+            chunk.style_distance.extend_from_slice(&segment.style_distance);
+            chunk.latent.extend_from_slice(&segment.latent);
             chunk.command.extend_from_slice(&segment.command);
             chunk.policy_version.extend_from_slice(&segment.policy_version);
             segment.clear();
@@ -234,6 +247,8 @@ impl<'s> Rollouts<'s> {
                     result: *result,
                     episode_id,
                     style: self.batch.styles[row],
+                    style_distance: self.batch.style_distances.get(row).copied(),
+                    latent: self.batch.latents.get(row).copied(),
                     command: self.batch.commands[row],
                     policy_version: policy.version(),
                 });

@@ -3,7 +3,7 @@
 
 use crate::Policy;
 use crate::env::ExpertScenes;
-use cusgail_dataset::{GenerateOptions, generate, stream_header};
+use cusgail_dataset::{GenerateOptions, generate, stream_header, styles};
 use cusgail_proto::cusgail::v1::{NamedTensor, PolicyArchitecture, PolicyWeights};
 use cusgail_sim::observation::OBSERVATION_LEN;
 use cusgail_sim::rng::Rng;
@@ -11,8 +11,8 @@ use cusgail_sim::road::RoadType;
 use cusgail_sim::scenario::Scenario;
 use std::sync::OnceLock;
 
-/// Half a minute of expert traffic on the off-ramp segment, generated once
-/// per test binary: the file and its scenes.
+/// Half a minute of expert traffic on the off-ramp segment, generated and
+/// classified once per test binary: the file and its scenes.
 fn fixture() -> &'static (tempfile::TempDir, ExpertScenes) {
     static FIXTURE: OnceLock<(tempfile::TempDir, ExpertScenes)> = OnceLock::new();
     FIXTURE.get_or_init(|| {
@@ -20,6 +20,10 @@ fn fixture() -> &'static (tempfile::TempDir, ExpertScenes) {
         let path = dir.path().join("offramp.mcap");
         let options = GenerateOptions { minutes: 0.5, seed: 3, warmup_s: 60.0, scene: false };
         generate(&Scenario::load("offramp").unwrap(), &options, &path, &mut |_| {}).unwrap();
+        // Classified, as local mode leaves every data set.
+        let data = cusgail_dataset::read(&path).unwrap();
+        let classification = styles::fit(&data, "offramp.mcap", &Default::default()).unwrap();
+        styles::write_classification(&path, &classification).unwrap();
         let scenes = ExpertScenes::load(&path).unwrap();
         (dir, scenes)
     })

@@ -1,5 +1,5 @@
 //! Shared-memory payloads: the bytes of one message on replay's iceoryx2
-//! ingest service, layout version 1.
+//! ingest service, layout version 2.
 //!
 //! iceoryx2 moves opaque `[u8]` slices between processes of one host without
 //! copying them. This module says what those bytes mean, so that publishers
@@ -50,6 +50,8 @@
 //! | `command`            | u32  | N      | flags bit 7    |
 //! | `policy_version`     | u64  | N      | flags bit 8    |
 //! | `actor_id`           | u32  | N      | flags bit 9    |
+//! | `style_distance`     | f32  | N      | flags bit 10   |
+//! | `latent`             | u32  | N      | flags bit 11   |
 //!
 //! Booleans are one byte, 0 or 1. An optional column is written exactly when
 //! the chunk's field is non-empty, and an absent column decodes as an empty
@@ -72,7 +74,7 @@ use prost::Message as _;
 /// First four bytes of every message.
 pub const MAGIC: [u8; 4] = *b"CSHM";
 /// The layout version this module writes and the only one it reads.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 /// Bytes of the fixed header; the first column starts right after it.
 pub const HEADER_LEN: usize = 32;
 /// Every column starts at a multiple of this, counted from the message start.
@@ -80,7 +82,7 @@ pub const ALIGNMENT: usize = 8;
 
 /// The optional columns in wire order with their bytes per value; flags bit
 /// `i` says whether `OPTIONAL_COLUMNS[i]` is present.
-pub const OPTIONAL_COLUMNS: [(&str, usize); 10] = [
+pub const OPTIONAL_COLUMNS: [(&str, usize); 12] = [
     ("behaviour_log_prob", 4),
     ("reward", 4),
     ("done", 1),
@@ -91,6 +93,8 @@ pub const OPTIONAL_COLUMNS: [(&str, usize); 10] = [
     ("command", 4),
     ("policy_version", 8),
     ("actor_id", 4),
+    ("style_distance", 4),
+    ("latent", 4),
 ];
 const KNOWN_FLAGS: u32 = (1 << OPTIONAL_COLUMNS.len()) - 1;
 
@@ -299,7 +303,7 @@ impl Shape {
 }
 
 /// Lengths of the optional columns, in [`OPTIONAL_COLUMNS`] order.
-fn optional_lens(c: &TrajectoryChunk) -> [usize; 10] {
+fn optional_lens(c: &TrajectoryChunk) -> [usize; 12] {
     [
         c.behaviour_log_prob.len(),
         c.reward.len(),
@@ -311,6 +315,8 @@ fn optional_lens(c: &TrajectoryChunk) -> [usize; 10] {
         c.command.len(),
         c.policy_version.len(),
         c.actor_id.len(),
+        c.style_distance.len(),
+        c.latent.len(),
     ]
 }
 
@@ -403,6 +409,8 @@ pub fn encode_chunk_into(chunk: &TrajectoryChunk, sender: u32, out: &mut [u8]) -
     w.column(&chunk.command);
     w.column(&chunk.policy_version);
     w.column(&chunk.actor_id);
+    w.column(&chunk.style_distance);
+    w.column(&chunk.latent);
     debug_assert_eq!(w.at, len, "Shape::message_len and the writer disagree");
     Ok(())
 }
@@ -517,6 +525,8 @@ fn decode_columns(message: &[u8], shape: Shape, body: u32) -> Result<TrajectoryC
         command: r.optional()?,
         policy_version: r.optional()?,
         actor_id: r.optional()?,
+        style_distance: r.optional()?,
+        latent: r.optional()?,
     })
 }
 
@@ -576,6 +586,8 @@ mod tests {
             command: vec![0, 4, 2],
             policy_version: vec![9, 9, 10],
             actor_id: vec![5, 5, 5],
+            style_distance: vec![0.5, 0.0, 2.25],
+            latent: vec![0, 3, 1],
         }
     }
 
@@ -631,7 +643,7 @@ mod tests {
         };
         let mut expected = Vec::new();
         expected.extend_from_slice(b"CSHM");
-        expected.extend_from_slice(&1u16.to_le_bytes()); // version
+        expected.extend_from_slice(&2u16.to_le_bytes()); // version
         expected.extend_from_slice(&2u16.to_le_bytes()); // kind: chunk
         for word in [9u32, 1, 1, 2, 0b100, 17] {
             // sender, samples, observation length, action width, flags, body length
@@ -669,9 +681,9 @@ mod tests {
             decode(&m).unwrap_err()
         };
         assert!(matches!(with(0, b"XSHM"), ShmError::BadMagic { .. }));
-        assert_eq!(with(4, &2u16.to_le_bytes()), ShmError::UnsupportedVersion { found: 2 });
+        assert_eq!(with(4, &1u16.to_le_bytes()), ShmError::UnsupportedVersion { found: 1 });
         assert_eq!(with(6, &3u16.to_le_bytes()), ShmError::UnknownKind { found: 3 });
-        assert_eq!(with(24, &(1u32 << 10 | 1).to_le_bytes()), ShmError::UnknownFlags { flags: 1 << 10 | 1 });
+        assert_eq!(with(24, &(1u32 << 12 | 1).to_le_bytes()), ShmError::UnknownFlags { flags: 1 << 12 | 1 });
         assert!(matches!(with(12, &4u32.to_le_bytes()), ShmError::ColumnsMismatch { samples: 4, .. }));
         assert!(matches!(with(12, &u32::MAX.to_le_bytes()), ShmError::ColumnsMismatch { .. }));
         assert!(matches!(with(28, &1u32.to_le_bytes()), ShmError::LengthMismatch { declared: 1, .. }));

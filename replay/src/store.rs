@@ -49,17 +49,20 @@ pub fn validate(chunk: &TrajectoryChunk, layout: Layout) -> Result<(), ChunkErro
         ("command", chunk.command.len()),
         ("policy_version", chunk.policy_version.len()),
         ("actor_id", chunk.actor_id.len()),
+        ("style_distance", chunk.style_distance.len()),
+        ("latent", chunk.latent.len()),
     ];
     for (column, got) in optional {
         if got != 0 {
             exact(column, got, samples)?;
         }
     }
-    let floats: [(&'static str, &[f32], usize); 4] = [
+    let floats: [(&'static str, &[f32], usize); 5] = [
         ("observation", &chunk.observation, layout.observation_len.max(1)),
         ("action", &chunk.action, layout.action_width.max(1)),
         ("behaviour_log_prob", &chunk.behaviour_log_prob, 1),
         ("reward", &chunk.reward, 1),
+        ("style_distance", &chunk.style_distance, 1),
     ];
     for (column, values, width) in floats {
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
@@ -89,6 +92,8 @@ pub struct Store {
     command: Vec<u32>,
     policy_version: Vec<u64>,
     actor_id: Vec<u32>,
+    style_distance: Vec<f32>,
+    latent: Vec<u32>,
 }
 
 impl Store {
@@ -111,6 +116,8 @@ impl Store {
             command: vec![0; capacity],
             policy_version: vec![0; capacity],
             actor_id: vec![0; capacity],
+            style_distance: vec![0.0; capacity],
+            latent: vec![0; capacity],
         }
     }
 
@@ -163,6 +170,8 @@ impl Store {
             self.command[slot] = chunk.command.get(k).copied().unwrap_or(0);
             self.policy_version[slot] = chunk.policy_version.get(k).copied().unwrap_or(0);
             self.actor_id[slot] = chunk.actor_id.get(k).copied().unwrap_or(0);
+            self.style_distance[slot] = or_zero(&chunk.style_distance);
+            self.latent[slot] = chunk.latent.get(k).copied().unwrap_or(0);
         }
         evicted
     }
@@ -215,6 +224,8 @@ impl Store {
             command: pick(&self.command, &slots),
             policy_version: pick(&self.policy_version, &slots),
             actor_id: pick(&self.actor_id, &slots),
+            style_distance: pick(&self.style_distance, &slots),
+            latent: pick(&self.latent, &slots),
         }
     }
 }

@@ -5,7 +5,8 @@
 //! ([`driver`]); [`observation`] turns the scene into the fixed, named feature
 //! vector the policy sees; [`kinematics`] derives (acceleration, yaw rate)
 //! actions from any trajectory; [`metrics`] is the one implementation of the
-//! papers' micro and macro metrics.
+//! papers' micro and macro metrics; [`style`] computes the driving-style
+//! features the driver classifier clusters.
 //!
 //! This crate knows nothing of networks, transports, protobuf or libtorch
 //! and writes no file (the one file it reads is a scenario TOML): seed and
@@ -28,5 +29,6 @@ pub mod observation;
 pub mod rng;
 pub mod road;
 pub mod scenario;
+pub mod style;
 pub mod traffic;
 pub mod vehicle;

@@ -1,0 +1,259 @@
+//! Driving-style features of one moment: what the driver classifier (DC,
+//! seed 000 §3.1.2, design §4) clusters. A moment is a window of a
+//! vehicle's consecutive frames (3 s by default); [`moment_features`] turns
+//! it into one value per [`StyleFeature`], NaN where the window does not
+//! define it (no leader, say). The same function serves recorded tracks
+//! (`cusgail_dataset::styles`) and the agents an actor drives (their
+//! distance from their style's centre), so both are measured alike.
+
+use crate::metrics::FOLLOWING_MAX_HEADWAY_S;
+use crate::traffic::Simulation;
+
+/// What one frame of a vehicle contributes to its style features.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StyleFrame {
+    /// m/s
+    pub speed: f64,
+    /// Longitudinal acceleration, m/s².
+    pub acceleration: f64,
+    /// rad/s
+    pub yaw_rate: f64,
+    /// Heading relative to the lane, rad.
+    pub heading_to_lane: f64,
+    /// Lane index, if on a lane.
+    pub lane: Option<usize>,
+    /// Bumper gap to the leader in the same lane (m) and the leader's speed.
+    pub leader: Option<(f64, f64)>,
+    /// Speed limit at the vehicle's position, m/s.
+    pub speed_limit: f64,
+}
+
+/// The style frame of the vehicle at `index` in [`Simulation::vehicles`].
+pub fn style_frame(sim: &Simulation, index: usize) -> StyleFrame {
+    let v = &sim.vehicles()[index];
+    let road = sim.road();
+    StyleFrame {
+        speed: v.motion.speed,
+        acceleration: v.motion.acceleration,
+        yaw_rate: v.motion.yaw_rate,
+        heading_to_lane: v.motion.heading,
+        lane: v.lane,
+        leader: sim.leader(index).map(|l| (l.gap, sim.vehicles()[l.index as usize].motion.speed)),
+        speed_limit: v.lane.map_or(road.default_speed_limit, |l| road.speed_limit(l, v.motion.s)),
+    }
+}
+
+/// The style features. The first eight are the paper's; the rest are ours
+/// (EXPERIMENTS.md measures which set recovers the styles best).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum StyleFeature {
+    LongitudinalAccelerationMean,
+    LongitudinalAccelerationVariance,
+    /// Lateral acceleration is speed × yaw rate.
+    LateralAccelerationMean,
+    LateralAccelerationVariance,
+    /// Over the frames that follow a leader (headway at most 10 s).
+    TimeHeadwayMean,
+    TimeHeadwayVariance,
+    /// Mean |yaw rate|.
+    HeadingRate,
+    /// Mean |heading to lane × speed|.
+    HeadingSpeed,
+    /// Mean speed / speed limit.
+    SpeedOverLimit,
+    LaneChangesPerMinute,
+    /// ln of the mean time headway over the frames of *steady* following
+    /// ([`is_steady_following`]), where the gap a driver keeps shows its
+    /// chosen time gap rather than the traffic's state.
+    SteadyTimeHeadway,
+    /// ln of the mean acceleration over the frames that speed up freely
+    /// ([`is_free_acceleration`]), where a driver shows how hard it likes
+    /// to accelerate.
+    FreeAcceleration,
+}
+
+impl StyleFeature {
+    pub const ALL: [StyleFeature; 12] = [
+        Self::LongitudinalAccelerationMean,
+        Self::LongitudinalAccelerationVariance,
+        Self::LateralAccelerationMean,
+        Self::LateralAccelerationVariance,
+        Self::TimeHeadwayMean,
+        Self::TimeHeadwayVariance,
+        Self::HeadingRate,
+        Self::HeadingSpeed,
+        Self::SpeedOverLimit,
+        Self::LaneChangesPerMinute,
+        Self::SteadyTimeHeadway,
+        Self::FreeAcceleration,
+    ];
+    /// The paper's feature set (seed 000 §3.1.2): the first eight.
+    pub fn paper() -> &'static [StyleFeature] {
+        &Self::ALL[..8]
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::LongitudinalAccelerationMean => "longitudinal_acceleration_mean",
+            Self::LongitudinalAccelerationVariance => "longitudinal_acceleration_variance",
+            Self::LateralAccelerationMean => "lateral_acceleration_mean",
+            Self::LateralAccelerationVariance => "lateral_acceleration_variance",
+            Self::TimeHeadwayMean => "time_headway_mean",
+            Self::TimeHeadwayVariance => "time_headway_variance",
+            Self::HeadingRate => "heading_rate",
+            Self::HeadingSpeed => "heading_speed",
+            Self::SpeedOverLimit => "speed_over_limit",
+            Self::LaneChangesPerMinute => "lane_changes_per_minute",
+            Self::SteadyTimeHeadway => "steady_time_headway",
+            Self::FreeAcceleration => "free_acceleration",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.name() == name)
+    }
+}
+
+/// Fewest frames of a window that must define a headway feature.
+pub const MIN_DEFINING_FRAMES: usize = 5;
+/// Steady following: slower than this share of the limit (near the
+/// desired speed the gap widens with free-flow pull, not with style) …
+const STEADY_MAX_SHARE_OF_LIMIT: f64 = 0.9;
+/// … faster than this (m/s; at crawling speed the standstill gap dominates) …
+const STEADY_MIN_SPEED: f64 = 5.0;
+/// … within this headway (s) …
+const STEADY_MAX_HEADWAY_S: f64 = 4.0;
+/// … at nearly the leader's speed (m/s) …
+const STEADY_MAX_CLOSING: f64 = 1.0;
+/// … and hardly accelerating (m/s²).
+const STEADY_MAX_ACCELERATION: f64 = 0.5;
+
+/// Time headway gap / speed (s) of a frame that follows a leader.
+fn headway(frame: &StyleFrame) -> Option<f64> {
+    let (gap, _) = frame.leader?;
+    let headway = gap / frame.speed;
+    (gap >= 0.0 && frame.speed > 1.0 && headway <= FOLLOWING_MAX_HEADWAY_S).then_some(headway)
+}
+
+/// Whether the frame follows its leader in a steady state, where its
+/// headway is the one its driver chooses.
+pub fn is_steady_following(frame: &StyleFrame) -> bool {
+    let Some((gap, leader_speed)) = frame.leader else { return false };
+    frame.speed > STEADY_MIN_SPEED
+        && frame.speed < STEADY_MAX_SHARE_OF_LIMIT * frame.speed_limit
+        && gap / frame.speed <= STEADY_MAX_HEADWAY_S
+        && (frame.speed - leader_speed).abs() < STEADY_MAX_CLOSING
+        && frame.acceleration.abs() < STEADY_MAX_ACCELERATION
+}
+
+/// Free acceleration: speeding up (above this, m/s²) …
+const FREE_MIN_ACCELERATION: f64 = 0.2;
+/// … with no leader within this headway (s).
+const FREE_MIN_HEADWAY_S: f64 = 4.0;
+
+/// Whether the frame speeds up well below the limit with no leader close
+/// ahead: the acceleration its driver chooses, not one the traffic imposes.
+pub fn is_free_acceleration(frame: &StyleFrame) -> bool {
+    let leader_close = frame.leader.is_some_and(|(gap, _)| gap < FREE_MIN_HEADWAY_S * frame.speed.max(1.0));
+    !leader_close
+        && frame.acceleration > FREE_MIN_ACCELERATION
+        && frame.speed < STEADY_MAX_SHARE_OF_LIMIT * frame.speed_limit
+}
+
+/// Mean and (population) variance; NaN for fewer than `min` values.
+fn mean_variance(values: impl Iterator<Item = f64>, min: usize) -> (f64, f64) {
+    let (mut n, mut sum, mut squares) = (0usize, 0.0, 0.0);
+    for v in values {
+        n += 1;
+        sum += v;
+        squares += v * v;
+    }
+    if n < min.max(1) {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = sum / n as f64;
+    (mean, (squares / n as f64 - mean * mean).max(0.0))
+}
+
+/// The features of the moment `window` (oldest frame first), in
+/// [`StyleFeature::ALL`] order; NaN where the window does not define one.
+pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] {
+    let n = window.len();
+    if n == 0 {
+        return [f64::NAN; StyleFeature::ALL.len()];
+    }
+    let mean = |f: &dyn Fn(&StyleFrame) -> f64| window.iter().map(f).sum::<f64>() / n as f64;
+    let (acceleration_mean, acceleration_variance) = mean_variance(window.iter().map(|f| f.acceleration), 1);
+    let (lateral_mean, lateral_variance) = mean_variance(window.iter().map(|f| f.speed * f.yaw_rate), 1);
+    let (headway_mean, headway_variance) = mean_variance(window.iter().filter_map(headway), MIN_DEFINING_FRAMES);
+    let steady = window.iter().filter(|f| is_steady_following(f)).filter_map(headway);
+    let (steady_mean, _) = mean_variance(steady, MIN_DEFINING_FRAMES);
+    let free = window.iter().filter(|f| is_free_acceleration(f)).map(|f| f.acceleration);
+    let (free_mean, _) = mean_variance(free, MIN_DEFINING_FRAMES);
+    let lane_changes = window.windows(2).filter(|pair| pair[0].lane != pair[1].lane).count();
+    let minutes = n as f64 * crate::traffic::DT / 60.0;
+    [
+        acceleration_mean,
+        acceleration_variance,
+        lateral_mean,
+        lateral_variance,
+        headway_mean,
+        headway_variance,
+        mean(&|f| f.yaw_rate.abs()),
+        mean(&|f| (f.heading_to_lane * f.speed).abs()),
+        mean(&|f| f.speed / f.speed_limit.max(1.0)),
+        lane_changes as f64 / minutes,
+        steady_mean.ln(),
+        free_mean.ln(),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn following(speed: f64, gap: f64, leader_speed: f64) -> StyleFrame {
+        StyleFrame {
+            speed,
+            acceleration: 0.0,
+            yaw_rate: 0.0,
+            heading_to_lane: 0.0,
+            lane: Some(1),
+            leader: Some((gap, leader_speed)),
+            speed_limit: 30.0,
+        }
+    }
+
+    #[test]
+    fn steady_following_gives_the_log_headway_and_free_driving_none() {
+        let window = vec![following(20.0, 30.0, 20.0); 30];
+        let f = moment_features(&window);
+        let at = |feature: StyleFeature| f[StyleFeature::ALL.iter().position(|&x| x == feature).unwrap()];
+        assert!((at(StyleFeature::SteadyTimeHeadway) - 1.5f64.ln()).abs() < 1e-12);
+        assert!((at(StyleFeature::TimeHeadwayMean) - 1.5).abs() < 1e-12);
+        assert_eq!(at(StyleFeature::TimeHeadwayVariance), 0.0);
+        assert!((at(StyleFeature::SpeedOverLimit) - 2.0 / 3.0).abs() < 1e-12);
+        // Closing fast on the leader is not steady; no leader defines no headway.
+        let closing = vec![following(20.0, 30.0, 15.0); 30];
+        assert!(moment_features(&closing)[10].is_nan());
+        let free = vec![StyleFrame { leader: None, ..following(20.0, 0.0, 0.0) }; 30];
+        let f = moment_features(&free);
+        assert!(f[4].is_nan() && f[5].is_nan() && f[10].is_nan());
+        assert!(f[..4].iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn accelerations_lane_changes_and_names() {
+        let mut window: Vec<StyleFrame> = (0..30)
+            .map(|k| StyleFrame { acceleration: if k % 2 == 0 { 1.0 } else { -1.0 }, ..following(10.0, 20.0, 10.0) })
+            .collect();
+        window[15].lane = Some(2);
+        let f = moment_features(&window);
+        assert!(f[0].abs() < 1e-12 && (f[1] - 1.0).abs() < 1e-12);
+        // Two changes (onto lane 2 and back) in 3 s.
+        assert!((f[9] - 40.0).abs() < 1e-9);
+        for feature in StyleFeature::ALL {
+            assert_eq!(StyleFeature::from_name(feature.name()), Some(feature));
+        }
+    }
+}

@@ -21,16 +21,18 @@ services:
   expert-data:
     image: cusgail:local
     volumes: [data:/data]
-    # Training (merge), test (offramp) and validation (arterial) data, as local
-    # mode makes them, with the training data's driver classifier on all three.
+    # Training (merge, interchange), test (offramp) and validation (arterial) data, as local
+    # mode makes them, with the first training data set's driver classifier on all of them.
     command:
       - sh
       - -c
       - >-
         test -s /data/merge-expert.mcap || cusgail data generate --scenario merge --minutes 10 --seed 1 --no-scene --out /data/merge-expert.mcap;
+        test -s /data/interchange-expert.mcap || cusgail data generate --scenario interchange --minutes 5 --seed 5 --no-scene --out /data/interchange-expert.mcap;
         test -s /data/offramp-expert.mcap || cusgail data generate --scenario offramp --minutes 5 --seed 2 --no-scene --out /data/offramp-expert.mcap;
         test -s /data/arterial-validation.mcap || cusgail data generate --scenario arterial --minutes 5 --seed 4 --no-scene --out /data/arterial-validation.mcap;
         cusgail data styles /data/merge-expert.mcap > /dev/null 2>&1 || cusgail data classify /data/merge-expert.mcap;
+        cusgail data classify /data/interchange-expert.mcap --model-from /data/merge-expert.mcap;
         cusgail data classify /data/offramp-expert.mcap --model-from /data/merge-expert.mcap;
         cusgail data classify /data/arterial-validation.mcap --model-from /data/merge-expert.mcap
 
@@ -90,7 +92,7 @@ services:
       - -c
       - >-
         exec cusgail-actor run --learner http://learner:50052 --replay http://replay:50051 --transport grpc
-        --data /data/merge-expert.mcap --sims 4 --history-frames 4 --token-file /run/secrets/token
+        --data /data/merge-expert.mcap --data /data/interchange-expert.mcap --sims 4 --history-frames 4 --token-file /run/secrets/token
         --actor-id $$(( $$(cksum < /etc/hostname | cut -d ' ' -f 1) % 16777216 ))
     stop_grace_period: 15s
     restart: unless-stopped

@@ -25,7 +25,7 @@ counts=("$@")
 for n in "${counts[@]}"; do
     rm -rf "$out/actors-$n"
     target/release/cusgail local --config "$out/throughput.toml" --actors "$n" --out "$out/actors-$n" \
-        --train-data out/local/data/merge-expert.mcap --test-data out/local/data/offramp-expert.mcap > /dev/null
+        --data-dir out/local/data > /dev/null
     rate=$(sed 's/\x1b\[[0-9;]*m//g' "$out/actors-$n/logs/learner.log" | grep -o 'perf/env_steps_per_s=[0-9.]*' | tail -1)
     echo "$n actor(s): ${rate#*=} env agent-steps/s consumed by the learner"
 done

@@ -30,8 +30,7 @@ for seed in "${seeds[@]}"; do
         [ "$algorithm" = bc ] && actors=1 # BC has no rollouts to collect
         echo "compare: $algorithm, seed $seed → $run" >&2
         target/release/cusgail local --config "experiments/$algorithm.toml" --seed "$seed" --actors $actors \
-            --out "$run" --train-data "$data/merge-expert.mcap" \
-            --validation-data "$data/arterial-validation.mcap" --test-data "$data/offramp-expert.mcap"
+            --out "$run" --data-dir "$data"
     done
 done
 .venv/bin/python python/compare_runs.py "$out"

@@ -63,9 +63,15 @@ pub struct LocalArgs {
     /// Outputs: data, logs, checkpoints, TensorBoard, recordings.
     #[arg(long, default_value = "out/local")]
     out: PathBuf,
-    /// Expert data of the training segment (generated if missing).
+    /// Where the default data sets are kept, generated if missing (default:
+    /// OUT/data); runs that share it train and test on the same data.
     #[arg(long)]
-    train_data: Option<PathBuf>,
+    data_dir: Option<PathBuf>,
+    /// Expert data of a training segment; repeat it for several (default:
+    /// `merge` and `interchange`, generated if missing). The driver
+    /// classifier is fitted on the first and labels the others.
+    #[arg(long)]
+    train_data: Vec<PathBuf>,
     /// Expert data of the test segment (generated if missing).
     #[arg(long)]
     test_data: Option<PathBuf>,
@@ -107,6 +113,10 @@ struct DefaultData {
 }
 
 const TRAINING_DATA: DefaultData = DefaultData { file: "merge-expert.mcap", scenario: "merge", minutes: 10.0, seed: 1 };
+/// The second training road, with the diverge, exit lane and signal that
+/// CIL's branches for the test road's commands learn from.
+const TRAINING_DATA_2: DefaultData =
+    DefaultData { file: "interchange-expert.mcap", scenario: "interchange", minutes: 5.0, seed: 5 };
 const TEST_DATA: DefaultData = DefaultData { file: "offramp-expert.mcap", scenario: "offramp", minutes: 5.0, seed: 2 };
 /// A third road, so that the pick of a run's best policy sees the test
 /// road's kinds of hazard without seeing the test road; seed 4, since its
@@ -173,8 +183,13 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
         }
         None => DEFAULT_EXPERIMENT.to_string(),
     };
-    let default_path = |data: &DefaultData| out.join("data").join(data.file);
-    let train = args.train_data.clone().unwrap_or_else(|| default_path(&TRAINING_DATA));
+    let data_dir = args.data_dir.clone().unwrap_or_else(|| out.join("data"));
+    let default_path = |data: &DefaultData| data_dir.join(data.file);
+    let (train, generated_train) = if args.train_data.is_empty() {
+        (vec![default_path(&TRAINING_DATA), default_path(&TRAINING_DATA_2)], vec![&TRAINING_DATA, &TRAINING_DATA_2])
+    } else {
+        (args.train_data.clone(), Vec::new())
+    };
     let test = args.test_data.clone().unwrap_or_else(|| default_path(&TEST_DATA));
     let validation = args.validation_data.clone().unwrap_or_else(|| default_path(&VALIDATION_DATA));
     let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref(), args.seed)?;
@@ -182,10 +197,17 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     std::fs::write(&experiment_path, &experiment).with_context(|| format!("writing {}", experiment_path.display()))?;
     check_experiment(learner_binary, &experiment_path)?;
 
-    for (path, data) in [(&train, &TRAINING_DATA), (&test, &TEST_DATA), (&validation, &VALIDATION_DATA)] {
+    for (path, data) in train.iter().zip(&generated_train) {
         ensure_data(path, data)?;
     }
-    ensure_classified(&train, &[&test, &validation])?;
+    if let Some(missing) = train.iter().find(|p| !p.exists()) {
+        bail!("--train-data {}: no such file", missing.display());
+    }
+    ensure_data(&test, &TEST_DATA)?;
+    ensure_data(&validation, &VALIDATION_DATA)?;
+    let others: Vec<&Path> =
+        train[1..].iter().map(PathBuf::as_path).chain([test.as_path(), validation.as_path()]).collect();
+    ensure_classified(&train[0], &others)?;
 
     let token = random_token()?;
     let token_path = out.join("token");
@@ -234,8 +256,7 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
         command
             .args(["run", "--learner", &learner_address, "--replay", &replay_address, "--transport", "shm"])
             .args(["--shm-service", &shm_service])
-            .arg("--data")
-            .arg(&train)
+            .args(train.iter().flat_map(|path| [std::ffi::OsStr::new("--data"), path.as_os_str()]))
             .args(["--actor-id", &k.to_string(), "--sims", &args.sims.to_string()])
             .args(["--history-frames", &args.history_frames.to_string(), "--seed", &(k as u64 + 1).to_string()])
             .arg("--token-file")
@@ -651,16 +672,16 @@ fn write_private(path: &Path, text: &str) -> Result<()> {
 /// table that holds actors at most one batch ahead of the learner (samples
 /// per insert 1), so that on a small host the CPU goes to learning rather
 /// than to rollouts that would go stale.
-fn replay_toml(train: &Path, history_frames: u32, checkpoints: &Path, shm_service: &str, batch: u64) -> String {
+fn replay_toml(train: &[PathBuf], history_frames: u32, checkpoints: &Path, shm_service: &str, batch: u64) -> String {
+    let train: Vec<String> = train.iter().map(|p| p.display().to_string()).collect();
     format!(
         "# Written by `cusgail local`.\n\
          checkpoint_dir = {checkpoints:?}\n\
          checkpoint_every_s = 300.0\n\
-         [expert]\nfiles = [{train:?}]\nhistory_frames = {history_frames}\n\
+         [expert]\nfiles = {train:?}\nhistory_frames = {history_frames}\n\
          [rollout]\nmax_policy_lag = 1\nsamples_per_insert = 1.0\nmin_size = {batch}\nerror_buffer = {batch}.0\n\
          [shm]\nenabled = true\nservice = {shm_service:?}\n",
         checkpoints = checkpoints.display().to_string(),
-        train = train.display().to_string(),
     )
 }
 
@@ -750,7 +771,7 @@ mod tests {
     #[test]
     fn default_data_sets_hold_no_collision_between_experts() {
         let dir = tempfile::tempdir().unwrap();
-        for data in [TRAINING_DATA, TEST_DATA, VALIDATION_DATA] {
+        for data in [TRAINING_DATA, TRAINING_DATA_2, TEST_DATA, VALIDATION_DATA] {
             let path = dir.path().join(data.file);
             ensure_data(&path, &data).unwrap();
             let summary = cusgail_dataset::Summary::of(&cusgail_dataset::read(&path).unwrap());

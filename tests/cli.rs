@@ -170,7 +170,7 @@ fn bad_arguments_and_scenarios_give_clear_errors() {
     assert_clean_failure(&cusgail(&["data", "generate", "--minutes", "ten", "--out", out]), "invalid value 'ten'");
     assert_clean_failure(
         &cusgail(&["data", "generate", "--scenario", "nowhere", "--out", out]),
-        "built-in scenarios are: merge, offramp",
+        "built-in scenarios are: merge, interchange, offramp, arterial",
     );
     let bad = dir.path().join("bad.toml");
     let text = cusgail_sim::scenario::BUILTIN[0].1.replace("flow = 1400.0", "flow = 99999.0");

@@ -58,9 +58,10 @@ struct RunArgs {
     /// Replay's shared-memory ingest service, for --transport shm.
     #[arg(long, default_value = cusgail_proto::shm::DEFAULT_SERVICE)]
     shm_service: String,
-    /// Expert data set (MCAP) whose scenes start the episodes.
-    #[arg(long)]
-    data: PathBuf,
+    /// Expert data set (MCAP) whose scenes start the episodes; repeat it
+    /// for several roads (simulation i runs on data set i mod n).
+    #[arg(long, required = true)]
+    data: Vec<PathBuf>,
     /// This actor's id (in its samples and episode ids).
     #[arg(long)]
     actor_id: u32,

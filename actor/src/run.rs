@@ -54,8 +54,9 @@ pub struct RunConfig {
     pub learner: String,
     pub transport: Transport,
     pub token: String,
-    /// Expert data set whose scenes start the episodes.
-    pub data: PathBuf,
+    /// Expert data sets whose scenes start the episodes (simulation `i`
+    /// runs on data set `i mod n`).
+    pub data: Vec<PathBuf>,
     pub actor_id: u32,
     pub sims: usize,
     pub history_frames: usize,
@@ -91,8 +92,16 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
     anyhow::ensure!(config.history_frames >= 1, "--history-frames must be at least 1");
     anyhow::ensure!(config.horizon_steps >= 1, "--horizon-s must be at least one step");
     anyhow::ensure!(config.chunk_steps >= 1, "--chunk-steps must be at least 1");
-    let scenes = ExpertScenes::load(&config.data)
-        .with_context(|| format!("loading expert scenes from {}", config.data.display()))?;
+    anyhow::ensure!(!config.data.is_empty(), "give the expert data with --data FILE");
+    anyhow::ensure!(
+        config.sims >= config.data.len(),
+        "--sims {} is fewer than the {} data sets: each data set needs a simulation",
+        config.sims,
+        config.data.len()
+    );
+    let scenes = (config.data.iter())
+        .map(|path| ExpertScenes::load(path).with_context(|| format!("loading expert scenes from {}", path.display())))
+        .collect::<Result<Vec<_>>>()?;
     let bearer = Bearer::new(&config.token).map_err(anyhow::Error::msg)?;
     let (weights_sender, mut weights) = watch::channel(None);
     let watcher = runtime.spawn(watch_weights(config.learner.clone(), bearer, weights_sender));
@@ -111,7 +120,9 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
     };
     weights.mark_unchanged();
     check_policy(&current.policy, config.history_frames).context("the learner's first weights")?;
-    check_styles(&current.policy, &scenes).with_context(|| format!("expert scenes {}", config.data.display()))?;
+    for (scenes, path) in scenes.iter().zip(&config.data) {
+        check_styles(&current.policy, scenes).with_context(|| format!("expert scenes {}", path.display()))?;
+    }
     let latent_codes = current.policy.architecture().latent_codes;
     let style_conditioned = current.policy.architecture().style_classes > 0;
     tracing::info!(version = current.policy.version(), controlled = current.controlled_agents, "weights received");
@@ -124,8 +135,10 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
         // DC's reward weighs each sample by its distance from its style's centre.
         style_distance: style_conditioned,
     };
-    let mut rollouts =
-        Rollouts::new(&scenes, RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed });
+    let mut rollouts = Rollouts::new(
+        &scenes.iter().collect::<Vec<_>>(),
+        RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed },
+    );
     let mut header = cusgail_dataset::stream_header(config.history_frames, "rollout");
     header.sender = config.actor_id;
     let mut replay = ReconnectingSink { runtime, config: &config, header, sink: None, stop: stop.clone() };
@@ -393,7 +406,7 @@ mod tests {
             learner: address.clone(),
             transport: Transport::Grpc { endpoint: address.clone() },
             token: token.into(),
-            data: dataset(),
+            data: vec![dataset()],
             actor_id: 7,
             sims: 2,
             history_frames: 2,

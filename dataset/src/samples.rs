@@ -97,7 +97,7 @@ pub fn expert_samples(
             chunk.episode_id.push(id as u64);
             chunk.style.push(styles.get(&id).copied().unwrap_or(0));
             let v = &sim.vehicles()[k];
-            chunk.command.push(scenario.road.road_type(v.lane, v.motion.s) as u32);
+            chunk.command.push(scenario.road.command(v.lane, v.motion.s) as u32);
             chunk.samples += 1;
             last_action.insert(id, (frame.acceleration[k] as f64, frame.yaw_rate[k] as f64));
             if last {
@@ -181,7 +181,7 @@ mod tests {
             assert!(chunk.agent_id.iter().zip(&chunk.style).all(|(id, &s)| styles[id] == s && (1..=3).contains(&s)));
         }
         let commands: std::collections::BTreeSet<u32> = chunks.iter().flat_map(|c| c.command.iter().copied()).collect();
-        assert!(commands.len() >= 3, "main, diverge, merge or signal approach all appear: {commands:?}");
+        assert!(commands.len() >= 5, "the off-ramp's zones, ramp, signal and signs all appear: {commands:?}");
         // Every track ends exactly once, in its last frame: done for a collision
         // or leaving the road, truncated otherwise.
         let ends = chunks.iter().flat_map(|c| c.done.iter().zip(&c.truncated)).filter(|(d, t)| **d || **t).count();

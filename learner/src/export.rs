@@ -61,6 +61,8 @@ pub fn policy_weights(
         tensors,
         controlled_agents: 1,
         experiment: String::new(),
+        // Counted by the trainer, which knows what each branch trained on.
+        branch_samples: Vec::new(),
     }
 }
 

@@ -20,9 +20,8 @@ pub const ACTION_WIDTH: i64 = 2;
 pub const STYLE_CLASSES: i64 = 3;
 /// Classes of the DC discriminator: fake, then one per driver style.
 pub const DC_CLASSES: i64 = 1 + STYLE_CLASSES;
-/// Branches when CIL is on: one per road-type command (main road, merge,
-/// diverge, ramp, signal approach).
-pub const CIL_COMMANDS: i64 = 5;
+/// Branches when CIL is on: one per command of `sim::road::Command`.
+pub const CIL_COMMANDS: i64 = cusgail_sim::road::Command::COUNT as i64;
 /// The smallest σ of the policy's Gaussian, so exploration never vanishes.
 pub const MIN_STD: f64 = 0.0067;
 
@@ -500,10 +499,19 @@ mod tests {
             policy.forward(&PolicyInput { observation: &obs, style: &style, latent: &latent, command: &command });
         assert_eq!(dist.mean.size(), [4, 2]);
         dist.log_prob(&Tensor::zeros([4, 2], (Kind::Float, Device::Cpu))).sum(Kind::Float).backward();
-        let grad = policy.head_weight.grad().abs().sum_dim_intlist([1, 2].as_slice(), false, Kind::Float);
-        let per_branch: Vec<f32> = Vec::try_from(&grad).unwrap();
-        for (k, g) in per_branch.iter().enumerate() {
-            assert_eq!(*g > 0.0, k == 1 || k == 3, "branch {k}: |grad| = {g}");
+        // Every branch-specific parameter (the mean head's weight and bias,
+        // the log σ): only the rows of branches 1 and 3 get a gradient.
+        for (name, parameter) in [
+            ("heads.mean.weight", &policy.head_weight),
+            ("heads.mean.bias", &policy.head_bias),
+            ("heads.log_std", &policy.log_std),
+        ] {
+            let grad = parameter.grad().abs().flatten(1, -1).sum_dim_intlist(1, false, Kind::Float);
+            let per_branch: Vec<f32> = Vec::try_from(&grad).unwrap();
+            assert_eq!(per_branch.len() as i64, CIL_COMMANDS);
+            for (k, g) in per_branch.iter().enumerate() {
+                assert_eq!(*g > 0.0, k == 1 || k == 3, "{name}, branch {k}: |grad| = {g}");
+            }
         }
     }
 

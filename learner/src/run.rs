@@ -258,6 +258,7 @@ impl<'a> Loop<'a> {
             stats = if warm_start { self.trainer.warm_start_epoch(&batch) } else { self.trainer.bc_epoch(&batch) };
         }
         self.trainer.counters.env_steps += u64::from(expert.samples);
+        self.trainer.count_branch_samples(&expert.command);
         Ok(vec![
             ("bc/negative_log_likelihood".into(), stats.negative_log_likelihood),
             ("bc/action_rmse".into(), stats.action_rmse),
@@ -353,6 +354,7 @@ impl<'a> Loop<'a> {
             discriminator = self.trainer.discriminator_epoch(&pairs);
         }
         self.trainer.counters.env_steps += rollout.samples as u64;
+        self.trainer.count_branch_samples(&rollout.command);
 
         let agents: std::collections::HashSet<(u32, u64, u32)> = (0..rollout.samples as usize)
             .map(|i| (rollout.actor_id[i], rollout.episode_id[i], rollout.agent_id[i]))
@@ -369,8 +371,11 @@ impl<'a> Loop<'a> {
                 let share = expert.style.iter().filter(|&&s| s as usize == k + 1).count() as f64;
                 scalars.push((format!("dc/expert_share_{name}"), share / expert.samples.max(1) as f64));
             }
-            let distance_mean = rollout.style_distance.iter().map(|&d| d as f64).sum::<f64>() / n.max(1) as f64;
+            let distances = || rollout.style_distance.iter().map(|&d| d as f64);
+            let distance_mean = distances().sum::<f64>() / n.max(1) as f64;
+            let distance_variance = distances().map(|d| (d - distance_mean).powi(2)).sum::<f64>() / n.max(1) as f64;
             scalars.push(("dc/style_distance_mean".into(), distance_mean));
+            scalars.push(("dc/style_distance_std".into(), distance_variance.sqrt()));
         }
         Ok(Some(
             [
@@ -465,6 +470,11 @@ impl<'a> Loop<'a> {
         scalars.push(("perf/env_steps_per_s".into(), steps_per_s));
         scalars.push(("perf/iteration_s".into(), iteration_s));
         scalars.push(("curriculum/controlled_agents".into(), self.experiment.status().controlled_agents as f64));
+        // CIL: what each branch has been trained on so far.
+        for (branch, &samples) in counters.branch_samples.iter().enumerate() {
+            let name = cusgail_sim::road::Command::name_of(branch as u32);
+            scalars.push((format!("cil/samples_{name}"), samples as f64));
+        }
         let step = counters.iteration as i64;
         let pairs: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
         self.events.scalars(step, &pairs)?;

@@ -50,6 +50,10 @@ pub struct Counters {
     pub policy_version: u64,
     pub env_steps: u64,
     pub curriculum_stage: usize,
+    /// CIL: samples the policy has been trained on, per branch (empty for
+    /// one branch).
+    #[serde(default)]
+    pub branch_samples: Vec<u64>,
 }
 
 pub struct Trainer {
@@ -221,7 +225,32 @@ impl Trainer {
 
     fn weights_of(&self, variables: &std::collections::BTreeMap<String, Tensor>, version: u64) -> PolicyWeights {
         let prefix = ActorCritic::POLICY_PREFIX;
-        policy_weights(version, variables, prefix, &self.normalizer, self.shape, &self.config.network, &self.schema)
+        let mut weights = policy_weights(
+            version,
+            variables,
+            prefix,
+            &self.normalizer,
+            self.shape,
+            &self.config.network,
+            &self.schema,
+        );
+        weights.branch_samples = self.counters.branch_samples.clone();
+        weights
+    }
+
+    /// Counts samples of the CIL `commands` that a policy update trains on
+    /// (nothing for a policy of one branch).
+    pub fn count_branch_samples(&mut self, commands: &[u32]) {
+        let branches = self.config.network.branches() as usize;
+        if branches == 1 {
+            return;
+        }
+        self.counters.branch_samples.resize(branches, 0);
+        for &command in commands {
+            if let Some(count) = self.counters.branch_samples.get_mut(command as usize) {
+                *count += 1;
+            }
+        }
     }
 
     /// Writes a checkpoint under `dir` (atomically) and returns its path.
@@ -433,6 +462,22 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn the_weights_say_how_many_samples_each_branch_trained_on() {
+        let mut trainer = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        assert!(trainer.policy_weights(1).branch_samples.is_empty());
+        trainer.count_branch_samples(&[0, 4, 4, 7]);
+        trainer.count_branch_samples(&[4]);
+        let weights = trainer.policy_weights(1);
+        assert_eq!(weights.branch_samples, [1, 0, 0, 0, 3, 0, 0, 1]);
+        // One branch: nothing to count.
+        let mut config = small_config();
+        config.network.cil = false;
+        let mut single = Trainer::new(config, schema(), &[Device::Cpu]);
+        single.count_branch_samples(&[0, 1]);
+        assert!(single.policy_weights(1).branch_samples.is_empty());
     }
 
     #[test]

@@ -27,6 +27,7 @@ use cusgail_sim::driver::RareBehaviours;
 use cusgail_sim::metrics::FrameSample;
 use cusgail_sim::observation::{Feature, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
 use cusgail_sim::rng::Rng;
+use cusgail_sim::road::Command;
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::{StyleFrame, moment_features, style_frame};
 use cusgail_sim::traffic::{DT, DepartureReason, RecordedVehicle, Simulation};
@@ -566,8 +567,8 @@ impl<'s> Env<'s> {
             }
             let v = &self.sim.vehicles()[index];
             let section = self.sim.section_of(index);
-            let command = v.lane.map_or(section.road_type_off_lanes, |l| section.lanes[l].road_type);
-            batch.commands.push(command as u32);
+            let road_type = v.lane.map_or(section.road_type_off_lanes, |l| section.lanes[l].road_type);
+            batch.commands.push(Command::of(road_type, section.signs_ahead) as u32);
             batch.agent_ids.push(agent.id);
             self.observed.push(a);
         }
@@ -660,7 +661,7 @@ mod tests {
         assert_eq!(batch.observations.len(), 5 * 3 * OBSERVATION_LEN);
         assert!(batch.observations.iter().all(|x| x.is_finite()));
         assert!(batch.styles.iter().all(|s| (1..=3).contains(s)));
-        assert!(batch.commands.iter().all(|&c| (c as usize) < cusgail_sim::road::RoadType::COUNT));
+        assert!(batch.commands.iter().all(|&c| (c as usize) < Command::COUNT));
         let ids: Vec<u32> = env.agents().iter().map(|a| a.id).collect();
         assert_eq!(batch.agent_ids, ids);
         let start = env.start_frame();
@@ -678,8 +679,13 @@ mod tests {
     #[test]
     fn replaying_the_experts_controls_keeps_agents_on_their_tracks() {
         let scenes = scenes();
-        let config =
-            EnvConfig { history_frames: 1, horizon_steps: 50, record: true, style_distance: true, ..EnvConfig::default() };
+        let config = EnvConfig {
+            history_frames: 1,
+            horizon_steps: 50,
+            record: true,
+            style_distance: true,
+            ..EnvConfig::default()
+        };
         let mut env = Env::new(scenes, config, 4);
         env.reset(5, &mut Rng::new(5));
         let start = env.start_frame();

@@ -55,6 +55,11 @@ pub enum EvaluateError {
     Policy(#[from] PolicyError),
     #[error("recording the rollouts: {0}")]
     Recording(#[from] DatasetError),
+    #[error(
+        "CIL branch {command} ({name}) had no training samples, yet the evaluated road needs it: \
+         train on data whose roads give that command (e.g. local mode's default training roads)"
+    )]
+    UntrainedBranch { command: u32, name: String },
 }
 
 /// The stream of episode `episode` with `agents` agents: the env's seed, then
@@ -111,6 +116,10 @@ pub fn evaluate(
             while !env.finished() {
                 batch.clear();
                 env.observe(&mut batch);
+                if let Some(command) = policy.untrained_branch(&batch.commands) {
+                    let name = cusgail_sim::road::Command::name_of(command);
+                    return Err(EvaluateError::UntrainedBranch { command, name });
+                }
                 policy.forward(batch.input(), &mut scratch, &mut output)?;
                 actions.resize(2 * batch.len(), 0.0);
                 log_probs.resize(batch.len(), 0.0);
@@ -350,6 +359,30 @@ mod tests {
             mcap::MessageStream::new(&bytes).unwrap().map(|m| m.unwrap().channel.topic.clone()).collect();
         assert!(topics.iter().all(|t| t == cusgail_dataset::topics::SCENE));
         assert!(topics.len() > 1 + 2 * 2 * 10, "{} scene messages", topics.len());
+    }
+
+    #[test]
+    fn a_branch_that_never_trained_is_refused_by_name() {
+        let mut weights = crate::testing::random_weights(2, 0.3, 1);
+        let diverge = cusgail_sim::road::Command::DivergeZone as usize;
+        weights.branch_samples[diverge] = 0;
+        let policy = Policy::from_weights(&weights).unwrap();
+        // Enough episodes that some agent passes the off-ramp's diverge zone.
+        let error = evaluate(&policy, scenes(), &config(vec![10], 3), None).unwrap_err();
+        assert!(
+            matches!(&error, EvaluateError::UntrainedBranch { command: 5, name } if name == "diverge_zone"),
+            "{error}"
+        );
+        assert!(error.to_string().contains("diverge_zone"));
+        // Weights that do not count their branches cannot say a branch trained.
+        weights.branch_samples.clear();
+        let policy = Policy::from_weights(&weights).unwrap();
+        assert!(matches!(
+            evaluate(&policy, scenes(), &config(vec![1], 1), None),
+            Err(EvaluateError::UntrainedBranch { .. })
+        ));
+        weights.branch_samples = vec![1; 3];
+        assert!(matches!(Policy::from_weights(&weights), Err(PolicyError::BranchSamples { got: 3, branches: 8 })));
     }
 
     fn row_of(cr: f64, off_road_rate: f64, rmse_10s: f64, rmse_episode: f64) -> EvaluationRow {

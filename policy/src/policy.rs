@@ -63,6 +63,8 @@ pub enum PolicyError {
     Command { sample: usize, command: u32, branches: u32 },
     #[error("policy output has action_dim {action_dim} and {len} means: not a whole number of samples")]
     OutputShape { action_dim: usize, len: usize },
+    #[error("branch_samples has {got} counts for {branches} branches (give one per branch, or none)")]
+    BranchSamples { got: usize, branches: u32 },
 }
 
 /// One batch of B samples to run the policy on; B is `styles.len()`, and
@@ -221,6 +223,8 @@ pub struct Policy {
     head_log_std: Vec<f32>,
     action_mid: Vec<f32>,
     action_half_range: Vec<f32>,
+    /// CIL: training samples per branch (empty: not counted).
+    branch_samples: Vec<u64>,
 }
 
 impl Policy {
@@ -282,6 +286,9 @@ impl Policy {
         let head_log_std = tensors.take("heads.log_std", &[k64, a64])?;
         tensors.finish()?;
 
+        if !weights.branch_samples.is_empty() && weights.branch_samples.len() != k {
+            return Err(PolicyError::BranchSamples { got: weights.branch_samples.len(), branches: arch.branches });
+        }
         let heads = Dense::new(&head_weight, head_bias, dense, one_hot);
         let (low, high) = (&arch.action_low, &arch.action_high);
         Ok(Self {
@@ -302,12 +309,22 @@ impl Policy {
             head_log_std,
             action_mid: low.iter().zip(high).map(|(lo, hi)| (hi + lo) / 2.0).collect(),
             action_half_range: low.iter().zip(high).map(|(lo, hi)| (hi - lo) / 2.0).collect(),
+            branch_samples: weights.branch_samples.clone(),
         })
     }
 
     /// The weights' version (versions only increase).
     pub fn version(&self) -> u64 {
         self.version
+    }
+
+    /// The first of `commands` whose branch was never trained (no samples,
+    /// or weights that do not say); None for a policy of one branch.
+    pub fn untrained_branch(&self, commands: &[u32]) -> Option<u32> {
+        if self.branches == 1 {
+            return None;
+        }
+        commands.iter().copied().find(|&c| self.branch_samples.get(c as usize).is_none_or(|&n| n == 0))
     }
 
     pub fn architecture(&self) -> &PolicyArchitecture {

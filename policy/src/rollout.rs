@@ -175,9 +175,14 @@ pub struct Rollouts<'s> {
 }
 
 impl<'s> Rollouts<'s> {
-    pub fn new(scenes: &'s ExpertScenes, config: RolloutConfig) -> Self {
+    /// Envs over `scenes`: env `e` runs on `scenes[e % scenes.len()]`, so
+    /// several roads (data sets) share the actor's simulations evenly.
+    pub fn new(scenes: &[&'s ExpertScenes], config: RolloutConfig) -> Self {
+        assert!(!scenes.is_empty(), "rollouts need expert scenes");
         let mut rng = Rng::new(config.seed);
-        let envs = (0..config.sims).map(|e| Env::new(scenes, config.env, rng.fork(e as u64).next_u64())).collect();
+        let envs = (0..config.sims)
+            .map(|e| Env::new(scenes[e % scenes.len()], config.env, rng.fork(e as u64).next_u64()))
+            .collect();
         let noise_rng = rng.fork(u64::MAX);
         Self {
             config,
@@ -274,7 +279,7 @@ mod tests {
     fn chunks_hold_each_agents_samples_contiguously_with_their_flags() {
         let (history, actor_id, chunk_steps) = (2, 9, 25);
         let env = EnvConfig { history_frames: history, horizon_steps: 30, ..EnvConfig::default() };
-        let mut rollouts = Rollouts::new(scenes(), RolloutConfig { sims: 3, env, actor_id, seed: 4 });
+        let mut rollouts = Rollouts::new(&[scenes()], RolloutConfig { sims: 3, env, actor_id, seed: 4 });
         // Wild enough that some agents crash or leave the road before the horizon.
         let policy = random_policy(history, 2.0, 5);
         let (mut chunk, mut chunks, mut stepped) = (TrajectoryChunk::default(), Vec::new(), 0);

@@ -7,7 +7,7 @@ use cusgail_dataset::{GenerateOptions, generate, stream_header, styles};
 use cusgail_proto::cusgail::v1::{NamedTensor, PolicyArchitecture, PolicyWeights};
 use cusgail_sim::observation::OBSERVATION_LEN;
 use cusgail_sim::rng::Rng;
-use cusgail_sim::road::RoadType;
+use cusgail_sim::road::Command;
 use cusgail_sim::scenario::Scenario;
 use std::sync::OnceLock;
 
@@ -43,7 +43,7 @@ pub fn random_policy(history_frames: usize, head_scale: f32, seed: u64) -> Polic
     Policy::from_weights(&random_weights(history_frames, head_scale, seed)).unwrap()
 }
 
-/// Version 3 of a style-conditioned policy with one branch per road type and
+/// Version 3 of a style-conditioned policy with one branch per CIL command and
 /// one hidden layer of random weights; `head_scale` scales its output weights
 /// (large: saturated, effectively random actions).
 pub fn random_weights(history_frames: usize, head_scale: f32, seed: u64) -> PolicyWeights {
@@ -62,7 +62,7 @@ pub fn random_weights(history_frames: usize, head_scale: f32, seed: u64) -> Poli
         shape: vec![len],
         data: std::iter::repeat_n(value.to_le_bytes(), len as usize).flatten().collect(),
     };
-    let (frames, styles, branches, hidden) = (history_frames as u32, 3, RoadType::COUNT as u32, 16);
+    let (frames, styles, branches, hidden) = (history_frames as u32, 3, Command::COUNT as u32, 16);
     let inputs = frames * OBSERVATION_LEN as u32;
     let architecture = PolicyArchitecture {
         frames,
@@ -90,6 +90,8 @@ pub fn random_weights(history_frames: usize, head_scale: f32, seed: u64) -> Poli
         schema: stream_header(history_frames, "").schema,
         tensors,
         controlled_agents: 2,
+        // As if every branch had trained.
+        branch_samples: vec![1; branches as usize],
         ..PolicyWeights::default()
     }
 }

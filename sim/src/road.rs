@@ -297,6 +297,86 @@ impl RoadType {
     }
 }
 
+/// The conditional-imitation command (seed 000 §3.1.1: prior knowledge of
+/// the road type and the traffic signs ahead, design §4): which policy
+/// branch drives a vehicle. One table, the first row that holds wins:
+///
+/// | branch | command | holds when |
+/// |---:|---|---|
+/// | 4 | `merge_zone` | in a marked merge zone |
+/// | 5 | `diverge_zone` | in a marked diverge zone |
+/// | 7 | `signal_approach` | a signal's stop line within [`LOOKAHEAD_M`] ahead |
+/// | 6 | `ramp` | on an acceleration or exit lane |
+/// | 1 | `warning_ahead` | a warning sign within [`LOOKAHEAD_M`] ahead |
+/// | 2 | `prohibition_ahead` | a prohibition sign (speed limit, no shoulder) ahead |
+/// | 3 | `guidance_ahead` | a directional or guide sign ahead |
+/// | 0 | `main_road` | none of the above |
+///
+/// Road type first (the first four rows are [`RoadType`] itself), then the
+/// sign classes by urgency. The discriminants are the branch indices and
+/// are part of the data format.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Command {
+    MainRoad = 0,
+    WarningAhead = 1,
+    ProhibitionAhead = 2,
+    GuidanceAhead = 3,
+    MergeZone = 4,
+    DivergeZone = 5,
+    Ramp = 6,
+    SignalApproach = 7,
+}
+
+impl Command {
+    pub const COUNT: usize = 8;
+    pub const ALL: [Command; 8] = [
+        Command::MainRoad,
+        Command::WarningAhead,
+        Command::ProhibitionAhead,
+        Command::GuidanceAhead,
+        Command::MergeZone,
+        Command::DivergeZone,
+        Command::Ramp,
+        Command::SignalApproach,
+    ];
+
+    /// The command of a road type with `signs_ahead` ([`Road::signs_ahead`],
+    /// in [`SignClass`] order).
+    pub fn of(road_type: RoadType, signs_ahead: [bool; 4]) -> Command {
+        match road_type {
+            RoadType::Merge => Command::MergeZone,
+            RoadType::Diverge => Command::DivergeZone,
+            RoadType::SignalApproach => Command::SignalApproach,
+            RoadType::Ramp => Command::Ramp,
+            RoadType::Main => match signs_ahead {
+                [true, _, _, _] => Command::WarningAhead,
+                [_, true, _, _] => Command::ProhibitionAhead,
+                [_, _, true, _] | [_, _, _, true] => Command::GuidanceAhead,
+                _ => Command::MainRoad,
+            },
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Command::MainRoad => "main_road",
+            Command::WarningAhead => "warning_ahead",
+            Command::ProhibitionAhead => "prohibition_ahead",
+            Command::GuidanceAhead => "guidance_ahead",
+            Command::MergeZone => "merge_zone",
+            Command::DivergeZone => "diverge_zone",
+            Command::Ramp => "ramp",
+            Command::SignalApproach => "signal_approach",
+        }
+    }
+
+    /// The name of branch `index`, or "branch N" outside the table.
+    pub fn name_of(index: u32) -> String {
+        Command::ALL.get(index as usize).map_or_else(|| format!("branch {index}"), |c| c.name().to_string())
+    }
+}
+
 /// Where the test that a sign or signal at `at` lies ahead within
 /// [`LOOKAHEAD_M`] (`at >= s && at - s <= LOOKAHEAD_M`) turns true and false
 /// again as `s` grows: the least `s` with `at - s <= LOOKAHEAD_M` as floating
@@ -435,6 +515,11 @@ impl Road {
             Some(LaneKind::Acceleration | LaneKind::Exit) => RoadType::Ramp,
             _ => RoadType::Main,
         }
+    }
+
+    /// The CIL command at a position ([`Command`]).
+    pub fn command(&self, lane: Option<usize>, s: f64) -> Command {
+        Command::of(self.road_type(lane, s), self.signs_ahead(s))
     }
 
     /// Which sign classes stand ahead within [`LOOKAHEAD_M`].

@@ -4,7 +4,8 @@
 //!
 //! Every error names the file, the key and the problem, e.g.
 //! `scenario "my.toml": lanes[2] ("ramp").to: must be greater than from (900 >= 300)`.
-//! Three scenarios are built in: `merge` (the training segment), `offramp`
+//! Four scenarios are built in: `merge` and `interchange` (the training
+//! segments: an on-ramp merge; an off-ramp diverge and a signal), `offramp`
 //! (the test segment) and `arterial` (the validation segment, which shares
 //! the test segment's kinds of hazard but not its layout); see
 //! `sim/scenarios/`.
@@ -17,8 +18,9 @@ use serde::Deserialize;
 use std::path::Path;
 
 /// The built-in scenarios: (name, TOML source).
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("merge", include_str!("../scenarios/merge.toml")),
+    ("interchange", include_str!("../scenarios/interchange.toml")),
     ("offramp", include_str!("../scenarios/offramp.toml")),
     ("arterial", include_str!("../scenarios/arterial.toml")),
 ];
@@ -596,6 +598,35 @@ mod tests {
         assert_ne!(arterial.source_hash(), offramp.source_hash());
     }
 
+    /// Every CIL command a road can give, over its lanes every metre.
+    fn commands(name: &str) -> std::collections::BTreeSet<&'static str> {
+        let road = Scenario::load(name).unwrap().road;
+        let mut seen = std::collections::BTreeSet::new();
+        for lane in 0..road.lanes.len() {
+            for s in (0..road.length() as usize).map(|s| s as f64) {
+                if road.lanes[lane].exists_at(s) && road.lanes[lane].kind != LaneKind::Restricted {
+                    seen.insert(road.command(Some(lane), s).name());
+                }
+            }
+        }
+        seen
+    }
+
+    /// CIL trains one branch per command: the training roads together must
+    /// give every command that the test and validation roads give.
+    #[test]
+    fn the_training_segments_cover_every_command_of_the_test_and_validation_segments() {
+        let training: std::collections::BTreeSet<_> =
+            commands("merge").union(&commands("interchange")).copied().collect();
+        assert_eq!(training.len(), crate::road::Command::COUNT, "{training:?}");
+        for held_out in ["offramp", "arterial"] {
+            let missing: Vec<_> = commands(held_out).difference(&training).copied().collect();
+            assert!(missing.is_empty(), "{held_out} gives commands no training road gives: {missing:?}");
+        }
+        let interchange = Scenario::load("interchange").unwrap();
+        assert_ne!(interchange.source_hash(), Scenario::load("offramp").unwrap().source_hash());
+    }
+
     fn error_of(text: &str) -> String {
         Scenario::from_toml(text, "\"t.toml\"").unwrap_err().to_string()
     }
@@ -651,6 +682,6 @@ flow = 1000.0
     #[test]
     fn missing_file_lists_builtins() {
         let e = Scenario::load("/nonexistent/x.toml").unwrap_err().to_string();
-        assert!(e.contains("cannot read it") && e.contains("merge, offramp"), "{e}");
+        assert!(e.contains("cannot read it") && e.contains("merge, interchange, offramp, arterial"), "{e}");
     }
 }

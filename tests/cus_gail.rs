@@ -1,11 +1,14 @@
-//! Cus-GAIL end to end with the real binaries on 127.0.0.1: two training
-//! roads (`merge`, `interchange`) labelled by the driver classifier fitted
-//! on the first, `cusgail-replay` with both as its expert table,
-//! `cusgail-learner serve` training a small Cus-GAIL (DC and CIL on), one
-//! `cusgail-actor run` on both roads. Checks that the iterations advance,
-//! that the DC discriminator's three expert classes all get samples, that
-//! the agents' distances from their styles' centres (which weigh the
-//! reward) vary, and that CIL branches only one of the roads gives train.
+//! Cus-GAIL and InfoGAIL end to end with the real binaries on 127.0.0.1:
+//! two training roads (`merge`, `interchange`) labelled by the driver
+//! classifier fitted on the first, `cusgail-replay` with both as its expert
+//! table, `cusgail-learner serve` training a small experiment, one
+//! `cusgail-actor run` on both roads.
+//!
+//! Cus-GAIL: the iterations advance, the DC discriminator's three expert
+//! classes all get samples, the agents' distances from their styles'
+//! centres (which weigh the reward) vary, and CIL branches that only one of
+//! the roads gives train. InfoGAIL: every latent code reaches the learner,
+//! the posterior trains, and evaluation reports the agents per code.
 
 mod common;
 
@@ -14,7 +17,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cusgail_proto::auth::Bearer;
-use cusgail_proto::cusgail::v1::{ExperimentRef, control_client::ControlClient};
+use cusgail_proto::cusgail::v1::{EvaluateRequest, ExperimentRef, control_client::ControlClient};
 
 const TOKEN: &str = "cus-gail-test-token";
 
@@ -23,85 +26,104 @@ fn cusgail(args: &[&str]) {
     assert!(output.status.success(), "cusgail {args:?}: {}", String::from_utf8_lossy(&output.stderr));
 }
 
-const EXPERIMENT: &str = "name = \"cus\"\nalgorithm = \"cus-gail\"\niterations = 0\nbc_warm_start_iterations = 2\n\
+/// Replay, learner and one actor on the two training roads, with the
+/// experiment `experiment` and its tables `tables` (TOML), evaluated on
+/// the `merge` data.
+struct Training {
+    control: ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>>,
+    actor: std::process::Child,
+    // Fields drop in order: the services stop before their files go.
+    _learner: common::Service,
+    _replay: common::Service,
+    _dir: tempfile::TempDir,
+}
+
+impl Drop for Training {
+    fn drop(&mut self) {
+        let _ = self.actor.kill();
+        let _ = self.actor.wait();
+    }
+}
+
+impl Training {
+    async fn start(experiment: &str, tables: &str) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let data = |scenario: &str| dir.path().join(format!("{scenario}.mcap")).to_str().unwrap().to_string();
+        let (merge, interchange) = (data("merge"), data("interchange"));
+        for (scenario, out) in [("merge", &merge), ("interchange", &interchange)] {
+            let generate = ["data", "generate", "--scenario", scenario, "--minutes", "1.5", "--seed", "3"];
+            cusgail(&[&generate[..], &["--no-scene", "--out", out]].concat());
+        }
+        cusgail(&["data", "classify", &merge]);
+        cusgail(&["data", "classify", &interchange, "--model-from", &merge]);
+
+        let replay_config = dir.path().join("replay.toml");
+        let replay_toml = format!(
+            "[expert]\nfiles = [{merge:?}, {interchange:?}]\nhistory_frames = 2\n\
+             [rollout]\nmax_policy_lag = 2\nsamples_per_insert = 1.0\nmin_size = 256\nerror_buffer = 256.0\n"
+        );
+        std::fs::write(&replay_config, replay_toml).unwrap();
+        let replay =
+            common::start(common::binary("cusgail-replay"), &["--config", replay_config.to_str().unwrap()], TOKEN);
+        let experiment_path = dir.path().join("experiment.toml");
+        let evaluation = format!("[evaluation]\ndata = {merge:?}\nagent_counts = [3]\nepisodes = 2\n");
+        std::fs::write(&experiment_path, format!("{experiment}{tables}{evaluation}")).unwrap();
+        let out = dir.path().join("out");
+        let replay_url = format!("http://{}", replay.address);
+        let learner = common::start(
+            common::binary("cusgail-learner"),
+            &[
+                "serve",
+                "--replay",
+                &replay_url,
+                "--out",
+                out.to_str().unwrap(),
+                "--experiment",
+                experiment_path.to_str().unwrap(),
+            ],
+            TOKEN,
+        );
+        let learner_url = format!("http://{}", learner.address);
+        let actor = Command::new(common::binary("cusgail-actor"))
+            .args(["run", "--learner", &learner_url, "--replay", &replay_url, "--transport", "grpc"])
+            .args(["--data", &merge, "--data", &interchange])
+            .args(["--actor-id", "1", "--sims", "2", "--history-frames", "2", "--chunk-steps", "20"])
+            .env("CUSGAIL_TOKEN", TOKEN)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let channel = tonic::transport::Endpoint::from_shared(learner_url).unwrap().connect().await.unwrap();
+        let control = ControlClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
+        Self { control, actor, _learner: learner, _replay: replay, _dir: dir }
+    }
+
+    /// The newest value of every scalar once `iterations` updates carried `tag`.
+    async fn metrics_after(&mut self, id: &str, tag: &str, iterations: usize) -> BTreeMap<String, f64> {
+        let mut metrics = self.control.stream_metrics(ExperimentRef { id: id.into() }).await.unwrap().into_inner();
+        let mut latest: BTreeMap<String, f64> = BTreeMap::new();
+        let (start, mut seen) = (Instant::now(), 0);
+        while seen < iterations {
+            assert!(start.elapsed() < Duration::from_secs(300), "{iterations} × {tag} in 5 minutes; got {latest:?}");
+            let update = tokio::time::timeout(Duration::from_secs(120), metrics.message())
+                .await
+                .expect("a metrics update within 2 minutes")
+                .unwrap()
+                .expect("the metrics stream stays open");
+            seen += update.scalars.iter().any(|s| s.tag == tag) as usize;
+            latest.extend(update.scalars.into_iter().map(|s| (s.tag, s.value)));
+        }
+        latest
+    }
+}
+
+const CUS_GAIL: &str = "name = \"cus\"\nalgorithm = \"cus-gail\"\niterations = 0\nbc_warm_start_iterations = 2\n\
     [cus_gail]\ndriver_classes = true\ncil = true\n";
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cus_gail_trains_end_to_end_with_driver_classes_and_cil_branches() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = |scenario: &str| dir.path().join(format!("{scenario}.mcap")).to_str().unwrap().to_string();
-    let (merge, interchange) = (data("merge"), data("interchange"));
-    for (scenario, out) in [("merge", &merge), ("interchange", &interchange)] {
-        cusgail(&[
-            "data",
-            "generate",
-            "--scenario",
-            scenario,
-            "--minutes",
-            "1.5",
-            "--seed",
-            "3",
-            "--no-scene",
-            "--out",
-            out,
-        ]);
-    }
-    cusgail(&["data", "classify", &merge]);
-    cusgail(&["data", "classify", &interchange, "--model-from", &merge]);
-
-    let replay_config = dir.path().join("replay.toml");
-    let replay_toml = format!(
-        "[expert]\nfiles = [{merge:?}, {interchange:?}]\nhistory_frames = 2\n\
-         [rollout]\nmax_policy_lag = 2\nsamples_per_insert = 1.0\nmin_size = 256\nerror_buffer = 256.0\n"
-    );
-    std::fs::write(&replay_config, replay_toml).unwrap();
-    let replay = common::start(common::binary("cusgail-replay"), &["--config", replay_config.to_str().unwrap()], TOKEN);
-    let experiment = dir.path().join("cus.toml");
-    std::fs::write(&experiment, format!("{EXPERIMENT}{}", common::SMALL_PS_GAIL_TABLES)).unwrap();
-    let out = dir.path().join("out");
-    let replay_url = format!("http://{}", replay.address);
-    let learner = common::start(
-        common::binary("cusgail-learner"),
-        &[
-            "serve",
-            "--replay",
-            &replay_url,
-            "--out",
-            out.to_str().unwrap(),
-            "--experiment",
-            experiment.to_str().unwrap(),
-        ],
-        TOKEN,
-    );
-    let learner_url = format!("http://{}", learner.address);
-    let mut actor = Command::new(common::binary("cusgail-actor"))
-        .args(["run", "--learner", &learner_url, "--replay", &replay_url, "--transport", "grpc"])
-        .args(["--data", &merge, "--data", &interchange])
-        .args(["--actor-id", "1", "--sims", "2", "--history-frames", "2", "--chunk-steps", "20"])
-        .env("CUSGAIL_TOKEN", TOKEN)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-
-    let channel = tonic::transport::Endpoint::from_shared(learner_url).unwrap().connect().await.unwrap();
-    let mut control = ControlClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
-    let mut metrics = control.stream_metrics(ExperimentRef { id: "cus".into() }).await.unwrap().into_inner();
-    // The newest value of every scalar, once 6 adversarial iterations passed.
-    let mut latest: BTreeMap<String, f64> = BTreeMap::new();
-    let (start, mut adversarial) = (Instant::now(), 0);
-    while adversarial < 6 {
-        assert!(start.elapsed() < Duration::from_secs(300), "6 adversarial iterations in 5 minutes; got {latest:?}");
-        let update = tokio::time::timeout(Duration::from_secs(120), metrics.message())
-            .await
-            .expect("a metrics update within 2 minutes")
-            .unwrap()
-            .expect("the metrics stream stays open");
-        if update.scalars.iter().any(|s| s.tag == "dc/style_distance_mean") {
-            adversarial += 1;
-        }
-        latest.extend(update.scalars.into_iter().map(|s| (s.tag, s.value)));
-    }
+    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES).await;
+    let latest = training.metrics_after("cus", "dc/style_distance_mean", 6).await;
     for style in ["conservative", "normal", "aggressive"] {
         let share = latest[&format!("dc/expert_share_{style}")];
         assert!(share > 0.0, "the DC discriminator sees {style} experts: {latest:?}");
@@ -112,8 +134,25 @@ async fn cus_gail_trains_end_to_end_with_driver_classes_and_cil_branches() {
     for branch in ["merge_zone", "diverge_zone", "signal_approach", "main_road"] {
         assert!(latest[&format!("cil/samples_{branch}")] > 0.0, "branch {branch} trained: {latest:?}");
     }
-    let status = control.get_status(ExperimentRef { id: "cus".into() }).await.unwrap().into_inner();
+    let status = training.control.get_status(ExperimentRef { id: "cus".into() }).await.unwrap().into_inner();
     assert!(status.iteration >= 8, "{status:?}");
-    let _ = actor.kill();
-    let _ = actor.wait();
+}
+
+const INFOGAIL: &str = "name = \"info\"\nalgorithm = \"infogail\"\niterations = 0\nbc_warm_start_iterations = 2\n\
+    [infogail]\nmutual_information_weight = 0.5\n";
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn infogail_trains_its_posterior_on_the_codes_the_agents_drove_with() {
+    let tables = common::SMALL_PS_GAIL_TABLES.replace("[network]\n", "[network]\nlatent_codes = 2\n");
+    let mut training = Training::start(INFOGAIL, &tables).await;
+    let latest = training.metrics_after("info", "infogail/posterior_loss", 6).await;
+    for code in 0..2 {
+        assert!(latest[&format!("infogail/share_code_{code}")] > 0.0, "code {code} reaches the learner: {latest:?}");
+    }
+    assert!(latest["infogail/posterior_loss"].is_finite() && latest["infogail/mutual_information_bonus"] < 0.0);
+    let request = EvaluateRequest { id: "info".into(), ..Default::default() };
+    let evaluated = training.control.evaluate(request).await.unwrap().into_inner();
+    let per_code = &evaluated.rows[0].agents_per_latent_code;
+    assert_eq!(per_code.len(), 2, "{evaluated:?}");
+    assert_eq!(per_code.iter().sum::<u32>(), 3 * 2, "every agent of 2 episodes of 3 drove with a code: {per_code:?}");
 }

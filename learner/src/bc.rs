@@ -1,6 +1,7 @@
 //! Behaviour cloning: a [`GaussianPolicy`] fitted to the expert's (s, a) by
 //! maximum likelihood ([`bc_negative_log_likelihood`]). It is an algorithm of
-//! its own (the baseline) and Cus-GAIL's collision-avoidance expert.
+//! its own (the BC baseline; Cus-GAIL's collision-avoidance mechanism, not
+//! built yet, is to run it beside the generator).
 
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::bc::BcConfig;
 use crate::discriminator::{DiscriminatorConfig, DiscriminatorKind};
 use crate::nets::NetworkConfig;
+use crate::posterior::InfoGailConfig;
 use crate::ppo::PpoConfig;
 use crate::trainer::TrainerConfig;
 
@@ -23,6 +24,11 @@ pub enum Algorithm {
     PsGail,
     /// PS-GAIL with Cus-GAIL's parts, each switched in `[cus_gail]`.
     CusGail,
+    /// Parameter-shared GAIL whose agents each drive with a latent code
+    /// drawn per episode; a posterior Q(c | s, a) learns to tell the code
+    /// from the driving and pays the generator for being told apart.
+    #[serde(rename = "infogail")]
+    InfoGail,
 }
 
 impl Algorithm {
@@ -32,6 +38,7 @@ impl Algorithm {
             Self::Gail => "GAIL",
             Self::PsGail => "PS-GAIL",
             Self::CusGail => "Cus-GAIL",
+            Self::InfoGail => "InfoGAIL",
         }
     }
 }
@@ -166,6 +173,8 @@ pub struct ExperimentConfig {
     pub reward: RewardConfig,
     /// Cus-GAIL's switches; refused for other algorithms.
     pub cus_gail: Option<CusGailConfig>,
+    /// InfoGAIL's mutual-information weight; refused for other algorithms.
+    pub infogail: Option<InfoGailConfig>,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -189,6 +198,7 @@ impl Default for ExperimentConfig {
             evaluation: EvaluationConfig::default(),
             reward: RewardConfig::default(),
             cus_gail: None,
+            infogail: None,
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -221,6 +231,9 @@ impl ExperimentConfig {
             Algorithm::Bc => {}
             Algorithm::Gail => self.curriculum.agents = vec![1],
             Algorithm::PsGail => {}
+            Algorithm::InfoGail => {
+                self.infogail.get_or_insert_with(InfoGailConfig::default);
+            }
             Algorithm::CusGail => {
                 let parts = self.cus_gail.get_or_insert_with(CusGailConfig::default);
                 self.network.style_conditioning = parts.driver_classes;
@@ -270,11 +283,25 @@ impl ExperimentConfig {
                 self.algorithm.name()
             ));
         }
-        if self.network.latent_codes > 0 {
+        if self.infogail.is_some() && self.algorithm != Algorithm::InfoGail {
             return Err(format!(
-                "network.latent_codes = {}: latent codes belong to InfoGAIL, which is not selectable yet",
-                self.network.latent_codes
+                "infogail: the mutual-information weight applies only to algorithm = \"infogail\" (this is {:?})",
+                self.algorithm.name()
             ));
+        }
+        match (self.algorithm, self.network.latent_codes) {
+            (Algorithm::InfoGail, codes) if codes < 2 => {
+                return Err(format!("network.latent_codes = {codes}: InfoGAIL needs at least 2 latent codes"));
+            }
+            (Algorithm::InfoGail, _) => self.infogail.clone().unwrap_or_default().validate()?,
+            (_, 0) => {}
+            (_, codes) => {
+                return Err(format!(
+                    "network.latent_codes = {codes}: latent codes belong to algorithm = \"infogail\"; \
+                     with {:?} no posterior would learn them",
+                    self.algorithm.name()
+                ));
+            }
         }
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
@@ -337,6 +364,12 @@ mod tests {
             ("algorithm = \"ps-gail\"\n[cus_gail]\ncil = true", "cus_gail"),
             ("[network]\ncil = true", "cil"),
             ("[network]\nlatent_codes = 2", "network.latent_codes"),
+            ("algorithm = \"infogail\"", "network.latent_codes"),
+            ("algorithm = \"ps-gail\"\n[infogail]\nmutual_information_weight = 1.0", "infogail"),
+            (
+                "algorithm = \"infogail\"\n[network]\nlatent_codes = 3\n[infogail]\nmutual_information_weight = -1.0",
+                "infogail.mutual_information_weight",
+            ),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();
@@ -354,7 +387,7 @@ mod tests {
             let config = ExperimentConfig::from_toml(&text, &path.display().to_string()).unwrap();
             algorithms.push(config.algorithm);
         }
-        for wanted in [Algorithm::Bc, Algorithm::Gail, Algorithm::PsGail, Algorithm::CusGail] {
+        for wanted in [Algorithm::Bc, Algorithm::Gail, Algorithm::PsGail, Algorithm::CusGail, Algorithm::InfoGail] {
             assert!(algorithms.contains(&wanted), "experiments/ has no {wanted:?} config");
         }
     }

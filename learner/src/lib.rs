@@ -5,8 +5,8 @@
 //!   the history frames, the value network, the discriminators (binary and
 //!   DC), InfoGAIL's posterior.
 //! - [`losses`]: every loss and reward, one function each, with its equation.
-//! - [`ppo`], [`discriminator`], [`bc`]: one epoch of each update, on the
-//!   shared skeleton of [`epoch`].
+//! - [`ppo`], [`discriminator`], [`bc`], [`posterior`] (InfoGAIL): one
+//!   epoch of each update, on the shared skeleton of [`epoch`].
 //! - [`parallel`]: data parallelism over devices; [`optim`]: Adam with
 //!   clipping; [`normalizer`]: running observation statistics.
 //! - [`trainer`]: the learner's whole state, its weights export
@@ -37,6 +37,7 @@ pub mod nets;
 pub mod normalizer;
 pub mod optim;
 pub mod parallel;
+pub mod posterior;
 pub mod ppo;
 pub mod replay;
 pub mod run;

@@ -37,6 +37,7 @@ use crate::experiment::{Algorithm, ExperimentConfig};
 use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
 use crate::losses::{Discount, augmented_reward};
 use crate::nets::PolicyInput;
+use crate::posterior::{LatentBatch, mutual_information_bonus};
 use crate::ppo::{RolloutBatch, advantages_by_agent};
 use crate::replay::ReplayConnection;
 use crate::tensorboard::EventWriter;
@@ -276,7 +277,18 @@ impl<'a> Loop<'a> {
         let observation = self.trainer.normalize(&rollout.observation);
         let action = Tensor::from_slice(&rollout.action).view([n, 2]).to_device(device);
         let (style, command) = (ids(&rollout.style, device), ids(&rollout.command, device));
-        let latent = Tensor::zeros([n], (Kind::Int64, device));
+        let infogail = self.config.infogail.clone().filter(|_| self.config.algorithm == Algorithm::InfoGail);
+        let latent = if infogail.is_some() {
+            if rollout.latent.len() != rollout.samples as usize {
+                bail!(
+                    "InfoGAIL needs the latent code each rollout sample was driven with, but actor {} sent none",
+                    rollout.actor_id.first().copied().unwrap_or(0)
+                );
+            }
+            ids(&rollout.latent, device)
+        } else {
+            Tensor::zeros([n], (Kind::Int64, device))
+        };
 
         // Rewards from the discriminator, values from the critic, then GAE.
         // DC weighs each sample by its distance from its style's centre,
@@ -302,6 +314,21 @@ impl<'a> Loop<'a> {
             &distance,
             &self.config.discriminator,
         );
+        // InfoGAIL: the generator is paid λ_I·log Q(c | s, a) for driving so
+        // that its code can be told from its driving.
+        let latent_pairs = LatentBatch {
+            observation: observation.shallow_clone(),
+            action: action.shallow_clone(),
+            latent: latent.shallow_clone(),
+        };
+        let (reward, bonus_mean) = match (&infogail, self.trainer.posterior()) {
+            (Some(config), Some(posterior)) => {
+                let bonus = mutual_information_bonus(posterior, &latent_pairs, config.mutual_information_weight);
+                let mean = bonus.mean(Kind::Float).double_value(&[]);
+                (reward + bonus, Some(mean))
+            }
+            _ => (reward, None),
+        };
         let value = tch::no_grad(|| {
             let input = PolicyInput { observation: &observation, style: &style, latent: &latent, command: &command };
             self.trainer.actor_critic().value.forward(&input)
@@ -353,6 +380,12 @@ impl<'a> Loop<'a> {
         for _ in 0..self.config.discriminator.epochs {
             discriminator = self.trainer.discriminator_epoch(&pairs);
         }
+        let mut posterior = None;
+        if infogail.is_some() {
+            for _ in 0..self.config.discriminator.epochs {
+                posterior = Some(self.trainer.posterior_epoch(&latent_pairs));
+            }
+        }
         self.trainer.counters.env_steps += rollout.samples as u64;
         self.trainer.count_branch_samples(&rollout.command);
 
@@ -364,6 +397,16 @@ impl<'a> Loop<'a> {
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
         let mut scalars = Vec::new();
+        if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, posterior) {
+            scalars.push(("infogail/posterior_loss".into(), posterior.loss));
+            scalars.push(("infogail/posterior_accuracy".into(), posterior.accuracy));
+            scalars.push(("infogail/mutual_information_bonus".into(), bonus_mean));
+            let codes = self.config.network.latent_codes.max(1) as usize;
+            for code in 0..codes {
+                let share = rollout.latent.iter().filter(|&&c| c as usize == code).count() as f64 / n.max(1) as f64;
+                scalars.push((format!("infogail/share_code_{code}"), share));
+            }
+        }
         if driver_classes {
             // What DC trains on: each style's share of the expert batch, and
             // how far the generated samples lie from their styles' centres.

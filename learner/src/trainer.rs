@@ -19,6 +19,7 @@ use crate::export::policy_weights;
 use crate::nets::{ActorCritic, Discriminator, GaussianPolicy, NetworkConfig, ObservationShape, Posterior};
 use crate::normalizer::{Normalizer, NormalizerTensors};
 use crate::parallel::Replicated;
+use crate::posterior::{LatentBatch, PosteriorStats, posterior_epoch};
 use crate::ppo::{PpoConfig, PpoStats, RolloutBatch, ppo_epoch};
 use crate::shuffle::Shuffler;
 
@@ -194,6 +195,17 @@ impl Trainer {
         ppo_epoch(&mut self.actor_critic, batch, &self.config.ppo, &mut self.shuffler)
     }
 
+    /// InfoGAIL: one epoch of the posterior Q(c | s, a) on generated pairs.
+    pub fn posterior_epoch(&mut self, batch: &LatentBatch) -> PosteriorStats {
+        let posterior = self.posterior.as_mut().expect("a posterior exists with latent codes");
+        posterior_epoch(posterior, batch, self.config.discriminator.minibatch, &mut self.shuffler)
+    }
+
+    /// InfoGAIL's posterior, when the policy has latent codes.
+    pub fn posterior(&self) -> Option<&Posterior> {
+        self.posterior.as_ref().map(Replicated::model)
+    }
+
     pub fn discriminator_epoch(&mut self, batch: &PairBatch) -> DiscriminatorStats {
         discriminator_epoch(&mut self.discriminator, batch, &self.config.discriminator, &mut self.shuffler)
     }
@@ -218,7 +230,7 @@ impl Trainer {
         self.weights_of(self.actor_critic.variables(), version)
     }
 
-    /// The BC policy's weights (the baseline, and Cus-GAIL's collision-avoidance expert).
+    /// The BC policy's weights (the BC baseline).
     pub fn bc_weights(&self, version: u64) -> PolicyWeights {
         self.weights_of(self.bc.variables(), version)
     }

@@ -77,6 +77,8 @@ struct Run {
     collided: bool,
     off_road: bool,
     expert: ExpertWindow,
+    /// The latent code it drove with (InfoGAIL), if the policy has codes.
+    latent: Option<u32>,
 }
 
 /// Runs `config.episodes` episodes per agent count with `policy`'s mean
@@ -138,10 +140,11 @@ pub fn evaluate(
                     collided: departed(DepartureReason::Collision),
                     off_road: departed(DepartureReason::OffRoad),
                     expert: scenes.expert_window(agent.id, env.start_frame(), config.horizon_steps),
+                    latent: (architecture.latent_codes > 0).then_some(agent.latent),
                 });
             }
         }
-        rows.push(row(agents as u32, &runs));
+        rows.push(row(agents as u32, &runs, architecture.latent_codes));
     }
     Ok(rows)
 }
@@ -164,11 +167,12 @@ pub fn oracle_row(scenes: &ExpertScenes, config: &EvalConfig) -> EvaluationRow {
                     collided: expert.collided,
                     off_road: expert.off_road,
                     expert,
+                    latent: None,
                 });
             }
         }
     }
-    row(0, &runs)
+    row(0, &runs, 0)
 }
 
 fn record_frame(recorder: &mut SceneRecorder, env: &Env<'_>, time: f64) -> Result<(), DatasetError> {
@@ -191,7 +195,7 @@ fn record_frame(recorder: &mut SceneRecorder, env: &Env<'_>, time: f64) -> Resul
     recorder.frame(road, time, boxes)
 }
 
-fn row(agents: u32, runs: &[Run]) -> EvaluationRow {
+fn row(agents: u32, runs: &[Run], latent_codes: u32) -> EvaluationRow {
     let agent_runs: Vec<AgentRun<'_>> = runs
         .iter()
         .map(|r| AgentRun {
@@ -214,6 +218,10 @@ fn row(agents: u32, runs: &[Run]) -> EvaluationRow {
     let frames: Vec<FrameSample> = runs.iter().flat_map(|r| r.frames.iter().copied()).collect();
     let macros = macro_metrics(&outcomes, &frames);
     let value = |v: Option<f64>| v.unwrap_or(f64::NAN);
+    let mut agents_per_latent_code = vec![0; latent_codes as usize];
+    for code in runs.iter().filter_map(|r| r.latent) {
+        agents_per_latent_code[code as usize] += 1;
+    }
     EvaluationRow {
         agents,
         rmse_at_horizon: micro.rmse_at_horizon_s.iter().map(|&(_, rmse)| value(rmse)).collect(),
@@ -227,6 +235,7 @@ fn row(agents: u32, runs: &[Run]) -> EvaluationRow {
         hard_brake_rate: macros.hard_brake_rate,
         th: value(macros.th),
         afs: value(macros.afs),
+        agents_per_latent_code,
     }
 }
 
@@ -257,6 +266,14 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
         out += &format!("{:>7}", label(r, is_oracle));
         out += &[r.tsr, r.cr, r.off_road_rate, r.hard_brake_rate, r.th, r.afs].map(cell).concat();
         out += "\n";
+    }
+    if rows.iter().any(|r| !r.agents_per_latent_code.is_empty()) {
+        out += "\nLatent codes (InfoGAIL: agents that drove with each code)\n";
+        for r in rows {
+            let counts: Vec<String> =
+                r.agents_per_latent_code.iter().enumerate().map(|(code, n)| format!("{code}: {n}")).collect();
+            out += &format!("{:>7}  {}\n", r.agents, counts.join(", "));
+        }
     }
     out
 }
@@ -305,6 +322,7 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
             "hard_brake_rate": number(r.hard_brake_rate),
             "th": number(r.th),
             "afs": number(r.afs),
+            "agents_per_latent_code": r.agents_per_latent_code,
         })
     };
     serde_json::json!({

@@ -163,8 +163,9 @@ impl Dense {
         if !self.condition.is_empty() {
             let columns = |c: usize| &self.condition[c * self.outputs..(c + 1) * self.outputs];
             for (b, row) in output.chunks_exact_mut(self.outputs).enumerate() {
+                // Styles are ignored by a policy that is not style-conditioned.
                 let style = condition.styles[b] as usize;
-                if style > 0 {
+                if condition.style_classes > 0 && style > 0 {
                     add(row, columns(style - 1));
                 }
                 if condition.latent_codes > 0 {
@@ -958,7 +959,11 @@ mod tests {
             Self {
                 // Wide enough that some features hit the ±10 clamp.
                 observations: (0..b * l).map(|_| rng.uniform(-25.0, 25.0)).collect(),
-                styles: (0..b).map(|_| rng.below(arch.style_classes + 1)).collect(),
+                // A policy without style classes still gets the data's
+                // styles (0..=3), and must ignore them.
+                styles: (0..b)
+                    .map(|_| rng.below(if arch.style_classes == 0 { 4 } else { arch.style_classes + 1 }))
+                    .collect(),
                 latents: if arch.latent_codes == 0 {
                     vec![]
                 } else {

@@ -94,6 +94,11 @@ pub struct Store {
     actor_id: Vec<u32>,
     style_distance: Vec<f32>,
     latent: Vec<u32>,
+    /// Whether each slot's sample came with a style distance / latent code:
+    /// a sampled batch has the column only if all its samples had it, so a
+    /// learner that needs one can tell that an actor sent none.
+    has_style_distance: Vec<bool>,
+    has_latent: Vec<bool>,
 }
 
 impl Store {
@@ -118,6 +123,8 @@ impl Store {
             actor_id: vec![0; capacity],
             style_distance: vec![0.0; capacity],
             latent: vec![0; capacity],
+            has_style_distance: vec![false; capacity],
+            has_latent: vec![false; capacity],
         }
     }
 
@@ -172,6 +179,8 @@ impl Store {
             self.actor_id[slot] = chunk.actor_id.get(k).copied().unwrap_or(0);
             self.style_distance[slot] = or_zero(&chunk.style_distance);
             self.latent[slot] = chunk.latent.get(k).copied().unwrap_or(0);
+            self.has_style_distance[slot] = !chunk.style_distance.is_empty();
+            self.has_latent[slot] = !chunk.latent.is_empty();
         }
         evicted
     }
@@ -210,6 +219,9 @@ impl Store {
         fn pick<T: Copy>(values: &[T], slots: &[usize]) -> Vec<T> {
             slots.iter().map(|&s| values[s]).collect()
         }
+        fn pick_if_all<T: Copy>(values: &[T], present: &[bool], slots: &[usize]) -> Vec<T> {
+            if slots.iter().all(|&s| present[s]) { pick(values, slots) } else { Vec::new() }
+        }
         TrajectoryChunk {
             samples: slots.len() as u32,
             observation: column(&self.observation, o),
@@ -224,8 +236,8 @@ impl Store {
             command: pick(&self.command, &slots),
             policy_version: pick(&self.policy_version, &slots),
             actor_id: pick(&self.actor_id, &slots),
-            style_distance: pick(&self.style_distance, &slots),
-            latent: pick(&self.latent, &slots),
+            style_distance: pick_if_all(&self.style_distance, &self.has_style_distance, &slots),
+            latent: pick_if_all(&self.latent, &self.has_latent, &slots),
         }
     }
 }
@@ -272,6 +284,19 @@ pub(crate) mod tests {
         assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::Shape { column: "episode_id", .. })));
         let huge = TrajectoryChunk { samples: MAX_CHUNK_SAMPLES + 1, ..Default::default() };
         assert!(matches!(validate(&huge, LAYOUT), Err(ChunkError::TooLarge { .. })));
+    }
+
+    #[test]
+    fn a_batch_has_distances_and_codes_only_if_all_its_samples_had_them() {
+        let mut store = Store::new(LAYOUT, 8);
+        let mut with = chunk(0, 3, 1);
+        (with.style_distance, with.latent) = (vec![0.5, 1.0, 1.5], vec![2, 0, 1]);
+        store.push(&with);
+        store.push(&chunk(3, 2, 1));
+        let first = store.gather(&[0, 2]);
+        assert_eq!((first.style_distance, first.latent), (vec![0.5, 1.5], vec![2, 1]));
+        let mixed = store.gather(&[1, 3]);
+        assert!(mixed.style_distance.is_empty() && mixed.latent.is_empty(), "sample 3 had neither");
     }
 
     #[test]

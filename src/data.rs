@@ -177,7 +177,7 @@ fn fit_options(features: &[String], window_s: f64, stride_s: f64, seed: u64) -> 
 
 /// Classifies the data set at `file` (fitting on it, or with the model
 /// stored in `model_from`) and stores the labels in it.
-pub fn classify(file: &Path, model_from: Option<&Path>, options: &FitOptions) -> Result<()> {
+fn classify(file: &Path, model_from: Option<&Path>, options: &FitOptions) -> Result<()> {
     let data = cusgail_dataset::read(file)?;
     let origin = file.display().to_string();
     let classification = match model_from {

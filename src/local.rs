@@ -142,23 +142,26 @@ fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
 
 /// Gives every data set the driver classifier's styles: fitted on the
 /// training data where it has none, and that model's labels on the others
-/// (relabelled if they carry another model's).
+/// (relabelled if they carry another model's). Each file is read once.
 fn ensure_classified(train: &Path, others: &[&Path]) -> Result<()> {
-    let model_of = |path: &Path| -> Result<Option<cusgail_proto::cusgail::v1::StyleModel>> {
-        Ok(cusgail_dataset::read(path)?.styles.and_then(|s| s.model))
-    };
-    let model = match model_of(train)? {
-        Some(model) => model,
+    use cusgail_dataset::styles::{self, StyleModel};
+    let data = cusgail_dataset::read(train)?;
+    let classification = match data.styles {
+        Some(classification) => classification,
         None => {
             eprintln!("classifying driver styles of {} (k-means)", train.display());
-            crate::data::classify(train, None, &Default::default())?;
-            model_of(train)?.context("the classification just written")?
+            let classification = styles::fit(&data, &train.display().to_string(), &Default::default())?;
+            styles::write_classification(train, &classification)?;
+            classification
         }
     };
+    let proto = classification.model.context("a stored classification has its model")?;
+    let model = StyleModel::from_proto(&proto).map_err(anyhow::Error::msg)?;
     for &other in others {
-        if model_of(other)?.as_ref() != Some(&model) {
+        let data = cusgail_dataset::read(other)?;
+        if data.styles.as_ref().and_then(|s| s.model.as_ref()) != Some(&proto) {
             eprintln!("labelling driver styles of {} with the classifier of {}", other.display(), train.display());
-            crate::data::classify(other, Some(train), &Default::default())?;
+            styles::write_classification(other, &model.classify(&data, &other.display().to_string())?)?;
         }
     }
     Ok(())

@@ -283,26 +283,25 @@ impl StyleModel {
         self.window_frames
     }
 
-    /// Standardised, filled features of one moment ([`moment_features`]'s
-    /// output); missing ones take the model's fill.
-    fn standardise(&self, moment: &[f64; StyleFeature::ALL.len()]) -> impl Iterator<Item = f64> + '_ {
-        let moment = *moment;
-        (0..self.features.len()).map(move |j| {
-            let x = moment[self.columns[j]];
-            ((if x.is_finite() { x } else { self.fill[j] }) - self.mean[j]) / self.scale[j]
-        })
+    /// Feature `j` of a moment, filled if missing, standardised.
+    fn standardised(&self, j: usize, x: f64) -> f64 {
+        ((if x.is_finite() { x } else { self.fill[j] }) - self.mean[j]) / self.scale[j]
     }
 
     fn squared_distance(&self, z: &[f64], style: usize) -> f64 {
         z.iter().zip(&self.centres[style]).map(|(a, b)| (a - b).powi(2)).sum()
     }
 
-    /// Distance, in standardised units, of a moment from the centre of
-    /// `style` (1..=3): what the DC reward's centre weight falls with.
+    /// Distance, in standardised units, of a moment ([`moment_features`]'s
+    /// output) from the centre of `style` (1..=3): what the DC reward's
+    /// centre weight falls with. Allocation-free: actors call it for every
+    /// agent at every step.
     pub fn distance(&self, moment: &[f64; StyleFeature::ALL.len()], style: u32) -> f64 {
         assert!((1..=3).contains(&style), "style {style} is not a driver style");
-        let z: Vec<f64> = self.standardise(moment).collect();
-        self.squared_distance(&z, style as usize - 1).sqrt()
+        let centre = &self.centres[style as usize - 1];
+        let squared: f64 =
+            (0..self.features.len()).map(|j| (self.standardised(j, moment[self.columns[j]]) - centre[j]).powi(2)).sum();
+        squared.sqrt()
     }
 
     /// The style (1..=3) of the nearest centre to standardised features `z`.
@@ -316,7 +315,7 @@ impl StyleModel {
         let moments = select(data, origin, &self.columns, self.window_frames, self.stride_frames, Some(&self.fill))?;
         let mut votes: BTreeMap<u32, [u32; 3]> = BTreeMap::new();
         for (id, row) in moments.vehicle.iter().zip(&moments.rows) {
-            let z: Vec<f64> = row.iter().enumerate().map(|(j, x)| (x - self.mean[j]) / self.scale[j]).collect();
+            let z: Vec<f64> = row.iter().enumerate().map(|(j, &x)| self.standardised(j, x)).collect();
             votes.entry(*id).or_default()[self.nearest(&z)] += 1;
         }
         let mut out = pb::StyleClassification { model: Some(self.proto.clone()), ..Default::default() };

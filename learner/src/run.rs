@@ -81,6 +81,19 @@ struct Loop<'a> {
     env_steps_at_start: u64,
 }
 
+/// Refuses a rollout batch whose optional column (of `len` values) does
+/// not cover every sample: replay gives a column only if all its samples
+/// had it, so some actor sent none.
+fn require_per_sample(rollout: &TrajectoryChunk, len: usize, what: &str) -> anyhow::Result<()> {
+    if len != rollout.samples as usize {
+        bail!(
+            "{what}, but some actor sent none (actor {} is in this batch)",
+            rollout.actor_id.first().copied().unwrap_or(0)
+        );
+    }
+    Ok(())
+}
+
 /// Columns of the terminal indicator features within a frame.
 struct Indicators {
     collision: usize,
@@ -277,14 +290,14 @@ impl<'a> Loop<'a> {
         let observation = self.trainer.normalize(&rollout.observation);
         let action = Tensor::from_slice(&rollout.action).view([n, 2]).to_device(device);
         let (style, command) = (ids(&rollout.style, device), ids(&rollout.command, device));
-        let infogail = self.config.infogail.clone().filter(|_| self.config.algorithm == Algorithm::InfoGail);
+        // Set for InfoGAIL alone (the experiment refuses it elsewhere).
+        let infogail = self.config.infogail.clone();
         let latent = if infogail.is_some() {
-            if rollout.latent.len() != rollout.samples as usize {
-                bail!(
-                    "InfoGAIL needs the latent code each rollout sample was driven with, but actor {} sent none",
-                    rollout.actor_id.first().copied().unwrap_or(0)
-                );
-            }
+            require_per_sample(
+                &rollout,
+                rollout.latent.len(),
+                "InfoGAIL needs the latent code each rollout sample was driven with",
+            )?;
             ids(&rollout.latent, device)
         } else {
             Tensor::zeros([n], (Kind::Int64, device))
@@ -294,12 +307,10 @@ impl<'a> Loop<'a> {
         // DC weighs each sample by its distance from its style's centre,
         // which the actors measure over the agent's recent moment.
         let driver_classes = self.config.parts().driver_classes;
-        if driver_classes && rollout.style_distance.len() != rollout.samples as usize {
-            bail!(
-                "DC needs each rollout sample's distance from its style's centre, but actor {} sent none: \
-                 its expert scenes are not classified or it predates DC",
-                rollout.actor_id.first().copied().unwrap_or(0)
-            );
+        if driver_classes {
+            let what = "DC needs each rollout sample's distance from its style's centre \
+                        (measured on classified expert scenes)";
+            require_per_sample(&rollout, rollout.style_distance.len(), what)?;
         }
         let distance = if driver_classes {
             Tensor::from_slice(&rollout.style_distance).to_device(device)
@@ -316,14 +327,14 @@ impl<'a> Loop<'a> {
         );
         // InfoGAIL: the generator is paid λ_I·log Q(c | s, a) for driving so
         // that its code can be told from its driving.
-        let latent_pairs = LatentBatch {
+        let latent_pairs = infogail.as_ref().map(|_| LatentBatch {
             observation: observation.shallow_clone(),
             action: action.shallow_clone(),
             latent: latent.shallow_clone(),
-        };
-        let (reward, bonus_mean) = match (&infogail, self.trainer.posterior()) {
-            (Some(config), Some(posterior)) => {
-                let bonus = mutual_information_bonus(posterior, &latent_pairs, config.mutual_information_weight);
+        });
+        let (reward, bonus_mean) = match (&infogail, &latent_pairs, self.trainer.posterior()) {
+            (Some(config), Some(pairs), Some(posterior)) => {
+                let bonus = mutual_information_bonus(posterior, pairs, config.mutual_information_weight);
                 let mean = bonus.mean(Kind::Float).double_value(&[]);
                 (reward + bonus, Some(mean))
             }
@@ -381,9 +392,9 @@ impl<'a> Loop<'a> {
             discriminator = self.trainer.discriminator_epoch(&pairs);
         }
         let mut posterior = None;
-        if infogail.is_some() {
+        if let Some(pairs) = &latent_pairs {
             for _ in 0..self.config.discriminator.epochs {
-                posterior = Some(self.trainer.posterior_epoch(&latent_pairs));
+                posterior = Some(self.trainer.posterior_epoch(pairs));
             }
         }
         self.trainer.counters.env_steps += rollout.samples as u64;

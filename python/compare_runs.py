@@ -1,9 +1,11 @@
-"""Summarises the runs of scripts/compare-bc-ps-gail.sh as Markdown.
+"""Summarises the runs of scripts/compare.sh as Markdown.
 
-Reads the newest OUT/<algorithm>-seed<N>/experiments/<algorithm>/evaluation-v*.json
-(what `cusgail local` writes at the end of a run) and prints one row per run,
-then the mean and median over seeds per agent count, for the collision rate
-(CR), the position RMSE at 10 s, TSR and the off-road rate.
+Reads the newest OUT/<config>-seed<N>/experiments/*/evaluation-v*.json
+(what `cusgail local` writes at the end of a run) and prints one row per run
+(CR, RMSE@10 s, TSR and off-road per agent count), the mean and median over
+seeds of CR and RMSE@10 s, and the full metric table: every metric's mean ±
+standard deviation over seeds per config and agent count, with the oracle
+row (the expert data itself on the same test episodes).
 
     python/compare_runs.py OUT
 """
@@ -29,7 +31,7 @@ def load_runs(out):
         if not match:
             continue
         algorithm, seed = match["algorithm"], int(match["seed"])
-        found = list((run_dir / "experiments" / algorithm).glob("evaluation-v*.json"))
+        found = list((run_dir / "experiments").glob("*/evaluation-v*.json"))
         if not found:
             print(f"compare_runs: {run_dir} has no evaluation yet, left out", file=sys.stderr)
             continue
@@ -40,10 +42,12 @@ def load_runs(out):
             report = json.loads(path.read_text())
             rows = {row["agents"]: row for row in report["rows"]}
             ten_s = report["rmse_horizons_s"].index(10.0)
+            horizons = report["rmse_horizons_s"]
+            oracle = report.get("oracle")
         except (OSError, ValueError, KeyError) as error:
             fail(f"{path}: not an evaluation report ({error})")
         version = path.stem.removeprefix("evaluation-")
-        runs.append((algorithm, seed, version, rows, ten_s))
+        runs.append((algorithm, seed, version, rows, ten_s, horizons, oracle))
     if not runs:
         fail(f"no evaluated runs under {out}")
     return runs
@@ -57,13 +61,13 @@ def main():
     if len(sys.argv) != 2:
         fail("usage: compare_runs.py OUT")
     runs = load_runs(Path(sys.argv[1]))
-    counts = sorted(set.intersection(*(set(rows) for _, _, _, rows, _ in runs)))
+    counts = sorted(set.intersection(*(set(rows) for _, _, _, rows, *_ in runs)))
     runs.sort(key=lambda r: (r[0] != "bc", r[0], r[1]))
 
     axis = " / ".join(map(str, counts))
     print(f"| run | best | CR at {axis} agents | RMSE@10s m | TSR | off-road |")
     print("|---|---|---|---|---|---|")
-    for algorithm, seed, version, rows, ten_s in runs:
+    for algorithm, seed, version, rows, ten_s, *_ in runs:
         print(
             f"| {algorithm}, seed {seed} | {version} "
             f"| {per_count(rows, counts, lambda r: r['cr'], 3)} "
@@ -84,6 +88,47 @@ def main():
                     values = [r[3][c][key] if key else r[3][c]["rmse_at_horizon"][r[4]] for r in mine]
                     cells.append(f"{reduce(values):.{digits}f}")
                 print(f"| {algorithm}: {name} {summary} ({len(mine)} seeds) | " + " | ".join(cells) + " |")
+
+    full_table(runs, counts)
+
+
+# (heading, value of a report row, digits) for the full table.
+def metrics(horizons):
+    rmse = [(f"RMSE@{h:g}s", lambda r, k=k: r["rmse_at_horizon"][k], 2) for k, h in enumerate(horizons)]
+    return rmse + [
+        ("MCE", lambda r: r["mce"], 3),
+        ("TSR", lambda r: r["tsr"], 3),
+        ("CR", lambda r: r["cr"], 3),
+        ("off-road", lambda r: r["off_road_rate"], 3),
+        ("TH s", lambda r: r["th"], 2),
+        ("AFS m/s", lambda r: r["afs"], 2),
+    ]
+
+
+def mean_sd(values, digits):
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
+
+
+def full_table(runs, counts):
+    """Every metric, mean ± sd over seeds, per config and agent count; the oracle last."""
+    columns = metrics(runs[0][5])
+    print()
+    print("| config, agents | " + " | ".join(name for name, _, _ in columns) + " |")
+    print("|---|" + "---:|" * len(columns))
+    for algorithm in dict.fromkeys(r[0] for r in runs):
+        mine = [r for r in runs if r[0] == algorithm]
+        for c in counts:
+            cells = [mean_sd([value(r[3][c]) for r in mine], digits) for _, value, digits in columns]
+            print(f"| {algorithm} ({len(mine)} seeds), {c} | " + " | ".join(cells) + " |")
+    oracle = next((r[6] for r in runs if r[6]), None)
+    if oracle:
+        cells = [mean_sd([value(oracle)], digits) for _, value, digits in columns]
+        print("| oracle (expert data) | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 pub enum DataCommand {
     /// Record the built-in expert drivers on a scenario into an MCAP data set.
     Generate {
-        /// Built-in scenario name (merge, offramp, arterial) or a scenario TOML file.
+        /// Built-in scenario name (merge, interchange, offramp, arterial) or a scenario TOML file.
         #[arg(long, default_value = "merge")]
         scenario: String,
         /// Recorded minutes (after the warm-up).
@@ -48,7 +48,7 @@ pub enum DataCommand {
         #[arg(long)]
         model_from: Option<PathBuf>,
         /// Style features to cluster, comma-separated (`paper` for the
-        /// paper's eight); default: steady_time_headway.
+        /// paper's eight); default: implied_time_gap.
         #[arg(long, value_delimiter = ',')]
         features: Vec<String>,
         /// Length of a moment, s.

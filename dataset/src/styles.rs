@@ -12,10 +12,14 @@
 //! it travels with the data. The simulator's ground-truth style is read
 //! here only by [`StyleReport`], to score the classifier.
 //!
-//! Missing features (a moment without steady following has no
-//! `steady_time_headway`) are filled with the median of the vehicle's own
-//! moments, or, for a vehicle that never defines it, with the median over
-//! the data the model was fitted on.
+//! Missing features (a moment without a leader close ahead implies no
+//! time gap) are filled with the median of the vehicle's own moments. A
+//! feature a vehicle never shows is left out of its distances (k-means'
+//! partial distance): k-means is fitted on the vehicles that show every
+//! feature, and the others are labelled by the features they do show.
+//! Only a vehicle that shows none is placed by the fitted medians (the
+//! model's fill values, which also stand in for an agent's missing
+//! features in [`StyleModel::distance`]).
 
 use crate::DatasetError;
 use crate::read::Dataset;
@@ -49,7 +53,7 @@ impl Default for FitOptions {
     /// The set that recovered the styles best on the default training data
     /// (EXPERIMENTS.md, "Driver classifier"): 3 s moments, 1 s apart.
     fn default() -> Self {
-        Self { features: vec![StyleFeature::SteadyTimeHeadway], window_frames: 30, stride_frames: 10, seed: 1 }
+        Self { features: vec![StyleFeature::ImpliedTimeGap], window_frames: 30, stride_frames: 10, seed: 1 }
     }
 }
 
@@ -60,7 +64,7 @@ impl Default for FitOptions {
 fn direction(feature: StyleFeature) -> f64 {
     use StyleFeature::*;
     match feature {
-        TimeHeadwayMean | SteadyTimeHeadway => 1.0,
+        TimeHeadwayMean | SteadyTimeHeadway | ImpliedTimeGap => 1.0,
         LongitudinalAccelerationVariance
         | LateralAccelerationVariance
         | HeadingRate
@@ -68,7 +72,8 @@ fn direction(feature: StyleFeature) -> f64 {
         | SpeedOverLimit
         | LaneChangesPerMinute
         | TimeHeadwayVariance
-        | FreeAcceleration => -1.0,
+        | FreeAcceleration
+        | ImpliedMaxAcceleration => -1.0,
         LongitudinalAccelerationMean | LateralAccelerationMean => 0.0,
     }
 }
@@ -132,7 +137,7 @@ fn median(values: &mut [f64]) -> f64 {
 }
 
 /// Each vehicle's moments restricted to `columns`, gaps filled from the
-/// vehicle's own median or, failing that, `fill` (NaN while fitting).
+/// vehicle's own median; a feature the vehicle never shows stays NaN.
 struct Moments {
     vehicle: Vec<u32>,
     rows: Vec<Vec<f64>>,
@@ -144,7 +149,6 @@ fn select(
     columns: &[usize],
     window: usize,
     stride: usize,
-    fill: Option<&[f64]>,
 ) -> Result<Moments, DatasetError> {
     let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
         .map_err(|e| DatasetError::Format { path: origin.into(), message: e.to_string() })?;
@@ -155,8 +159,7 @@ fn select(
         for j in 0..columns.len() {
             let mut defined: Vec<f64> = rows.iter().map(|r| r[j]).filter(|x| x.is_finite()).collect();
             let own = median(&mut defined);
-            let value = if own.is_finite() { own } else { fill.map_or(f64::NAN, |f| f[j]) };
-            rows.iter_mut().filter(|r| !r[j].is_finite()).for_each(|r| r[j] = value);
+            rows.iter_mut().filter(|r| !r[j].is_finite()).for_each(|r| r[j] = own);
         }
         out.vehicle.extend(std::iter::repeat_n(id, rows.len()));
         out.rows.extend(rows);
@@ -178,30 +181,30 @@ pub fn fit(data: &Dataset, origin: &str, options: &FitOptions) -> Result<pb::Sty
     }
     let columns: Vec<usize> =
         options.features.iter().map(|f| StyleFeature::ALL.iter().position(|x| x == f).expect("in ALL")).collect();
-    let mut moments = select(data, origin, &columns, options.window_frames, options.stride_frames, None)?;
-    if moments.rows.len() < 3 {
-        return Err(bad(format!("{} moments are too few to find three driver styles", moments.rows.len())));
-    }
+    let moments = select(data, origin, &columns, options.window_frames, options.stride_frames)?;
     let width = columns.len();
-    let mut fill = vec![0.0; width];
+    let (mut mean, mut scale, mut fill) = (vec![0.0; width], vec![1.0; width], vec![0.0; width]);
     for j in 0..width {
         let mut defined: Vec<f64> = moments.rows.iter().map(|r| r[j]).filter(|x| x.is_finite()).collect();
-        fill[j] = median(&mut defined);
-        if !fill[j].is_finite() {
+        if defined.is_empty() {
             return Err(bad(format!("style feature {} is undefined in every moment", options.features[j].name())));
         }
-        moments.rows.iter_mut().filter(|r| !r[j].is_finite()).for_each(|r| r[j] = fill[j]);
+        let n = defined.len() as f64;
+        mean[j] = defined.iter().sum::<f64>() / n;
+        let variance = defined.iter().map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n;
+        scale[j] = if variance > 0.0 { variance.sqrt() } else { 1.0 };
+        fill[j] = median(&mut defined);
     }
-    let n = moments.rows.len() as f64;
-    let mean: Vec<f64> = (0..width).map(|j| moments.rows.iter().map(|r| r[j]).sum::<f64>() / n).collect();
-    let scale: Vec<f64> = (0..width)
-        .map(|j| {
-            let variance = moments.rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / n;
-            if variance > 0.0 { variance.sqrt() } else { 1.0 }
-        })
-        .collect();
-    let standardised =
-        Array2::from_shape_fn((moments.rows.len(), width), |(i, j)| (moments.rows[i][j] - mean[j]) / scale[j]);
+    // k-means sees only the moments of vehicles that show every feature;
+    // the others are labelled by the features they show.
+    let complete: Vec<&Vec<f64>> = moments.rows.iter().filter(|r| r.iter().all(|x| x.is_finite())).collect();
+    if complete.len() < 3 {
+        return Err(bad(format!(
+            "{} moments define every style feature: too few to find three driver styles",
+            complete.len()
+        )));
+    }
+    let standardised = Array2::from_shape_fn((complete.len(), width), |(i, j)| (complete[i][j] - mean[j]) / scale[j]);
     let kmeans = KMeans::params_with_rng(3, Xoshiro256Plus::seed_from_u64(options.seed))
         .n_runs(10)
         .tolerance(1e-6)
@@ -288,8 +291,11 @@ impl StyleModel {
         ((if x.is_finite() { x } else { self.fill[j] }) - self.mean[j]) / self.scale[j]
     }
 
+    /// Squared distance over the features `z` defines (partial distance):
+    /// a feature the vehicle never shows neither pulls it toward the
+    /// median's style nor away from it.
     fn squared_distance(&self, z: &[f64], style: usize) -> f64 {
-        z.iter().zip(&self.centres[style]).map(|(a, b)| (a - b).powi(2)).sum()
+        z.iter().zip(&self.centres[style]).filter(|(a, _)| a.is_finite()).map(|(a, b)| (a - b).powi(2)).sum()
     }
 
     /// Distance, in standardised units, of a moment ([`moment_features`]'s
@@ -312,10 +318,14 @@ impl StyleModel {
     /// Labels every moment of every vehicle of `data` and each vehicle with
     /// its moments' majority (a tie goes to the style nearer normal).
     pub fn classify(&self, data: &Dataset, origin: &str) -> Result<pb::StyleClassification, DatasetError> {
-        let moments = select(data, origin, &self.columns, self.window_frames, self.stride_frames, Some(&self.fill))?;
+        let moments = select(data, origin, &self.columns, self.window_frames, self.stride_frames)?;
         let mut votes: BTreeMap<u32, [u32; 3]> = BTreeMap::new();
         for (id, row) in moments.vehicle.iter().zip(&moments.rows) {
-            let z: Vec<f64> = row.iter().enumerate().map(|(j, &x)| self.standardised(j, x)).collect();
+            // A vehicle that shows none of the features is placed by the fill values.
+            let shows_any = row.iter().any(|x| x.is_finite());
+            let z: Vec<f64> = (row.iter().enumerate())
+                .map(|(j, &x)| if x.is_finite() || !shows_any { self.standardised(j, x) } else { f64::NAN })
+                .collect();
             votes.entry(*id).or_default()[self.nearest(&z)] += 1;
         }
         let mut out = pb::StyleClassification { model: Some(self.proto.clone()), ..Default::default() };
@@ -447,7 +457,7 @@ mod tests {
             data.frames.iter().flat_map(|f| f.vehicle_id.iter().copied()).collect();
         assert_eq!(labelled, recorded);
         assert!(classification.style.iter().all(|s| (1..=3).contains(s)));
-        // Conservative first: the longest steady headway.
+        // Conservative first: the longest time gap.
         let model = StyleModel::from_proto(classification.model.as_ref().unwrap()).unwrap();
         assert!(model.centres[0][0] > model.centres[1][0] && model.centres[1][0] > model.centres[2][0]);
 

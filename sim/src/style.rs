@@ -70,10 +70,19 @@ pub enum StyleFeature {
     /// ([`is_free_acceleration`]), where a driver shows how hard it likes
     /// to accelerate.
     FreeAcceleration,
+    /// ln of the mean desired time gap that the car-following model (IDM
+    /// with textbook constants, [`implied_time_gap`]) implies from the
+    /// frames that follow a leader: unlike the raw headway, corrected for
+    /// the pull of the desired speed, the jam gap and closing.
+    ImpliedTimeGap,
+    /// ln of the mean maximum acceleration that IDM implies from the frames
+    /// that speed up freely ([`implied_max_acceleration`]): the raw
+    /// acceleration corrected for how near the limit the vehicle already is.
+    ImpliedMaxAcceleration,
 }
 
 impl StyleFeature {
-    pub const ALL: [StyleFeature; 12] = [
+    pub const ALL: [StyleFeature; 14] = [
         Self::LongitudinalAccelerationMean,
         Self::LongitudinalAccelerationVariance,
         Self::LateralAccelerationMean,
@@ -86,6 +95,8 @@ impl StyleFeature {
         Self::LaneChangesPerMinute,
         Self::SteadyTimeHeadway,
         Self::FreeAcceleration,
+        Self::ImpliedTimeGap,
+        Self::ImpliedMaxAcceleration,
     ];
     /// The paper's feature set (seed 000 §3.1.2): the first eight.
     pub fn paper() -> &'static [StyleFeature] {
@@ -106,6 +117,8 @@ impl StyleFeature {
             Self::LaneChangesPerMinute => "lane_changes_per_minute",
             Self::SteadyTimeHeadway => "steady_time_headway",
             Self::FreeAcceleration => "free_acceleration",
+            Self::ImpliedTimeGap => "implied_time_gap",
+            Self::ImpliedMaxAcceleration => "implied_max_acceleration",
         }
     }
 
@@ -160,6 +173,60 @@ pub fn is_free_acceleration(frame: &StyleFrame) -> bool {
         && frame.speed < STEADY_MAX_SHARE_OF_LIMIT * frame.speed_limit
 }
 
+/// IDM (Treiber, Hennecke & Helbing 2000) with its textbook constants: the
+/// desired speed is the limit, jam gap s0, acceleration a and comfortable
+/// deceleration b. Inverting a = a·(1 − (v/v0)⁴ − (s*/s)²) for the desired
+/// gap s* = s0 + v·T + v·Δv / (2√(a·b)) gives the time gap T a frame shows.
+const IDM_JAM_GAP: f64 = 2.0;
+const IDM_ACCELERATION: f64 = 1.5;
+const IDM_COMFORT_DECELERATION: f64 = 2.0;
+/// Below this, (s*/s)² is too small for the inversion to be well-posed:
+/// the gap matters little to the driver any more, and the unknown desired
+/// speed (taken as the limit) dominates the estimate. 0.45 recovered the
+/// styles best (EXPERIMENTS.md, "Driver classifier").
+const IDM_MIN_INTERACTION: f64 = 0.45;
+/// Largest closing speed (m/s) and |acceleration| (m/s²) of a frame whose
+/// time gap is implied: far from equilibrium the constants' errors dominate.
+const IMPLIED_MAX_CLOSING: f64 = 2.0;
+const IMPLIED_MAX_ACCELERATION: f64 = 1.0;
+
+/// The IDM time gap (s) that `frame` implies, if it follows a leader close
+/// and near equilibrium.
+pub fn implied_time_gap(frame: &StyleFrame) -> Option<f64> {
+    let (gap, leader_speed) = frame.leader?;
+    let v = frame.speed;
+    let closing = v - leader_speed;
+    if v < STEADY_MIN_SPEED
+        || gap <= 0.0
+        || gap / v > STEADY_MAX_HEADWAY_S
+        || closing.abs() > IMPLIED_MAX_CLOSING
+        || frame.acceleration.abs() > IMPLIED_MAX_ACCELERATION
+    {
+        return None;
+    }
+    let free = (v / frame.speed_limit.max(1.0)).powi(4);
+    let interaction = 1.0 - free - frame.acceleration / IDM_ACCELERATION;
+    if interaction < IDM_MIN_INTERACTION {
+        return None;
+    }
+    let desired_gap = gap * interaction.sqrt();
+    let dynamic = v * closing / (2.0 * (IDM_ACCELERATION * IDM_COMFORT_DECELERATION).sqrt());
+    let time_gap = (desired_gap - IDM_JAM_GAP - dynamic) / v;
+    (time_gap > 0.0).then_some(time_gap)
+}
+
+/// Below this share of the limit the free-road term 1 − (v/v0)⁴ is large
+/// enough to divide by.
+const IMPLIED_MAX_SHARE_OF_LIMIT: f64 = 0.8;
+
+/// The IDM maximum acceleration (m/s²) a free-accelerating frame implies:
+/// a / (1 − (v/v0)⁴), the desired speed taken as the limit.
+pub fn implied_max_acceleration(frame: &StyleFrame) -> Option<f64> {
+    let share = frame.speed / frame.speed_limit.max(1.0);
+    (is_free_acceleration(frame) && share < IMPLIED_MAX_SHARE_OF_LIMIT)
+        .then(|| frame.acceleration / (1.0 - share.powi(4)))
+}
+
 /// Mean and (population) variance; NaN for fewer than `min` values.
 fn mean_variance(values: impl Iterator<Item = f64>, min: usize) -> (f64, f64) {
     let (mut n, mut sum, mut squares) = (0usize, 0.0, 0.0);
@@ -190,6 +257,9 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
     let (steady_mean, _) = mean_variance(steady, MIN_DEFINING_FRAMES);
     let free = window.iter().filter(|f| is_free_acceleration(f)).map(|f| f.acceleration);
     let (free_mean, _) = mean_variance(free, MIN_DEFINING_FRAMES);
+    let (time_gap_mean, _) = mean_variance(window.iter().filter_map(implied_time_gap), MIN_DEFINING_FRAMES);
+    let (max_acceleration_mean, _) =
+        mean_variance(window.iter().filter_map(implied_max_acceleration), MIN_DEFINING_FRAMES);
     let lane_changes = window.windows(2).filter(|pair| pair[0].lane != pair[1].lane).count();
     let minutes = n as f64 * crate::traffic::DT / 60.0;
     [
@@ -205,6 +275,8 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
         lane_changes as f64 / minutes,
         steady_mean.ln(),
         free_mean.ln(),
+        time_gap_mean.ln(),
+        max_acceleration_mean.ln(),
     ]
 }
 
@@ -240,6 +312,33 @@ mod tests {
         let f = moment_features(&free);
         assert!(f[4].is_nan() && f[5].is_nan() && f[10].is_nan());
         assert!(f[..4].iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn idm_inversion_recovers_the_time_gap_and_maximum_acceleration_of_an_idm_driver() {
+        // An IDM driver with the textbook constants but its own T and a_max.
+        let idm = crate::driver::DriverParams {
+            speed_factor: 1.0,
+            time_gap: 1.2,
+            min_gap: IDM_JAM_GAP,
+            max_accel: 2.2,
+            comfort_decel: IDM_COMFORT_DECELERATION,
+            ..crate::driver::DriverParams::of_style(crate::driver::Style::Normal)
+        };
+        // In equilibrium behind a leader at 15 m/s (limit 30): a = 0.
+        let gap = (IDM_JAM_GAP + 15.0 * 1.2) / (1.0 - 0.5f64.powi(4)).sqrt();
+        assert!(idm.idm(15.0, 30.0, gap, 0.0).abs() < 1e-9);
+        let frame = following(15.0, gap, 15.0);
+        assert!((implied_time_gap(&frame).unwrap() - 1.2).abs() < 1e-9);
+        // The raw headway overstates it by the pull of the desired speed and the jam gap.
+        assert!(headway(&frame).unwrap() > 1.3);
+        // Speeding up freely at 10 m/s: a_max (1 − (v/v0)⁴), for a_max 2.2.
+        let free =
+            StyleFrame { speed: 10.0, leader: None, acceleration: idm.idm(10.0, 30.0, f64::INFINITY, 0.0), ..frame };
+        assert!((implied_max_acceleration(&free).unwrap() - 2.2).abs() < 1e-9);
+        // Near the limit the inversion is ill-posed and refused.
+        assert!(implied_max_acceleration(&StyleFrame { speed: 27.0, ..free }).is_none());
+        assert!(implied_time_gap(&StyleFrame { speed: 29.5, leader: Some((100.0, 29.5)), ..frame }).is_none());
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! cusgail-actor run --learner ADDR --replay ADDR --data FILE.mcap --actor-id K [--transport grpc|shm] ...
-//! cusgail-actor evaluate (--weights FILE.pb | --learner ADDR) --data TEST.mcap [--agents 1,5,10] [--json] ...
+//! cusgail-actor evaluate (--weights FILE.pb | --learner ADDR) --data TEST.mcap [--agents 1,5,10] [--json]
+//!                        [--avoidance-expert BC.pb --avoidance-library TRAIN.mcap ...] ...
 //! ```
 //! Thin: arguments, the token and printing; the work is in the library
 //! (`run`, `evaluate`). The token comes from `--token-file` or
@@ -15,6 +16,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run};
 use cusgail_dataset::SceneRecorder;
 use cusgail_policy::Policy;
+use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
 use cusgail_policy::env::ExpertScenes;
 use cusgail_policy::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
 use cusgail_proto::auth::load_token;
@@ -22,7 +24,7 @@ use cusgail_proto::cusgail::v1::PolicyWeights;
 use cusgail_proto::prost::Message;
 use cusgail_proto::signal::{StopSignals, exit_after, stop_requested};
 use cusgail_sim::traffic::DT;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Parser)]
 #[command(name = "cusgail-actor", version, about = "Cusgail actor: simulations driven by the learner's policy")]
@@ -116,6 +118,66 @@ struct EvaluateArgs {
     record: Option<PathBuf>,
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    avoidance: AvoidanceArgs,
+}
+
+/// The collision-avoidance mechanism (seed 000 §3.2.2): off unless
+/// --avoidance-expert names the BC expert policy.
+#[derive(Args)]
+struct AvoidanceArgs {
+    /// π_exp: encoded `PolicyWeights` of a BC policy (e.g. a `bc` run's
+    /// weights-best.pb) with the evaluated policy's history frames.
+    #[arg(long, requires = "avoidance_library")]
+    avoidance_expert: Option<PathBuf>,
+    /// Expert data (MCAP) whose states and actions fill the state library:
+    /// the training data, never the evaluated data. Repeatable.
+    #[arg(long)]
+    avoidance_library: Vec<PathBuf>,
+    /// Normalised action difference from π_exp above which the library acts.
+    #[arg(long, default_value_t = AvoidanceConfig::default().threshold)]
+    avoidance_threshold: f64,
+    /// Nearest library states whose actions are averaged.
+    #[arg(long, default_value_t = AvoidanceConfig::default().neighbours)]
+    avoidance_neighbours: usize,
+    /// The library's observation features, comma-separated (exactly 8).
+    #[arg(long, value_delimiter = ',', default_values_t = AvoidanceConfig::default().features)]
+    avoidance_features: Vec<String>,
+    /// Most states in the library (more data is thinned evenly).
+    #[arg(long, default_value_t = AvoidanceConfig::default().library_size)]
+    avoidance_library_size: usize,
+}
+
+impl AvoidanceArgs {
+    /// The mechanism, if asked for.
+    fn mechanism(&self) -> Result<Option<CollisionAvoidance>> {
+        let Some(expert) = &self.avoidance_expert else { return Ok(None) };
+        let config = AvoidanceConfig {
+            threshold: self.avoidance_threshold,
+            neighbours: self.avoidance_neighbours,
+            features: self.avoidance_features.clone(),
+            library_size: self.avoidance_library_size,
+        };
+        config.validate().map_err(anyhow::Error::msg)?;
+        let expert = Policy::from_weights(&read_weights(expert)?)
+            .with_context(|| format!("the expert policy {}", expert.display()))?;
+        // The library indexes the newest frame only.
+        let mut states = Vec::new();
+        for path in &self.avoidance_library {
+            let data = cusgail_dataset::read(path)?;
+            states.extend(cusgail_dataset::expert_samples(&data, &path.display().to_string(), 1)?);
+        }
+        let library = StateLibrary::build(&states, &config).map_err(anyhow::Error::msg)?;
+        tracing::info!(states = library.len(), "collision avoidance: state library built");
+        Ok(Some(CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?))
+    }
+}
+
+/// An encoded `PolicyWeights` file.
+fn read_weights(path: &Path) -> Result<PolicyWeights> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    PolicyWeights::decode(bytes.as_slice())
+        .with_context(|| format!("{}: not an encoded PolicyWeights message", path.display()))
 }
 
 fn main() -> std::process::ExitCode {
@@ -188,11 +250,7 @@ fn run_actor(args: RunArgs) -> Result<()> {
 
 fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
     let weights = match (&args.weights, &args.learner) {
-        (Some(path), _) => {
-            let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-            PolicyWeights::decode(bytes.as_slice())
-                .with_context(|| format!("{}: not an encoded PolicyWeights message", path.display()))?
-        }
+        (Some(path), _) => read_weights(path)?,
         (None, Some(learner)) => {
             let token = load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -212,7 +270,8 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
         Some(path) => Some(SceneRecorder::create(path, &scenes.scenario().road, 0.0)?),
         None => None,
     };
-    let rows = evaluate(&policy, &scenes, &config, recorder.as_mut())?;
+    let mut avoidance = args.avoidance.mechanism()?;
+    let rows = evaluate(&policy, &scenes, &config, recorder.as_mut(), avoidance.as_mut())?;
     let oracle = oracle_row(&scenes, &config);
     if let Some(recorder) = recorder {
         recorder.finish()?;

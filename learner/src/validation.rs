@@ -42,7 +42,7 @@ pub fn evaluate_request(
     };
     let recording = experiment.out_dir.join(format!("evaluation-v{}.mcap", weights.version));
     let mut recorder = SceneRecorder::create(&recording, &scenes.scenario().road, 0.0)?;
-    let rows = evaluate_policy(&policy, &scenes, &config, Some(&mut recorder))?;
+    let rows = evaluate_policy(&policy, &scenes, &config, Some(&mut recorder), None)?;
     recorder.finish()?;
     let oracle = oracle_row(&scenes, &config);
     let table = json(&rows, Some(&oracle));
@@ -116,7 +116,7 @@ impl Validation {
         let out_dir = experiment.out_dir.clone();
         let best = match read_best(&out_dir)? {
             Some(weights) => {
-                let rows = evaluate_policy(&Policy::from_weights(&weights)?, &scenes, &config, None)?;
+                let rows = evaluate_policy(&Policy::from_weights(&weights)?, &scenes, &config, None, None)?;
                 Some((weights.version, validation_loss(&rows)))
             }
             None => None,
@@ -133,7 +133,7 @@ impl Validation {
     /// `weights-best.pb` (written atomically).
     pub fn validate(&mut self, weights: &PolicyWeights) -> anyhow::Result<Validated> {
         let policy = Policy::from_weights(weights).context("the published weights do not load")?;
-        let rows = evaluate_policy(&policy, &self.scenes, &self.config, None)?;
+        let rows = evaluate_policy(&policy, &self.scenes, &self.config, None, None)?;
         let loss = validation_loss(&rows);
         let improved = loss.is_finite() && self.best.is_none_or(|(_, best)| loss < best);
         if improved {

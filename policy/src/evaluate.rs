@@ -9,6 +9,7 @@
 //! What this module must not do: define a metric (they live in
 //! `cusgail_sim::metrics`, once).
 
+use crate::avoidance::CollisionAvoidance;
 use crate::env::{
     AgentEnd, Batch, Env, EnvConfig, ExpertScenes, ExpertWindow, PolicyMismatch, StepResult, check_policy, check_styles,
 };
@@ -83,12 +84,15 @@ struct Run {
 
 /// Runs `config.episodes` episodes per agent count with `policy`'s mean
 /// actions and returns one row per count, in order. With `recorder`, every
-/// rollout is recorded back to back (policy-driven vehicles in yellow).
+/// rollout is recorded back to back (policy-driven vehicles in yellow);
+/// with `avoidance`, the collision-avoidance mechanism corrects the
+/// actions and each row reports how often it did.
 pub fn evaluate(
     policy: &Policy,
     scenes: &ExpertScenes,
     config: &EvalConfig,
     mut recorder: Option<&mut SceneRecorder>,
+    mut avoidance: Option<&mut CollisionAvoidance>,
 ) -> Result<Vec<EvaluationRow>, EvaluateError> {
     let architecture = policy.architecture();
     check_policy(policy, architecture.frames as usize)?;
@@ -102,10 +106,12 @@ pub fn evaluate(
     };
     let (mut batch, mut scratch, mut output) = (Batch::default(), Scratch::new(), PolicyOutput::default());
     let (mut actions, mut log_probs, mut results) = (Vec::new(), Vec::new(), Vec::<StepResult>::new());
+    let mut triggered = Vec::new();
     let mut clock = 0.0;
     let mut rows = Vec::with_capacity(config.agent_counts.len());
     for &agents in &config.agent_counts {
         let mut runs = Vec::new();
+        let (mut agent_steps, mut avoided_steps) = (0usize, 0usize);
         for episode in 0..config.episodes {
             let (seed, mut rng) = episode_stream(config.seed, agents, episode);
             let mut env = Env::new(scenes, env_config, seed);
@@ -126,6 +132,10 @@ pub fn evaluate(
                 actions.resize(2 * batch.len(), 0.0);
                 log_probs.resize(batch.len(), 0.0);
                 deterministic(&output, &mut actions, &mut log_probs)?;
+                if let Some(avoidance) = avoidance.as_deref_mut() {
+                    avoided_steps += avoidance.apply(batch.input(), &mut actions, &mut triggered)?;
+                }
+                agent_steps += batch.len();
                 results.clear();
                 env.step(&actions, &mut results);
                 record(&env)?;
@@ -144,7 +154,9 @@ pub fn evaluate(
                 });
             }
         }
-        rows.push(row(agents as u32, &runs, architecture.latent_codes));
+        let mut row = row(agents as u32, &runs, architecture.latent_codes);
+        row.avoidance_trigger_rate = avoidance.is_some().then(|| avoided_steps as f64 / agent_steps.max(1) as f64);
+        rows.push(row);
     }
     Ok(rows)
 }
@@ -236,6 +248,7 @@ fn row(agents: u32, runs: &[Run], latent_codes: u32) -> EvaluationRow {
         th: value(macros.th),
         afs: value(macros.afs),
         agents_per_latent_code,
+        avoidance_trigger_rate: None,
     }
 }
 
@@ -266,6 +279,12 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
         out += &format!("{:>7}", label(r, is_oracle));
         out += &[r.tsr, r.cr, r.off_road_rate, r.hard_brake_rate, r.th, r.afs].map(cell).concat();
         out += "\n";
+    }
+    if rows.iter().any(|r| r.avoidance_trigger_rate.is_some()) {
+        out += "\nCollision avoidance (share of agent-steps driven by the state library)\n";
+        for r in rows {
+            out += &format!("{:>7}{}\n", r.agents, cell(r.avoidance_trigger_rate.unwrap_or(f64::NAN)));
+        }
     }
     if rows.iter().any(|r| !r.agents_per_latent_code.is_empty()) {
         out += "\nLatent codes (InfoGAIL: agents that drove with each code)\n";
@@ -323,6 +342,7 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
             "th": number(r.th),
             "afs": number(r.afs),
             "agents_per_latent_code": r.agents_per_latent_code,
+            "avoidance_trigger_rate": r.avoidance_trigger_rate.map(number),
         })
     };
     serde_json::json!({
@@ -350,7 +370,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("eval.mcap");
         let mut recorder = SceneRecorder::create(&path, &scenes.scenario().road, 0.0).unwrap();
-        let rows = evaluate(&policy, scenes, &config, Some(&mut recorder)).unwrap();
+        let rows = evaluate(&policy, scenes, &config, Some(&mut recorder), None).unwrap();
         recorder.finish().unwrap();
         assert_eq!(rows.iter().map(|r| r.agents).collect::<Vec<_>>(), vec![1, 3]);
         for r in &rows {
@@ -361,7 +381,7 @@ mod tests {
             assert!(r.rmse_at_horizon[0].is_finite() && r.rmse_episode.is_finite() && r.mce.is_finite(), "{r:?}");
         }
         // Compared as text: a missing value is NaN, which equals nothing.
-        let again = evaluate(&policy, scenes, &config, None).unwrap();
+        let again = evaluate(&policy, scenes, &config, None, None).unwrap();
         assert_eq!(format!("{again:?}"), format!("{rows:?}"), "a seed gives the same table");
         let oracle = oracle_row(scenes, &config);
         assert_eq!((oracle.agents, oracle.rmse_episode, oracle.mce, oracle.frechet), (0, 0.0, 0.0, 0.0));
@@ -386,7 +406,7 @@ mod tests {
         weights.branch_samples[diverge] = 0;
         let policy = Policy::from_weights(&weights).unwrap();
         // Enough episodes that some agent passes the off-ramp's diverge zone.
-        let error = evaluate(&policy, scenes(), &config(vec![10], 3), None).unwrap_err();
+        let error = evaluate(&policy, scenes(), &config(vec![10], 3), None, None).unwrap_err();
         assert!(
             matches!(&error, EvaluateError::UntrainedBranch { command: 5, name } if name == "diverge_zone"),
             "{error}"
@@ -396,7 +416,7 @@ mod tests {
         weights.branch_samples.clear();
         let policy = Policy::from_weights(&weights).unwrap();
         assert!(matches!(
-            evaluate(&policy, scenes(), &config(vec![1], 1), None),
+            evaluate(&policy, scenes(), &config(vec![1], 1), None, None),
             Err(EvaluateError::UntrainedBranch { .. })
         ));
         weights.branch_samples = vec![1; 3];
@@ -427,11 +447,34 @@ mod tests {
     fn a_random_policy_crashes_more_than_the_experts() {
         let scenes = scenes();
         let config = config(vec![5], 3);
-        let rows = evaluate(&random_policy(2, 20.0, 2), scenes, &config, None).unwrap();
+        let rows = evaluate(&random_policy(2, 20.0, 2), scenes, &config, None, None).unwrap();
         let oracle = oracle_row(scenes, &config);
         let failures = |r: &EvaluationRow| r.cr + r.off_road_rate;
         assert!(failures(&rows[0]) > failures(&oracle) + 0.3, "policy {:?} oracle {oracle:?}", rows[0]);
         assert!(rows[0].tsr < oracle.tsr);
         assert!(rows[0].rmse_episode > 1.0);
+    }
+
+    #[test]
+    fn collision_avoidance_takes_over_a_wild_policy_and_reports_how_often() {
+        use crate::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
+        let scenes = scenes();
+        let config = config(vec![5], 3);
+        let wild = random_policy(2, 20.0, 2);
+        let without = evaluate(&wild, scenes, &config, None, None).unwrap();
+        assert_eq!(without[0].avoidance_trigger_rate, None);
+        let data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
+        let expert_states = cusgail_dataset::expert_samples(&data, "fixture", 1).unwrap();
+        let settings = AvoidanceConfig::default();
+        let library = StateLibrary::build(&expert_states, &settings).unwrap();
+        // A calm π_exp: whatever the wild policy does beyond it goes to the library.
+        let mut avoidance = CollisionAvoidance::new(random_policy(2, 0.01, 3), library, &settings).unwrap();
+        let with = evaluate(&wild, scenes, &config, None, Some(&mut avoidance)).unwrap();
+        let rate = with[0].avoidance_trigger_rate.unwrap();
+        assert!(rate > 0.5 && rate <= 1.0, "{rate}");
+        let failures = |r: &EvaluationRow| r.cr + r.off_road_rate;
+        assert!(failures(&with[0]) < failures(&without[0]), "with {:?}\nwithout {:?}", with[0], without[0]);
+        assert!(table(&with, None).contains("Collision avoidance"));
+        assert!((json(&with, None)["rows"][0]["avoidance_trigger_rate"].as_f64().unwrap() - rate).abs() < 1e-12);
     }
 }

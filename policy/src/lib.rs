@@ -7,6 +7,9 @@
 //!   recorded vehicles handed to the policy, the rest to expert drivers.
 //! - [`rollout`]: E envs stepped with one batched forward pass, and the
 //!   chunks of their samples with each agent's segment contiguous.
+//! - [`avoidance`]: the collision-avoidance mechanism: a BC expert policy
+//!   beside the generator, and a k-d tree of expert states whose actions
+//!   replace the generator's where the two policies disagree.
 //! - [`evaluate`]: the micro and macro metrics of a policy per agent count,
 //!   beside the oracle row of the expert data.
 //!
@@ -21,6 +24,7 @@
 // Not `forbid(unsafe_code)`: the matrix products call the `gemm` crate's
 // raw-pointer kernel (policy.rs, with its SAFETY argument).
 
+pub mod avoidance;
 pub mod env;
 pub mod evaluate;
 pub mod policy;

@@ -1,0 +1,393 @@
+//! The collision-avoidance mechanism (seed 000 §3.2.2, design §4).
+//!
+//! A behaviour-cloned expert policy π_exp runs beside the generator π_gen on
+//! the same batch. Where their actions differ by more than a threshold,
+//!
+//!   ‖(a_gen − a_exp) / σ_a‖₂ > threshold      (σ_a: the expert data's
+//!                                              standard deviation per action)
+//!
+//! the vehicle is taken to be in a state the experts never showed, and it
+//! drives instead with the action of the most similar recorded expert
+//! states: the inverse-distance-weighted mean of the k nearest neighbours
+//! in a [`StateLibrary`] (a k-d tree from `kiddo` over a few standardised
+//! observation features).
+
+use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::observation::{FEATURES, OBSERVATION_LEN};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use std::num::NonZero;
+
+use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, Scratch, deterministic};
+
+/// Observation features a library indexes: a k-d tree's dimension is fixed
+/// when it is compiled, and k-d trees lose their edge beyond about ten.
+pub const LIBRARY_DIMENSIONS: usize = 8;
+
+/// The default features: what tells a standing queue, a lane drop, a signal
+/// and a slow zone apart, the situations PS-GAIL crashes in (EXPERIMENTS.md).
+pub const DEFAULT_LIBRARY_FEATURES: [&str; LIBRARY_DIMENSIONS] = [
+    "speed",
+    "speed_limit_ratio",
+    "heading_to_lane",
+    "lane_offset",
+    "gap",
+    "front_dv",
+    "lane_end_distance",
+    "signal_distance",
+];
+
+/// Settings of the mechanism (`[collision_avoidance]` in an experiment).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AvoidanceConfig {
+    /// Largest normalised action difference the generator may have from
+    /// the expert policy before the library takes over.
+    pub threshold: f64,
+    /// Neighbours whose actions are averaged (k).
+    pub neighbours: usize,
+    /// The library's features, [`LIBRARY_DIMENSIONS`] observation feature names.
+    pub features: Vec<String>,
+    /// Most expert states in the library; a larger data set is thinned evenly.
+    pub library_size: usize,
+}
+
+impl Default for AvoidanceConfig {
+    fn default() -> Self {
+        Self {
+            threshold: 2.0,
+            neighbours: 5,
+            features: DEFAULT_LIBRARY_FEATURES.iter().map(|f| f.to_string()).collect(),
+            library_size: 200_000,
+        }
+    }
+}
+
+/// Largest k: beyond it the average blurs states that differ.
+const MAX_NEIGHBOURS: usize = 64;
+/// Largest library (states × 8 features × 4 bytes: 320 MB).
+const MAX_LIBRARY_SIZE: usize = 10_000_000;
+
+impl AvoidanceConfig {
+    /// The observation columns of the features; the error names the key.
+    pub fn validate(&self) -> Result<[usize; LIBRARY_DIMENSIONS], String> {
+        if !(self.threshold.is_finite() && self.threshold > 0.0) {
+            return Err(format!("collision_avoidance.threshold = {}: must be a positive number", self.threshold));
+        }
+        if !(1..=MAX_NEIGHBOURS).contains(&self.neighbours) {
+            return Err(format!(
+                "collision_avoidance.neighbours = {}: must be in 1..={MAX_NEIGHBOURS}",
+                self.neighbours
+            ));
+        }
+        if !(self.neighbours..=MAX_LIBRARY_SIZE).contains(&self.library_size) {
+            return Err(format!(
+                "collision_avoidance.library_size = {}: must be in {}..={MAX_LIBRARY_SIZE} (at least the neighbours)",
+                self.library_size, self.neighbours
+            ));
+        }
+        if self.features.len() != LIBRARY_DIMENSIONS {
+            return Err(format!(
+                "collision_avoidance.features: names {} features, the library needs exactly {LIBRARY_DIMENSIONS} \
+                 (default {DEFAULT_LIBRARY_FEATURES:?})",
+                self.features.len()
+            ));
+        }
+        let mut columns = [0; LIBRARY_DIMENSIONS];
+        for (column, name) in columns.iter_mut().zip(&self.features) {
+            *column = FEATURES.iter().position(|f| f.name == name).ok_or_else(|| {
+                format!("collision_avoidance.features: {name:?} is not an observation feature (`cusgail data schema`)")
+            })?;
+        }
+        if (1..columns.len()).any(|i| columns[..i].contains(&columns[i])) {
+            return Err("collision_avoidance.features: names a feature twice".into());
+        }
+        Ok(columns)
+    }
+}
+
+/// Expert states and their actions, indexed for k-nearest-neighbour search.
+pub struct StateLibrary {
+    columns: [usize; LIBRARY_DIMENSIONS],
+    mean: [f32; LIBRARY_DIMENSIONS],
+    scale: [f32; LIBRARY_DIMENSIONS],
+    tree: ImmutableKdTree<f32, LIBRARY_DIMENSIONS>,
+    /// (acceleration, yaw rate) of state i.
+    actions: Vec<[f32; 2]>,
+    /// The expert actions' standard deviation: the unit of action differences.
+    action_scale: [f32; 2],
+}
+
+impl std::fmt::Debug for StateLibrary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StateLibrary").field("states", &self.actions.len()).field("columns", &self.columns).finish()
+    }
+}
+
+/// Mean and standard deviation (1 where the values are constant).
+fn moments(values: impl Iterator<Item = f32> + Clone) -> (f32, f32) {
+    let n = values.clone().count().max(1) as f64;
+    let mean = values.clone().map(f64::from).sum::<f64>() / n;
+    let variance = values.map(|v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
+    (mean as f32, if variance > 0.0 { variance.sqrt() as f32 } else { 1.0 })
+}
+
+impl StateLibrary {
+    /// A library of the expert samples in `chunks` (each observation's
+    /// newest frame and its action), thinned evenly to at most
+    /// `config.library_size` states.
+    pub fn build(chunks: &[pb::TrajectoryChunk], config: &AvoidanceConfig) -> Result<Self, String> {
+        let columns = config.validate()?;
+        let total: usize = chunks.iter().map(|c| c.samples as usize).sum();
+        if total < config.neighbours {
+            return Err(format!(
+                "collision_avoidance: {total} expert states are fewer than the {} neighbours to average",
+                config.neighbours
+            ));
+        }
+        let stride = total.div_ceil(config.library_size);
+        let mut states = Vec::with_capacity(total / stride + 1);
+        let mut actions = Vec::with_capacity(total / stride + 1);
+        let mut index = 0usize;
+        for chunk in chunks {
+            let samples = chunk.samples as usize;
+            if samples == 0 {
+                continue;
+            }
+            let width = chunk.observation.len() / samples;
+            if width < OBSERVATION_LEN || chunk.action.len() != 2 * samples {
+                return Err(format!(
+                    "collision_avoidance: an expert chunk has {} observation values and {} action values \
+                     for {samples} samples",
+                    chunk.observation.len(),
+                    chunk.action.len()
+                ));
+            }
+            for s in 0..samples {
+                if index.is_multiple_of(stride) {
+                    let newest = &chunk.observation[(s + 1) * width - OBSERVATION_LEN..(s + 1) * width];
+                    states.push(columns.map(|c| newest[c]));
+                    actions.push([chunk.action[2 * s], chunk.action[2 * s + 1]]);
+                }
+                index += 1;
+            }
+        }
+        let mut mean = [0.0; LIBRARY_DIMENSIONS];
+        let mut scale = [1.0; LIBRARY_DIMENSIONS];
+        for j in 0..LIBRARY_DIMENSIONS {
+            (mean[j], scale[j]) = moments(states.iter().map(|s| s[j]));
+        }
+        for state in &mut states {
+            for j in 0..LIBRARY_DIMENSIONS {
+                state[j] = (state[j] - mean[j]) / scale[j];
+            }
+        }
+        if let Some(bad) = states.iter().flatten().find(|v| !v.is_finite()) {
+            return Err(format!("collision_avoidance: an expert state has a non-finite feature ({bad})"));
+        }
+        let action_scale = [0, 1].map(|k| moments(actions.iter().map(|a| a[k])).1);
+        let tree = ImmutableKdTree::new_from_slice(&states)
+            .map_err(|e| format!("collision_avoidance: building the state library: {e:?}"))?;
+        Ok(Self { columns, mean, scale, tree, actions, action_scale })
+    }
+
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// The inverse-distance-weighted mean action of the `k` library states
+    /// nearest to `frame` (one observation frame); an exact match wins outright.
+    pub fn expert_action(&self, frame: &[f32], k: NonZero<usize>) -> [f32; 2] {
+        let query: [f32; LIBRARY_DIMENSIONS] =
+            std::array::from_fn(|j| (frame[self.columns[j]] - self.mean[j]) / self.scale[j]);
+        let nearest = self.tree.query(&query).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+        let (mut sum, mut weights) = ([0.0f32; 2], 0.0f32);
+        for neighbour in &nearest {
+            let action = self.actions[neighbour.item as usize];
+            if neighbour.distance == 0.0 {
+                return action;
+            }
+            let weight = 1.0 / neighbour.distance.sqrt();
+            sum = [sum[0] + weight * action[0], sum[1] + weight * action[1]];
+            weights += weight;
+        }
+        [sum[0] / weights, sum[1] / weights]
+    }
+
+    /// ‖(a − b) / σ_a‖₂: how far apart two actions are in units of the
+    /// expert data's spread.
+    pub fn action_distance(&self, a: &[f32], b: &[f32]) -> f32 {
+        let d0 = (a[0] - b[0]) / self.action_scale[0];
+        let d1 = (a[1] - b[1]) / self.action_scale[1];
+        (d0 * d0 + d1 * d1).sqrt()
+    }
+}
+
+/// π_exp and the library, applied to the generator's actions batch by batch.
+pub struct CollisionAvoidance {
+    expert: Policy,
+    library: StateLibrary,
+    threshold: f32,
+    neighbours: NonZero<usize>,
+    scratch: Scratch,
+    output: PolicyOutput,
+    expert_actions: Vec<f32>,
+    log_probs: Vec<f32>,
+}
+
+impl std::fmt::Debug for CollisionAvoidance {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CollisionAvoidance")
+            .field("expert_version", &self.expert.version())
+            .field("library", &self.library)
+            .field("threshold", &self.threshold)
+            .finish()
+    }
+}
+
+impl CollisionAvoidance {
+    /// `expert` is the BC policy; it must read observations as the
+    /// generator does (the same frames per sample), which [`Self::apply`]
+    /// checks on every batch.
+    pub fn new(expert: Policy, library: StateLibrary, config: &AvoidanceConfig) -> Result<Self, String> {
+        config.validate()?;
+        if expert.action_dim() != 2 {
+            return Err(format!("collision_avoidance: the expert policy has {} actions, not 2", expert.action_dim()));
+        }
+        Ok(Self {
+            expert,
+            library,
+            threshold: config.threshold as f32,
+            neighbours: NonZero::new(config.neighbours).expect("validated"),
+            scratch: Scratch::new(),
+            output: PolicyOutput::default(),
+            expert_actions: Vec::new(),
+            log_probs: Vec::new(),
+        })
+    }
+
+    pub fn library(&self) -> &StateLibrary {
+        &self.library
+    }
+
+    /// Replaces the generator's `actions` (B × 2, for the batch `input`)
+    /// where they stray from π_exp's by more than the threshold with the
+    /// library's, and marks those samples in `triggered` (resized to B).
+    /// Returns how many it replaced.
+    pub fn apply(
+        &mut self,
+        input: PolicyInput<'_>,
+        actions: &mut [f32],
+        triggered: &mut Vec<bool>,
+    ) -> Result<usize, PolicyError> {
+        let batch = input.styles.len();
+        self.expert.forward(input, &mut self.scratch, &mut self.output)?;
+        self.expert_actions.resize(2 * batch, 0.0);
+        self.log_probs.resize(batch, 0.0);
+        deterministic(&self.output, &mut self.expert_actions, &mut self.log_probs)?;
+        triggered.clear();
+        triggered.resize(batch, false);
+        let width = input.observations.len() / batch.max(1);
+        let mut replaced = 0;
+        for b in 0..batch {
+            let generated = &mut actions[2 * b..2 * b + 2];
+            if self.library.action_distance(generated, &self.expert_actions[2 * b..2 * b + 2]) > self.threshold {
+                let newest = &input.observations[(b + 1) * width - OBSERVATION_LEN..(b + 1) * width];
+                generated.copy_from_slice(&self.library.expert_action(newest, self.neighbours));
+                triggered[b] = true;
+                replaced += 1;
+            }
+        }
+        Ok(replaced)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn column(name: &str) -> usize {
+        FEATURES.iter().position(|f| f.name == name).unwrap()
+    }
+
+    /// Expert states at speeds 0..n m/s, each braking as hard as it is fast / 10.
+    fn chunk(n: usize) -> pb::TrajectoryChunk {
+        let mut chunk = pb::TrajectoryChunk { samples: n as u32, ..Default::default() };
+        for i in 0..n {
+            let mut frame = vec![0.0f32; OBSERVATION_LEN];
+            frame[column("speed")] = i as f32;
+            frame[column("gap")] = 50.0;
+            chunk.observation.extend(frame);
+            chunk.action.extend([-(i as f32) / 10.0, 0.0]);
+        }
+        chunk
+    }
+
+    #[test]
+    fn the_nearest_states_give_the_action_weighted_by_closeness() {
+        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        assert_eq!(library.len(), 100);
+        let mut frame = vec![0.0f32; OBSERVATION_LEN];
+        frame[column("speed")] = 42.0;
+        frame[column("gap")] = 50.0;
+        // An exact match takes that state's action.
+        assert_eq!(library.expert_action(&frame, NonZero::new(5).unwrap()), [-4.2, 0.0]);
+        // Between 42 and 43, nearer 42: the mean of the two leans to 42's action.
+        frame[column("speed")] = 42.25;
+        let [a, _] = library.expert_action(&frame, NonZero::new(2).unwrap());
+        assert!(a < -4.2 && a > -4.25, "{a}");
+        // Thinned to a tenth, evenly.
+        let config = AvoidanceConfig { library_size: 10, ..Default::default() };
+        assert_eq!(StateLibrary::build(&[chunk(100)], &config).unwrap().len(), 10);
+    }
+
+    #[test]
+    fn only_actions_that_stray_from_the_expert_policy_are_replaced() {
+        let expert = crate::testing::random_policy(2, 0.3, 1);
+        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        let mut mechanism =
+            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &AvoidanceConfig::default())
+                .unwrap();
+        // Two samples closing fast on a leader 3 m ahead at 30 m/s, two frames each.
+        let mut frame = vec![0.0f32; OBSERVATION_LEN];
+        frame[column("speed")] = 30.0;
+        frame[column("gap")] = 3.0;
+        let observations: Vec<f32> = std::iter::repeat_n(frame.clone(), 4).flatten().collect();
+        let input = PolicyInput { observations: &observations, styles: &[1, 2], latents: &[], commands: &[0, 0] };
+        let mut output = PolicyOutput::default();
+        expert.forward(input, &mut Scratch::new(), &mut output).unwrap();
+        // The first drives as π_exp would; the second accelerates hard into the leader.
+        let mut actions = output.mean.clone();
+        actions[2] += 8.0;
+        let mut triggered = Vec::new();
+        assert_eq!(mechanism.apply(input, &mut actions, &mut triggered).unwrap(), 1);
+        assert_eq!(triggered, [false, true]);
+        assert_eq!(actions[..2], output.mean[..2]);
+        // The library states nearest 30 m/s (28..32) brake at about −3 m/s².
+        assert!(actions[2] < -2.5 && actions[2] > -3.5, "{actions:?}");
+        // A generator that agrees with π_exp everywhere is never overridden.
+        let mut agreeing = output.mean.clone();
+        assert_eq!(mechanism.apply(input, &mut agreeing, &mut triggered).unwrap(), 0);
+    }
+
+    #[test]
+    fn bad_settings_are_refused_naming_the_key() {
+        let refuse = |config: AvoidanceConfig, key: &str| {
+            let e = config.validate().unwrap_err();
+            assert!(e.contains(key), "{e}");
+        };
+        refuse(AvoidanceConfig { threshold: 0.0, ..Default::default() }, "collision_avoidance.threshold");
+        refuse(AvoidanceConfig { neighbours: 0, ..Default::default() }, "collision_avoidance.neighbours");
+        refuse(AvoidanceConfig { library_size: 2, ..Default::default() }, "collision_avoidance.library_size");
+        let mut features = AvoidanceConfig::default().features;
+        features[3] = "shoe_size".into();
+        refuse(AvoidanceConfig { features: features.clone(), ..Default::default() }, "shoe_size");
+        features[3] = "speed".into();
+        refuse(AvoidanceConfig { features, ..Default::default() }, "twice");
+        refuse(AvoidanceConfig { features: vec!["speed".into()], ..Default::default() }, "exactly 8");
+        let e = StateLibrary::build(&[chunk(3)], &AvoidanceConfig::default()).unwrap_err();
+        assert!(e.contains("fewer than the 5 neighbours"), "{e}");
+    }
+}

@@ -1,7 +1,8 @@
 //! `cusgail-actor`: an actor process, or an evaluation of a policy.
 //!
 //! ```text
-//! cusgail-actor run --learner ADDR --replay ADDR --data FILE.mcap --actor-id K [--transport grpc|shm] ...
+//! cusgail-actor run --learner ADDR --replay ADDR --data FILE.mcap --actor-id K [--transport grpc|shm]
+//!                   [--avoidance-expert BC.pb [--avoidance-library TRAIN.mcap ...]] ...
 //! cusgail-actor evaluate (--weights FILE.pb | --learner ADDR) --data TEST.mcap [--agents 1,5,10] [--json]
 //!                        [--avoidance-expert BC.pb --avoidance-library TRAIN.mcap ...] ...
 //! ```
@@ -85,6 +86,8 @@ struct RunArgs {
     /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    avoidance: AvoidanceArgs,
 }
 
 #[derive(Args)]
@@ -127,11 +130,12 @@ struct EvaluateArgs {
 #[derive(Args)]
 struct AvoidanceArgs {
     /// π_exp: encoded `PolicyWeights` of a BC policy (e.g. a `bc` run's
-    /// weights-best.pb) with the evaluated policy's history frames.
-    #[arg(long, requires = "avoidance_library")]
+    /// weights-best.pb) with the driven policy's history frames.
+    #[arg(long)]
     avoidance_expert: Option<PathBuf>,
     /// Expert data (MCAP) whose states and actions fill the state library:
-    /// the training data, never the evaluated data. Repeatable.
+    /// the training data, never evaluated data. Repeatable; `run` defaults
+    /// to its --data, `evaluate` needs it.
     #[arg(long)]
     avoidance_library: Vec<PathBuf>,
     /// Normalised action difference from π_exp above which the library acts.
@@ -149,9 +153,13 @@ struct AvoidanceArgs {
 }
 
 impl AvoidanceArgs {
-    /// The mechanism, if asked for.
-    fn mechanism(&self) -> Result<Option<CollisionAvoidance>> {
+    /// The mechanism, if asked for, with its library from `library` data
+    /// sets, for a policy of `history_frames` frames.
+    fn mechanism(&self, library: &[PathBuf], history_frames: usize) -> Result<Option<CollisionAvoidance>> {
         let Some(expert) = &self.avoidance_expert else { return Ok(None) };
+        if library.is_empty() {
+            bail!("--avoidance-expert needs --avoidance-library TRAIN.mcap: the state library's expert data");
+        }
         let config = AvoidanceConfig {
             threshold: self.avoidance_threshold,
             neighbours: self.avoidance_neighbours,
@@ -159,11 +167,20 @@ impl AvoidanceArgs {
             library_size: self.avoidance_library_size,
         };
         config.validate().map_err(anyhow::Error::msg)?;
-        let expert = Policy::from_weights(&read_weights(expert)?)
-            .with_context(|| format!("the expert policy {}", expert.display()))?;
+        let path = expert;
+        let expert = Policy::from_weights(&read_weights(path)?)
+            .with_context(|| format!("the expert policy {}", path.display()))?;
+        let frames = expert.architecture().frames as usize;
+        if frames != history_frames {
+            bail!(
+                "the expert policy {} reads {frames} history frames, the driven policy {history_frames}: \
+                 train π_exp on expert data with as many history frames ([expert] history_frames)",
+                path.display()
+            );
+        }
         // The library indexes the newest frame only.
         let mut states = Vec::new();
-        for path in &self.avoidance_library {
+        for path in library {
             let data = cusgail_dataset::read(path)?;
             states.extend(cusgail_dataset::expert_samples(&data, &path.display().to_string(), 1)?);
         }
@@ -219,6 +236,9 @@ fn run_actor(args: RunArgs) -> Result<()> {
         }
         TransportArg::Shm => Transport::Shm { service: args.shm_service },
     };
+    let library =
+        if args.avoidance.avoidance_library.is_empty() { &args.data } else { &args.avoidance.avoidance_library };
+    let avoidance = args.avoidance.mechanism(library, args.history_frames)?;
     let config = RunConfig {
         learner: endpoint(&args.learner),
         transport,
@@ -245,7 +265,7 @@ fn run_actor(args: RunArgs) -> Result<()> {
         exit_after(STOP_DEADLINE, "cusgail-actor");
         let _ = stop_sender.send(true);
     });
-    run(config, &runtime, stop)
+    run(config, avoidance, &runtime, stop)
 }
 
 fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
@@ -270,7 +290,8 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
         Some(path) => Some(SceneRecorder::create(path, &scenes.scenario().road, 0.0)?),
         None => None,
     };
-    let mut avoidance = args.avoidance.mechanism()?;
+    let frames = policy.architecture().frames as usize;
+    let mut avoidance = args.avoidance.mechanism(&args.avoidance.avoidance_library, frames)?;
     let rows = evaluate(&policy, &scenes, &config, recorder.as_mut(), avoidance.as_mut())?;
     let oracle = oracle_row(&scenes, &config);
     if let Some(recorder) = recorder {

@@ -19,6 +19,7 @@ use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
+use cusgail_policy::avoidance::CollisionAvoidance;
 use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
@@ -87,7 +88,14 @@ impl Backoff {
 
 /// Runs an actor on `runtime` (multi-threaded: it runs the network while the
 /// loop steps on the calling thread) until `stop` turns true.
-pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) -> Result<()> {
+/// With `avoidance`, the collision-avoidance mechanism corrects the sampled
+/// actions and flags the samples it drove.
+pub fn run(
+    config: RunConfig,
+    avoidance: Option<CollisionAvoidance>,
+    runtime: &Runtime,
+    stop: watch::Receiver<bool>,
+) -> Result<()> {
     anyhow::ensure!(config.sims >= 1, "--sims must be at least 1");
     anyhow::ensure!(config.history_frames >= 1, "--history-frames must be at least 1");
     anyhow::ensure!(config.horizon_steps >= 1, "--horizon-s must be at least one step");
@@ -139,6 +147,9 @@ pub fn run(config: RunConfig, runtime: &Runtime, stop: watch::Receiver<bool>) ->
         &scenes.iter().collect::<Vec<_>>(),
         RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed },
     );
+    if let Some(avoidance) = avoidance {
+        rollouts = rollouts.with_avoidance(avoidance);
+    }
     let mut header = cusgail_dataset::stream_header(config.history_frames, "rollout");
     header.sender = config.actor_id;
     let mut replay = ReconnectingSink { runtime, config: &config, header, sink: None, stop: stop.clone() };
@@ -417,7 +428,7 @@ mod tests {
         let (stop_sender, stop) = watch::channel(false);
         let actor = std::thread::spawn(move || {
             let runtime = tokio::runtime::Runtime::new().unwrap();
-            run(config, &runtime, stop)
+            run(config, None, &runtime, stop)
         });
         let (mut header, mut chunks) = (None, Vec::new());
         servers.block_on(async {

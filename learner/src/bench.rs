@@ -95,6 +95,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         old_log_prob: Tensor::full([n], -1.0, options),
         advantage: Tensor::randn([n], options),
         returns: Tensor::randn([n], options),
+        policy_mask: Tensor::ones([n], options),
         style: Tensor::zeros([n], (Kind::Int64, device)),
         latent: Tensor::zeros([n], (Kind::Int64, device)),
         command: Tensor::zeros([n], (Kind::Int64, device)),

@@ -10,24 +10,29 @@ use tch::{Kind, Reduction, Tensor};
 
 use crate::nets::ActionDistribution;
 
-/// PPO's clipped surrogate objective, negated:
+/// PPO's clipped surrogate objective, negated, over the samples whose
+/// action the policy chose (mask m = 1):
 ///
-/// L^CLIP = −E[min(ρ·Â, clip(ρ, 1 − ε, 1 + ε)·Â)],  ρ = π(a|s) / π_old(a|s)
+/// L^CLIP = −Σ m·min(ρ·Â, clip(ρ, 1 − ε, 1 + ε)·Â) / Σ m,  ρ = π(a|s) / π_old(a|s)
 ///
-/// `log_prob`, `old_log_prob`, `advantages`: [B]. Also returns what PPO
-/// users watch: the approximate KL E[(ρ − 1) − log ρ] and the fraction of
-/// samples whose ratio was clipped.
+/// A sample whose action the collision-avoidance mechanism took from its
+/// state library (m = 0) was not drawn from π_old, so ρ is no importance
+/// ratio for it: it is left out here (its reward still trains the critic).
+/// `log_prob`, `old_log_prob`, `advantages`, `mask`: [B]. Also returns what
+/// PPO users watch: the approximate KL E[(ρ − 1) − log ρ] and the fraction
+/// of samples whose ratio was clipped.
 pub fn ppo_clipped_surrogate(
     log_prob: &Tensor,
     old_log_prob: &Tensor,
     advantages: &Tensor,
+    mask: &Tensor,
     clip: f64,
 ) -> (Tensor, SurrogateDiagnostics) {
     let log_ratio = log_prob - old_log_prob;
     let ratio = log_ratio.exp();
     let unclipped = &ratio * advantages;
     let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * advantages;
-    let loss = -unclipped.minimum(&clipped).mean(Kind::Float);
+    let loss = -(unclipped.minimum(&clipped) * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0);
     let diagnostics = tch::no_grad(|| SurrogateDiagnostics {
         approx_kl: ((&ratio - 1.0) - &log_ratio).mean(Kind::Float).double_value(&[]),
         clip_fraction: (&ratio - 1.0).abs().gt(clip).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]),
@@ -289,10 +294,21 @@ mod tests {
     #[test]
     fn surrogate_clips_the_ratio() {
         // ρ = e^0.5 ≈ 1.65 with Â = 1 is clipped to 1.2; ρ = 1 is not.
-        let (loss, d) = ppo_clipped_surrogate(&t(&[0.5, 0.0]), &t(&[0.0, 0.0]), &t(&[1.0, 1.0]), 0.2);
+        let (loss, d) = ppo_clipped_surrogate(&t(&[0.5, 0.0]), &t(&[0.0, 0.0]), &t(&[1.0, 1.0]), &t(&[1.0, 1.0]), 0.2);
         close(loss.double_value(&[]), -(1.2 + 1.0) / 2.0);
         close(d.clip_fraction, 0.5);
         close(d.approx_kl, ((0.5f64.exp() - 1.0) - 0.5) / 2.0);
+    }
+
+    #[test]
+    fn surrogate_leaves_out_the_samples_the_mechanism_drove() {
+        // The second sample's action came from the state library: only the first counts.
+        let log_prob = t(&[0.1, 3.0]).set_requires_grad(true);
+        let (loss, _) = ppo_clipped_surrogate(&log_prob, &t(&[0.0, 0.0]), &t(&[1.0, 5.0]), &t(&[1.0, 0.0]), 0.2);
+        close(loss.double_value(&[]), -(0.1f64.exp()));
+        loss.backward();
+        close(log_prob.grad().double_value(&[1]), 0.0);
+        assert!(log_prob.grad().double_value(&[0]) < 0.0);
     }
 
     #[test]

@@ -81,12 +81,25 @@ pub struct RolloutBatch {
     pub old_log_prob: Tensor,
     pub advantage: Tensor,
     pub returns: Tensor,
+    /// [N] float: 1 where the policy chose the action, 0 where the
+    /// collision-avoidance mechanism did (left out of the policy loss).
+    pub policy_mask: Tensor,
     /// [N] i64.
     pub style: Tensor,
     pub latent: Tensor,
     pub command: Tensor,
 }
-crate::shard_by_rows!(RolloutBatch { observation, action, old_log_prob, advantage, returns, style, latent, command });
+crate::shard_by_rows!(RolloutBatch {
+    observation,
+    action,
+    old_log_prob,
+    advantage,
+    returns,
+    policy_mask,
+    style,
+    latent,
+    command
+});
 
 /// Means over an update's minibatches: what CleanRL logs per iteration.
 #[derive(Clone, Copy, Debug, Default, Serialize)]
@@ -146,6 +159,7 @@ pub fn ppo_epoch(
             &distribution.log_prob(&shard.action),
             &shard.old_log_prob,
             &shard.advantage,
+            &shard.policy_mask,
             config.clip,
         );
         let value_loss = value_loss(&model.value.forward(&input), &shard.returns);

@@ -353,12 +353,23 @@ impl<'a> Loop<'a> {
         }
         let discount = Discount { gamma: self.config.ppo.gamma, lambda: self.config.ppo.gae_lambda };
         let (advantages, returns) = advantages_by_agent(&rollout, &rewards, &values, discount);
+        // Replay sends `avoided` only when the mechanism acted on some sample.
+        let policy_mask: Vec<f32> = if rollout.avoided.is_empty() {
+            vec![1.0; n as usize]
+        } else {
+            if rollout.avoided.len() != n as usize {
+                bail!("replay sent {} collision-avoidance flags for {n} rollout samples", rollout.avoided.len());
+            }
+            rollout.avoided.iter().map(|&avoided| if avoided { 0.0 } else { 1.0 }).collect()
+        };
+        let avoided_share = 1.0 - policy_mask.iter().map(|&m| m as f64).sum::<f64>() / n.max(1) as f64;
         let generator = RolloutBatch {
             observation: observation.shallow_clone(),
             action: action.shallow_clone(),
             old_log_prob: Tensor::from_slice(&rollout.behaviour_log_prob).to_device(device),
             advantage: Tensor::from_slice(&advantages).to_device(device),
             returns: Tensor::from_slice(&returns).to_device(device),
+            policy_mask: Tensor::from_slice(&policy_mask).to_device(device),
             style,
             latent,
             command,
@@ -407,7 +418,7 @@ impl<'a> Loop<'a> {
         let reward_mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n.max(1) as f64;
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
-        let mut scalars = Vec::new();
+        let mut scalars = vec![("avoidance/trigger_rate".to_string(), avoided_share)];
         if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, posterior) {
             scalars.push(("infogail/posterior_loss".into(), posterior.loss));
             scalars.push(("infogail/posterior_accuracy".into(), posterior.accuracy));

@@ -409,6 +409,7 @@ mod tests {
             old_log_prob: Tensor::full([n], -1.0, tch::kind::FLOAT_CPU),
             advantage: Tensor::randn([n], tch::kind::FLOAT_CPU),
             returns: Tensor::randn([n], tch::kind::FLOAT_CPU),
+            policy_mask: Tensor::ones([n], tch::kind::FLOAT_CPU),
             style: expert.style.shallow_clone(),
             latent: expert.latent.shallow_clone(),
             command: expert.command.shallow_clone(),

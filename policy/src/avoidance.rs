@@ -272,13 +272,16 @@ impl CollisionAvoidance {
         &self.library
     }
 
-    /// Replaces the generator's `actions` (B × 2, for the batch `input`)
-    /// where they stray from π_exp's by more than the threshold with the
-    /// library's, and marks those samples in `triggered` (resized to B).
-    /// Returns how many it replaced.
+    /// Compares the generator's mean actions `generated` (B × 2, for the
+    /// batch `input`) with π_exp's; where they differ by more than the
+    /// threshold, replaces the executed `actions` (B × 2: the means in
+    /// evaluation, sampled ones in training, whose exploration noise is no
+    /// sign of an unfamiliar state) with the library's and marks the sample
+    /// in `triggered` (resized to B). Returns how many it replaced.
     pub fn apply(
         &mut self,
         input: PolicyInput<'_>,
+        generated: &[f32],
         actions: &mut [f32],
         triggered: &mut Vec<bool>,
     ) -> Result<usize, PolicyError> {
@@ -292,10 +295,10 @@ impl CollisionAvoidance {
         let width = input.observations.len() / batch.max(1);
         let mut replaced = 0;
         for b in 0..batch {
-            let generated = &mut actions[2 * b..2 * b + 2];
-            if self.library.action_distance(generated, &self.expert_actions[2 * b..2 * b + 2]) > self.threshold {
+            let (generated, expert) = (&generated[2 * b..2 * b + 2], &self.expert_actions[2 * b..2 * b + 2]);
+            if self.library.action_distance(generated, expert) > self.threshold {
                 let newest = &input.observations[(b + 1) * width - OBSERVATION_LEN..(b + 1) * width];
-                generated.copy_from_slice(&self.library.expert_action(newest, self.neighbours));
+                actions[2 * b..2 * b + 2].copy_from_slice(&self.library.expert_action(newest, self.neighbours));
                 triggered[b] = true;
                 replaced += 1;
             }
@@ -362,14 +365,15 @@ mod tests {
         let mut actions = output.mean.clone();
         actions[2] += 8.0;
         let mut triggered = Vec::new();
-        assert_eq!(mechanism.apply(input, &mut actions, &mut triggered).unwrap(), 1);
+        let generated = actions.clone();
+        assert_eq!(mechanism.apply(input, &generated, &mut actions, &mut triggered).unwrap(), 1);
         assert_eq!(triggered, [false, true]);
         assert_eq!(actions[..2], output.mean[..2]);
         // The library states nearest 30 m/s (28..32) brake at about −3 m/s².
         assert!(actions[2] < -2.5 && actions[2] > -3.5, "{actions:?}");
         // A generator that agrees with π_exp everywhere is never overridden.
         let mut agreeing = output.mean.clone();
-        assert_eq!(mechanism.apply(input, &mut agreeing, &mut triggered).unwrap(), 0);
+        assert_eq!(mechanism.apply(input, &output.mean, &mut agreeing, &mut triggered).unwrap(), 0);
     }
 
     #[test]

@@ -133,7 +133,7 @@ pub fn evaluate(
                 log_probs.resize(batch.len(), 0.0);
                 deterministic(&output, &mut actions, &mut log_probs)?;
                 if let Some(avoidance) = avoidance.as_deref_mut() {
-                    avoided_steps += avoidance.apply(batch.input(), &mut actions, &mut triggered)?;
+                    avoided_steps += avoidance.apply(batch.input(), &output.mean, &mut actions, &mut triggered)?;
                 }
                 agent_steps += batch.len();
                 results.clear();

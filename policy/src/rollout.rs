@@ -12,8 +12,9 @@
 //! process loop in `run` does), or allocate per step once its buffers have
 //! grown (chunks are filled into a buffer the caller keeps).
 
+use crate::avoidance::CollisionAvoidance;
 use crate::env::{Batch, Env, EnvConfig, ExpertScenes, StepResult, mark_terminal};
-use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, sample_actions};
+use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, log_prob, sample_actions};
 use cusgail_proto::cusgail::v1::TrajectoryChunk;
 use cusgail_sim::rng::Rng;
 use std::collections::HashMap;
@@ -37,6 +38,8 @@ pub struct Sample<'a> {
     pub latent: Option<u32>,
     pub command: u32,
     pub policy_version: u64,
+    /// Whether the collision-avoidance mechanism chose the action, if it ran.
+    pub avoided: Option<bool>,
 }
 
 /// One agent's samples within the chunk being built.
@@ -54,6 +57,7 @@ struct Segment {
     latent: Vec<u32>,
     command: Vec<u32>,
     policy_version: Vec<u64>,
+    avoided: Vec<bool>,
 }
 
 impl Segment {
@@ -68,6 +72,7 @@ impl Segment {
         self.latent.clear();
         self.command.clear();
         self.policy_version.clear();
+        self.avoided.clear();
     }
 }
 
@@ -108,6 +113,7 @@ impl ChunkBuilder {
         segment.latent.extend(sample.latent);
         segment.command.push(sample.command);
         segment.policy_version.push(sample.policy_version);
+        segment.avoided.extend(sample.avoided);
         self.samples += 1;
     }
 
@@ -133,6 +139,7 @@ impl ChunkBuilder {
             chunk.latent.extend_from_slice(&segment.latent);
             chunk.command.extend_from_slice(&segment.command);
             chunk.policy_version.extend_from_slice(&segment.policy_version);
+            chunk.avoided.extend_from_slice(&segment.avoided);
             segment.clear();
         }
         chunk.actor_id = vec![actor_id; self.samples];
@@ -172,6 +179,8 @@ pub struct Rollouts<'s> {
     log_probs: Vec<f32>,
     results: Vec<StepResult>,
     chunk: ChunkBuilder,
+    avoidance: Option<CollisionAvoidance>,
+    triggered: Vec<bool>,
 }
 
 impl<'s> Rollouts<'s> {
@@ -200,7 +209,16 @@ impl<'s> Rollouts<'s> {
             log_probs: Vec::new(),
             results: Vec::new(),
             chunk: ChunkBuilder::new(),
+            avoidance: None,
+            triggered: Vec::new(),
         }
+    }
+
+    /// Drives with the collision-avoidance mechanism correcting the sampled
+    /// actions; each sample then says whether its action was the mechanism's.
+    pub fn with_avoidance(mut self, avoidance: CollisionAvoidance) -> Self {
+        self.avoidance = Some(avoidance);
+        self
     }
 
     /// Agents driving now, over all envs.
@@ -232,6 +250,14 @@ impl<'s> Rollouts<'s> {
             self.actions.resize(2 * rows, 0.0);
             self.log_probs.resize(rows, 0.0);
             sample_actions(&self.output, &self.noise, &mut self.actions, &mut self.log_probs)?;
+            if let Some(avoidance) = &mut self.avoidance
+                && avoidance.apply(self.batch.input(), &self.output.mean, &mut self.actions, &mut self.triggered)? > 0
+            {
+                // The behaviour log-probability of the executed action under
+                // the policy (the learner leaves these samples out of PPO's
+                // policy loss, but the column must still be true).
+                log_prob(&self.output, &self.actions, &mut self.log_probs)?;
+            }
         }
         let width = self.config.env.history_frames * cusgail_sim::observation::OBSERVATION_LEN;
         for ((env, range), &episode_id) in self.envs.iter_mut().zip(&self.rows).zip(&self.episode_ids) {
@@ -256,6 +282,7 @@ impl<'s> Rollouts<'s> {
                     latent: self.batch.latents.get(row).copied(),
                     command: self.batch.commands[row],
                     policy_version: policy.version(),
+                    avoided: self.avoidance.is_some().then(|| self.triggered[row]),
                 });
             }
         }
@@ -333,5 +360,48 @@ mod tests {
         // steps each env started at least 4 episodes.
         let episodes: std::collections::HashSet<u64> = chunks.iter().flat_map(|c| c.episode_id.clone()).collect();
         assert!(episodes.len() >= 3 * 4, "{} episodes", episodes.len());
+    }
+
+    #[test]
+    fn with_the_mechanism_every_sample_says_whether_it_drove_and_keeps_a_true_log_prob() {
+        use crate::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
+        let history = 2;
+        let env = EnvConfig { history_frames: history, horizon_steps: 30, ..EnvConfig::default() };
+        let data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
+        let states = cusgail_dataset::expert_samples(&data, "fixture", 1).unwrap();
+        let settings = AvoidanceConfig::default();
+        let library = StateLibrary::build(&states, &settings).unwrap();
+        let mechanism = CollisionAvoidance::new(random_policy(history, 0.01, 3), library, &settings).unwrap();
+        let config = RolloutConfig { sims: 2, env, actor_id: 1, seed: 4 };
+        let mut rollouts = Rollouts::new(&[scenes()], config).with_avoidance(mechanism);
+        // Far from π_exp in some states only.
+        let policy = random_policy(history, 0.05, 5);
+        for _ in 0..20 {
+            rollouts.step(&policy, 3).unwrap();
+        }
+        let mut chunk = TrajectoryChunk::default();
+        assert!(rollouts.take_chunk(&mut chunk));
+        let n = chunk.samples as usize;
+        assert_eq!(chunk.avoided.len(), n);
+        let avoided = chunk.avoided.iter().filter(|&&a| a).count();
+        assert!(avoided > 0 && avoided < n, "{avoided} of {n} avoided");
+        // Each behaviour log-prob is the policy's for the action executed.
+        let input = crate::PolicyInput {
+            observations: &chunk.observation,
+            styles: &chunk.style,
+            latents: &chunk.latent,
+            commands: &chunk.command,
+        };
+        let mut output = PolicyOutput::default();
+        policy.forward(input, &mut Scratch::new(), &mut output).unwrap();
+        let mut expected = vec![0.0; n];
+        log_prob(&output, &chunk.action, &mut expected).unwrap();
+        for (got, want) in chunk.behaviour_log_prob.iter().zip(&expected) {
+            assert!((got - want).abs() < 1e-3, "{got} != {want}");
+        }
+        // Without the mechanism the column stays empty.
+        let mut plain = Rollouts::new(&[scenes()], config);
+        plain.step(&policy, 3).unwrap();
+        assert!(plain.take_chunk(&mut chunk) && chunk.avoided.is_empty());
     }
 }

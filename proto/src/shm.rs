@@ -1,5 +1,5 @@
 //! Shared-memory payloads: the bytes of one message on replay's iceoryx2
-//! ingest service, layout version 2.
+//! ingest service, layout version 3.
 //!
 //! iceoryx2 moves opaque `[u8]` slices between processes of one host without
 //! copying them. This module says what those bytes mean, so that publishers
@@ -52,6 +52,7 @@
 //! | `actor_id`           | u32  | N      | flags bit 9    |
 //! | `style_distance`     | f32  | N      | flags bit 10   |
 //! | `latent`             | u32  | N      | flags bit 11   |
+//! | `avoided`            | u8   | N      | flags bit 12   |
 //!
 //! Booleans are one byte, 0 or 1. An optional column is written exactly when
 //! the chunk's field is non-empty, and an absent column decodes as an empty
@@ -74,7 +75,7 @@ use prost::Message as _;
 /// First four bytes of every message.
 pub const MAGIC: [u8; 4] = *b"CSHM";
 /// The layout version this module writes and the only one it reads.
-pub const VERSION: u16 = 2;
+pub const VERSION: u16 = 3;
 /// Bytes of the fixed header; the first column starts right after it.
 pub const HEADER_LEN: usize = 32;
 /// Every column starts at a multiple of this, counted from the message start.
@@ -82,7 +83,7 @@ pub const ALIGNMENT: usize = 8;
 
 /// The optional columns in wire order with their bytes per value; flags bit
 /// `i` says whether `OPTIONAL_COLUMNS[i]` is present.
-pub const OPTIONAL_COLUMNS: [(&str, usize); 12] = [
+pub const OPTIONAL_COLUMNS: [(&str, usize); 13] = [
     ("behaviour_log_prob", 4),
     ("reward", 4),
     ("done", 1),
@@ -95,6 +96,7 @@ pub const OPTIONAL_COLUMNS: [(&str, usize); 12] = [
     ("actor_id", 4),
     ("style_distance", 4),
     ("latent", 4),
+    ("avoided", 1),
 ];
 const KNOWN_FLAGS: u32 = (1 << OPTIONAL_COLUMNS.len()) - 1;
 
@@ -303,7 +305,7 @@ impl Shape {
 }
 
 /// Lengths of the optional columns, in [`OPTIONAL_COLUMNS`] order.
-fn optional_lens(c: &TrajectoryChunk) -> [usize; 12] {
+fn optional_lens(c: &TrajectoryChunk) -> [usize; OPTIONAL_COLUMNS.len()] {
     [
         c.behaviour_log_prob.len(),
         c.reward.len(),
@@ -317,6 +319,7 @@ fn optional_lens(c: &TrajectoryChunk) -> [usize; 12] {
         c.actor_id.len(),
         c.style_distance.len(),
         c.latent.len(),
+        c.avoided.len(),
     ]
 }
 
@@ -411,6 +414,7 @@ pub fn encode_chunk_into(chunk: &TrajectoryChunk, sender: u32, out: &mut [u8]) -
     w.column(&chunk.actor_id);
     w.column(&chunk.style_distance);
     w.column(&chunk.latent);
+    w.column(&chunk.avoided);
     debug_assert_eq!(w.at, len, "Shape::message_len and the writer disagree");
     Ok(())
 }
@@ -527,6 +531,7 @@ fn decode_columns(message: &[u8], shape: Shape, body: u32) -> Result<TrajectoryC
         actor_id: r.optional()?,
         style_distance: r.optional()?,
         latent: r.optional()?,
+        avoided: r.optional()?,
     })
 }
 
@@ -588,6 +593,7 @@ mod tests {
             actor_id: vec![5, 5, 5],
             style_distance: vec![0.5, 0.0, 2.25],
             latent: vec![0, 3, 1],
+            avoided: vec![false, false, true],
         }
     }
 
@@ -643,7 +649,7 @@ mod tests {
         };
         let mut expected = Vec::new();
         expected.extend_from_slice(b"CSHM");
-        expected.extend_from_slice(&2u16.to_le_bytes()); // version
+        expected.extend_from_slice(&3u16.to_le_bytes()); // version
         expected.extend_from_slice(&2u16.to_le_bytes()); // kind: chunk
         for word in [9u32, 1, 1, 2, 0b100, 17] {
             // sender, samples, observation length, action width, flags, body length
@@ -683,7 +689,7 @@ mod tests {
         assert!(matches!(with(0, b"XSHM"), ShmError::BadMagic { .. }));
         assert_eq!(with(4, &1u16.to_le_bytes()), ShmError::UnsupportedVersion { found: 1 });
         assert_eq!(with(6, &3u16.to_le_bytes()), ShmError::UnknownKind { found: 3 });
-        assert_eq!(with(24, &(1u32 << 12 | 1).to_le_bytes()), ShmError::UnknownFlags { flags: 1 << 12 | 1 });
+        assert_eq!(with(24, &(1u32 << 13 | 1).to_le_bytes()), ShmError::UnknownFlags { flags: 1 << 13 | 1 });
         assert!(matches!(with(12, &4u32.to_le_bytes()), ShmError::ColumnsMismatch { samples: 4, .. }));
         assert!(matches!(with(12, &u32::MAX.to_le_bytes()), ShmError::ColumnsMismatch { .. }));
         assert!(matches!(with(28, &1u32.to_le_bytes()), ShmError::LengthMismatch { declared: 1, .. }));

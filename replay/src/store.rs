@@ -51,6 +51,7 @@ pub fn validate(chunk: &TrajectoryChunk, layout: Layout) -> Result<(), ChunkErro
         ("actor_id", chunk.actor_id.len()),
         ("style_distance", chunk.style_distance.len()),
         ("latent", chunk.latent.len()),
+        ("avoided", chunk.avoided.len()),
     ];
     for (column, got) in optional {
         if got != 0 {
@@ -99,6 +100,8 @@ pub struct Store {
     /// learner that needs one can tell that an actor sent none.
     has_style_distance: Vec<bool>,
     has_latent: Vec<bool>,
+    /// Absent reads as false: an actor without the mechanism never avoided.
+    avoided: Vec<bool>,
 }
 
 impl Store {
@@ -125,6 +128,7 @@ impl Store {
             latent: vec![0; capacity],
             has_style_distance: vec![false; capacity],
             has_latent: vec![false; capacity],
+            avoided: vec![false; capacity],
         }
     }
 
@@ -181,6 +185,7 @@ impl Store {
             self.latent[slot] = chunk.latent.get(k).copied().unwrap_or(0);
             self.has_style_distance[slot] = !chunk.style_distance.is_empty();
             self.has_latent[slot] = !chunk.latent.is_empty();
+            self.avoided[slot] = chunk.avoided.get(k).copied().unwrap_or(false);
         }
         evicted
     }
@@ -238,6 +243,8 @@ impl Store {
             actor_id: pick(&self.actor_id, &slots),
             style_distance: pick_if_all(&self.style_distance, &self.has_style_distance, &slots),
             latent: pick_if_all(&self.latent, &self.has_latent, &slots),
+            // Sent only where the mechanism acted on some sample of the batch.
+            avoided: if slots.iter().any(|&s| self.avoided[s]) { pick(&self.avoided, &slots) } else { Vec::new() },
         }
     }
 }
@@ -297,6 +304,20 @@ pub(crate) mod tests {
         assert_eq!((first.style_distance, first.latent), (vec![0.5, 1.5], vec![2, 1]));
         let mixed = store.gather(&[1, 3]);
         assert!(mixed.style_distance.is_empty() && mixed.latent.is_empty(), "sample 3 had neither");
+    }
+
+    #[test]
+    fn avoided_samples_stay_marked_and_a_batch_without_any_carries_no_column() {
+        let mut store = Store::new(LAYOUT, 8);
+        let mut avoiding = chunk(0, 3, 1);
+        avoiding.avoided = vec![false, true, false];
+        store.push(&avoiding);
+        store.push(&chunk(3, 2, 1)); // an actor without the mechanism
+        assert_eq!(store.gather(&[1, 3]).avoided, vec![true, false]);
+        assert!(store.gather(&[0, 2, 4]).avoided.is_empty());
+        let mut bad = chunk(0, 3, 1);
+        bad.avoided = vec![true];
+        assert!(matches!(validate(&bad, LAYOUT), Err(ChunkError::Shape { column: "avoided", .. })));
     }
 
     #[test]

@@ -9,6 +9,8 @@
 //! centres (which weigh the reward) vary, and CIL branches that only one of
 //! the roads gives train. InfoGAIL: every latent code reaches the learner,
 //! the posterior trains, and evaluation reports the agents per code.
+//! Collision avoidance: the actor's mechanism acts on some of the agents'
+//! steps and the learner sees those samples flagged.
 
 mod common;
 
@@ -46,7 +48,8 @@ impl Drop for Training {
 }
 
 impl Training {
-    async fn start(experiment: &str, tables: &str) -> Self {
+    /// `actor_args(dir)` adds arguments to the actor's command line.
+    async fn start(experiment: &str, tables: &str, actor_args: impl Fn(&std::path::Path) -> Vec<String>) -> Self {
         let dir = tempfile::tempdir().unwrap();
         let data = |scenario: &str| dir.path().join(format!("{scenario}.mcap")).to_str().unwrap().to_string();
         let (merge, interchange) = (data("merge"), data("interchange"));
@@ -88,6 +91,7 @@ impl Training {
             .args(["run", "--learner", &learner_url, "--replay", &replay_url, "--transport", "grpc"])
             .args(["--data", &merge, "--data", &interchange])
             .args(["--actor-id", "1", "--sims", "2", "--history-frames", "2", "--chunk-steps", "20"])
+            .args(actor_args(dir.path()))
             .env("CUSGAIL_TOKEN", TOKEN)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::null())
@@ -122,7 +126,7 @@ const CUS_GAIL: &str = "name = \"cus\"\nalgorithm = \"cus-gail\"\niterations = 0
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cus_gail_trains_end_to_end_with_driver_classes_and_cil_branches() {
-    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES).await;
+    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, |_| Vec::new()).await;
     let latest = training.metrics_after("cus", "dc/style_distance_mean", 6).await;
     for style in ["conservative", "normal", "aggressive"] {
         let share = latest[&format!("dc/expert_share_{style}")];
@@ -144,7 +148,7 @@ const INFOGAIL: &str = "name = \"info\"\nalgorithm = \"infogail\"\niterations = 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn infogail_trains_its_posterior_on_the_codes_the_agents_drove_with() {
     let tables = common::SMALL_PS_GAIL_TABLES.replace("[network]\n", "[network]\nlatent_codes = 2\n");
-    let mut training = Training::start(INFOGAIL, &tables).await;
+    let mut training = Training::start(INFOGAIL, &tables, |_| Vec::new()).await;
     let latest = training.metrics_after("info", "infogail/posterior_loss", 6).await;
     for code in 0..2 {
         assert!(latest[&format!("infogail/share_code_{code}")] > 0.0, "code {code} reaches the learner: {latest:?}");
@@ -155,4 +159,20 @@ async fn infogail_trains_its_posterior_on_the_codes_the_agents_drove_with() {
     let per_code = &evaluated.rows[0].agents_per_latent_code;
     assert_eq!(per_code.len(), 2, "{evaluated:?}");
     assert_eq!(per_code.iter().sum::<u32>(), 3 * 2, "every agent of 2 episodes of 3 drove with a code: {per_code:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn collision_avoidance_in_the_actors_flags_the_samples_it_drove_for_the_learner() {
+    // A calm π_exp and a low threshold, so the generator's actions often stray.
+    let expert_args = |dir: &std::path::Path| {
+        use cusgail_proto::prost::Message;
+        let expert = dir.join("expert.pb");
+        std::fs::write(&expert, cusgail_policy::testing::random_weights(2, 0.01, 7).encode_to_vec()).unwrap();
+        ["--avoidance-expert", expert.to_str().unwrap(), "--avoidance-threshold", "0.5"].map(String::from).to_vec()
+    };
+    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, expert_args).await;
+    let latest = training.metrics_after("cus", "avoidance/trigger_rate", 6).await;
+    let rate = latest["avoidance/trigger_rate"];
+    assert!(rate > 0.0 && rate <= 1.0, "the mechanism's samples reach the learner flagged: {latest:?}");
+    assert!(latest["ppo/policy_loss"].is_finite(), "{latest:?}");
 }

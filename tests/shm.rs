@@ -53,6 +53,7 @@ fn chunk(first: u32, n: u32) -> TrajectoryChunk {
         actor_id: vec![7; n as usize],
         style_distance: ks.clone().map(|k| k as f32 / 16.0).collect(),
         latent: ks.clone().map(|k| k % 3).collect(),
+        avoided: ks.clone().map(|k| k % 2 == 1).collect(),
     }
 }
 
@@ -75,6 +76,7 @@ fn concatenated(chunks: &[TrajectoryChunk]) -> TrajectoryChunk {
         all.actor_id.extend(&c.actor_id);
         all.style_distance.extend(&c.style_distance);
         all.latent.extend(&c.latent);
+        all.avoided.extend(&c.avoided);
     }
     all
 }

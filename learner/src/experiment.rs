@@ -407,6 +407,20 @@ mod tests {
     }
 
     #[test]
+    fn the_dc_ablation_is_cus_gail_without_cil() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let load =
+            |path: &str| ExperimentConfig::from_toml(&std::fs::read_to_string(root.join(path)).unwrap(), path).unwrap();
+        let (full, mut ablation) = (load("experiments/cus-gail.toml"), load("experiments/cus-gail-dc.toml"));
+        assert_eq!(ablation.cus_gail.as_ref().map(|c| (c.driver_classes, c.cil)), Some((true, false)));
+        ablation.name = full.name.clone();
+        // [cus_gail] cil also sets the network's branches.
+        ablation.cus_gail.as_mut().unwrap().cil = true;
+        ablation.network.cil = true;
+        assert_eq!(ablation, full, "experiments/cus-gail-dc.toml drifted from experiments/cus-gail.toml");
+    }
+
+    #[test]
     fn curriculum_advances_and_stays_at_the_last_stage() {
         let c = Curriculum { agents: vec![1, 5, 10], iterations_per_stage: 10 };
         assert_eq!(c.at(0), (0, 1));

@@ -51,9 +51,12 @@ pub struct AvoidanceConfig {
 }
 
 impl Default for AvoidanceConfig {
+    /// The threshold is the lowest that did not make a policy worse on the
+    /// validation road (EXPERIMENTS.md, "Collision avoidance"): lower ones
+    /// hand the wheel to the library so often that agents leave the road.
     fn default() -> Self {
         Self {
-            threshold: 2.0,
+            threshold: 32.0,
             neighbours: 5,
             features: DEFAULT_LIBRARY_FEATURES.iter().map(|f| f.to_string()).collect(),
             library_size: 200_000,
@@ -350,9 +353,9 @@ mod tests {
     fn only_actions_that_stray_from_the_expert_policy_are_replaced() {
         let expert = crate::testing::random_policy(2, 0.3, 1);
         let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        let config = AvoidanceConfig { threshold: 2.0, ..Default::default() };
         let mut mechanism =
-            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &AvoidanceConfig::default())
-                .unwrap();
+            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
         // Two samples closing fast on a leader 3 m ahead at 30 m/s, two frames each.
         let mut frame = vec![0.0f32; OBSERVATION_LEN];
         frame[column("speed")] = 30.0;

@@ -465,7 +465,7 @@ mod tests {
         assert_eq!(without[0].avoidance_trigger_rate, None);
         let data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
         let expert_states = cusgail_dataset::expert_samples(&data, "fixture", 1).unwrap();
-        let settings = AvoidanceConfig::default();
+        let settings = AvoidanceConfig { threshold: 2.0, ..Default::default() };
         let library = StateLibrary::build(&expert_states, &settings).unwrap();
         // A calm π_exp: whatever the wild policy does beyond it goes to the library.
         let mut avoidance = CollisionAvoidance::new(random_policy(2, 0.01, 3), library, &settings).unwrap();

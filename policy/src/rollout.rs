@@ -369,7 +369,7 @@ mod tests {
         let env = EnvConfig { history_frames: history, horizon_steps: 30, ..EnvConfig::default() };
         let data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
         let states = cusgail_dataset::expert_samples(&data, "fixture", 1).unwrap();
-        let settings = AvoidanceConfig::default();
+        let settings = AvoidanceConfig { threshold: 2.0, ..Default::default() };
         let library = StateLibrary::build(&states, &settings).unwrap();
         let mechanism = CollisionAvoidance::new(random_policy(history, 0.01, 3), library, &settings).unwrap();
         let config = RolloutConfig { sims: 2, env, actor_id: 1, seed: 4 };

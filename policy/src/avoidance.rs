@@ -271,10 +271,6 @@ impl CollisionAvoidance {
         })
     }
 
-    pub fn library(&self) -> &StateLibrary {
-        &self.library
-    }
-
     /// Compares the generator's mean actions `generated` (B × 2, for the
     /// batch `input`) with π_exp's; where they differ by more than the
     /// threshold, replaces the executed `actions` (B × 2: the means in

@@ -2,8 +2,9 @@
 //! with an expert data set, `cusgail-learner serve` training a small
 //! PS-GAIL experiment, two `cusgail-actor run`s. Checks that the learner's
 //! iterations advance on rollouts of several weight versions, that training
-//! goes on after `kill -9` of an actor, that pause, resume, checkpoint and
-//! stop work over gRPC control, and that a call without the token is refused.
+//! goes on after `kill -9` of an actor and of replay (mid-call), that pause,
+//! resume, checkpoint and stop work over gRPC control, and that a call
+//! without the token is refused.
 
 mod common;
 
@@ -264,4 +265,56 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
 
     let status = terminate(&mut actor, Duration::from_secs(30));
     assert_eq!(status.code(), Some(0), "the actor's exit on SIGTERM");
+}
+
+/// kill -9 of replay while the learner waits inside a sample call (no actor
+/// feeds it, so it always is): the learner's experiment does not fail, and
+/// once replay serves again on its address and an actor streams, it trains on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_learner_rides_out_a_replay_crash_in_the_middle_of_a_sample_call() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", "1");
+    let replay_config = write(dir.path(), "replay.toml", REPLAY_CONFIG);
+    let replay_args = ["--expert", train.to_str().unwrap(), "--config", replay_config.to_str().unwrap()];
+    let mut replay = common::start(common::binary("cusgail-replay"), &replay_args, TOKEN);
+    let replay_url = format!("http://{}", replay.address);
+    let experiment = write(dir.path(), "e2e.toml", &experiment_toml());
+    let out = dir.path().join("out");
+    let learner = common::start(
+        common::binary("cusgail-learner"),
+        &[
+            "serve",
+            "--replay",
+            &replay_url,
+            "--out",
+            out.to_str().unwrap(),
+            "--experiment",
+            experiment.to_str().unwrap(),
+        ],
+        TOKEN,
+    );
+    let learner_url = format!("http://{}", learner.address);
+    let mut control = control(&learner.address, TOKEN).await;
+    let mut first_actor = actor(&learner_url, &replay_url, &train, 1);
+    wait_for(&mut control, "4 iterations", Duration::from_secs(240), |s| s.iteration >= 4).await;
+    first_actor.kill().unwrap();
+    first_actor.wait().unwrap();
+    // What the actor had inserted is trained on; then the learner waits.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let stalled = status(&mut control).await.iteration;
+
+    replay.child.kill().unwrap();
+    replay.child.wait().unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let during = status(&mut control).await;
+    assert_ne!(during.state, ExperimentState::Failed as i32, "failed on replay's crash: {}", during.error);
+
+    let address = replay.address.clone();
+    drop(replay);
+    let _replay = common::start_at(common::binary("cusgail-replay"), &replay_args, TOKEN, &address);
+    let mut second_actor = actor(&learner_url, &replay_url, &train, 2);
+    wait_for(&mut control, "training after replay's restart", Duration::from_secs(240), |s| s.iteration >= stalled + 2)
+        .await;
+    second_actor.kill().unwrap();
+    second_actor.wait().unwrap();
 }

@@ -68,10 +68,72 @@ impl ReplayConnection {
             policy_version,
         };
         let mut client = self.client.clone();
-        self.runtime.block_on(async move {
-            let mut stream = client.sample(request).await?.into_inner();
-            let batch = stream.message().await?.ok_or_else(|| tonic::Status::unavailable("replay ended the stream"))?;
-            Ok(Batch { samples: batch.samples.unwrap_or_default(), policy_lag_mean: batch.policy_lag_mean })
-        })
+        self.runtime
+            .block_on(async move {
+                let mut stream = client.sample(request).await?.into_inner();
+                let batch =
+                    stream.message().await?.ok_or_else(|| tonic::Status::unavailable("replay ended the stream"))?;
+                Ok(Batch { samples: batch.samples.unwrap_or_default(), policy_lag_mean: batch.policy_lag_mean })
+            })
+            .map_err(|status| {
+                if connection_lost(&status) {
+                    tonic::Status::unavailable(format!("the connection to replay broke: {}", status.message()))
+                } else {
+                    status
+                }
+            })
+    }
+}
+
+/// Whether `status` reports the connection to replay breaking (replay
+/// crashed or restarted mid-call) rather than an answer replay sent. tonic
+/// reports a connection reset while a response is awaited as code Unknown,
+/// with the transport's error, ending in an I/O error, as its source; a
+/// status replay sent has no source.
+fn connection_lost(status: &tonic::Status) -> bool {
+    if status.code() == tonic::Code::Unavailable {
+        return true;
+    }
+    let mut source = std::error::Error::source(status);
+    while let Some(error) = source {
+        if error.is::<std::io::Error>()
+            || error.downcast_ref::<h2::Error>().is_some_and(|h2| h2.is_io() || h2.is_go_away())
+        {
+            return true;
+        }
+        source = error.source();
+    }
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::connection_lost;
+
+    /// An error wrapping an I/O error, as hyper's wraps the socket's.
+    #[derive(Debug)]
+    struct Transport(std::io::Error);
+
+    impl std::fmt::Display for Transport {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str("transport error")
+        }
+    }
+
+    impl std::error::Error for Transport {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.0)
+        }
+    }
+
+    #[test]
+    fn a_reset_connection_is_lost_but_an_answer_from_replay_is_not() {
+        let reset = std::io::Error::from(std::io::ErrorKind::ConnectionReset);
+        let status = tonic::Status::from_error(Box::new(Transport(reset)));
+        assert_eq!(status.code(), tonic::Code::Unknown, "as tonic reports a reset mid-call");
+        assert!(connection_lost(&status));
+        assert!(connection_lost(&tonic::Status::unavailable("connecting")));
+        assert!(!connection_lost(&tonic::Status::unknown("replay panicked")));
+        assert!(!connection_lost(&tonic::Status::invalid_argument("layout differs")));
     }
 }

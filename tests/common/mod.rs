@@ -38,9 +38,15 @@ impl Drop for Service {
 /// Starts `binary` with `args` on 127.0.0.1 port 0 and waits for its
 /// `listening on ADDR` line.
 pub fn start(binary: PathBuf, args: &[&str], token: &str) -> Service {
+    start_at(binary, args, token, "127.0.0.1:0")
+}
+
+/// [`start`] listening on `address` (a restart on the address a crashed
+/// process had).
+pub fn start_at(binary: PathBuf, args: &[&str], token: &str, address: &str) -> Service {
     let mut child = Command::new(&binary)
         .args(args)
-        .args(["--listen", "127.0.0.1:0"])
+        .args(["--listen", address])
         .env("CUSGAIL_TOKEN", token)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())

@@ -1,8 +1,9 @@
-//! `cusgail data …`: generate and inspect expert data sets.
+//! `cusgail data …`: generate, inspect, classify and synthesize expert data sets.
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use cusgail_dataset::styles::{self, FitOptions, StyleModel, StyleReport};
+use cusgail_dataset::synthesis::{SynthesisConfig, SynthesisReport};
 use cusgail_dataset::{GenerateOptions, Summary};
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::StyleFeature;
@@ -60,6 +61,21 @@ pub enum DataCommand {
         /// Seeds k-means' initialisations.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+    },
+    /// DSD: synthesize more samples of the rare behaviours in FILE
+    /// (overtaking, cutting in, continuous lane changes, restricted area,
+    /// red-light running, wrong way, hard braking into a queue) into a data
+    /// set of their own, and print the report (seed 000 Table 1's shape).
+    Synthesize {
+        file: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Synthesis settings (TOML, top-level keys; every key has a default).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Score a data set's driver-style classification against the
     /// simulator's ground truth: confusion matrix, accuracy per class and
@@ -124,6 +140,22 @@ pub fn run(command: DataCommand) -> Result<()> {
             classify(&file, model_from.as_deref(), &fit)?;
             let report = StyleReport::of(&cusgail_dataset::read(&file)?).context("the classification just written")?;
             println!("{report}");
+            Ok(())
+        }
+        DataCommand::Synthesize { file, out, config, json } => {
+            let config = match &config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                    SynthesisConfig::from_toml(&text, &path.display().to_string()).map_err(anyhow::Error::msg)?
+                }
+                None => SynthesisConfig::default(),
+            };
+            let report = synthesize(&file, &out, &config)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).context("encoding the report")?);
+            } else {
+                println!("{report}");
+            }
             Ok(())
         }
         DataCommand::Styles { file, json } => {
@@ -195,4 +227,24 @@ fn classify(file: &Path, model_from: Option<&Path>, options: &FitOptions) -> Res
     };
     styles::write_classification(file, &classification)?;
     Ok(())
+}
+
+/// Synthesizes rare samples of the data set at `file` into `out` (which must
+/// not be `file`: nothing stored is overwritten by its own synthesis).
+pub fn synthesize(file: &Path, out: &Path, config: &SynthesisConfig) -> Result<SynthesisReport> {
+    if out.exists() && std::fs::canonicalize(out).ok() == std::fs::canonicalize(file).ok() {
+        bail!("--out {} is the input data set; write the synthesized samples to a file of their own", out.display());
+    }
+    let started = std::time::Instant::now();
+    let data = cusgail_dataset::read(file)?;
+    let synthesized = cusgail_dataset::synthesis::synthesize(&data, &file.display().to_string(), config)?;
+    cusgail_dataset::write_dataset(out, &synthesized.dataset)?;
+    eprintln!(
+        "wrote {} ({} windows, {} frames) in {:.1} s",
+        out.display(),
+        synthesized.dataset.info.synthesis.as_ref().map_or(0, |s| s.window_frames.len()),
+        synthesized.dataset.frames.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(synthesized.report)
 }

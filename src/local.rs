@@ -28,6 +28,7 @@ use cusgail_proto::signal::{StopSignal, StopSignals};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::process::{ChildProcess, random_token, sibling};
+use cusgail_dataset::synthesis::SynthesisConfig;
 
 /// The experiment local mode trains when no `--config` is given.
 const DEFAULT_EXPERIMENT: &str = include_str!("../experiments/ps-gail.toml");
@@ -87,6 +88,10 @@ pub struct LocalArgs {
     /// follow `evaluation.seed`, so runs of different seeds meet the same ones).
     #[arg(long)]
     seed: Option<u64>,
+    /// DSD settings (a `cusgail data synthesize --config` file) for the
+    /// synthesized samples of an experiment with `[dsd] weight` above 0.
+    #[arg(long)]
+    dsd_config: Option<PathBuf>,
 }
 
 /// Starts a service that prints `listening on ADDR` first; returns it and
@@ -199,6 +204,18 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     let experiment_path = out.join("experiment.toml");
     std::fs::write(&experiment_path, &experiment).with_context(|| format!("writing {}", experiment_path.display()))?;
     check_experiment(learner_binary, &experiment_path)?;
+    // DSD's settings, where the experiment draws on synthesized samples.
+    let dsd = match (dsd_weight(&experiment)? > 0.0, &args.dsd_config) {
+        (false, Some(_)) => {
+            bail!("--dsd-config: the experiment has no `[dsd] weight` above 0, so no samples are synthesized")
+        }
+        (false, None) => None,
+        (true, None) => Some(SynthesisConfig::default()),
+        (true, Some(path)) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            Some(SynthesisConfig::from_toml(&text, &path.display().to_string()).map_err(anyhow::Error::msg)?)
+        }
+    };
 
     for (path, data) in train.iter().zip(&generated_train) {
         ensure_data(path, data)?;
@@ -211,6 +228,12 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     let others: Vec<&Path> =
         train[1..].iter().map(PathBuf::as_path).chain([test.as_path(), validation.as_path()]).collect();
     ensure_classified(&train[0], &others)?;
+    let mut expert_files = train.clone();
+    if let Some(config) = &dsd {
+        for source in &train {
+            expert_files.push(ensure_synthesized(source, &data_dir, config)?);
+        }
+    }
 
     let token = random_token()?;
     let token_path = out.join("token");
@@ -219,7 +242,8 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     // One shared-memory service per run, so that runs side by side do not mix.
     let shm_service = format!("cusgail-local-{}", std::process::id());
     let batch = rollout_batch(&experiment)?;
-    let replay_toml = replay_toml(&train, args.history_frames, &out.join("replay-checkpoints"), &shm_service, batch);
+    let replay_toml =
+        replay_toml(&expert_files, args.history_frames, &out.join("replay-checkpoints"), &shm_service, batch);
     std::fs::write(&replay_config, replay_toml)?;
 
     let runtime = tokio::runtime::Runtime::new()?;
@@ -686,6 +710,32 @@ fn replay_toml(train: &[PathBuf], history_frames: u32, checkpoints: &Path, shm_s
          [shm]\nenabled = true\nservice = {shm_service:?}\n",
         checkpoints = checkpoints.display().to_string(),
     )
+}
+
+/// `dsd.weight` of the experiment (0 without `[dsd]`).
+fn dsd_weight(experiment: &str) -> Result<f64> {
+    let table: toml::Table = experiment.parse()?;
+    Ok(table.get("dsd").and_then(|d| d.get("weight")).and_then(|w| w.as_float()).unwrap_or(0.0))
+}
+
+/// The DSD samples of the training data set `source`: `<stem>-dsd.mcap` in
+/// `data_dir`, synthesized if missing or made from another source or with
+/// other settings.
+fn ensure_synthesized(source: &Path, data_dir: &Path, config: &SynthesisConfig) -> Result<PathBuf> {
+    let stem = source.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "train".into());
+    let out = data_dir.join(format!("{stem}-dsd.mcap"));
+    let data = cusgail_dataset::read(source)?;
+    let wanted = format!("{} (seed {})", data.info.scenario_name, data.info.seed);
+    if out.exists() {
+        let existing = cusgail_dataset::read(&out)?;
+        if existing.info.synthesis.as_ref().is_some_and(|s| s.source == wanted && s.config_toml == config.to_toml()) {
+            return Ok(out);
+        }
+    }
+    eprintln!("synthesizing rare samples of {} (DSD) → {}", source.display(), out.display());
+    let report = crate::data::synthesize(source, &out, config)?;
+    eprintln!("{report}");
+    Ok(out)
 }
 
 /// `rollout.batch` of the experiment (the learner's default when not set).

@@ -80,6 +80,7 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
         batches: 2,
         timeout_ms: 2000,
         policy_version: 4,
+        synthesized_share: None,
     };
     let mut stream = c.sample(request).await.unwrap().into_inner();
     let first = stream.message().await.unwrap().unwrap();
@@ -99,6 +100,7 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
         batches: 1,
         timeout_ms: 300,
         policy_version: 4,
+        synthesized_share: None,
     };
     let err = c.sample(request).await.unwrap().into_inner().message().await.unwrap_err();
     assert_eq!(err.code(), Code::DeadlineExceeded);
@@ -185,6 +187,7 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
         batches: 1,
         timeout_ms: 2000,
         policy_version: 1,
+        synthesized_share: None,
     };
     let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
     assert_eq!(batch.samples.unwrap().agent_id, vec![0, 1, 2, 3, 4, 5], "restored in FIFO order");
@@ -194,6 +197,7 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
         batches: 1,
         timeout_ms: 2000,
         policy_version: 1,
+        synthesized_share: None,
     };
     let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
     assert!(batch.samples.unwrap().agent_id.iter().all(|id| (100..103).contains(id)));
@@ -248,6 +252,7 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
         batches: 1,
         timeout_ms: 2000,
         policy_version: 0,
+        synthesized_share: None,
     };
     let batch =
         c.sample(request.clone()).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();

@@ -54,6 +54,8 @@ fn chunk(first: u32, n: u32) -> TrajectoryChunk {
         style_distance: ks.clone().map(|k| k as f32 / 16.0).collect(),
         latent: ks.clone().map(|k| k % 3).collect(),
         avoided: ks.clone().map(|k| k % 2 == 1).collect(),
+        // Expert samples only: shared memory carries rollouts.
+        synthesized: Vec::new(),
     }
 }
 
@@ -139,6 +141,7 @@ impl Probe {
             batches: 1,
             timeout_ms: 5000,
             policy_version: VERSION,
+            synthesized_share: None,
         };
         let mut client = self.client();
         self.runtime.block_on(async {

@@ -94,6 +94,7 @@ fn labels_of(v: &Vehicle) -> Labels {
                 lane_change_time: p.lane_change_time as f32,
             }),
             exit_lane: v.exit_lane.map_or(-1, |l| l as i32),
+            ..Default::default()
         },
         style: v.style,
         wrong_way: v.wrong_way,
@@ -227,6 +228,7 @@ pub fn generate(
             history_frames: 1,
             hash: schema_hash(),
         }),
+        synthesis: None,
     };
     writer.write(channels.dataset, start, &info)?;
     if options.scene {

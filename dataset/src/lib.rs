@@ -16,7 +16,8 @@
 //! [`expert_samples()`] turns one into (observation, action, style, command)
 //! samples by observing every recorded scene; [`SceneRecorder`] writes the
 //! Foxglove scene alone, for recordings of simulated traffic; [`styles`] is
-//! the driver classifier (k-means over style features).
+//! the driver classifier (k-means over style features); [`synthesis`] is
+//! DSD, more samples of the rare behaviours a data set holds few of.
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
@@ -29,6 +30,7 @@ mod samples;
 mod scene;
 pub mod styles;
 mod summary;
+pub mod synthesis;
 mod write;
 
 pub use generate::{GenerateOptions, generate};
@@ -36,6 +38,7 @@ pub use read::{Dataset, read};
 pub use samples::{ACTION_WIDTH, expert_samples, recorded_vehicle, stream_header};
 pub use scene::{SceneRecorder, VehicleBox};
 pub use summary::{Distribution, Summary};
+pub use write::write_dataset;
 
 /// MCAP topics of a data set.
 pub mod topics {

@@ -3,6 +3,8 @@
 //! derived by inverse kinematics, the driver classifier's style (0 where the
 //! data set is not classified) and the CIL command —
 //! for behaviour cloning, the discriminator and replay's expert table.
+//! In a synthesized data set (DSD) only the rare samples are samples,
+//! flagged `synthesized`; the traffic around them is scene context.
 
 use crate::DatasetError;
 use crate::read::Dataset;
@@ -51,6 +53,7 @@ pub fn expert_samples(
         .map_err(|e| bad(e.to_string()))?;
     let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
     let styles = data.classified_styles().unwrap_or_default();
+    let synthesized = data.info.synthesis.is_some();
     // A track's last frame is the one before it departs, which is a step
     // before its recorded departure time (or the recording's last frame).
     let mut last_frame: HashMap<u32, usize> = HashMap::new();
@@ -79,6 +82,10 @@ pub fn expert_samples(
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
             let label = labels[&id];
+            if synthesized && label.synthesis == pb::SynthesisKind::Recorded as i32 {
+                last_action.insert(id, (frame.acceleration[k] as f64, frame.yaw_rate[k] as f64));
+                continue;
+            }
             let last = last_frame[&id] == f;
             let reason = pb::DepartureReason::try_from(label.departure).unwrap_or(pb::DepartureReason::Unspecified);
             let terminal = Terminal {
@@ -98,6 +105,9 @@ pub fn expert_samples(
             chunk.style.push(styles.get(&id).copied().unwrap_or(0));
             let v = &sim.vehicles()[k];
             chunk.command.push(scenario.road.command(v.lane, v.motion.s) as u32);
+            if synthesized {
+                chunk.synthesized.push(true);
+            }
             chunk.samples += 1;
             last_action.insert(id, (frame.acceleration[k] as f64, frame.yaw_rate[k] as f64));
             if last {

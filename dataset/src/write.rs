@@ -91,6 +91,27 @@ impl McapWriter {
     }
 }
 
+/// Writes `data` as a data set at `path` (atomically): its info, frames,
+/// vehicles and classification, each frame at its own time.
+pub fn write_dataset(path: &Path, data: &crate::Dataset) -> Result<(), DatasetError> {
+    let mut writer = McapWriter::create(path)?;
+    let channels = Channels::add(&mut writer)?;
+    let start = data.frames.first().map_or(0.0, |f| f.time);
+    writer.write(channels.dataset, start, &data.info)?;
+    for frame in &data.frames {
+        writer.write(channels.frames, frame.time, frame)?;
+    }
+    let last = data.frames.iter().map(|f| f.time).fold(start, f64::max);
+    for vehicle in &data.vehicles {
+        writer.write(channels.vehicles, vehicle.departed_at, vehicle)?;
+    }
+    if let Some(styles) = &data.styles {
+        let id = writer.channel(topics::STYLES, "cusgail.v1.StyleClassification")?;
+        writer.write(id, last, styles)?;
+    }
+    writer.finish()
+}
+
 /// Rewrites the MCAP file at `path` with every message kept as it was except
 /// those on `topic`, which give way to `message` (schema `schema`), written
 /// last. Atomic: the file is replaced only once the new one is complete.

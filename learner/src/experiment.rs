@@ -137,6 +137,19 @@ impl Default for CusGailConfig {
     }
 }
 
+/// `[dsd]`: how much of each expert batch comes from the samples DSD
+/// synthesized (`cusgail data synthesize`, seed 000 §3.1.3); the switch of
+/// the "+DSD" ablation. Without `[dsd]`, recorded and synthesized samples
+/// in replay's expert table are drawn alike.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DsdConfig {
+    /// Share of every expert batch drawn from synthesized samples, in
+    /// [0, 1]; 0 draws recorded samples only. Replay refuses a share above
+    /// 0 when its expert table holds no synthesized samples.
+    pub weight: f64,
+}
+
 /// `[reward]`: RAIL's reward augmentation of the generator's imitation
 /// reward (`losses::augmented_reward`); 0 and 0 is pure GAIL.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -175,6 +188,7 @@ pub struct ExperimentConfig {
     pub cus_gail: Option<CusGailConfig>,
     /// InfoGAIL's mutual-information weight; refused for other algorithms.
     pub infogail: Option<InfoGailConfig>,
+    pub dsd: Option<DsdConfig>,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -199,6 +213,7 @@ impl Default for ExperimentConfig {
             reward: RewardConfig::default(),
             cus_gail: None,
             infogail: None,
+            dsd: None,
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -258,6 +273,11 @@ impl ExperimentConfig {
             return Err(format!("name = {:?}: use 1 to 64 letters, digits, '-', '_' or '.'", self.name));
         }
         crate::parallel::parse_devices(&self.devices).map_err(|e| format!("devices: {e}"))?;
+        if let Some(dsd) = &self.dsd
+            && !(0.0..=1.0).contains(&dsd.weight)
+        {
+            return Err(format!("dsd.weight must be in [0, 1] (got {})", dsd.weight));
+        }
         if self.curriculum.agents.is_empty() || self.curriculum.agents.iter().any(|&a| !(1..=100).contains(&a)) {
             return Err(format!("curriculum.agents = {:?}: give 1 or more counts in 1..=100", self.curriculum.agents));
         }
@@ -370,6 +390,8 @@ mod tests {
                 "algorithm = \"infogail\"\n[network]\nlatent_codes = 3\n[infogail]\nmutual_information_weight = -1.0",
                 "infogail.mutual_information_weight",
             ),
+            ("[dsd]\nweight = 1.5", "dsd.weight"),
+            ("[dsd]\nshare = 0.5", "share"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

@@ -57,6 +57,7 @@ impl ReplayConnection {
         layout: &StreamHeader,
         table: &str,
         samples: u32,
+        synthesized_share: Option<f64>,
         timeout: std::time::Duration,
         policy_version: u64,
     ) -> Result<Batch, tonic::Status> {
@@ -66,6 +67,7 @@ impl ReplayConnection {
             batches: 1,
             timeout_ms: timeout.as_millis().min(u32::MAX as u128) as u32,
             policy_version,
+            synthesized_share,
         };
         let mut client = self.client.clone();
         self.runtime

@@ -235,7 +235,9 @@ impl<'a> Loop<'a> {
     fn try_sample(&self, table: &str, samples: u32) -> anyhow::Result<Option<crate::replay::Batch>> {
         let timeout = SAMPLE_WAIT;
         let version = self.trainer.counters.policy_version;
-        match self.replay.sample(&self.layout, table, samples, timeout, version) {
+        // The expert batch's share of DSD samples, as `[dsd] weight` says.
+        let share = if table == "expert" { self.config.dsd.as_ref().map(|d| d.weight) } else { None };
+        match self.replay.sample(&self.layout, table, samples, share, timeout, version) {
             Ok(batch) => Ok(Some(batch)),
             Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
                 tracing::info!(table, samples, "waiting for samples from replay");

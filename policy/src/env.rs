@@ -121,6 +121,11 @@ impl ExpertScenes {
         if data.frames.is_empty() {
             return Err(bad("has no frames".into()));
         }
+        if data.info.synthesis.is_some() {
+            return Err(bad("is a synthesized data set (DSD): its windows are no timeline to start episodes in; \
+                 it serves replay's expert table only"
+                .into()));
+        }
         let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
             .map_err(|e| bad(e.to_string()))?;
         let styles = match (data.classified_styles(), data.styles.as_ref().and_then(|s| s.model.as_ref())) {

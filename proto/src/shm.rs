@@ -189,6 +189,11 @@ pub enum ShmError {
         needed: usize,
         got: usize,
     },
+    /// A column of expert samples only (`synthesized`): actors never send
+    /// one, so the layout has no place for it.
+    ExpertOnly {
+        column: &'static str,
+    },
 }
 
 impl std::fmt::Display for ShmError {
@@ -224,6 +229,9 @@ impl std::fmt::Display for ShmError {
             }
             Self::StreamHeader(e) => write!(f, "the stream header does not decode: {e}"),
             Self::NotAChunk => write!(f, "expected a chunk, got a stream header"),
+            Self::ExpertOnly { column } => {
+                write!(f, "column `{column}` belongs to expert samples, which shared memory does not carry")
+            }
             Self::Ragged { column, len, samples } => write!(
                 f,
                 "column `{column}` has {len} values, which is not one per sample (or per sample × width) \
@@ -380,6 +388,9 @@ fn check_buffer(needed: usize, out: &[u8]) -> Result<(), ShmError> {
 
 /// The shape of `chunk` and the length of its message.
 fn sized(chunk: &TrajectoryChunk) -> Result<(Shape, usize), ShmError> {
+    if !chunk.synthesized.is_empty() {
+        return Err(ShmError::ExpertOnly { column: "synthesized" });
+    }
     let shape = Shape::of(chunk)?;
     let len = shape.message_len().ok_or(ShmError::TooLarge { bytes: usize::MAX })?;
     body_len(len)?;
@@ -532,6 +543,7 @@ fn decode_columns(message: &[u8], shape: Shape, body: u32) -> Result<TrajectoryC
         style_distance: r.optional()?,
         latent: r.optional()?,
         avoided: r.optional()?,
+        synthesized: Vec::new(),
     })
 }
 
@@ -594,6 +606,7 @@ mod tests {
             style_distance: vec![0.5, 0.0, 2.25],
             latent: vec![0, 3, 1],
             avoided: vec![false, false, true],
+            synthesized: Vec::new(),
         }
     }
 
@@ -619,6 +632,12 @@ mod tests {
         assert_eq!(decode_chunk(&encode(&some, 7)).unwrap(), some);
         let empty = TrajectoryChunk::default();
         assert_eq!(decode_chunk(&encode(&empty, 0)).unwrap(), empty);
+    }
+
+    #[test]
+    fn expert_only_columns_are_refused_rather_than_dropped() {
+        let expert = TrajectoryChunk { synthesized: vec![true; 3], ..full_chunk() };
+        assert!(matches!(chunk_len(&expert), Err(ShmError::ExpertOnly { column: "synthesized" })));
     }
 
     #[test]

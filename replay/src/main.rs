@@ -78,7 +78,8 @@ fn load_expert(state: &mut State, files: &[PathBuf], history_frames: usize) -> R
         );
     }
     let samples = state.set_expert(&header, &chunks).context("building the expert table")?;
-    tracing::info!(samples, files = files.len(), "expert table loaded");
+    let synthesized = state.expert.as_ref().map_or(0, |e| e.synthesized());
+    tracing::info!(samples, synthesized, files = files.len(), "expert table loaded");
     Ok(())
 }
 

@@ -221,7 +221,14 @@ impl ReplayService {
     }
 
     /// One batch from `table`, waiting up to `timeout` for enough samples.
-    async fn next_batch(&self, table: Table, n: usize, version: u64, timeout: Duration) -> Result<SampleBatch, Status> {
+    async fn next_batch(
+        &self,
+        table: Table,
+        n: usize,
+        version: u64,
+        synthesized_share: Option<f64>,
+        timeout: Duration,
+    ) -> Result<SampleBatch, Status> {
         let deadline = tokio::time::Instant::now() + timeout;
         loop {
             let mut wake = pin!(self.inserted.notified());
@@ -232,8 +239,11 @@ impl ReplayService {
                 let found = match table {
                     Table::Expert => match &state.expert {
                         Some(expert) => {
+                            let batch = expert
+                                .sample(n, synthesized_share, &mut state.rng)
+                                .map_err(|e| Status::failed_precondition(e.to_string()))?;
                             state.expert_sampled += n as u64;
-                            expert.sample(n, &mut state.rng).map(|s| (s, None))
+                            batch.map(|s| (s, None))
                         }
                         None => return Err(Status::failed_precondition("no expert data is loaded")),
                     },
@@ -304,6 +314,9 @@ impl Replay for ReplayService {
                 crate::store::MAX_CHUNK_SAMPLES
             )));
         }
+        if request.synthesized_share.is_some() && table != Table::Expert {
+            return Err(Status::invalid_argument("synthesized_share applies to the expert table only"));
+        }
         let timeout = Duration::from_millis(if request.timeout_ms == 0 { 10_000 } else { request.timeout_ms as u64 });
         let (tx, rx) = mpsc::channel(2);
         let service = self.clone();
@@ -311,7 +324,13 @@ impl Replay for ReplayService {
             let mut sent = 0u32;
             while request.batches == 0 || sent < request.batches {
                 let batch = tokio::select! {
-                    batch = service.next_batch(table, request.batch_size as usize, request.policy_version, timeout) => batch,
+                    batch = service.next_batch(
+                        table,
+                        request.batch_size as usize,
+                        request.policy_version,
+                        request.synthesized_share,
+                        timeout,
+                    ) => batch,
                     closed = service.closed() => Err(closed),
                 };
                 let failed = batch.is_err();

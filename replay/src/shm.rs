@@ -412,6 +412,7 @@ mod tests {
                 batches: 1,
                 timeout_ms: 1000,
                 policy_version: 1,
+                synthesized_share: None,
             };
             let sampled = runtime.block_on(async {
                 use tokio_stream::StreamExt;

@@ -52,6 +52,7 @@ pub fn validate(chunk: &TrajectoryChunk, layout: Layout) -> Result<(), ChunkErro
         ("style_distance", chunk.style_distance.len()),
         ("latent", chunk.latent.len()),
         ("avoided", chunk.avoided.len()),
+        ("synthesized", chunk.synthesized.len()),
     ];
     for (column, got) in optional {
         if got != 0 {
@@ -102,6 +103,8 @@ pub struct Store {
     has_latent: Vec<bool>,
     /// Absent reads as false: an actor without the mechanism never avoided.
     avoided: Vec<bool>,
+    /// Expert samples made by DSD; absent reads as recorded.
+    synthesized: Vec<bool>,
 }
 
 impl Store {
@@ -129,6 +132,7 @@ impl Store {
             has_style_distance: vec![false; capacity],
             has_latent: vec![false; capacity],
             avoided: vec![false; capacity],
+            synthesized: vec![false; capacity],
         }
     }
 
@@ -186,6 +190,7 @@ impl Store {
             self.has_style_distance[slot] = !chunk.style_distance.is_empty();
             self.has_latent[slot] = !chunk.latent.is_empty();
             self.avoided[slot] = chunk.avoided.get(k).copied().unwrap_or(false);
+            self.synthesized[slot] = chunk.synthesized.get(k).copied().unwrap_or(false);
         }
         evicted
     }
@@ -208,6 +213,10 @@ impl Store {
 
     pub fn command(&self, i: usize) -> u32 {
         self.command[self.slot(i)]
+    }
+
+    pub fn synthesized(&self, i: usize) -> bool {
+        self.synthesized[self.slot(i)]
     }
 
     /// The samples at logical positions `indices` (0 = oldest) as one chunk.
@@ -245,6 +254,11 @@ impl Store {
             latent: pick_if_all(&self.latent, &self.has_latent, &slots),
             // Sent only where the mechanism acted on some sample of the batch.
             avoided: if slots.iter().any(|&s| self.avoided[s]) { pick(&self.avoided, &slots) } else { Vec::new() },
+            synthesized: if slots.iter().any(|&s| self.synthesized[s]) {
+                pick(&self.synthesized, &slots)
+            } else {
+                Vec::new()
+            },
         }
     }
 }

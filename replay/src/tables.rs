@@ -43,8 +43,57 @@ pub enum ExpertSampling {
 pub struct ExpertTable {
     store: Store,
     sampling: ExpertSampling,
+    all: Partition,
+    /// (recorded, synthesized) samples apart, where DSD's are present.
+    split: Option<(Partition, Partition)>,
+}
+
+/// Some of the expert table's samples, by position and by stratum.
+#[derive(Clone, Debug, Default)]
+struct Partition {
+    positions: Vec<usize>,
     /// Sample positions of each (style, command) stratum, in key order.
     strata: Vec<((u32, u32), Vec<usize>)>,
+}
+
+impl Partition {
+    fn of(store: &Store, keep: impl Fn(usize) -> bool) -> Self {
+        let mut partition = Self::default();
+        for i in (0..store.len()).filter(|&i| keep(i)) {
+            partition.positions.push(i);
+            let key = (store.style(i), store.command(i));
+            match partition.strata.binary_search_by(|(k, _)| k.cmp(&key)) {
+                Ok(at) => partition.strata[at].1.push(i),
+                Err(at) => partition.strata.insert(at, (key, vec![i])),
+            }
+        }
+        partition
+    }
+
+    /// One position (the partition is not empty).
+    fn draw(&self, sampling: ExpertSampling, rng: &mut IndexRng) -> usize {
+        match sampling {
+            ExpertSampling::Uniform => self.positions[rng.below(self.positions.len())],
+            ExpertSampling::Stratified => {
+                let stratum = &self.strata[rng.below(self.strata.len())].1;
+                stratum[rng.below(stratum.len())]
+            }
+        }
+    }
+}
+
+/// Why the expert table cannot serve a batch with the share asked for.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ShareError {
+    #[error("synthesized_share must be in [0, 1] (got {0})")]
+    OutOfRange(f64),
+    #[error(
+        "a synthesized share of {0} was asked for, but the expert table holds no synthesized samples \
+         (give replay a data set made by `cusgail data synthesize`)"
+    )]
+    NoSynthesized(f64),
+    #[error("a synthesized share of {0} was asked for, but the expert table holds only synthesized samples")]
+    NoRecorded(f64),
 }
 
 impl ExpertTable {
@@ -58,15 +107,16 @@ impl ExpertTable {
         for chunk in chunks {
             store.push(chunk);
         }
-        let mut strata: Vec<((u32, u32), Vec<usize>)> = Vec::new();
-        for i in 0..store.len() {
-            let key = (store.style(i), store.command(i));
-            match strata.binary_search_by(|(k, _)| k.cmp(&key)) {
-                Ok(at) => strata[at].1.push(i),
-                Err(at) => strata.insert(at, (key, vec![i])),
-            }
-        }
-        Ok(Self { store, sampling, strata })
+        let all = Partition::of(&store, |_| true);
+        let split = (0..store.len()).any(|i| store.synthesized(i)).then(|| {
+            (Partition::of(&store, |i| !store.synthesized(i)), Partition::of(&store, |i| store.synthesized(i)))
+        });
+        Ok(Self { store, sampling, all, split })
+    }
+
+    /// How many of the samples DSD synthesized.
+    pub fn synthesized(&self) -> usize {
+        self.split.as_ref().map_or(0, |(_, synthesized)| synthesized.positions.len())
     }
 
     pub fn len(&self) -> usize {
@@ -79,24 +129,43 @@ impl ExpertTable {
 
     /// The (style, command) strata and their sizes.
     pub fn strata(&self) -> impl Iterator<Item = ((u32, u32), usize)> + '_ {
-        self.strata.iter().map(|(k, v)| (*k, v.len()))
+        self.all.strata.iter().map(|(k, v)| (*k, v.len()))
     }
 
-    /// `n` samples with replacement; None if the table is empty.
-    pub fn sample(&self, n: usize, rng: &mut IndexRng) -> Option<TrajectoryChunk> {
+    /// `n` samples with replacement; None if the table is empty. With a
+    /// `synthesized_share`, each sample is a synthesized one with that
+    /// probability and a recorded one otherwise (each drawn as `sampling`
+    /// says among its own kind); without, all samples are drawn alike.
+    pub fn sample(
+        &self,
+        n: usize,
+        synthesized_share: Option<f64>,
+        rng: &mut IndexRng,
+    ) -> Result<Option<TrajectoryChunk>, ShareError> {
         if self.is_empty() {
-            return None;
+            return Ok(None);
         }
-        let indices: Vec<usize> = (0..n)
-            .map(|_| match self.sampling {
-                ExpertSampling::Uniform => rng.below(self.store.len()),
-                ExpertSampling::Stratified => {
-                    let stratum = &self.strata[rng.below(self.strata.len())].1;
-                    stratum[rng.below(stratum.len())]
-                }
-            })
-            .collect();
-        Some(self.store.gather(&indices))
+        let sampling = self.sampling;
+        let indices: Vec<usize> = match (synthesized_share, &self.split) {
+            (Some(share), _) if !(0.0..=1.0).contains(&share) => return Err(ShareError::OutOfRange(share)),
+            (None, _) | (Some(0.0), None) => (0..n).map(|_| self.all.draw(sampling, rng)).collect(),
+            (Some(share), None) => return Err(ShareError::NoSynthesized(share)),
+            (Some(share), Some((recorded, _))) if share < 1.0 && recorded.positions.is_empty() => {
+                return Err(ShareError::NoRecorded(share));
+            }
+            (Some(share), Some((recorded, synthesized))) => {
+                // Exact in 2⁻⁵³ steps: a share of 1 always draws synthesized.
+                const STEPS: usize = 1 << 53;
+                let threshold = (share * STEPS as f64) as usize;
+                (0..n)
+                    .map(|_| {
+                        let kind = if rng.below(STEPS) < threshold { synthesized } else { recorded };
+                        kind.draw(sampling, rng)
+                    })
+                    .collect()
+            }
+        };
+        Ok(Some(self.store.gather(&indices)))
     }
 
     pub fn store(&self) -> &Store {
@@ -289,12 +358,32 @@ mod tests {
         assert_eq!(stratified.strata().collect::<Vec<_>>(), vec![((0, 0), 100), ((1, 1), 2)]);
         let mut rng = IndexRng::new(9);
         let share = |t: &ExpertTable, rng: &mut IndexRng| {
-            let s = t.sample(10_000, rng).unwrap();
+            let s = t.sample(10_000, None, rng).unwrap().unwrap();
             s.style.iter().filter(|&&x| x == 1).count() as f64 / 10_000.0
         };
         let (st, un) = (share(&stratified, &mut rng), share(&uniform, &mut rng));
         assert!((st - 0.5).abs() < 0.03, "stratified share {st}");
         assert!((un - 2.0 / 102.0).abs() < 0.01, "uniform share {un}");
+    }
+
+    #[test]
+    fn a_synthesized_share_sets_the_batch_mix_and_is_refused_without_synthesized_samples() {
+        let recorded = chunk(0, 90, 1);
+        let mut synthesized = chunk(90, 10, 1);
+        synthesized.synthesized = vec![true; 10];
+        let table = ExpertTable::new(LAYOUT, &[recorded.clone(), synthesized], ExpertSampling::Uniform).unwrap();
+        assert_eq!(table.synthesized(), 10);
+        let mut rng = IndexRng::new(3);
+        let share_of = |batch: TrajectoryChunk| batch.synthesized.iter().filter(|&&s| s).count() as f64 / 10_000.0;
+        for (asked, expected) in [(None, 0.1), (Some(0.0), 0.0), (Some(0.3), 0.3), (Some(1.0), 1.0)] {
+            let batch = table.sample(10_000, asked, &mut rng).unwrap().unwrap();
+            let got = share_of(batch);
+            assert!((got - expected).abs() < 0.02, "asked {asked:?}: {got}");
+        }
+        let plain = ExpertTable::new(LAYOUT, &[recorded], ExpertSampling::Uniform).unwrap();
+        assert!(plain.sample(8, Some(0.0), &mut rng).unwrap().is_some());
+        assert_eq!(plain.sample(8, Some(0.2), &mut rng).unwrap_err(), ShareError::NoSynthesized(0.2));
+        assert_eq!(table.sample(8, Some(1.5), &mut rng).unwrap_err(), ShareError::OutOfRange(1.5));
     }
 
     #[test]

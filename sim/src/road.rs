@@ -412,6 +412,19 @@ fn first_containing(mut areas: impl Iterator<Item = (f64, f64)>, d: f64) -> Opti
 /// Capacity limits that keep per-step queries allocation-free.
 pub const MAX_LANES: usize = 12;
 
+/// How far a footprint may reach over the drivable area's edge (wheels over
+/// the edge line) before it is off the road.
+pub const OFF_ROAD_TOLERANCE_M: f64 = 0.5;
+
+/// Whether a footprint centred at `d`, reaching `half` across the road, lies
+/// outside `interval`, the drivable area holding `d` (None: none holds it).
+pub fn footprint_outside(interval: Option<(f64, f64)>, d: f64, half: f64) -> bool {
+    match interval {
+        None => true,
+        Some((lo, hi)) => d - half < lo - OFF_ROAD_TOLERANCE_M || d + half > hi + OFF_ROAD_TOLERANCE_M,
+    }
+}
+
 /// How far ahead signs and signals count as "ahead" for drivers and features.
 pub const LOOKAHEAD_M: f64 = 150.0;
 
@@ -492,6 +505,13 @@ impl Road {
             }
             Some((lo, hi))
         })
+    }
+
+    /// Whether a footprint centred at (`s`, `d`) and reaching `half` across
+    /// the road has left the drivable area (beyond [`OFF_ROAD_TOLERANCE_M`]),
+    /// as the simulation's off-road departures judge it.
+    pub fn footprint_off_road(&self, s: f64, d: f64, half: f64) -> bool {
+        footprint_outside(self.drivable_interval(s, d), d, half)
     }
 
     /// The nearest signal whose stop line is ahead of `s` within `range`.

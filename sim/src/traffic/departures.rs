@@ -2,7 +2,7 @@
 //! exit, off the road, a collision) and its removal from the scene.
 
 use super::{Departure, DepartureReason, Simulation, Vehicle};
-use crate::road::{LaneKind, Road, Section};
+use crate::road::{LaneKind, Road, Section, footprint_outside};
 
 impl Simulation {
     pub(super) fn remove_departed(&mut self) {
@@ -73,7 +73,6 @@ pub(super) fn departure_reason(
 /// drivable area (beyond a tolerance of wheels over the edge line)? It lies
 /// in `section`.
 fn is_off_road(road: &Road, section: &Section, v: &Vehicle, half: f64) -> bool {
-    const TOLERANCE_M: f64 = 0.5;
     let d = v.motion.d;
     if let Some(l) = v.lane
         && section.lanes[l].exists
@@ -81,8 +80,5 @@ fn is_off_road(road: &Road, section: &Section, v: &Vehicle, half: f64) -> bool {
     {
         return false;
     }
-    match section.drivable_interval(d) {
-        None => true,
-        Some((lo, hi)) => d - half < lo - TOLERANCE_M || d + half > hi + TOLERANCE_M,
-    }
+    footprint_outside(section.drivable_interval(d), d, half)
 }

@@ -177,6 +177,7 @@ pub(super) async fn open_streams(
             batches,
             timeout_ms: u32::try_from(timeout.as_millis()).unwrap_or(u32::MAX),
             policy_version: POLICY_VERSION,
+            synthesized_share: None,
         };
         let mut grpc = tonic::client::Grpc::new(connect(replay).await?).max_decoding_message_size(usize::MAX);
         grpc.ready().await.context("connecting a sample stream")?;

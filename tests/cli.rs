@@ -216,3 +216,38 @@ fn a_failed_generation_leaves_an_existing_file_untouched() {
     let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(leftovers.len(), 1, "no temporary files left: {leftovers:?}");
 }
+
+/// `cusgail data synthesize`: the report covers every rare class (an empty
+/// one too), the output serves replay but not episodes, and bad settings or
+/// writing over the input are refused with nothing stored lost.
+#[test]
+fn synthesize_reports_every_rare_class_and_refuses_bad_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", 3, 2.0);
+    let out = dir.path().join("dsd.mcap");
+    let (train_path, out_path) = (train.to_str().unwrap(), out.to_str().unwrap());
+    let output = cusgail(&["data", "synthesize", train_path, "--out", out_path, "--json"]);
+    assert!(output.status.success(), "synthesize failed: {}", stderr(&output));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let classes = report["classes"].as_array().unwrap();
+    let row = |name: &str| classes.iter().find(|c| c["class"] == name).unwrap_or_else(|| panic!("{name}: {report}"));
+    // The merge road has no signal: an empty class is a row of zeros.
+    let red = row("running_red_light");
+    assert_eq!((red["real_events"].as_u64(), red["generated_events"].as_u64()), (Some(0), Some(0)));
+    let lane_changes = row("continuous_lane_change");
+    assert!(lane_changes["generated_events"].as_u64().unwrap() > 0, "{report}");
+    // Synthesized lane changes look like lane changes, not like traffic at large.
+    let (own, rest) = (&lane_changes["synthesized_to_class"]["speed"], &lane_changes["class_to_rest"]["speed"]);
+    assert!(own.as_f64().unwrap() < rest.as_f64().unwrap(), "{report}");
+    assert!(info_json(&out)["vehicles"].as_u64().unwrap() > 0);
+
+    let settings = dir.path().join("dsd.toml");
+    std::fs::write(&settings, "heading_perturbation = 2.0\n").unwrap();
+    let refused =
+        cusgail(&["data", "synthesize", train_path, "--out", out_path, "--config", settings.to_str().unwrap()]);
+    assert_clean_failure(&refused, "dsd.heading_perturbation must be in [0, 0.3]");
+    let before = std::fs::read(&train).unwrap();
+    assert_clean_failure(&cusgail(&["data", "synthesize", train_path, "--out", train_path]), "is the input data set");
+    assert_clean_failure(&cusgail(&["data", "synthesize", out_path, "--out", train_path]), "itself a synthesized");
+    assert_eq!(std::fs::read(&train).unwrap(), before, "the input is untouched");
+}

@@ -10,7 +10,8 @@
 //! the roads gives train. InfoGAIL: every latent code reaches the learner,
 //! the posterior trains, and evaluation reports the agents per code.
 //! Collision avoidance: the actor's mechanism acts on some of the agents'
-//! steps and the learner sees those samples flagged.
+//! steps and the learner sees those samples flagged. DSD: `cusgail data
+//! synthesize`'s samples reach the learner in the share `[dsd] weight` asks.
 
 mod common;
 
@@ -48,8 +49,14 @@ impl Drop for Training {
 }
 
 impl Training {
-    /// `actor_args(dir)` adds arguments to the actor's command line.
-    async fn start(experiment: &str, tables: &str, actor_args: impl Fn(&std::path::Path) -> Vec<String>) -> Self {
+    /// `actor_args(dir)` adds arguments to the actor's command line; with
+    /// `synthesize`, replay's expert table also holds DSD's samples of `merge`.
+    async fn start(
+        experiment: &str,
+        tables: &str,
+        actor_args: impl Fn(&std::path::Path) -> Vec<String>,
+        synthesize: bool,
+    ) -> Self {
         let dir = tempfile::tempdir().unwrap();
         let data = |scenario: &str| dir.path().join(format!("{scenario}.mcap")).to_str().unwrap().to_string();
         let (merge, interchange) = (data("merge"), data("interchange"));
@@ -59,10 +66,15 @@ impl Training {
         }
         cusgail(&["data", "classify", &merge]);
         cusgail(&["data", "classify", &interchange, "--model-from", &merge]);
+        let mut files = vec![merge.clone(), interchange.clone()];
+        if synthesize {
+            files.push(data("merge-dsd"));
+            cusgail(&["data", "synthesize", &merge, "--out", &files[2]]);
+        }
 
         let replay_config = dir.path().join("replay.toml");
         let replay_toml = format!(
-            "[expert]\nfiles = [{merge:?}, {interchange:?}]\nhistory_frames = 2\n\
+            "[expert]\nfiles = {files:?}\nhistory_frames = 2\n\
              [rollout]\nmax_policy_lag = 2\nsamples_per_insert = 1.0\nmin_size = 256\nerror_buffer = 256.0\n"
         );
         std::fs::write(&replay_config, replay_toml).unwrap();
@@ -126,7 +138,7 @@ const CUS_GAIL: &str = "name = \"cus\"\nalgorithm = \"cus-gail\"\niterations = 0
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cus_gail_trains_end_to_end_with_driver_classes_and_cil_branches() {
-    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, |_| Vec::new()).await;
+    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, |_| Vec::new(), false).await;
     let latest = training.metrics_after("cus", "dc/style_distance_mean", 6).await;
     for style in ["conservative", "normal", "aggressive"] {
         let share = latest[&format!("dc/expert_share_{style}")];
@@ -148,7 +160,7 @@ const INFOGAIL: &str = "name = \"info\"\nalgorithm = \"infogail\"\niterations = 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn infogail_trains_its_posterior_on_the_codes_the_agents_drove_with() {
     let tables = common::SMALL_PS_GAIL_TABLES.replace("[network]\n", "[network]\nlatent_codes = 2\n");
-    let mut training = Training::start(INFOGAIL, &tables, |_| Vec::new()).await;
+    let mut training = Training::start(INFOGAIL, &tables, |_| Vec::new(), false).await;
     let latest = training.metrics_after("info", "infogail/posterior_loss", 6).await;
     for code in 0..2 {
         assert!(latest[&format!("infogail/share_code_{code}")] > 0.0, "code {code} reaches the learner: {latest:?}");
@@ -170,9 +182,20 @@ async fn collision_avoidance_in_the_actors_flags_the_samples_it_drove_for_the_le
         std::fs::write(&expert, cusgail_policy::testing::random_weights(2, 0.01, 7).encode_to_vec()).unwrap();
         ["--avoidance-expert", expert.to_str().unwrap(), "--avoidance-threshold", "0.5"].map(String::from).to_vec()
     };
-    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, expert_args).await;
+    let mut training = Training::start(CUS_GAIL, common::SMALL_PS_GAIL_TABLES, expert_args, false).await;
     let latest = training.metrics_after("cus", "avoidance/trigger_rate", 6).await;
     let rate = latest["avoidance/trigger_rate"];
     assert!(rate > 0.0 && rate <= 1.0, "the mechanism's samples reach the learner flagged: {latest:?}");
     assert!(latest["ppo/policy_loss"].is_finite(), "{latest:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dsd_samples_reach_the_learner_in_the_share_its_experiment_asks() {
+    let experiment = format!("{CUS_GAIL}[dsd]\nweight = 0.5\n");
+    let mut training = Training::start(&experiment, common::SMALL_PS_GAIL_TABLES, |_| Vec::new(), true).await;
+    let latest = training.metrics_after("cus", "ppo/policy_loss", 3).await;
+    let share = latest["dsd/synthesized_share"];
+    // 256 samples a batch: 0.5 ± 0.15 is five standard deviations.
+    assert!((share - 0.5).abs() < 0.15, "half of each expert batch is synthesized: {latest:?}");
+    assert!(latest["discriminator/accuracy"].is_finite(), "{latest:?}");
 }

@@ -102,8 +102,11 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
         policy_version: 4,
         synthesized_share: None,
     };
-    let err = c.sample(request).await.unwrap().into_inner().message().await.unwrap_err();
+    let err = c.sample(request.clone()).await.unwrap().into_inner().message().await.unwrap_err();
     assert_eq!(err.code(), Code::DeadlineExceeded);
+    let mixed = SampleRequest { synthesized_share: Some(0.5), ..request };
+    let err = c.sample(mixed).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "a synthesized share is for the expert table: {err}");
 }
 
 #[tokio::test]

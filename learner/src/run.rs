@@ -278,6 +278,7 @@ impl<'a> Loop<'a> {
         Ok(vec![
             ("bc/negative_log_likelihood".into(), stats.negative_log_likelihood),
             ("bc/action_rmse".into(), stats.action_rmse),
+            ("dsd/synthesized_share".into(), synthesized_share(&expert)),
         ])
     }
 
@@ -420,7 +421,10 @@ impl<'a> Loop<'a> {
         let reward_mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n.max(1) as f64;
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
-        let mut scalars = vec![("avoidance/trigger_rate".to_string(), avoided_share)];
+        let mut scalars = vec![
+            ("avoidance/trigger_rate".to_string(), avoided_share),
+            ("dsd/synthesized_share".to_string(), synthesized_share(&expert)),
+        ];
         if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, posterior) {
             scalars.push(("infogail/posterior_loss".into(), posterior.loss));
             scalars.push(("infogail/posterior_accuracy".into(), posterior.accuracy));
@@ -577,6 +581,11 @@ fn wait_for_layout(experiment: &ExperimentHandle, replay: &ReplayConnection) -> 
         tracing::info!("waiting for replay to hold expert data");
         std::thread::sleep(Duration::from_secs(1));
     }
+}
+
+/// Share of an expert batch that DSD synthesized (`[dsd] weight` at work).
+fn synthesized_share(expert: &TrajectoryChunk) -> f64 {
+    expert.synthesized.iter().filter(|&&s| s).count() as f64 / expert.samples.max(1) as f64
 }
 
 fn ids(values: &[u32], device: tch::Device) -> Tensor {

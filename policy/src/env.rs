@@ -654,6 +654,14 @@ mod tests {
     use cusgail_sim::metrics::{AgentRun, micro_metrics};
 
     #[test]
+    fn a_synthesized_data_set_is_refused_for_episodes() {
+        let mut data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
+        data.info.synthesis = Some(Default::default());
+        let error = ExpertScenes::new(data, "dsd.mcap").err().expect("refused").to_string();
+        assert!(error.contains("dsd.mcap") && error.contains("synthesized data set"), "{error}");
+    }
+
+    #[test]
     fn reset_gives_n_agents_with_finite_observations_of_the_right_length() {
         let scenes = scenes();
         let config = EnvConfig { history_frames: 3, horizon_steps: 100, ..EnvConfig::default() };

@@ -657,7 +657,8 @@ mod tests {
     fn a_synthesized_data_set_is_refused_for_episodes() {
         let mut data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
         data.info.synthesis = Some(Default::default());
-        let error = ExpertScenes::new(data, "dsd.mcap").err().expect("refused").to_string();
+        let Err(error) = ExpertScenes::new(data, "dsd.mcap") else { panic!("a synthesized data set was accepted") };
+        let error = error.to_string();
         assert!(error.contains("dsd.mcap") && error.contains("synthesized data set"), "{error}");
     }
 

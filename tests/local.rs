@@ -322,6 +322,33 @@ fn a_bad_experiment_is_refused_before_any_data_or_process() {
     assert!(!out.join("data").exists(), "no data generated for a refused experiment");
     assert!(!out.join("logs/replay.log").exists(), "no process started");
     assert!(started.elapsed() < Duration::from_secs(30));
+
+    // DSD's settings are checked as early, and refused where nothing uses them.
+    let dsd = dir.path().join("dsd.toml");
+    std::fs::write(&dsd, "max_window = 0.5\n").unwrap();
+    let with_dsd = dir.path().join("dsd-experiment.toml");
+    std::fs::write(&with_dsd, "[dsd]\nweight = 0.3\n").unwrap();
+    for (experiment, expected) in [
+        (&with_dsd, format!("error: {}: dsd.max_window must be in [1, 120] s (got 0.5)", dsd.display())),
+        (&bad.with_file_name("plain.toml"), "error: --dsd-config: the experiment has no `[dsd] weight`".to_string()),
+    ] {
+        if !experiment.exists() {
+            std::fs::write(experiment, "name = \"plain\"\n").unwrap();
+        }
+        let output = Command::new(common::binary("cusgail"))
+            .args(["local", "--config"])
+            .arg(experiment)
+            .arg("--dsd-config")
+            .arg(&dsd)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(output.status.code(), Some(1));
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(stderr.trim().starts_with(&expected), "{stderr}");
+        assert!(!out.join("data").exists(), "no data generated for a refused experiment");
+    }
 }
 
 /// The iceoryx2 node directories present now.

@@ -429,7 +429,7 @@ mod tests {
     }
 
     #[test]
-    fn the_dc_ablation_is_cus_gail_without_cil() {
+    fn the_ablations_differ_from_cus_gail_by_their_switch_only() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let load =
             |path: &str| ExperimentConfig::from_toml(&std::fs::read_to_string(root.join(path)).unwrap(), path).unwrap();
@@ -440,6 +440,10 @@ mod tests {
         ablation.cus_gail.as_mut().unwrap().cil = true;
         ablation.network.cil = true;
         assert_eq!(ablation, full, "experiments/cus-gail-dc.toml drifted from experiments/cus-gail.toml");
+        let (dc, mut dsd) = (load("experiments/cus-gail-dc.toml"), load("experiments/cus-gail-dc-dsd.toml"));
+        assert_eq!(dsd.dsd.take().map(|d| d.weight), Some(0.1));
+        dsd.name = dc.name.clone();
+        assert_eq!(dsd, dc, "experiments/cus-gail-dc-dsd.toml drifted from experiments/cus-gail-dc.toml");
     }
 
     #[test]

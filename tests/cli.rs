@@ -1,6 +1,8 @@
 //! Process-level tests of the `cusgail` binary: data generation, its
 //! determinism, the official Python MCAP readers, and clear errors on bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -250,4 +252,27 @@ fn synthesize_reports_every_rare_class_and_refuses_bad_settings() {
     assert_clean_failure(&cusgail(&["data", "synthesize", train_path, "--out", train_path]), "is the input data set");
     assert_clean_failure(&cusgail(&["data", "synthesize", out_path, "--out", train_path]), "itself a synthesized");
     assert_eq!(std::fs::read(&train).unwrap(), before, "the input is untouched");
+}
+
+/// The collision-avoidance settings' errors name the flag that set them.
+#[test]
+fn avoidance_flags_out_of_range_are_refused_by_their_name() {
+    use cusgail_proto::prost::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let data = generate(dir.path(), "d.mcap", "merge", 3, 0.2);
+    let weights = dir.path().join("w.pb");
+    std::fs::write(&weights, cusgail_policy::testing::random_weights(1, 0.01, 7).encode_to_vec()).unwrap();
+    let output = Command::new(common::binary("cusgail-actor"))
+        .args(["evaluate", "--weights"])
+        .arg(&weights)
+        .arg("--data")
+        .arg(&data)
+        .arg("--avoidance-expert")
+        .arg(&weights)
+        .arg("--avoidance-library")
+        .arg(&data)
+        .args(["--avoidance-neighbours", "0"])
+        .output()
+        .unwrap();
+    assert_clean_failure(&output, "--avoidance-neighbours = 0: must be in 1..=");
 }

@@ -166,7 +166,13 @@ impl AvoidanceArgs {
             features: self.avoidance_features.clone(),
             library_size: self.avoidance_library_size,
         };
-        config.validate().map_err(anyhow::Error::msg)?;
+        // The checks name the settings' keys; here they came from flags.
+        config.validate().map_err(|message| {
+            let flags = ["threshold", "neighbours", "features", "library_size"].iter().fold(message, |m, key| {
+                m.replace(&format!("collision_avoidance.{key}"), &format!("--avoidance-{}", key.replace('_', "-")))
+            });
+            anyhow::Error::msg(flags)
+        })?;
         let path = expert;
         let expert = Policy::from_weights(&read_weights(path)?)
             .with_context(|| format!("the expert policy {}", path.display()))?;

@@ -7,6 +7,11 @@
 //!    (`python/learner_bench.py`, run from the project's `.venv`).
 //! 2. The actors' pure-Rust batched forward pass against libtorch's forward of
 //!    the same policy and batch, both on one thread.
+//! 3. The actors' rollouts (simulation step, observations, batched policy,
+//!    chunks) on a generated training road, one thread, in agent-steps/s with
+//!    Cus-GAIL's collision-avoidance mechanism off, on at its default
+//!    threshold, and on with a threshold so low that the state library acts
+//!    for every agent (its worst case).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -49,6 +54,14 @@ pub struct BenchArgs {
     /// Skip the Python PyTorch peer.
     #[arg(long)]
     pub no_python: bool,
+    /// Simulations and policy-controlled vehicles per simulation in the
+    /// rollout part, and its timed steps.
+    #[arg(long, default_value_t = 4)]
+    pub rollout_sims: usize,
+    #[arg(long, default_value_t = 10)]
+    pub rollout_agents: usize,
+    #[arg(long, default_value_t = 300)]
+    pub rollout_steps: usize,
 }
 
 #[derive(Debug, Serialize)]
@@ -71,6 +84,18 @@ struct Report {
     libtorch_gflops: f64,
     /// Pure Rust / libtorch.
     inference_ratio: f64,
+    rollouts: Vec<RolloutSpeed>,
+}
+
+/// Actor rollouts in one setting of the collision-avoidance mechanism.
+#[derive(Debug, Serialize)]
+struct RolloutSpeed {
+    avoidance: String,
+    agent_steps_per_s: f64,
+    /// Share of agent-steps the mechanism's library acted on.
+    trigger_rate: f64,
+    /// agent_steps_per_s against the mechanism off.
+    relative_to_off: f64,
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
@@ -147,6 +172,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         })
     }) / 10.0;
     let flops = policy.flops_per_sample() as f64 * b as f64;
+    let rollouts = rollout_speeds(args, &cpu_trainer)?;
     let report = Report {
         device: format!("{device:?}"),
         threads: args.threads,
@@ -164,6 +190,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         pure_rust_gflops: flops / rust_s / 1e9,
         libtorch_gflops: flops / torch_s / 1e9,
         inference_ratio: torch_s / rust_s,
+        rollouts,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -171,6 +198,74 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         print_table(&report);
     }
     Ok(())
+}
+
+/// Part 3: rollouts of `trainer`'s policy with the mechanism off and on
+/// (π_exp another freshly initialised policy; the library from the road's
+/// expert samples).
+fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<RolloutSpeed>> {
+    use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
+    use cusgail_policy::env::{EnvConfig, ExpertScenes};
+    use cusgail_policy::rollout::{RolloutConfig, Rollouts};
+    let frames = args.frames as usize;
+    let path = std::env::temp_dir().join(format!("cusgail-bench-{}.mcap", std::process::id()));
+    let scenario = cusgail_sim::scenario::Scenario::load("merge").map_err(anyhow::Error::msg)?;
+    let options = cusgail_dataset::GenerateOptions { minutes: 2.0, seed: 1, warmup_s: 120.0, scene: false };
+    cusgail_dataset::generate(&scenario, &options, &path, &mut |_| {})?;
+    let data = cusgail_dataset::read(&path);
+    std::fs::remove_file(&path).ok();
+    let data = data?;
+    let library_samples = cusgail_dataset::expert_samples(&data, "merge (bench)", frames)?;
+    let scenes = ExpertScenes::new(data, "merge (bench)")?;
+    let policy = Policy::from_weights(&trainer.policy_weights(1))?;
+    tch::manual_seed(1);
+    let expert_trainer = Trainer::new(TrainerConfig::default(), trainer.schema().clone(), &[Device::Cpu]);
+    let defaults = AvoidanceConfig::default();
+    let settings = [
+        ("off".to_string(), None),
+        (format!("on, threshold {} (default)", defaults.threshold), Some(defaults.threshold)),
+        ("on, threshold 1e-6 (library every step)".to_string(), Some(1e-6)),
+    ];
+    let mut speeds: Vec<RolloutSpeed> = Vec::new();
+    for (name, threshold) in settings {
+        let env = EnvConfig { history_frames: frames, ..EnvConfig::default() };
+        let mut rollouts =
+            Rollouts::new(&[&scenes], RolloutConfig { sims: args.rollout_sims, env, actor_id: 1, seed: 1 });
+        if let Some(threshold) = threshold {
+            let config = AvoidanceConfig { threshold, ..AvoidanceConfig::default() };
+            let library = StateLibrary::build(&library_samples, &config).map_err(anyhow::Error::msg)?;
+            let expert = Policy::from_weights(&expert_trainer.policy_weights(1))?;
+            rollouts =
+                rollouts.with_avoidance(CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?);
+        }
+        let mut chunk = cusgail_proto::cusgail::v1::TrajectoryChunk::default();
+        let (mut agent_steps, mut avoided) = (0usize, 0usize);
+        let mut run = |steps: usize, count: bool| -> anyhow::Result<f64> {
+            let start = Instant::now();
+            for step in 0..steps {
+                let n = rollouts.step(&policy, args.rollout_agents)?;
+                // Chunks of 20 steps, as actors send them by default.
+                if step % 20 == 19 && rollouts.take_chunk(&mut chunk) && count {
+                    avoided += chunk.avoided.iter().filter(|&&a| a).count();
+                }
+                if count {
+                    agent_steps += n;
+                }
+            }
+            Ok(start.elapsed().as_secs_f64())
+        };
+        run(60, false)?; // whole chunks, so the timed part counts only its own samples
+        let seconds = run(args.rollout_steps, true)?;
+        let agent_steps_per_s = agent_steps as f64 / seconds;
+        let off = speeds.first().map_or(agent_steps_per_s, |s| s.agent_steps_per_s);
+        speeds.push(RolloutSpeed {
+            avoidance: name,
+            agent_steps_per_s,
+            trigger_rate: avoided as f64 / agent_steps.max(1) as f64,
+            relative_to_off: agent_steps_per_s / off,
+        });
+    }
+    Ok(speeds)
 }
 
 fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
@@ -234,4 +329,11 @@ fn print_table(r: &Report) {
         r.libtorch_gflops,
         r.inference_ratio
     );
+    println!("actor rollouts (one thread, merge, agents per simulation as --rollout-agents):");
+    for s in &r.rollouts {
+        println!(
+            "  collision avoidance {:<42} {:>9.0} agent-steps/s   trigger rate {:.3}   {:.2} of off",
+            s.avoidance, s.agent_steps_per_s, s.trigger_rate, s.relative_to_off
+        );
+    }
 }

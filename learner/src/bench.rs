@@ -218,8 +218,16 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
     let library_samples = cusgail_dataset::expert_samples(&data, "merge (bench)", frames)?;
     let scenes = ExpertScenes::new(data, "merge (bench)")?;
     let policy = Policy::from_weights(&trainer.policy_weights(1))?;
-    tch::manual_seed(1);
-    let expert_trainer = Trainer::new(TrainerConfig::default(), trainer.schema().clone(), &[Device::Cpu]);
+    // π_exp: the same network with its mean head's bias moved, so that the
+    // two policies disagree by a known margin (fresh heads start near zero,
+    // where every policy would agree).
+    let mut expert_weights = trainer.policy_weights(1);
+    for tensor in expert_weights.tensors.iter_mut().filter(|t| t.name == "heads.mean.bias") {
+        for (k, value) in tensor.data.chunks_exact_mut(4).enumerate() {
+            let moved = f32::from_le_bytes(value.try_into().expect("4 bytes")) + if k % 2 == 0 { 0.5 } else { -0.2 };
+            value.copy_from_slice(&moved.to_le_bytes());
+        }
+    }
     let defaults = AvoidanceConfig::default();
     let settings = [
         ("off".to_string(), None),
@@ -234,7 +242,7 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
         if let Some(threshold) = threshold {
             let config = AvoidanceConfig { threshold, ..AvoidanceConfig::default() };
             let library = StateLibrary::build(&library_samples, &config).map_err(anyhow::Error::msg)?;
-            let expert = Policy::from_weights(&expert_trainer.policy_weights(1))?;
+            let expert = Policy::from_weights(&expert_weights)?;
             rollouts =
                 rollouts.with_avoidance(CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?);
         }

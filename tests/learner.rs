@@ -34,10 +34,10 @@ fn keeps_libtorch_cuda_linked_when_libtorch_has_it() {
 }
 
 #[test]
-fn bench_reports_both_parts() {
+fn bench_reports_every_part() {
     let output = Command::new(common::binary("cusgail-learner"))
         .args(["bench", "--json", "--no-python", "--batch", "512", "--minibatch", "128", "--repeats", "1"])
-        .args(["--inference-batch", "64"])
+        .args(["--inference-batch", "64", "--rollout-steps", "40"])
         .output()
         .expect("cusgail-learner runs");
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
@@ -50,4 +50,10 @@ fn bench_reports_both_parts() {
     ] {
         assert!(report[key].as_f64().is_some_and(|v| v > 0.0), "{key} in {report}");
     }
+    // Rollouts with collision avoidance off, at its default, and acting always.
+    let rollouts = report["rollouts"].as_array().expect("the rollout part");
+    assert_eq!(rollouts.len(), 3, "{report}");
+    assert!(rollouts.iter().all(|r| r["agent_steps_per_s"].as_f64().is_some_and(|v| v > 0.0)), "{report}");
+    assert_eq!(rollouts[0]["trigger_rate"], 0.0);
+    assert_eq!(rollouts[2]["trigger_rate"], 1.0, "the lowest threshold hands every step to the library");
 }

@@ -60,7 +60,7 @@ pub struct BenchArgs {
     pub rollout_sims: usize,
     #[arg(long, default_value_t = 10)]
     pub rollout_agents: usize,
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 2000)]
     pub rollout_steps: usize,
 }
 

@@ -235,9 +235,18 @@ pub fn synthesize(file: &Path, out: &Path, config: &SynthesisConfig) -> Result<S
     if out.exists() && std::fs::canonicalize(out).ok() == std::fs::canonicalize(file).ok() {
         bail!("--out {} is the input data set; write the synthesized samples to a file of their own", out.display());
     }
+    synthesize_data(&cusgail_dataset::read(file)?, &file.display().to_string(), out, config)
+}
+
+/// [`synthesize`] from a data set already read from `origin`.
+pub fn synthesize_data(
+    data: &cusgail_dataset::Dataset,
+    origin: &str,
+    out: &Path,
+    config: &SynthesisConfig,
+) -> Result<SynthesisReport> {
     let started = std::time::Instant::now();
-    let data = cusgail_dataset::read(file)?;
-    let synthesized = cusgail_dataset::synthesis::synthesize(&data, &file.display().to_string(), config)?;
+    let synthesized = cusgail_dataset::synthesis::synthesize(data, origin, config)?;
     cusgail_dataset::write_dataset(out, &synthesized.dataset)?;
     eprintln!(
         "wrote {} ({} windows, {} frames) in {:.1} s",

@@ -733,7 +733,7 @@ fn ensure_synthesized(source: &Path, data_dir: &Path, config: &SynthesisConfig) 
         }
     }
     eprintln!("synthesizing rare samples of {} (DSD) → {}", source.display(), out.display());
-    let report = crate::data::synthesize(source, &out, config)?;
+    let report = crate::data::synthesize_data(&data, &source.display().to_string(), &out, config)?;
     eprintln!("{report}");
     Ok(out)
 }

@@ -137,22 +137,37 @@ pub fn recorded_vehicle(
     (acceleration, yaw_rate): (f64, f64),
     lanes: usize,
 ) -> RecordedVehicle {
+    let motion = Motion {
+        s: frame.s[k],
+        d: frame.d[k] as f64,
+        heading: frame.heading_to_lane[k] as f64,
+        speed: frame.speed[k] as f64,
+        acceleration,
+        yaw_rate,
+    };
+    labelled_vehicle(frame.vehicle_id[k], label, motion, frame.lane[k], lanes)
+}
+
+/// Vehicle `id` with its `/cusgail/vehicles` record `label`, moving as
+/// `motion` in `lane` (-1: none) of a scenario of `lanes` lanes, as
+/// [`Simulation::replace_vehicles`] takes it (DSD builds its synthesized
+/// scenes with it too).
+pub(crate) fn labelled_vehicle(
+    id: u32,
+    label: &pb::VehicleInfo,
+    motion: Motion,
+    lane: i32,
+    lanes: usize,
+) -> RecordedVehicle {
     RecordedVehicle {
-        id: frame.vehicle_id[k],
+        id,
         style: Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal),
         length: label.length as f64,
         width: label.width as f64,
-        wrong_way: frame.heading_to_lane[k].cos() < 0.0,
-        lane: usize::try_from(frame.lane[k]).ok().filter(|&l| l < lanes),
+        wrong_way: motion.heading.cos() < 0.0,
+        lane: usize::try_from(lane).ok().filter(|&l| l < lanes),
         exit_lane: usize::try_from(label.exit_lane).ok().filter(|&l| l < lanes),
-        motion: Motion {
-            s: frame.s[k],
-            d: frame.d[k] as f64,
-            heading: frame.heading_to_lane[k] as f64,
-            speed: frame.speed[k] as f64,
-            acceleration,
-            yaw_rate,
-        },
+        motion,
     }
 }
 

@@ -36,12 +36,13 @@ pub use report::{ClassReport, SynthesisReport};
 
 use crate::DatasetError;
 use crate::read::Dataset;
+use crate::samples::labelled_vehicle;
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::kinematics::{self, DEFAULT_SMOOTHING_PASSES};
 use cusgail_sim::rng::Rng;
 use cusgail_sim::road::{Road, SignalState};
 use cusgail_sim::scenario::Scenario;
-use cusgail_sim::traffic::{RecordedVehicle, Simulation};
+use cusgail_sim::traffic::Simulation;
 use cusgail_sim::vehicle::{MAX_ACCELERATION, MAX_DECELERATION, MAX_YAW_RATE, Motion, OrientedBox};
 use rare::{RareEvent, Thresholds};
 use report::{Rejection, Tally};
@@ -189,6 +190,31 @@ struct Candidate {
     replaced: BTreeMap<u32, Vec<Row>>,
 }
 
+impl Candidate {
+    /// The row of `id` in frame `f` as the candidate has it, if it replaced it.
+    fn replaced_row(&self, id: u32, f: usize) -> Option<Row> {
+        let rows = self.replaced.get(&id)?;
+        let first = rows.first()?.frame;
+        rows.get(f.checked_sub(first)?).copied()
+    }
+
+    /// Vehicle `k` of frame `f` of `data` in the candidate's scene.
+    fn row(&self, data: &Dataset, f: usize, k: usize) -> Row {
+        let frame = &data.frames[f];
+        self.replaced_row(frame.vehicle_id[k], f).unwrap_or_else(|| Row::of(frame, f, k))
+    }
+}
+
+/// What every candidate is made from and checked against.
+struct Source<'a> {
+    road: &'a Road,
+    data: &'a Dataset,
+    tracks: Tracks,
+    labels: HashMap<u32, &'a pb::VehicleInfo>,
+    config: &'a SynthesisConfig,
+    dt: f64,
+}
+
 /// Synthesizes rare samples of `data` (read from `origin`, named in errors).
 pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Result<Synthesized, DatasetError> {
     let bad = |message: String| DatasetError::Format { path: origin.to_string(), message };
@@ -199,16 +225,22 @@ pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Res
     let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
         .map_err(|e| bad(e.to_string()))?;
     let dt = data.info.dt;
-    let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
-    let tracks = Tracks::of(&data.frames);
+    let source = Source {
+        road: &scenario.road,
+        data,
+        tracks: Tracks::of(&data.frames),
+        labels: data.vehicles.iter().map(|v| (v.id, v)).collect(),
+        config,
+        dt,
+    };
     let thresholds = Thresholds {
         continuous_lane_change_s: config.continuous_lane_change,
         hard_brake: config.hard_brake,
         queue_speed: config.queue_speed,
     };
-    let events = rare::find_events(&tracks, &config.classes, &thresholds, dt);
-    let mut out = Output::new(&scenario, data, labels);
-    let mut tally = Tally::new(&config.classes, &tracks, &events);
+    let events = rare::find_events(&source.tracks, &config.classes, &thresholds, dt);
+    let mut out = Output::new(&scenario, data);
+    let mut tally = Tally::new(&config.classes, &source.tracks, &events);
     let mut rng = Rng::new(config.seed);
     let frames_of = |seconds: f64| (seconds / dt).round() as usize;
     // An event longer than a window is synthesized piece by piece.
@@ -223,7 +255,7 @@ pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Res
     });
     for event in pieces {
         let event = &event;
-        let rows = tracks.get(event.vehicle).expect("events come from tracks");
+        let rows = source.tracks.get(event.vehicle).expect("events come from tracks");
         let start = event.first.saturating_sub(before);
         let end = (event.last + after).min(rows.len() - 1);
         if end == start {
@@ -235,13 +267,12 @@ pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Res
             .chain(std::iter::repeat_n(pb::SynthesisKind::Lateral, config.lateral_per_event as usize));
         for kind in kinds {
             let candidate = match kind {
-                pb::SynthesisKind::Longitudinal => longitudinal(&scenario.road, event, window, config, dt, &mut rng),
-                _ => lateral(&scenario.road, data, &tracks, event, window, config, dt, &mut rng),
+                pb::SynthesisKind::Longitudinal => source.longitudinal(event, window, &mut rng),
+                _ => source.lateral(event, window, &mut rng),
             };
-            match check(&scenario.road, data, &tracks, event, window, span.clone(), &candidate, config, &out.labels, dt)
-            {
+            match source.check(event, window, span.clone(), &candidate) {
                 Ok(()) => {
-                    let sample = out.window(data, &candidate, event, kind);
+                    let sample = out.window(&source, &candidate, event, kind);
                     tally.kept(event.class, &sample[span.clone()]);
                 }
                 Err(reason) => tally.rejected(event.class, reason),
@@ -257,165 +288,149 @@ fn draw(rng: &mut Rng, bound: f64) -> f64 {
     (2.0 * rng.uniform() - 1.0) * bound
 }
 
-fn recovery(config: &SynthesisConfig) -> Recovery {
-    Recovery { speed_s: config.recovery_time, lateral_s: config.lateral_recovery_time }
-}
+impl Source<'_> {
+    fn recovery(&self) -> Recovery {
+        Recovery { speed_s: self.config.recovery_time, lateral_s: self.config.lateral_recovery_time }
+    }
 
-fn longitudinal(
-    road: &Road,
-    event: &RareEvent,
-    window: &[Row],
-    config: &SynthesisConfig,
-    dt: f64,
-    rng: &mut Rng,
-) -> Candidate {
-    let perturbation = Perturbation {
-        speed: draw(rng, config.speed_perturbation),
-        acceleration: draw(rng, config.acceleration_perturbation),
-        heading: draw(rng, config.heading_perturbation),
-        s: 0.0,
-    };
-    let motions = resimulate(road, window, perturbation, recovery(config), dt);
-    let frames = window[0].frame..=window[window.len() - 1].frame;
-    Candidate { frames, replaced: BTreeMap::from([(event.vehicle, rows_of(road, window, &motions, dt))]) }
-}
-
-#[allow(clippy::too_many_arguments)]
-fn lateral(
-    road: &Road,
-    data: &Dataset,
-    tracks: &Tracks,
-    event: &RareEvent,
-    window: &[Row],
-    config: &SynthesisConfig,
-    dt: f64,
-    rng: &mut Rng,
-) -> Candidate {
-    let frames = window[0].frame..=window[window.len() - 1].frame;
-    let first = &data.frames[*frames.start()];
-    let mut replaced = BTreeMap::new();
-    for (k, &id) in first.vehicle_id.iter().enumerate() {
-        if id == event.vehicle || (first.s[k] - window[0].s).abs() > config.neighbour_range {
-            continue;
-        }
-        let rows = tracks.get(id).expect("every recorded vehicle has a track");
-        let inside: Vec<Row> = rows.iter().filter(|r| frames.contains(&r.frame)).copied().collect();
+    fn longitudinal(&self, event: &RareEvent, window: &[Row], rng: &mut Rng) -> Candidate {
         let perturbation = Perturbation {
-            speed: draw(rng, config.neighbour_speed_perturbation),
-            s: draw(rng, config.neighbour_shift),
-            ..Perturbation::default()
+            speed: draw(rng, self.config.speed_perturbation),
+            acceleration: draw(rng, self.config.acceleration_perturbation),
+            heading: draw(rng, self.config.heading_perturbation),
+            s: 0.0,
         };
-        let motions = resimulate(road, &inside, perturbation, recovery(config), dt);
-        replaced.insert(id, rows_of(road, &inside, &motions, dt));
+        let motions = resimulate(self.road, window, perturbation, self.recovery(), self.dt);
+        let frames = window[0].frame..=window[window.len() - 1].frame;
+        Candidate { frames, replaced: BTreeMap::from([(event.vehicle, self.rows_of(window, &motions))]) }
     }
-    Candidate { frames, replaced }
-}
 
-/// Rows of a re-simulated track: positions from `motions`, actions derived
-/// from those positions as for any track, labels kept from `recorded`.
-fn rows_of(road: &Road, recorded: &[Row], motions: &[Motion], dt: f64) -> Vec<Row> {
-    let xy: Vec<[f64; 2]> = motions.iter().map(|m| road.reference.to_world(m.s, m.d).into()).collect();
-    let derived = kinematics::derive(&xy, dt, DEFAULT_SMOOTHING_PASSES);
-    recorded
-        .iter()
-        .zip(motions)
-        .enumerate()
-        .map(|(k, (r, m))| Row {
-            s: m.s,
-            d: m.d,
-            x: xy[k][0],
-            y: xy[k][1],
-            heading: road.reference.pose_at(m.s).heading + m.heading,
-            heading_to_lane: m.heading,
-            speed: m.speed,
-            acceleration: derived.acceleration[k],
-            yaw_rate: derived.yaw_rate[k],
-            lane: road.lane_at(m.s, m.d).map_or(-1, |l| l as i32),
-            leader: 0,
-            gap: 0.0,
-            leader_speed: None,
-            ..*r
-        })
-        .collect()
-}
-
-/// Why a candidate is not kept, or Ok to keep it.
-#[allow(clippy::too_many_arguments)]
-fn check(
-    road: &Road,
-    data: &Dataset,
-    tracks: &Tracks,
-    event: &RareEvent,
-    window: &[Row],
-    span: std::ops::RangeInclusive<usize>,
-    candidate: &Candidate,
-    config: &SynthesisConfig,
-    labels: &HashMap<u32, &pb::VehicleInfo>,
-    dt: f64,
-) -> Result<(), Rejection> {
-    let size = |id: &u32| labels.get(id).map_or((4.5, 1.8), |l| (l.length as f64, l.width as f64));
-    let footprint = |row: &Row, (length, width): (f64, f64)| OrientedBox {
-        s: row.s,
-        d: row.d,
-        heading: row.heading_to_lane,
-        half_length: 0.5 * length,
-        half_width: 0.5 * width,
-    };
-    for (id, rows) in &candidate.replaced {
-        const SLACK: f64 = 0.05;
-        let infeasible =
-            rows.iter().any(|r| {
-                r.acceleration > MAX_ACCELERATION + SLACK
-                    || r.acceleration < -MAX_DECELERATION - SLACK
-                    || r.yaw_rate.abs() > MAX_YAW_RATE + SLACK
-            }) || rows.windows(2).any(|w| ((w[1].acceleration - w[0].acceleration) / dt).abs() > config.max_jerk);
-        if infeasible {
-            return Err(Rejection::Infeasible);
+    fn lateral(&self, event: &RareEvent, window: &[Row], rng: &mut Rng) -> Candidate {
+        let frames = window[0].frame..=window[window.len() - 1].frame;
+        let first = &self.data.frames[*frames.start()];
+        let mut replaced = BTreeMap::new();
+        for (k, &id) in first.vehicle_id.iter().enumerate() {
+            if id == event.vehicle || (first.s[k] - window[0].s).abs() > self.config.neighbour_range {
+                continue;
+            }
+            let rows = self.tracks.get(id).expect("every recorded vehicle has a track");
+            let inside: Vec<Row> = rows.iter().filter(|r| frames.contains(&r.frame)).copied().collect();
+            let perturbation = Perturbation {
+                speed: draw(rng, self.config.neighbour_speed_perturbation),
+                s: draw(rng, self.config.neighbour_shift),
+                ..Perturbation::default()
+            };
+            let motions = resimulate(self.road, &inside, perturbation, self.recovery(), self.dt);
+            replaced.insert(id, self.rows_of(&inside, &motions));
         }
-        if rows.iter().any(|r| road.footprint_off_road(r.s, r.d, footprint(r, size(id)).lateral_half_extent())) {
-            return Err(Rejection::OffRoad);
-        }
+        Candidate { frames, replaced }
     }
-    // Collisions of a re-simulated vehicle with anyone, frame by frame.
-    for f in candidate.frames.clone() {
-        let frame = &data.frames[f];
-        let scene: Vec<(u32, OrientedBox)> = frame
-            .vehicle_id
+
+    /// Rows of a re-simulated track: positions from `motions`, actions
+    /// derived from those positions as for any track, labels kept from
+    /// `recorded`.
+    fn rows_of(&self, recorded: &[Row], motions: &[Motion]) -> Vec<Row> {
+        let road = self.road;
+        let xy: Vec<[f64; 2]> = motions.iter().map(|m| road.reference.to_world(m.s, m.d).into()).collect();
+        let derived = kinematics::derive(&xy, self.dt, DEFAULT_SMOOTHING_PASSES);
+        recorded
             .iter()
+            .zip(motions)
             .enumerate()
-            .map(|(k, &id)| {
-                let row = row_in(candidate, id, f).unwrap_or_else(|| Row::of(frame, f, k));
-                (id, footprint(&row, size(&id)))
+            .map(|(k, (r, m))| Row {
+                s: m.s,
+                d: m.d,
+                x: xy[k][0],
+                y: xy[k][1],
+                heading: road.reference.pose_at(m.s).heading + m.heading,
+                heading_to_lane: m.heading,
+                speed: m.speed,
+                acceleration: derived.acceleration[k],
+                yaw_rate: derived.yaw_rate[k],
+                lane: road.lane_at(m.s, m.d).map_or(-1, |l| l as i32),
+                leader: 0,
+                gap: 0.0,
+                leader_speed: None,
+                ..*r
             })
-            .collect();
-        for (id, a) in scene.iter().filter(|(id, _)| candidate.replaced.contains_key(id)) {
-            if scene.iter().any(|(other, b)| other != id && (a.s - b.s).abs() < 15.0 && a.overlaps(b)) {
-                return Err(Rejection::Collision);
+            .collect()
+    }
+
+    /// Why a candidate is not kept, or Ok to keep it. `span` is the event's
+    /// rows within `window`, the sample vehicle's recorded rows.
+    fn check(
+        &self,
+        event: &RareEvent,
+        window: &[Row],
+        span: std::ops::RangeInclusive<usize>,
+        candidate: &Candidate,
+    ) -> Result<(), Rejection> {
+        let (road, config, dt) = (self.road, self.config, self.dt);
+        let size = |id: &u32| self.labels.get(id).map_or((4.5, 1.8), |l| (l.length as f64, l.width as f64));
+        let footprint = |row: &Row, (length, width): (f64, f64)| OrientedBox {
+            s: row.s,
+            d: row.d,
+            heading: row.heading_to_lane,
+            half_length: 0.5 * length,
+            half_width: 0.5 * width,
+        };
+        for (id, rows) in &candidate.replaced {
+            const SLACK: f64 = 0.05;
+            let infeasible =
+                rows.iter().any(|r| {
+                    r.acceleration > MAX_ACCELERATION + SLACK
+                        || r.acceleration < -MAX_DECELERATION - SLACK
+                        || r.yaw_rate.abs() > MAX_YAW_RATE + SLACK
+                }) || rows.windows(2).any(|w| ((w[1].acceleration - w[0].acceleration) / dt).abs() > config.max_jerk);
+            if infeasible {
+                return Err(Rejection::Infeasible);
+            }
+            if rows.iter().any(|r| road.footprint_off_road(r.s, r.d, footprint(r, size(id)).lateral_half_extent())) {
+                return Err(Rejection::OffRoad);
             }
         }
+        // Collisions of a re-simulated vehicle with anyone, frame by frame.
+        for f in candidate.frames.clone() {
+            let ids = &self.data.frames[f].vehicle_id;
+            let scene: Vec<(u32, OrientedBox)> =
+                (0..ids.len()).map(|k| (ids[k], footprint(&candidate.row(self.data, f, k), size(&ids[k])))).collect();
+            for (id, a) in scene.iter().filter(|(id, _)| candidate.replaced.contains_key(id)) {
+                if scene.iter().any(|(other, b)| other != id && (a.s - b.s).abs() < 15.0 && a.overlaps(b)) {
+                    return Err(Rejection::Collision);
+                }
+            }
+        }
+        let sample = candidate.replaced.get(&event.vehicle).map_or(window, Vec::as_slice);
+        if lanes_in_order(sample) != lanes_in_order(window) {
+            return Err(Rejection::TypeChanged);
+        }
+        let kept = match event.class {
+            RareClass::Overtaking => self.still_passes(candidate, event, window, sample),
+            RareClass::RunningRedLight => road.signals.iter().any(|signal| {
+                sample
+                    .windows(2)
+                    .any(|w| w[0].s < signal.s && signal.s <= w[1].s && signal.state_at(w[1].time) == SignalState::Red)
+            }),
+            RareClass::HardBrakingIntoQueue => sample[span].iter().any(|r| r.acceleration <= -config.hard_brake),
+            _ => true,
+        };
+        if kept { Ok(()) } else { Err(Rejection::TypeChanged) }
     }
-    let sample = candidate.replaced.get(&event.vehicle).map_or(window, Vec::as_slice);
-    if lanes_in_order(sample) != lanes_in_order(window) {
-        return Err(Rejection::TypeChanged);
-    }
-    let kept = match event.class {
-        RareClass::Overtaking => still_passes(tracks, candidate, event, window, sample),
-        RareClass::RunningRedLight => road.signals.iter().any(|signal| {
-            sample
-                .windows(2)
-                .any(|w| w[0].s < signal.s && signal.s <= w[1].s && signal.state_at(w[1].time) == SignalState::Red)
-        }),
-        RareClass::HardBrakingIntoQueue => sample[span].iter().any(|r| r.acceleration <= -config.hard_brake),
-        _ => true,
-    };
-    if kept { Ok(()) } else { Err(Rejection::TypeChanged) }
-}
 
-/// The row of `id` in frame `f` as the candidate has it, if it replaced it.
-fn row_in(candidate: &Candidate, id: u32, f: usize) -> Option<Row> {
-    let rows = candidate.replaced.get(&id)?;
-    let first = rows.first()?.frame;
-    rows.get(f.checked_sub(first)?).copied()
+    /// An overtaking still ends on the same side of the vehicle it overtook
+    /// (its leader when the overtaking began) as recorded.
+    fn still_passes(&self, candidate: &Candidate, event: &RareEvent, window: &[Row], sample: &[Row]) -> bool {
+        let Some(begin) = self.tracks.get(event.vehicle).map(|rows| rows[event.first]) else { return true };
+        let overtaken = begin.leader;
+        let last = window[window.len() - 1];
+        let recorded_other =
+            self.tracks.get(overtaken).and_then(|rows| rows.iter().find(|r| r.frame == last.frame).copied());
+        let Some(recorded_other) = recorded_other else { return true };
+        let other = candidate.replaced_row(overtaken, last.frame).unwrap_or(recorded_other);
+        let ahead_recorded = last.s > recorded_other.s;
+        let ahead_now = sample[sample.len() - 1].s > other.s;
+        ahead_recorded == ahead_now
+    }
 }
 
 /// The lanes a track drives through, in order (consecutive repeats and
@@ -426,24 +441,9 @@ fn lanes_in_order(rows: &[Row]) -> Vec<i32> {
     lanes
 }
 
-/// An overtaking still ends on the same side of the vehicle it overtook
-/// (its leader when the overtaking began) as recorded.
-fn still_passes(tracks: &Tracks, candidate: &Candidate, event: &RareEvent, window: &[Row], sample: &[Row]) -> bool {
-    let Some(begin) = tracks.get(event.vehicle).map(|rows| rows[event.first]) else { return true };
-    let overtaken = begin.leader;
-    let last = window[window.len() - 1];
-    let recorded_other = tracks.get(overtaken).and_then(|rows| rows.iter().find(|r| r.frame == last.frame).copied());
-    let Some(recorded_other) = recorded_other else { return true };
-    let other = row_in(candidate, overtaken, last.frame).unwrap_or(recorded_other);
-    let ahead_recorded = last.s > recorded_other.s;
-    let ahead_now = sample[sample.len() - 1].s > other.s;
-    ahead_recorded == ahead_now
-}
-
 /// The synthesized data set being built: kept windows under fresh ids.
-struct Output<'a> {
-    scenario: &'a Scenario,
-    labels: HashMap<u32, &'a pb::VehicleInfo>,
+struct Output {
+    lanes: usize,
     styles: Option<HashMap<u32, u32>>,
     sim: Simulation,
     frames: Vec<pb::Frame>,
@@ -453,11 +453,10 @@ struct Output<'a> {
     next_id: u32,
 }
 
-impl<'a> Output<'a> {
-    fn new(scenario: &'a Scenario, data: &Dataset, labels: HashMap<u32, &'a pb::VehicleInfo>) -> Self {
+impl Output {
+    fn new(scenario: &Scenario, data: &Dataset) -> Self {
         Self {
-            scenario,
-            labels,
+            lanes: scenario.road.lanes.len(),
             styles: data.classified_styles(),
             sim: Simulation::new(scenario, 0),
             frames: Vec::new(),
@@ -473,7 +472,7 @@ impl<'a> Output<'a> {
     /// sample vehicle's rows as written.
     fn window(
         &mut self,
-        data: &Dataset,
+        source: &Source<'_>,
         candidate: &Candidate,
         event: &RareEvent,
         kind: pb::SynthesisKind,
@@ -481,42 +480,25 @@ impl<'a> Output<'a> {
         let mut sample = Vec::new();
         let mut ids: BTreeMap<u32, u32> = BTreeMap::new();
         let mut seen: BTreeMap<u32, (f64, f64)> = BTreeMap::new();
-        let lanes = self.scenario.road.lanes.len();
         for f in candidate.frames.clone() {
-            let frame = &data.frames[f];
-            let rows: Vec<(u32, Row)> = (0..frame.vehicle_id.len())
-                .map(|k| {
-                    let id = frame.vehicle_id[k];
-                    (id, row_in(candidate, id, f).unwrap_or_else(|| Row::of(frame, f, k)))
-                })
-                .collect();
+            let frame = &source.data.frames[f];
+            let rows: Vec<(u32, Row)> =
+                (0..frame.vehicle_id.len()).map(|k| (frame.vehicle_id[k], candidate.row(source.data, f, k))).collect();
             for (id, row) in &rows {
                 let next = &mut self.next_id;
                 ids.entry(*id).or_insert_with(|| std::mem::replace(next, *next + 1));
                 seen.entry(*id).and_modify(|span| span.1 = row.time).or_insert((row.time, row.time));
             }
             let recorded = rows.iter().map(|(id, r)| {
-                let label = self.labels[id];
-                RecordedVehicle {
-                    id: ids[id],
-                    style: cusgail_sim::driver::Style::ALL
-                        .into_iter()
-                        .find(|s| *s as i32 == label.style)
-                        .unwrap_or(cusgail_sim::driver::Style::Normal),
-                    length: label.length as f64,
-                    width: label.width as f64,
-                    wrong_way: r.heading_to_lane.cos() < 0.0,
-                    lane: usize::try_from(r.lane).ok().filter(|&l| l < lanes),
-                    exit_lane: usize::try_from(label.exit_lane).ok().filter(|&l| l < lanes),
-                    motion: Motion {
-                        s: r.s,
-                        d: r.d,
-                        heading: r.heading_to_lane,
-                        speed: r.speed,
-                        acceleration: r.acceleration,
-                        yaw_rate: r.yaw_rate,
-                    },
-                }
+                let motion = Motion {
+                    s: r.s,
+                    d: r.d,
+                    heading: r.heading_to_lane,
+                    speed: r.speed,
+                    acceleration: r.acceleration,
+                    yaw_rate: r.yaw_rate,
+                };
+                labelled_vehicle(ids[id], source.labels[id], motion, r.lane, self.lanes)
             });
             self.sim.replace_vehicles(frame.time, recorded);
             let leaders: Vec<(u32, f32)> = (0..rows.len())
@@ -547,21 +529,21 @@ impl<'a> Output<'a> {
             });
         }
         self.window_frames.push(candidate.frames.clone().count() as u32);
-        for (source, id) in ids {
-            let sample = source == event.vehicle;
-            let (entered, departed) = seen[&source];
+        for (from, id) in ids {
+            let is_sample = from == event.vehicle;
+            let (entered, departed) = seen[&from];
             self.vehicles.push(pb::VehicleInfo {
                 id,
                 entered_at: entered,
                 departed_at: departed,
                 departure: pb::DepartureReason::RecordingEnded as i32,
                 events: None,
-                synthesis: if sample { kind as i32 } else { pb::SynthesisKind::Recorded as i32 },
-                synthesized_from: if sample { source } else { 0 },
-                rare_class: if sample { event.class.name().to_string() } else { String::new() },
-                ..self.labels[&source].clone()
+                synthesis: if is_sample { kind as i32 } else { pb::SynthesisKind::Recorded as i32 },
+                synthesized_from: if is_sample { from } else { 0 },
+                rare_class: if is_sample { event.class.name().to_string() } else { String::new() },
+                ..source.labels[&from].clone()
             });
-            if let Some(style) = self.styles.as_ref().and_then(|s| s.get(&source)) {
+            if let Some(style) = self.styles.as_ref().and_then(|s| s.get(&from)) {
                 self.classified.push((id, *style));
             }
         }

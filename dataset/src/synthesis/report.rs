@@ -96,7 +96,9 @@ pub(super) struct Tally {
 struct Entry {
     real_events: usize,
     real: Values,
-    rest: Values,
+    /// The class's real samples against every other real sample, measured
+    /// at the start (the other samples are not kept: they are nearly all).
+    class_to_rest: Distances,
     generated_events: usize,
     generated: Values,
     rejected: BTreeMap<Rejection, usize>,
@@ -125,8 +127,8 @@ impl Tally {
                 }
                 let entry = Entry {
                     real_events: of_class.len(),
+                    class_to_rest: real.distance(&rest),
                     real,
-                    rest,
                     generated_events: 0,
                     generated: Values::default(),
                     rejected: BTreeMap::new(),
@@ -164,7 +166,7 @@ impl Tally {
                 generated_samples: e.generated.speed.len(),
                 rejected: e.rejected.iter().map(|(r, n)| (r.name(), *n)).collect(),
                 synthesized_to_class: e.generated.distance(&e.real),
-                class_to_rest: e.real.distance(&e.rest),
+                class_to_rest: e.class_to_rest,
             })
             .collect();
         SynthesisReport { classes }

@@ -85,19 +85,7 @@ impl Training {
         std::fs::write(&experiment_path, format!("{experiment}{tables}{evaluation}")).unwrap();
         let out = dir.path().join("out");
         let replay_url = format!("http://{}", replay.address);
-        let learner = common::start(
-            common::binary("cusgail-learner"),
-            &[
-                "serve",
-                "--replay",
-                &replay_url,
-                "--out",
-                out.to_str().unwrap(),
-                "--experiment",
-                experiment_path.to_str().unwrap(),
-            ],
-            TOKEN,
-        );
+        let learner = common::serve_learner(&replay.address, &out, &experiment_path, TOKEN);
         let learner_url = format!("http://{}", learner.address);
         let actor = Command::new(common::binary("cusgail-actor"))
             .args(["run", "--learner", &learner_url, "--replay", &replay_url, "--transport", "grpc"])

@@ -304,22 +304,20 @@ fn killed_actor_ends_the_run_with_its_report() {
 #[test]
 fn a_bad_experiment_is_refused_before_any_data_or_process() {
     let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    // `cusgail local` with `args`: it must fail at once, generating no data.
+    let refused = |args: &[&std::ffi::OsStr]| {
+        let output = Command::new(common::binary("cusgail")).arg("local").args(args).arg("--out").arg(&out).output();
+        let output = output.unwrap();
+        assert_eq!(output.status.code(), Some(1));
+        assert!(!out.join("data").exists(), "no data generated for a refused experiment");
+        String::from_utf8_lossy(&output.stderr).trim().to_string()
+    };
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[ppo]\nclip = 7.0\n").unwrap();
-    let out = dir.path().join("out");
     let started = Instant::now();
-    let output = Command::new(common::binary("cusgail"))
-        .arg("local")
-        .arg("--config")
-        .arg(&bad)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert_eq!(output.status.code(), Some(1));
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert_eq!(stderr.trim(), format!("error: experiment {}: ppo.clip must be in (0, 1)", bad.display()));
-    assert!(!out.join("data").exists(), "no data generated for a refused experiment");
+    let stderr = refused(&["--config".as_ref(), bad.as_os_str()]);
+    assert_eq!(stderr, format!("error: experiment {}: ppo.clip must be in (0, 1)", bad.display()));
     assert!(!out.join("logs/replay.log").exists(), "no process started");
     assert!(started.elapsed() < Duration::from_secs(30));
 
@@ -328,26 +326,14 @@ fn a_bad_experiment_is_refused_before_any_data_or_process() {
     std::fs::write(&dsd, "max_window = 0.5\n").unwrap();
     let with_dsd = dir.path().join("dsd-experiment.toml");
     std::fs::write(&with_dsd, "[dsd]\nweight = 0.3\n").unwrap();
+    let plain = dir.path().join("plain.toml");
+    std::fs::write(&plain, "name = \"plain\"\n").unwrap();
     for (experiment, expected) in [
         (&with_dsd, format!("error: {}: dsd.max_window must be in [1, 120] s (got 0.5)", dsd.display())),
-        (&bad.with_file_name("plain.toml"), "error: --dsd-config: the experiment has no `[dsd] weight`".to_string()),
+        (&plain, "error: --dsd-config: the experiment has no `[dsd] weight`".to_string()),
     ] {
-        if !experiment.exists() {
-            std::fs::write(experiment, "name = \"plain\"\n").unwrap();
-        }
-        let output = Command::new(common::binary("cusgail"))
-            .args(["local", "--config"])
-            .arg(experiment)
-            .arg("--dsd-config")
-            .arg(&dsd)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert_eq!(output.status.code(), Some(1));
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(stderr.trim().starts_with(&expected), "{stderr}");
-        assert!(!out.join("data").exists(), "no data generated for a refused experiment");
+        let stderr = refused(&["--config".as_ref(), experiment.as_os_str(), "--dsd-config".as_ref(), dsd.as_os_str()]);
+        assert!(stderr.starts_with(&expected), "{stderr}");
     }
 }
 

@@ -114,21 +114,7 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
         "[evaluation]\ndata = {data}\nvalidation_data = {data}\nevery_iterations = 2\nagent_counts = [1, 2]\nepisodes = 1\n"
     );
     let experiment = write(dir.path(), "e2e.toml", &format!("{}{evaluation}", experiment_toml()));
-    let learner = common::start(
-        common::binary("cusgail-learner"),
-        &[
-            "serve",
-            "--replay",
-            &format!("http://{}", replay.address),
-            "--out",
-            dir.path().join("out").to_str().unwrap(),
-        ]
-        .iter()
-        .copied()
-        .chain(["--experiment", experiment.to_str().unwrap()])
-        .collect::<Vec<_>>(),
-        TOKEN,
-    );
+    let learner = common::serve_learner(&replay.address, &dir.path().join("out"), &experiment, TOKEN);
     let learner_url = format!("http://{}", learner.address);
     let replay_url = format!("http://{}", replay.address);
     let mut actors = [actor(&learner_url, &replay_url, &train, 1), actor(&learner_url, &replay_url, &train, 2)];
@@ -234,12 +220,7 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
     );
     let experiment = write(dir.path(), "e2e.toml", &experiment_toml());
     let out = dir.path().join("out");
-    let args = ["serve", "--replay", &format!("http://{}", replay.address), "--out", out.to_str().unwrap()];
-    let mut learner = common::start(
-        common::binary("cusgail-learner"),
-        &args.into_iter().chain(["--experiment", experiment.to_str().unwrap()]).collect::<Vec<_>>(),
-        TOKEN,
-    );
+    let mut learner = common::serve_learner(&replay.address, &out, &experiment, TOKEN);
     let mut actor = actor(&format!("http://{}", learner.address), &format!("http://{}", replay.address), &train, 1);
     let mut control = control(&learner.address, TOKEN).await;
     let running = wait_for(&mut control, "5 iterations", Duration::from_secs(240), |s| s.iteration >= 5).await;
@@ -280,19 +261,7 @@ async fn the_learner_rides_out_a_replay_crash_in_the_middle_of_a_sample_call() {
     let replay_url = format!("http://{}", replay.address);
     let experiment = write(dir.path(), "e2e.toml", &experiment_toml());
     let out = dir.path().join("out");
-    let learner = common::start(
-        common::binary("cusgail-learner"),
-        &[
-            "serve",
-            "--replay",
-            &replay_url,
-            "--out",
-            out.to_str().unwrap(),
-            "--experiment",
-            experiment.to_str().unwrap(),
-        ],
-        TOKEN,
-    );
+    let learner = common::serve_learner(&replay.address, &out, &experiment, TOKEN);
     let learner_url = format!("http://{}", learner.address);
     let mut control = control(&learner.address, TOKEN).await;
     let mut first_actor = actor(&learner_url, &replay_url, &train, 1);

@@ -64,6 +64,14 @@ pub fn start_at(binary: PathBuf, args: &[&str], token: &str, address: &str) -> S
     Service { child, address }
 }
 
+/// `cusgail-learner serve` on 127.0.0.1 for replay at `replay` (host:port),
+/// writing under `out` and training `experiment`.
+pub fn serve_learner(replay: &str, out: &std::path::Path, experiment: &std::path::Path, token: &str) -> Service {
+    let replay = format!("http://{replay}");
+    let (out, experiment) = (out.to_str().expect("a UTF-8 path"), experiment.to_str().expect("a UTF-8 path"));
+    start(binary("cusgail-learner"), &["serve", "--replay", &replay, "--out", out, "--experiment", experiment], token)
+}
+
 /// Features per observation in the tests' small layout.
 pub const FEATURES: usize = 4;
 

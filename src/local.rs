@@ -725,7 +725,7 @@ fn ensure_synthesized(source: &Path, data_dir: &Path, config: &SynthesisConfig) 
     let stem = source.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "train".into());
     let out = data_dir.join(format!("{stem}-dsd.mcap"));
     let data = cusgail_dataset::read(source)?;
-    let wanted = format!("{} (seed {})", data.info.scenario_name, data.info.seed);
+    let wanted = cusgail_dataset::synthesis::source_of(&data.info);
     if out.exists() {
         let existing = cusgail_dataset::read(&out)?;
         if existing.info.synthesis.as_ref().is_some_and(|s| s.source == wanted && s.config_toml == config.to_toml()) {

@@ -283,6 +283,12 @@ pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Res
     Ok(Synthesized { dataset, report: tally.report() })
 }
 
+/// How a synthesized data set names the recorded one it came from
+/// (`Synthesis.source`): its scenario and seed.
+pub fn source_of(info: &pb::DatasetInfo) -> String {
+    format!("{} (seed {})", info.scenario_name, info.seed)
+}
+
 /// A symmetric draw in ±`bound`.
 fn draw(rng: &mut Rng, bound: f64) -> f64 {
     (2.0 * rng.uniform() - 1.0) * bound
@@ -563,7 +569,7 @@ impl Output {
             duration,
             generator: concat!("cusgail-dataset ", env!("CARGO_PKG_VERSION"), " DSD").into(),
             synthesis: Some(pb::Synthesis {
-                source: format!("{} (seed {})", data.info.scenario_name, data.info.seed),
+                source: source_of(&data.info),
                 config_toml: config.to_toml(),
                 window_frames: self.window_frames,
             }),

@@ -256,7 +256,7 @@ fn synthesize_reports_every_rare_class_and_refuses_bad_settings() {
 
 /// The collision-avoidance settings' errors name the flag that set them.
 #[test]
-fn avoidance_flags_out_of_range_are_refused_by_their_name() {
+fn avoidance_flags_are_refused_by_their_name_and_weights_bring_their_mechanism() {
     use cusgail_proto::prost::Message;
     let dir = tempfile::tempdir().unwrap();
     let data = generate(dir.path(), "d.mcap", "merge", 3, 0.2);
@@ -275,4 +275,34 @@ fn avoidance_flags_out_of_range_are_refused_by_their_name() {
         .output()
         .unwrap();
     assert_clean_failure(&output, "--avoidance-neighbours = 0: must be in 1..=");
+    let evaluate = |flags: &[&str]| {
+        Command::new(common::binary("cusgail-actor"))
+            .args(["evaluate", "--weights"])
+            .arg(&weights)
+            .arg("--data")
+            .arg(&data)
+            .args(flags)
+            .output()
+            .unwrap()
+    };
+    // A setting with no mechanism to set (these weights carry none) is no silent no-op.
+    let output = evaluate(&["--avoidance-threshold", "4"]);
+    assert_clean_failure(&output, "--avoidance-threshold sets the mechanism of --avoidance-expert, which is not given");
+    let output = evaluate(&["--no-avoidance", "--avoidance-keep-steering", "true"]);
+    assert_clean_failure(&output, "--no-avoidance drives without the mechanism");
+    // Weights that carry their experiment's mechanism need the library's data.
+    let mut carrying = cusgail_policy::testing::random_weights(1, 0.01, 7);
+    let settings = cusgail_policy::avoidance::AvoidanceConfig::default();
+    carrying.collision_avoidance = Some(Box::new(settings.to_proto(carrying.clone())));
+    std::fs::write(&weights, carrying.encode_to_vec()).unwrap();
+    let output = evaluate(&[]);
+    assert_clean_failure(&output, "give its training data with --avoidance-library");
+    assert!(cusgail(&["data", "classify", data.to_str().unwrap()]).status.success(), "the policy drives by style");
+    let output = evaluate(&["--avoidance-library", data.to_str().unwrap(), "--json"]);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(report["rows"][0]["avoidance_trigger_rate"].is_number(), "it drives with the weights' mechanism: {report}");
+    let output = evaluate(&["--no-avoidance", "--json"]);
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(report["rows"][0]["avoidance_trigger_rate"].is_null(), "--no-avoidance drives without: {report}");
 }

@@ -9,8 +9,10 @@
 //! centres (which weigh the reward) vary, and CIL branches that only one of
 //! the roads gives train. InfoGAIL: every latent code reaches the learner,
 //! the posterior trains, and evaluation reports the agents per code.
-//! Collision avoidance: the actor's mechanism acts on some of the agents'
-//! steps and the learner sees those samples flagged. DSD: `cusgail data
+//! Collision avoidance: the actor's mechanism (given by flags, or by the
+//! experiment's `[collision_avoidance]`, whose π_exp the learner trains
+//! first) acts on some of the agents' steps, the learner sees those samples
+//! flagged, and the learner's evaluation drives with it. DSD: `cusgail data
 //! synthesize`'s samples reach the learner in the share `[dsd] weight` asks.
 
 mod common;
@@ -175,6 +177,28 @@ async fn collision_avoidance_in_the_actors_flags_the_samples_it_drove_for_the_le
     let rate = latest["avoidance/trigger_rate"];
     assert!(rate > 0.0 && rate <= 1.0, "the mechanism's samples reach the learner flagged: {latest:?}");
     assert!(latest["ppo/policy_loss"].is_finite(), "{latest:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_experiments_collision_avoidance_trains_pi_exp_first_then_drives_the_actors_and_evaluation() {
+    // π_exp after 3 BC iterations and a low threshold: the generator often strays from it.
+    let experiment =
+        format!("{CUS_GAIL}[collision_avoidance]\nexpert_iterations = 3\nthreshold = 0.5\nlibrary_size = 4000\n");
+    let mut training = Training::start(&experiment, common::SMALL_PS_GAIL_TABLES, |_| Vec::new(), false).await;
+    let latest = training.metrics_after("cus", "avoidance/trigger_rate", 6).await;
+    let rate = latest["avoidance/trigger_rate"];
+    assert!(rate > 0.0 && rate <= 1.0, "the experiment's mechanism drives the actor, flagged: {latest:?}");
+    let status = training.control.get_status(ExperimentRef { id: "cus".into() }).await.unwrap().into_inner();
+    let expert = std::path::Path::new(&status.checkpoint_dir).parent().unwrap().join("expert-policy.pb");
+    let expert = {
+        use cusgail_proto::prost::Message;
+        cusgail_proto::cusgail::v1::PolicyWeights::decode(std::fs::read(&expert).unwrap().as_slice()).unwrap()
+    };
+    assert_eq!(expert.version, 3, "π_exp is the BC net after its 3 iterations");
+    let request = EvaluateRequest { id: "cus".into(), ..Default::default() };
+    let evaluated = training.control.evaluate(request).await.unwrap().into_inner();
+    let evaluated_rate = evaluated.rows[0].avoidance_trigger_rate;
+    assert!(evaluated_rate.is_some_and(|r| r > 0.0), "evaluation drives with the mechanism: {evaluated:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -50,10 +50,11 @@ fn bench_reports_every_part() {
     ] {
         assert!(report[key].as_f64().is_some_and(|v| v > 0.0), "{key} in {report}");
     }
-    // Rollouts with collision avoidance off, at its default, and acting always.
+    // Rollouts with collision avoidance off, at its default (π_exp large and
+    // small), and acting always.
     let rollouts = report["rollouts"].as_array().expect("the rollout part");
-    assert_eq!(rollouts.len(), 3, "{report}");
+    assert_eq!(rollouts.len(), 4, "{report}");
     assert!(rollouts.iter().all(|r| r["agent_steps_per_s"].as_f64().is_some_and(|v| v > 0.0)), "{report}");
     assert_eq!(rollouts[0]["trigger_rate"], 0.0);
-    assert_eq!(rollouts[2]["trigger_rate"], 1.0, "the lowest threshold hands every step to the library");
+    assert_eq!(rollouts[3]["trigger_rate"], 1.0, "the lowest threshold hands every step to the library");
 }

@@ -2,9 +2,9 @@
 //!
 //! ```text
 //! cusgail-actor run --learner ADDR --replay ADDR --data FILE.mcap --actor-id K [--transport grpc|shm]
-//!                   [--avoidance-expert BC.pb [--avoidance-library TRAIN.mcap ...]] ...
+//!                   [--avoidance-library TRAIN.mcap ...] [--avoidance-expert BC.pb ...] ...
 //! cusgail-actor evaluate (--weights FILE.pb | --learner ADDR) --data TEST.mcap [--agents 1,5,10] [--json]
-//!                        [--avoidance-expert BC.pb --avoidance-library TRAIN.mcap ...] ...
+//!                        [--avoidance-library TRAIN.mcap ... [--avoidance-expert BC.pb] | --no-avoidance] ...
 //! ```
 //! Thin: arguments, the token and printing; the work is in the library
 //! (`run`, `evaluate`). The token comes from `--token-file` or
@@ -125,12 +125,15 @@ struct EvaluateArgs {
     avoidance: AvoidanceArgs,
 }
 
-/// The collision-avoidance mechanism (seed 000 §3.2.2): off unless
-/// --avoidance-expert names the BC expert policy.
+/// The collision-avoidance mechanism (seed 000 §3.2.2): the one an
+/// experiment's `[collision_avoidance]` publishes with the weights, or one
+/// given here with --avoidance-expert.
 #[derive(Args)]
 struct AvoidanceArgs {
     /// π_exp: encoded `PolicyWeights` of a BC policy (e.g. a `bc` run's
-    /// weights-best.pb) with the driven policy's history frames.
+    /// weights-best.pb) with the driven policy's history frames; not with
+    /// weights that carry their experiment's mechanism (`run`), or in its
+    /// place (`evaluate`).
     #[arg(long)]
     avoidance_expert: Option<PathBuf>,
     /// Expert data (MCAP) whose states and actions fill the state library:
@@ -139,60 +142,112 @@ struct AvoidanceArgs {
     #[arg(long)]
     avoidance_library: Vec<PathBuf>,
     /// Normalised action difference from π_exp above which the library acts.
-    #[arg(long, default_value_t = AvoidanceConfig::default().threshold)]
-    avoidance_threshold: f64,
+    #[arg(long, help = setting_help("threshold", AvoidanceConfig::default().threshold))]
+    avoidance_threshold: Option<f64>,
     /// Nearest library states whose actions are averaged.
-    #[arg(long, default_value_t = AvoidanceConfig::default().neighbours)]
-    avoidance_neighbours: usize,
+    #[arg(long, help = setting_help("neighbours", AvoidanceConfig::default().neighbours))]
+    avoidance_neighbours: Option<usize>,
     /// The library's observation features, comma-separated (exactly 8).
-    #[arg(long, value_delimiter = ',', default_values_t = AvoidanceConfig::default().features)]
-    avoidance_features: Vec<String>,
+    #[arg(long, value_delimiter = ',', help = setting_help("features", AvoidanceConfig::default().features.join(",")))]
+    avoidance_features: Option<Vec<String>>,
     /// Most states in the library (more data is thinned evenly).
-    #[arg(long, default_value_t = AvoidanceConfig::default().library_size)]
-    avoidance_library_size: usize,
+    #[arg(long, help = setting_help("library size", AvoidanceConfig::default().library_size))]
+    avoidance_library_size: Option<usize>,
+    /// Compare and replace the acceleration alone, the generator keeping its steering.
+    #[arg(long, help = setting_help("keep-steering switch", AvoidanceConfig::default().keep_steering))]
+    avoidance_keep_steering: Option<bool>,
+    /// `evaluate`: drive without the mechanism the weights carry.
+    #[arg(long)]
+    no_avoidance: bool,
+}
+
+/// A setting's help: its default, or the experiment's when the weights carry one.
+fn setting_help(what: &str, default: impl std::fmt::Display) -> String {
+    format!("The mechanism's {what} (default: the weights' experiment's, else {default})")
 }
 
 impl AvoidanceArgs {
-    /// The mechanism, if asked for, with its library from `library` data
-    /// sets, for a policy of `history_frames` frames.
-    fn mechanism(&self, library: &[PathBuf], history_frames: usize) -> Result<Option<CollisionAvoidance>> {
-        let Some(expert) = &self.avoidance_expert else { return Ok(None) };
-        if library.is_empty() {
-            bail!("--avoidance-expert needs --avoidance-library TRAIN.mcap: the state library's expert data");
-        }
+    /// The first setting flag given, if any.
+    fn setting_given(&self) -> Option<&'static str> {
+        [
+            ("--avoidance-threshold", self.avoidance_threshold.is_some()),
+            ("--avoidance-neighbours", self.avoidance_neighbours.is_some()),
+            ("--avoidance-features", self.avoidance_features.is_some()),
+            ("--avoidance-library-size", self.avoidance_library_size.is_some()),
+            ("--avoidance-keep-steering", self.avoidance_keep_steering.is_some()),
+        ]
+        .into_iter()
+        .find_map(|(flag, given)| given.then_some(flag))
+    }
+
+    /// `base` with the settings the flags give, validated (errors name the flags).
+    fn config(&self, base: AvoidanceConfig) -> Result<AvoidanceConfig> {
         let config = AvoidanceConfig {
-            threshold: self.avoidance_threshold,
-            neighbours: self.avoidance_neighbours,
-            features: self.avoidance_features.clone(),
-            library_size: self.avoidance_library_size,
+            threshold: self.avoidance_threshold.unwrap_or(base.threshold),
+            neighbours: self.avoidance_neighbours.unwrap_or(base.neighbours),
+            features: self.avoidance_features.clone().unwrap_or(base.features),
+            library_size: self.avoidance_library_size.unwrap_or(base.library_size),
+            keep_steering: self.avoidance_keep_steering.unwrap_or(base.keep_steering),
         };
-        // The checks name the settings' keys; here they came from flags.
         config.validate().map_err(|message| {
             let flags = ["threshold", "neighbours", "features", "library_size"].iter().fold(message, |m, key| {
                 m.replace(&format!("collision_avoidance.{key}"), &format!("--avoidance-{}", key.replace('_', "-")))
             });
             anyhow::Error::msg(flags)
         })?;
-        let path = expert;
+        Ok(config)
+    }
+
+    /// The mechanism of --avoidance-expert (None without it), its library
+    /// from `library`, for a policy of `history_frames` frames.
+    fn from_flags(&self, library: &[PathBuf], history_frames: usize) -> Result<Option<CollisionAvoidance>> {
+        let Some(path) = &self.avoidance_expert else {
+            if let Some(flag) = self.setting_given() {
+                bail!("{flag} sets the mechanism of --avoidance-expert, which is not given");
+            }
+            return Ok(None);
+        };
+        if library.is_empty() {
+            bail!("--avoidance-expert needs --avoidance-library TRAIN.mcap: the state library's expert data");
+        }
+        let config = self.config(AvoidanceConfig::default())?;
         let expert = Policy::from_weights(&read_weights(path)?)
             .with_context(|| format!("the expert policy {}", path.display()))?;
-        let frames = expert.architecture().frames as usize;
-        if frames != history_frames {
+        let library = StateLibrary::load(library, &config).map_err(anyhow::Error::msg)?;
+        tracing::info!(states = library.len(), "collision avoidance: state library built");
+        let mechanism = CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?;
+        mechanism.expect_frames(history_frames).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(Some(mechanism))
+    }
+
+    /// What `evaluate` drives with: --avoidance-expert's mechanism, else the
+    /// one `weights` carry (its settings overridden by the flags given),
+    /// unless --no-avoidance.
+    fn for_evaluation(&self, weights: &PolicyWeights) -> Result<Option<CollisionAvoidance>> {
+        let frames = weights.architecture.as_ref().map_or(0, |a| a.frames as usize);
+        if self.no_avoidance {
+            if self.avoidance_expert.is_some() || self.setting_given().is_some() || !self.avoidance_library.is_empty() {
+                bail!("--no-avoidance drives without the mechanism: drop the other --avoidance-* flags");
+            }
+            return Ok(None);
+        }
+        let Some(settings) = weights.collision_avoidance.as_deref().filter(|_| self.avoidance_expert.is_none()) else {
+            return self.from_flags(&self.avoidance_library, frames);
+        };
+        if self.avoidance_library.is_empty() {
             bail!(
-                "the expert policy {} reads {frames} history frames, the driven policy {history_frames}: \
-                 train π_exp on expert data with as many history frames ([expert] history_frames)",
-                path.display()
+                "the policy was trained with Cus-GAIL's collision-avoidance mechanism: give its training data \
+                 with --avoidance-library TRAIN.mcap (or evaluate without it: --no-avoidance)"
             );
         }
-        // The library indexes the newest frame only.
-        let mut states = Vec::new();
-        for path in library {
-            let data = cusgail_dataset::read(path)?;
-            states.extend(cusgail_dataset::expert_samples(&data, &path.display().to_string(), 1)?);
-        }
-        let library = StateLibrary::build(&states, &config).map_err(anyhow::Error::msg)?;
-        tracing::info!(states = library.len(), "collision avoidance: state library built");
-        Ok(Some(CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?))
+        let config = self.config(AvoidanceConfig::from_proto(settings))?;
+        let library = StateLibrary::load(&self.avoidance_library, &config).map_err(anyhow::Error::msg)?;
+        let expert =
+            settings.expert_policy.as_deref().context("the weights' collision avoidance has no expert policy")?;
+        let expert = Policy::from_weights(expert).context("the weights' expert policy")?;
+        let mechanism = CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?;
+        mechanism.expect_frames(frames).map_err(anyhow::Error::msg)?;
+        Ok(Some(mechanism))
     }
 }
 
@@ -244,11 +299,15 @@ fn run_actor(args: RunArgs) -> Result<()> {
     };
     let library =
         if args.avoidance.avoidance_library.is_empty() { &args.data } else { &args.avoidance.avoidance_library };
-    let avoidance = args.avoidance.mechanism(library, args.history_frames)?;
+    if args.avoidance.no_avoidance {
+        bail!("--no-avoidance is for `evaluate`: an actor drives with the mechanism its experiment publishes");
+    }
+    let avoidance = args.avoidance.from_flags(library, args.history_frames)?;
     let config = RunConfig {
         learner: endpoint(&args.learner),
         transport,
         token: load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?,
+        avoidance_library: library.clone(),
         data: args.data,
         actor_id: args.actor_id,
         sims: args.sims,
@@ -296,8 +355,7 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
         Some(path) => Some(SceneRecorder::create(path, &scenes.scenario().road, 0.0)?),
         None => None,
     };
-    let frames = policy.architecture().frames as usize;
-    let mut avoidance = args.avoidance.mechanism(&args.avoidance.avoidance_library, frames)?;
+    let mut avoidance = args.avoidance.for_evaluation(&weights)?;
     let rows = evaluate(&policy, &scenes, &config, recorder.as_mut(), avoidance.as_mut())?;
     let oracle = oracle_row(&scenes, &config);
     if let Some(recorder) = recorder {

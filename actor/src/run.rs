@@ -19,12 +19,14 @@ use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
-use cusgail_policy::avoidance::CollisionAvoidance;
+use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
 use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
-use cusgail_proto::cusgail::v1::{PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest};
+use cusgail_proto::cusgail::v1::{
+    CollisionAvoidance as CollisionAvoidanceSettings, PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest,
+};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -58,6 +60,9 @@ pub struct RunConfig {
     /// Expert data sets whose scenes start the episodes (simulation `i`
     /// runs on data set `i mod n`).
     pub data: Vec<PathBuf>,
+    /// The state library's expert data, for the collision-avoidance
+    /// mechanism an experiment publishes with its weights.
+    pub avoidance_library: Vec<PathBuf>,
     pub actor_id: u32,
     pub sims: usize,
     pub history_frames: usize,
@@ -147,6 +152,16 @@ pub fn run(
         &scenes.iter().collect::<Vec<_>>(),
         RolloutConfig { sims: config.sims, env, actor_id: config.actor_id, seed: config.seed },
     );
+    // The mechanism an experiment publishes stays the same all along (π_exp is frozen).
+    let published_avoidance = current.avoidance.clone();
+    let avoidance = match (avoidance, &published_avoidance) {
+        (Some(_), Some(_)) => bail!(
+            "the experiment switches Cus-GAIL's collision-avoidance mechanism on ([collision_avoidance]) and \
+             this actor was given one with --avoidance-expert: drop the actor's --avoidance-* flags"
+        ),
+        (None, Some(settings)) => Some(published_mechanism(settings, &config)?),
+        (mine, None) => mine,
+    };
     if let Some(avoidance) = avoidance {
         rollouts = rollouts.with_avoidance(avoidance);
     }
@@ -169,6 +184,9 @@ pub fn run(
                 }
                 Ok(()) if (next.policy.architecture().style_classes > 0) != style_conditioned => {
                     tracing::error!(version, "refusing weights: style conditioning changed");
+                }
+                Ok(()) if next.avoidance != published_avoidance => {
+                    tracing::error!(version, "refusing weights: the collision-avoidance mechanism changed");
                 }
                 Ok(()) => {
                     tracing::debug!(version, controlled = next.controlled_agents, "new weights");
@@ -274,6 +292,20 @@ struct Published {
     policy: Policy,
     /// Agents per simulation for the next episodes (at least 1).
     controlled_agents: usize,
+    /// The experiment's collision-avoidance mechanism, π_exp included.
+    avoidance: Option<CollisionAvoidanceSettings>,
+}
+
+/// The collision-avoidance mechanism `settings` publish, its library built
+/// from the actor's `avoidance_library` data.
+fn published_mechanism(settings: &CollisionAvoidanceSettings, config: &RunConfig) -> Result<CollisionAvoidance> {
+    let library = StateLibrary::load(&config.avoidance_library, &AvoidanceConfig::from_proto(settings))
+        .map_err(anyhow::Error::msg)?;
+    let states = library.len();
+    let mechanism = CollisionAvoidance::from_proto(settings, Arc::new(library)).map_err(anyhow::Error::msg)?;
+    mechanism.expect_frames(config.history_frames).map_err(anyhow::Error::msg)?;
+    tracing::info!(expert_version = mechanism.expert_version(), states, "collision avoidance from the experiment");
+    Ok(mechanism)
 }
 
 /// Follows the learner's weights for ever, publishing each newer version
@@ -295,7 +327,8 @@ async fn watch_weights(learner: String, bearer: Bearer, weights: watch::Sender<O
                 match Policy::from_weights(&next) {
                     Ok(policy) => {
                         let controlled_agents = (next.controlled_agents as usize).max(1);
-                        weights.send_replace(Some(Arc::new(Published { policy, controlled_agents })));
+                        let avoidance = next.collision_avoidance.map(|settings| *settings);
+                        weights.send_replace(Some(Arc::new(Published { policy, controlled_agents, avoidance })));
                     }
                     Err(error) => tracing::error!(version = next.version, "refusing weights: {error}"),
                 }
@@ -418,6 +451,7 @@ mod tests {
             transport: Transport::Grpc { endpoint: address.clone() },
             token: token.into(),
             data: vec![dataset()],
+            avoidance_library: Vec::new(),
             actor_id: 7,
             sims: 2,
             history_frames: 2,

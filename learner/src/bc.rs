@@ -1,14 +1,14 @@
 //! Behaviour cloning: a [`GaussianPolicy`] fitted to the expert's (s, a) by
 //! maximum likelihood ([`bc_negative_log_likelihood`]). It is an algorithm of
-//! its own (the BC baseline; Cus-GAIL's collision-avoidance mechanism, not
-//! built yet, is to run it beside the generator).
+//! its own (the BC baseline) and π_exp, the expert policy of Cus-GAIL's
+//! collision-avoidance mechanism (trained before the generator, then frozen).
 
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use crate::epoch::run_epoch;
 use crate::losses::bc_negative_log_likelihood;
-use crate::nets::{GaussianPolicy, PolicyInput};
+use crate::nets::{GaussianPolicy, NetworkConfig, PolicyInput};
 use crate::optim::AdamConfig;
 use crate::parallel::Replicated;
 use crate::shuffle::Shuffler;
@@ -19,11 +19,19 @@ use crate::shuffle::Shuffler;
 pub struct BcConfig {
     pub adam: AdamConfig,
     pub minibatch: usize,
+    /// Hidden layer widths of the BC net (empty: `network.hidden`). A
+    /// smaller π_exp makes the collision-avoidance mechanism cheaper in the
+    /// actors, which run it beside the generator at every step.
+    pub hidden: Vec<i64>,
 }
 
 impl Default for BcConfig {
     fn default() -> Self {
-        Self { adam: AdamConfig { max_grad_norm: 1.0, ..AdamConfig::with_learning_rate(1e-3) }, minibatch: 256 }
+        Self {
+            adam: AdamConfig { max_grad_norm: 1.0, ..AdamConfig::with_learning_rate(1e-3) },
+            minibatch: 256,
+            hidden: Vec::new(),
+        }
     }
 }
 
@@ -33,7 +41,16 @@ impl BcConfig {
         if self.minibatch == 0 {
             return Err("bc.minibatch must be >= 1".into());
         }
+        if self.hidden.iter().any(|&w| !(1..=8192).contains(&w)) {
+            return Err(format!("bc.hidden = {:?}: layer widths in 1..=8192 (empty: network.hidden)", self.hidden));
+        }
         Ok(())
+    }
+
+    /// The BC net's shape: `network`'s, with this config's hidden layers.
+    pub fn network(&self, network: &NetworkConfig) -> NetworkConfig {
+        let hidden = if self.hidden.is_empty() { network.hidden.clone() } else { self.hidden.clone() };
+        NetworkConfig { hidden, ..network.clone() }
     }
 }
 

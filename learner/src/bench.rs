@@ -10,8 +10,9 @@
 //! 3. The actors' rollouts (simulation step, observations, batched policy,
 //!    chunks) on a generated training road, one thread, in agent-steps/s with
 //!    Cus-GAIL's collision-avoidance mechanism off, on at its default
-//!    threshold, and on with a threshold so low that the state library acts
-//!    for every agent (its worst case).
+//!    threshold (π_exp as large as the generator, and a [64, 64] one), and
+//!    on with a threshold so low that the state library acts for every agent
+//!    (its worst case).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -218,31 +219,40 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
     let library_samples = cusgail_dataset::expert_samples(&data, "merge (bench)", frames)?;
     let scenes = ExpertScenes::new(data, "merge (bench)")?;
     let policy = Policy::from_weights(&trainer.policy_weights(1))?;
-    // π_exp: the same network with its mean head's bias moved, so that the
-    // two policies disagree by a known margin (fresh heads start near zero,
-    // where every policy would agree).
-    let mut expert_weights = trainer.policy_weights(1);
-    for tensor in expert_weights.tensors.iter_mut().filter(|t| t.name == "heads.mean.bias") {
-        for (k, value) in tensor.data.chunks_exact_mut(4).enumerate() {
-            let moved = f32::from_le_bytes(value.try_into().expect("4 bytes")) + if k % 2 == 0 { 0.5 } else { -0.2 };
-            value.copy_from_slice(&moved.to_le_bytes());
+    // π_exp: a network with its mean head's bias moved, so that the two
+    // policies disagree by a known margin (fresh heads start near zero,
+    // where every policy would agree): the generator's own, and a BC net of
+    // [64, 64] (`[bc] hidden`), cheaper to run beside it.
+    let moved = |mut weights: cusgail_proto::cusgail::v1::PolicyWeights| {
+        for tensor in weights.tensors.iter_mut().filter(|t| t.name == "heads.mean.bias") {
+            for (k, value) in tensor.data.chunks_exact_mut(4).enumerate() {
+                let moved =
+                    f32::from_le_bytes(value.try_into().expect("4 bytes")) + if k % 2 == 0 { 0.5 } else { -0.2 };
+                value.copy_from_slice(&moved.to_le_bytes());
+            }
         }
-    }
+        weights
+    };
+    let full_expert = moved(trainer.policy_weights(1));
+    let mut small = trainer.config.clone();
+    small.bc.hidden = vec![64, 64];
+    let small_expert = moved(Trainer::new(small, trainer.schema().clone(), &[Device::Cpu]).bc_weights(1));
     let defaults = AvoidanceConfig::default();
     let settings = [
         ("off".to_string(), None),
-        (format!("on, threshold {} (default)", defaults.threshold), Some(defaults.threshold)),
-        ("on, threshold 1e-6 (library every step)".to_string(), Some(1e-6)),
+        (format!("on, threshold {} (default)", defaults.threshold), Some((defaults.threshold, &full_expert))),
+        (format!("on, threshold {}, π_exp [64, 64]", defaults.threshold), Some((defaults.threshold, &small_expert))),
+        ("on, threshold 1e-6 (library every step)".to_string(), Some((1e-6, &full_expert))),
     ];
     let mut speeds: Vec<RolloutSpeed> = Vec::new();
-    for (name, threshold) in settings {
+    for (name, mechanism) in settings {
         let env = EnvConfig { history_frames: frames, ..EnvConfig::default() };
         let mut rollouts =
             Rollouts::new(&[&scenes], RolloutConfig { sims: args.rollout_sims, env, actor_id: 1, seed: 1 });
-        if let Some(threshold) = threshold {
+        if let Some((threshold, expert_weights)) = mechanism {
             let config = AvoidanceConfig { threshold, ..AvoidanceConfig::default() };
             let library = StateLibrary::build(&library_samples, &config).map_err(anyhow::Error::msg)?;
-            let expert = Policy::from_weights(&expert_weights)?;
+            let expert = Policy::from_weights(expert_weights)?;
             rollouts =
                 rollouts.with_avoidance(CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?);
         }

@@ -3,6 +3,7 @@
 //! default (the tables in `experiments/*.toml` list them); unknown keys and
 //! bad values are refused with the key's name.
 
+use cusgail_policy::avoidance::AvoidanceConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::bc::BcConfig;
@@ -150,6 +151,71 @@ pub struct DsdConfig {
     pub weight: f64,
 }
 
+/// `[collision_avoidance]`: Cus-GAIL's collision-avoidance mechanism (seed
+/// 000 §3.2.2) in the actors' rollouts, the validation and the evaluations.
+/// Before the generator's first iteration (and outside `iterations` and
+/// `max_duration_s`), the learner trains π_exp, a BC policy, for `expert_iterations` iterations on
+/// the expert table, freezes it and publishes it with every version; where
+/// the generator's action strays from π_exp's by more than `threshold`, the
+/// vehicle takes the action of the nearest expert states. The state library
+/// is the actors' training data (`--data`; the learner's validation draws
+/// `library_size` states from replay's expert table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CollisionAvoidanceConfig {
+    /// BC iterations (one expert batch of `rollout.batch` each, `bc_epochs`
+    /// epochs over it, `[bc]`'s optimiser) that train π_exp.
+    pub expert_iterations: u64,
+    /// Largest normalised action difference before the library takes over.
+    pub threshold: f64,
+    /// Nearest library states whose actions are averaged (k).
+    pub neighbours: usize,
+    /// The library's 8 observation features.
+    pub features: Vec<String>,
+    /// Most expert states in the library.
+    pub library_size: usize,
+    /// Compare and replace the acceleration alone, the generator keeping
+    /// its steering (false: both actions, as the seed reads).
+    pub keep_steering: bool,
+}
+
+impl Default for CollisionAvoidanceConfig {
+    fn default() -> Self {
+        let mechanism = AvoidanceConfig::default();
+        Self {
+            expert_iterations: 300,
+            threshold: mechanism.threshold,
+            neighbours: mechanism.neighbours,
+            features: mechanism.features,
+            library_size: mechanism.library_size,
+            keep_steering: mechanism.keep_steering,
+        }
+    }
+}
+
+impl CollisionAvoidanceConfig {
+    /// The settings the actors drive with.
+    pub fn mechanism(&self) -> AvoidanceConfig {
+        AvoidanceConfig {
+            threshold: self.threshold,
+            neighbours: self.neighbours,
+            features: self.features.clone(),
+            library_size: self.library_size,
+            keep_steering: self.keep_steering,
+        }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if !(1..=100_000).contains(&self.expert_iterations) {
+            return Err(format!(
+                "collision_avoidance.expert_iterations = {}: must be in 1..=100000 (π_exp is trained first)",
+                self.expert_iterations
+            ));
+        }
+        self.mechanism().validate().map(|_| ())
+    }
+}
+
 /// `[reward]`: RAIL's reward augmentation of the generator's imitation
 /// reward (`losses::augmented_reward`); 0 and 0 is pure GAIL.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -189,6 +255,7 @@ pub struct ExperimentConfig {
     /// InfoGAIL's mutual-information weight; refused for other algorithms.
     pub infogail: Option<InfoGailConfig>,
     pub dsd: Option<DsdConfig>,
+    pub collision_avoidance: Option<CollisionAvoidanceConfig>,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -214,6 +281,7 @@ impl Default for ExperimentConfig {
             cus_gail: None,
             infogail: None,
             dsd: None,
+            collision_avoidance: None,
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -323,6 +391,12 @@ impl ExperimentConfig {
                 ));
             }
         }
+        if let Some(avoidance) = &self.collision_avoidance {
+            if self.algorithm == Algorithm::Bc {
+                return Err("collision_avoidance: BC has no generator for the mechanism to watch".into());
+            }
+            avoidance.validate()?;
+        }
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
         }
@@ -392,6 +466,13 @@ mod tests {
             ),
             ("[dsd]\nweight = 1.5", "dsd.weight"),
             ("[dsd]\nshare = 0.5", "share"),
+            ("[collision_avoidance]\nthreshold = 0.0", "collision_avoidance.threshold"),
+            ("[collision_avoidance]\nneighbours = 0", "collision_avoidance.neighbours"),
+            ("[collision_avoidance]\nlibrary_size = 1", "collision_avoidance.library_size"),
+            ("[collision_avoidance]\nfeatures = [\"speed\"]", "collision_avoidance.features"),
+            ("[collision_avoidance]\nexpert_iterations = 0", "collision_avoidance.expert_iterations"),
+            ("[collision_avoidance]\nradius = 3.0", "radius"),
+            ("algorithm = \"bc\"\n[collision_avoidance]", "collision_avoidance"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

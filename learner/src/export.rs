@@ -63,6 +63,8 @@ pub fn policy_weights(
         experiment: String::new(),
         // Counted by the trainer, which knows what each branch trained on.
         branch_samples: Vec::new(),
+        // Set by the training loop, which knows the experiment's mechanism.
+        collision_avoidance: None,
     }
 }
 

@@ -4,7 +4,9 @@
 //! the loop publishes weights.
 
 use std::path::PathBuf;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Condvar, Mutex, OnceLock};
+
+use cusgail_policy::avoidance::StateLibrary;
 
 use cusgail_proto::cusgail::v1::{ExperimentState, ExperimentStatus, MetricsUpdate, PolicyWeights};
 
@@ -34,6 +36,9 @@ pub struct ExperimentHandle {
     pub(crate) commands: Mutex<Commands>,
     pub(crate) changed: Condvar,
     pub metrics: tokio::sync::broadcast::Sender<MetricsUpdate>,
+    /// The collision-avoidance mechanism's state library, once the training
+    /// loop has built it (evaluations drive with it).
+    pub avoidance_library: OnceLock<Arc<StateLibrary>>,
 }
 
 impl ExperimentHandle {
@@ -55,6 +60,7 @@ impl ExperimentHandle {
             commands: Mutex::default(),
             changed: Condvar::new(),
             metrics: tokio::sync::broadcast::channel(256).0,
+            avoidance_library: OnceLock::new(),
         })
     }
 

@@ -25,15 +25,17 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use cusgail_policy::avoidance::StateLibrary;
 use cusgail_proto::cusgail::v1::{
-    ExperimentState, MetricsUpdate, PolicyWeights, Scalar, StreamHeader, TrajectoryChunk,
+    CollisionAvoidance as CollisionAvoidanceSettings, ExperimentState, MetricsUpdate, PolicyWeights, Scalar,
+    StreamHeader, TrajectoryChunk,
 };
 use prost::Message;
 use tch::{Kind, Tensor};
 
 use crate::bc::ExpertBatch;
 use crate::discriminator::{PairBatch, generator_reward};
-use crate::experiment::{Algorithm, ExperimentConfig};
+use crate::experiment::{Algorithm, CollisionAvoidanceConfig, ExperimentConfig};
 use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
 use crate::losses::{Discount, augmented_reward};
 use crate::nets::PolicyInput;
@@ -76,6 +78,8 @@ struct Loop<'a> {
     validation: Option<Validation>,
     /// Where RAIL's penalties read their events; None without penalties.
     indicators: Option<Indicators>,
+    /// The collision-avoidance mechanism, once π_exp is trained; None without one.
+    avoidance: Option<Avoidance>,
     started: Instant,
     /// Environment steps already counted when this run started (a resume).
     env_steps_at_start: u64,
@@ -93,6 +97,16 @@ fn require_per_sample(rollout: &TrajectoryChunk, len: usize, what: &str) -> anyh
     }
     Ok(())
 }
+
+/// The collision-avoidance mechanism as published with every version, and
+/// its state library for the learner's evaluations.
+struct Avoidance {
+    settings: CollisionAvoidanceSettings,
+    library: Arc<StateLibrary>,
+}
+
+/// π_exp's weights in the experiment's directory, exported once.
+const EXPERT_POLICY_FILE: &str = "expert-policy.pb";
 
 /// Columns of the terminal indicator features within a frame.
 struct Indicators {
@@ -121,7 +135,6 @@ impl<'a> Loop<'a> {
         };
         let events = EventWriter::create(&experiment.out_dir.join("tensorboard"))
             .with_context(|| format!("creating TensorBoard events under {}", experiment.out_dir.display()))?;
-        let validation = Validation::load(experiment)?;
         let column = |name: &str| {
             let features = &trainer.schema().features;
             features.iter().position(|f| f.name == name).with_context(|| format!("the schema has no {name:?} feature"))
@@ -140,22 +153,104 @@ impl<'a> Loop<'a> {
             layout,
             trainer,
             events,
-            validation,
+            validation: None,
             indicators,
+            avoidance: None,
             started: Instant::now(),
             env_steps_at_start: 0,
         };
         this.env_steps_at_start = this.trainer.counters.env_steps;
-        this.note_best();
         if this.trainer.normalizer().count() == 0.0 {
             // Start the normaliser from the experts, so the first rollouts are
             // already seen on a sensible scale.
             let expert = this.sample("expert", config.rollout.batch)?;
             this.trainer.update_normalizer(&expert.observation);
         }
-        this.publish()?;
         experiment.set_state(ExperimentState::Running);
+        if let Some(settings) = &config.collision_avoidance {
+            if !this.train_expert_policy(settings.expert_iterations)? {
+                return Ok(this); // stopped: run() checkpoints, a resume goes on training π_exp
+            }
+            this.avoidance = Some(this.prepare_avoidance(settings)?);
+            // The generator's budget (`max_duration_s`, the steps per second) starts now.
+            this.started = Instant::now();
+        }
+        let library = this.avoidance.as_ref().map(|a| a.library.clone());
+        this.validation = Validation::load(experiment, library)?;
+        this.note_best();
+        this.publish()?;
         Ok(this)
+    }
+
+    /// Trains π_exp, the BC policy of the collision-avoidance mechanism, up
+    /// to `iterations` BC iterations on expert batches; false when a stop
+    /// came first.
+    fn train_expert_policy(&mut self, iterations: u64) -> anyhow::Result<bool> {
+        let started = Instant::now();
+        while self.trainer.counters.expert_policy_iterations < iterations {
+            if self.experiment.stop_requested() {
+                return Ok(false);
+            }
+            let expert = self.sample("expert", self.config.rollout.batch)?;
+            let batch = self.expert_batch(&expert);
+            let mut stats = Default::default();
+            for _ in 0..self.config.bc_epochs {
+                stats = self.trainer.bc_epoch(&batch);
+            }
+            self.trainer.counters.expert_policy_iterations += 1;
+            let done = self.trainer.counters.expert_policy_iterations;
+            if done.is_multiple_of(50) || done == iterations {
+                tracing::info!(
+                    iteration = done,
+                    of = iterations,
+                    action_rmse = stats.action_rmse,
+                    negative_log_likelihood = stats.negative_log_likelihood,
+                    "collision avoidance: training π_exp (BC)"
+                );
+            }
+        }
+        tracing::info!(seconds = started.elapsed().as_secs_f64(), "collision avoidance: π_exp trained");
+        Ok(true)
+    }
+
+    /// π_exp frozen (exported once, with the normaliser of its training, to
+    /// `expert-policy.pb`; a resume reads it back) and the state library
+    /// the learner's evaluations use: `library_size` states drawn from
+    /// replay's recorded expert samples.
+    fn prepare_avoidance(&mut self, settings: &CollisionAvoidanceConfig) -> anyhow::Result<Avoidance> {
+        let path = self.experiment.out_dir.join(EXPERT_POLICY_FILE);
+        let expert = match std::fs::read(&path) {
+            Ok(bytes) => PolicyWeights::decode(bytes.as_slice())
+                .with_context(|| format!("{}: not an encoded PolicyWeights message", path.display()))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let mut expert = self.trainer.bc_weights(self.trainer.counters.expert_policy_iterations);
+                expert.experiment = self.experiment.id.clone();
+                cusgail_dataset::atomic::write_file(&path, &expert.encode_to_vec())?;
+                expert
+            }
+            Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        };
+        let mechanism = settings.mechanism();
+        let mut states = Vec::new();
+        let mut drawn = 0;
+        while drawn < mechanism.library_size {
+            let samples = (mechanism.library_size - drawn).min(self.config.rollout.batch as usize) as u32;
+            // DSD's samples (if any) stay out, as the actors' data files do.
+            let share = self.config.dsd.as_ref().map(|_| 0.0);
+            let chunk = loop {
+                match self.try_sample("expert", samples, share)? {
+                    Some(batch) => break batch.samples,
+                    None if self.experiment.stop_requested() => bail!("stopped while building the state library"),
+                    None => {}
+                }
+            };
+            drawn += chunk.samples as usize;
+            states.push(chunk);
+        }
+        let library = Arc::new(StateLibrary::build(&states, &mechanism).map_err(anyhow::Error::msg)?);
+        tracing::info!(states = library.len(), expert_version = expert.version, "collision avoidance: ready");
+        let _ = self.experiment.avoidance_library.set(library.clone());
+        Ok(Avoidance { settings: mechanism.to_proto(expert), library })
     }
 
     fn run(&mut self) -> anyhow::Result<()> {
@@ -222,8 +317,10 @@ impl<'a> Loop<'a> {
     }
 
     fn sample(&self, table: &str, samples: u32) -> anyhow::Result<TrajectoryChunk> {
+        // The expert batch's share of DSD samples, as `[dsd] weight` says.
+        let share = if table == "expert" { self.config.dsd.as_ref().map(|d| d.weight) } else { None };
         loop {
-            match self.try_sample(table, samples)? {
+            match self.try_sample(table, samples, share)? {
                 Some(batch) => return Ok(batch.samples),
                 None if self.experiment.stop_requested() => bail!("stopped while waiting for {table} samples"),
                 None => {}
@@ -231,12 +328,16 @@ impl<'a> Loop<'a> {
         }
     }
 
-    /// A batch, or None when replay had none within [`SAMPLE_WAIT`].
-    fn try_sample(&self, table: &str, samples: u32) -> anyhow::Result<Option<crate::replay::Batch>> {
+    /// A batch (`share` of it synthesized by DSD, when given), or None when
+    /// replay had none within [`SAMPLE_WAIT`].
+    fn try_sample(
+        &self,
+        table: &str,
+        samples: u32,
+        share: Option<f64>,
+    ) -> anyhow::Result<Option<crate::replay::Batch>> {
         let timeout = SAMPLE_WAIT;
         let version = self.trainer.counters.policy_version;
-        // The expert batch's share of DSD samples, as `[dsd] weight` says.
-        let share = if table == "expert" { self.config.dsd.as_ref().map(|d| d.weight) } else { None };
         match self.replay.sample(&self.layout, table, samples, share, timeout, version) {
             Ok(batch) => Ok(Some(batch)),
             Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
@@ -283,7 +384,7 @@ impl<'a> Loop<'a> {
     }
 
     fn adversarial_iteration(&mut self) -> anyhow::Result<Option<Vec<(String, f64)>>> {
-        let Some(batch) = self.try_sample("rollout", self.config.rollout.batch)? else { return Ok(None) };
+        let Some(batch) = self.try_sample("rollout", self.config.rollout.batch, None)? else { return Ok(None) };
         // Replay measured the batch's lag against the version asked with.
         let (rollout, lag) = (batch.samples, batch.policy_lag_mean);
         let expert = self.sample("expert", rollout.samples)?;
@@ -520,6 +621,7 @@ impl<'a> Loop<'a> {
         };
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
+        weights.collision_avoidance = self.avoidance.as_ref().map(|a| Box::new(a.settings.clone()));
         cusgail_dataset::atomic::write_file(&self.experiment.weights_path(), &weights.encode_to_vec())?;
         let weights = Arc::new(weights);
         self.hub.send_replace(Some(weights.clone()));

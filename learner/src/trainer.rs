@@ -55,6 +55,10 @@ pub struct Counters {
     /// one branch).
     #[serde(default)]
     pub branch_samples: Vec<u64>,
+    /// Iterations π_exp (the BC net) has trained for the collision-avoidance
+    /// mechanism, before the generator's first.
+    #[serde(default)]
+    pub expert_policy_iterations: u64,
 }
 
 pub struct Trainer {
@@ -129,8 +133,10 @@ impl Trainer {
         let discriminator = Replicated::new(devices, config.discriminator.adam, |root| {
             Discriminator::new(&(root / "discriminator"), shape, network, classes)
         });
-        let bc =
-            Replicated::new(devices, config.bc.adam, |root| GaussianPolicy::new(&(root / "policy"), shape, network));
+        let bc_network = config.bc.network(network);
+        let bc = Replicated::new(devices, config.bc.adam, |root| {
+            GaussianPolicy::new(&(root / "policy"), shape, &bc_network)
+        });
         let posterior = (network.latent_codes > 0).then(|| {
             Replicated::new(devices, config.discriminator.adam, |root| {
                 Posterior::new(&(root / "posterior"), shape, network)
@@ -227,25 +233,23 @@ impl Trainer {
 
     /// The generator's weights for the actors.
     pub fn policy_weights(&self, version: u64) -> PolicyWeights {
-        self.weights_of(self.actor_critic.variables(), version)
+        self.weights_of(self.actor_critic.variables(), &self.config.network, version)
     }
 
-    /// The BC policy's weights (the BC baseline).
+    /// The BC policy's weights (the BC baseline, or π_exp).
     pub fn bc_weights(&self, version: u64) -> PolicyWeights {
-        self.weights_of(self.bc.variables(), version)
+        self.weights_of(self.bc.variables(), &self.config.bc.network(&self.config.network), version)
     }
 
-    fn weights_of(&self, variables: &std::collections::BTreeMap<String, Tensor>, version: u64) -> PolicyWeights {
+    fn weights_of(
+        &self,
+        variables: &std::collections::BTreeMap<String, Tensor>,
+        network: &NetworkConfig,
+        version: u64,
+    ) -> PolicyWeights {
         let prefix = ActorCritic::POLICY_PREFIX;
-        let mut weights = policy_weights(
-            version,
-            variables,
-            prefix,
-            &self.normalizer,
-            self.shape,
-            &self.config.network,
-            &self.schema,
-        );
+        let mut weights =
+            policy_weights(version, variables, prefix, &self.normalizer, self.shape, network, &self.schema);
         weights.branch_samples = self.counters.branch_samples.clone();
         weights
     }
@@ -431,6 +435,19 @@ mod tests {
             last = trainer.bc_epoch(&batch);
         }
         assert!(last.action_rmse * 5.0 < start, "action RMSE {start:.4} → {:.4}", last.action_rmse);
+    }
+
+    #[test]
+    fn the_bc_net_takes_its_own_hidden_layers_into_its_weights() {
+        let mut config = small_config();
+        config.bc.hidden = vec![8, 4];
+        let trainer = Trainer::new(config.clone(), schema(), &[Device::Cpu]);
+        let bc = trainer.bc_weights(1);
+        assert_eq!(bc.architecture.as_ref().unwrap().hidden, [8, 4]);
+        assert_ne!(trainer.policy_weights(1).architecture.unwrap().hidden, [8, 4]);
+        cusgail_policy::Policy::from_weights(&bc).expect("the actors' forward pass reads it");
+        config.bc.hidden = vec![0];
+        assert!(config.validate().unwrap_err().contains("bc.hidden"));
     }
 
     #[test]

@@ -6,10 +6,12 @@
 //! validation during training that keeps a run's best policy.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use cusgail_dataset::SceneRecorder;
 use cusgail_dataset::atomic::write_file;
+use cusgail_policy::avoidance::{CollisionAvoidance, StateLibrary};
 use cusgail_policy::env::ExpertScenes;
 use cusgail_policy::evaluate::{EvalConfig, evaluate as evaluate_policy, json, oracle_row, validation_loss};
 use cusgail_policy::policy::Policy;
@@ -40,9 +42,10 @@ pub fn evaluate_request(
         seed: experiment.config.evaluation.seed,
         ..Default::default()
     };
+    let mut avoidance = mechanism(weights, experiment.avoidance_library.get())?;
     let recording = experiment.out_dir.join(format!("evaluation-v{}.mcap", weights.version));
     let mut recorder = SceneRecorder::create(&recording, &scenes.scenario().road, 0.0)?;
-    let rows = evaluate_policy(&policy, &scenes, &config, Some(&mut recorder), None)?;
+    let rows = evaluate_policy(&policy, &scenes, &config, Some(&mut recorder), avoidance.as_mut())?;
     recorder.finish()?;
     let oracle = oracle_row(&scenes, &config);
     let table = json(&rows, Some(&oracle));
@@ -57,6 +60,24 @@ pub fn evaluate_request(
         recording: recording.display().to_string(),
         best_on_validation,
     })
+}
+
+/// The collision-avoidance mechanism `weights` drive with, over `library`;
+/// None for weights without one.
+fn mechanism(
+    weights: &PolicyWeights,
+    library: Option<&Arc<StateLibrary>>,
+) -> anyhow::Result<Option<CollisionAvoidance>> {
+    match (weights.collision_avoidance.as_deref(), library) {
+        (None, _) => Ok(None),
+        (Some(settings), Some(library)) => {
+            CollisionAvoidance::from_proto(settings, library.clone()).map(Some).map_err(anyhow::Error::msg)
+        }
+        (Some(_), None) => bail!(
+            "policy v{} drives with the collision-avoidance mechanism, whose state library is not built yet",
+            weights.version
+        ),
+    }
 }
 
 /// The run's best policy on validation, if it has one.
@@ -80,6 +101,8 @@ pub fn best_weights_path(out_dir: &Path) -> PathBuf {
 /// scenes, loaded once, and the best policy so far.
 pub struct Validation {
     scenes: ExpertScenes,
+    /// The collision-avoidance mechanism's library, when the experiment has one.
+    library: Option<Arc<StateLibrary>>,
     config: EvalConfig,
     out_dir: PathBuf,
     best: Option<(u64, f64)>,
@@ -95,8 +118,9 @@ pub struct Validated {
 impl Validation {
     /// Loads `experiment`'s validation data; None when it has none. A best
     /// policy left by an earlier run of the same experiment (resume) is
-    /// picked up with its loss.
-    pub fn load(experiment: &ExperimentHandle) -> anyhow::Result<Option<Self>> {
+    /// picked up with its loss. Policies that carry the collision-avoidance
+    /// mechanism drive with it over `library`.
+    pub fn load(experiment: &ExperimentHandle, library: Option<Arc<StateLibrary>>) -> anyhow::Result<Option<Self>> {
         let settings = &experiment.config.evaluation;
         if settings.every_iterations == 0 {
             return Ok(None);
@@ -114,14 +138,19 @@ impl Validation {
             ..Default::default()
         };
         let out_dir = experiment.out_dir.clone();
-        let best = match read_best(&out_dir)? {
-            Some(weights) => {
-                let rows = evaluate_policy(&Policy::from_weights(&weights)?, &scenes, &config, None, None)?;
-                Some((weights.version, validation_loss(&rows)))
-            }
-            None => None,
-        };
-        Ok(Some(Self { scenes, config, out_dir, best }))
+        let mut validation = Self { scenes, library, config, out_dir, best: None };
+        if let Some(weights) = read_best(&validation.out_dir)? {
+            let rows = validation.rows(&weights)?;
+            validation.best = Some((weights.version, validation_loss(&rows)));
+        }
+        Ok(Some(validation))
+    }
+
+    /// The table of `weights` on the validation scenes.
+    fn rows(&self, weights: &PolicyWeights) -> anyhow::Result<Vec<EvaluationRow>> {
+        let policy = Policy::from_weights(weights).context("the published weights do not load")?;
+        let mut avoidance = mechanism(weights, self.library.as_ref())?;
+        Ok(evaluate_policy(&policy, &self.scenes, &self.config, None, avoidance.as_mut())?)
     }
 
     /// The best policy so far: (version, validation loss).
@@ -132,8 +161,7 @@ impl Validation {
     /// Validates `weights`; when it beats the best so far, it becomes
     /// `weights-best.pb` (written atomically).
     pub fn validate(&mut self, weights: &PolicyWeights) -> anyhow::Result<Validated> {
-        let policy = Policy::from_weights(weights).context("the published weights do not load")?;
-        let rows = evaluate_policy(&policy, &self.scenes, &self.config, None, None)?;
+        let rows = self.rows(weights)?;
         let loss = validation_loss(&rows);
         let improved = loss.is_finite() && self.best.is_none_or(|(_, best)| loss < best);
         if improved {
@@ -147,6 +175,12 @@ impl Validation {
             ("validation/off_road_rate".to_string(), mean(|r| r.off_road_rate)),
             ("validation/rmse_10s".to_string(), mean(|r| r.rmse_at_horizon.last().copied().unwrap_or(f64::NAN))),
         ];
+        let scalars = if self.library.is_some() && weights.collision_avoidance.is_some() {
+            let trigger_rate = mean(|r| r.avoidance_trigger_rate.unwrap_or(0.0));
+            scalars.into_iter().chain([("validation/avoidance_trigger_rate".to_string(), trigger_rate)]).collect()
+        } else {
+            scalars
+        };
         Ok(Validated { loss, improved, scalars })
     }
 }

@@ -10,12 +10,16 @@
 //! drives instead with the action of the most similar recorded expert
 //! states: the inverse-distance-weighted mean of the k nearest neighbours
 //! in a [`StateLibrary`] (a k-d tree from `kiddo` over a few standardised
-//! observation features).
+//! observation features). With `keep_steering`, only the acceleration is
+//! compared and replaced: the library's yaw rate, from states matched on a
+//! few features, has no feedback on where the lane is.
 
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::observation::{FEATURES, OBSERVATION_LEN};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use std::num::NonZero;
+use std::path::PathBuf;
+use std::sync::Arc;
 
 use crate::policy::{Policy, PolicyError, PolicyInput, PolicyOutput, Scratch, deterministic};
 
@@ -48,6 +52,9 @@ pub struct AvoidanceConfig {
     pub features: Vec<String>,
     /// Most expert states in the library; a larger data set is thinned evenly.
     pub library_size: usize,
+    /// Watch and replace the acceleration alone, the generator keeping its
+    /// steering (the library's yaw rate does not know where the lane is).
+    pub keep_steering: bool,
 }
 
 impl Default for AvoidanceConfig {
@@ -60,6 +67,7 @@ impl Default for AvoidanceConfig {
             neighbours: 5,
             features: DEFAULT_LIBRARY_FEATURES.iter().map(|f| f.to_string()).collect(),
             library_size: 200_000,
+            keep_steering: false,
         }
     }
 }
@@ -104,6 +112,29 @@ impl AvoidanceConfig {
             return Err("collision_avoidance.features: names a feature twice".into());
         }
         Ok(columns)
+    }
+
+    /// The settings a learner published with its weights.
+    pub fn from_proto(settings: &pb::CollisionAvoidance) -> Self {
+        Self {
+            threshold: settings.threshold,
+            neighbours: settings.neighbours as usize,
+            features: settings.features.clone(),
+            library_size: settings.library_size as usize,
+            keep_steering: settings.keep_steering,
+        }
+    }
+
+    /// The settings to publish with the generator's weights, π_exp beside them.
+    pub fn to_proto(&self, expert_policy: pb::PolicyWeights) -> pb::CollisionAvoidance {
+        pb::CollisionAvoidance {
+            expert_policy: Some(Box::new(expert_policy)),
+            threshold: self.threshold,
+            neighbours: self.neighbours as u32,
+            features: self.features.clone(),
+            library_size: self.library_size as u64,
+            keep_steering: self.keep_steering,
+        }
     }
 }
 
@@ -192,6 +223,23 @@ impl StateLibrary {
         Ok(Self { columns, mean, scale, tree, actions, action_scale })
     }
 
+    /// A library of the recorded expert samples of the data sets at `paths`
+    /// (the training data, never evaluated data).
+    pub fn load(paths: &[PathBuf], config: &AvoidanceConfig) -> Result<Self, String> {
+        if paths.is_empty() {
+            return Err("collision_avoidance: the state library needs the training data (expert MCAP files)".into());
+        }
+        let mut states = Vec::new();
+        for path in paths {
+            let data = cusgail_dataset::read(path).map_err(|e| e.to_string())?;
+            // The library indexes the newest frame only.
+            states.extend(
+                cusgail_dataset::expert_samples(&data, &path.display().to_string(), 1).map_err(|e| e.to_string())?,
+            );
+        }
+        Self::build(&states, config)
+    }
+
     pub fn len(&self) -> usize {
         self.actions.len()
     }
@@ -220,10 +268,10 @@ impl StateLibrary {
     }
 
     /// ‖(a − b) / σ_a‖₂: how far apart two actions are in units of the
-    /// expert data's spread.
-    pub fn action_distance(&self, a: &[f32], b: &[f32]) -> f32 {
+    /// expert data's spread; with `acceleration_only`, |Δa₀| / σ₀.
+    pub fn action_distance(&self, a: &[f32], b: &[f32], acceleration_only: bool) -> f32 {
         let d0 = (a[0] - b[0]) / self.action_scale[0];
-        let d1 = (a[1] - b[1]) / self.action_scale[1];
+        let d1 = if acceleration_only { 0.0 } else { (a[1] - b[1]) / self.action_scale[1] };
         (d0 * d0 + d1 * d1).sqrt()
     }
 }
@@ -231,9 +279,10 @@ impl StateLibrary {
 /// π_exp and the library, applied to the generator's actions batch by batch.
 pub struct CollisionAvoidance {
     expert: Policy,
-    library: StateLibrary,
+    library: Arc<StateLibrary>,
     threshold: f32,
     neighbours: NonZero<usize>,
+    keep_steering: bool,
     scratch: Scratch,
     output: PolicyOutput,
     expert_actions: Vec<f32>,
@@ -254,8 +303,15 @@ impl CollisionAvoidance {
     /// `expert` is the BC policy; it must read observations as the
     /// generator does (the same frames per sample), which [`Self::apply`]
     /// checks on every batch.
-    pub fn new(expert: Policy, library: StateLibrary, config: &AvoidanceConfig) -> Result<Self, String> {
-        config.validate()?;
+    pub fn new(
+        expert: Policy,
+        library: impl Into<Arc<StateLibrary>>,
+        config: &AvoidanceConfig,
+    ) -> Result<Self, String> {
+        let library = library.into();
+        if config.validate()? != library.columns || library.len() > config.library_size {
+            return Err("collision_avoidance: the state library was built with other features or a larger size".into());
+        }
         if expert.action_dim() != 2 {
             return Err(format!("collision_avoidance: the expert policy has {} actions, not 2", expert.action_dim()));
         }
@@ -264,11 +320,38 @@ impl CollisionAvoidance {
             library,
             threshold: config.threshold as f32,
             neighbours: NonZero::new(config.neighbours).expect("validated"),
+            keep_steering: config.keep_steering,
             scratch: Scratch::new(),
             output: PolicyOutput::default(),
             expert_actions: Vec::new(),
             log_probs: Vec::new(),
         })
+    }
+
+    /// The mechanism a learner published with its weights, over `library`
+    /// (built from the same settings, [`AvoidanceConfig::from_proto`]).
+    pub fn from_proto(settings: &pb::CollisionAvoidance, library: Arc<StateLibrary>) -> Result<Self, String> {
+        let weights = settings.expert_policy.as_deref().ok_or("collision_avoidance: the expert policy is missing")?;
+        let expert =
+            Policy::from_weights(weights).map_err(|e| format!("collision_avoidance: the expert policy: {e}"))?;
+        Self::new(expert, library, &AvoidanceConfig::from_proto(settings))
+    }
+
+    /// π_exp's version: one per experiment.
+    pub fn expert_version(&self) -> u64 {
+        self.expert.version()
+    }
+
+    /// π_exp must read observations as the driven policy does.
+    pub fn expect_frames(&self, history_frames: usize) -> Result<(), String> {
+        let frames = self.expert.architecture().frames as usize;
+        if frames != history_frames {
+            return Err(format!(
+                "collision_avoidance: the expert policy reads {frames} history frames, the driven policy \
+                 {history_frames}: train π_exp on expert data with as many history frames ([expert] history_frames)"
+            ));
+        }
+        Ok(())
     }
 
     /// Compares the generator's mean actions `generated` (B × 2, for the
@@ -295,9 +378,13 @@ impl CollisionAvoidance {
         let mut replaced = 0;
         for b in 0..batch {
             let (generated, expert) = (&generated[2 * b..2 * b + 2], &self.expert_actions[2 * b..2 * b + 2]);
-            if self.library.action_distance(generated, expert) > self.threshold {
+            if self.library.action_distance(generated, expert, self.keep_steering) > self.threshold {
                 let newest = &input.observations[(b + 1) * width - OBSERVATION_LEN..(b + 1) * width];
-                actions[2 * b..2 * b + 2].copy_from_slice(&self.library.expert_action(newest, self.neighbours));
+                let [acceleration, yaw_rate] = self.library.expert_action(newest, self.neighbours);
+                actions[2 * b] = acceleration;
+                if !self.keep_steering {
+                    actions[2 * b + 1] = yaw_rate;
+                }
                 triggered[b] = true;
                 replaced += 1;
             }
@@ -373,6 +460,32 @@ mod tests {
         // A generator that agrees with π_exp everywhere is never overridden.
         let mut agreeing = output.mean.clone();
         assert_eq!(mechanism.apply(input, &output.mean, &mut agreeing, &mut triggered).unwrap(), 0);
+    }
+
+    #[test]
+    fn keeping_the_steering_watches_and_replaces_the_acceleration_alone() {
+        let expert = crate::testing::random_policy(2, 0.3, 1);
+        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        let config = AvoidanceConfig { threshold: 2.0, keep_steering: true, ..Default::default() };
+        let mut mechanism =
+            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        let mut frame = vec![0.0f32; OBSERVATION_LEN];
+        frame[column("speed")] = 30.0;
+        frame[column("gap")] = 3.0;
+        let observations: Vec<f32> = std::iter::repeat_n(frame, 4).flatten().collect();
+        let input = PolicyInput { observations: &observations, styles: &[1, 2], latents: &[], commands: &[0, 0] };
+        let mut output = PolicyOutput::default();
+        expert.forward(input, &mut Scratch::new(), &mut output).unwrap();
+        // The first steers far from π_exp (not watched); the second accelerates into the leader.
+        let mut actions = output.mean.clone();
+        actions[1] += 5.0;
+        actions[2] += 8.0;
+        let (generated, mut triggered) = (actions.clone(), Vec::new());
+        assert_eq!(mechanism.apply(input, &generated, &mut actions, &mut triggered).unwrap(), 1);
+        assert_eq!(triggered, [false, true]);
+        assert_eq!(actions[..2], generated[..2]);
+        assert!(actions[2] < -2.5 && actions[2] > -3.5, "the library brakes: {actions:?}");
+        assert_eq!(actions[3], generated[3], "the generator keeps steering");
     }
 
     #[test]

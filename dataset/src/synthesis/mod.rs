@@ -215,8 +215,25 @@ struct Source<'a> {
     dt: f64,
 }
 
+/// How far from the sample vehicle (m, in the plane) a synthesized scene
+/// keeps the traffic around it: twice the observation's sensing range, so
+/// every vehicle the sample can observe (within `SENSING_RANGE_M` along the
+/// road) is there, and for frames before it comes into range too. The rest
+/// of the road would only fill the file (ten times over on `merge`).
+const CONTEXT_RADIUS_M: f64 = 2.0 * cusgail_sim::observation::SENSING_RANGE_M;
+
 /// Synthesizes rare samples of `data` (read from `origin`, named in errors).
 pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Result<Synthesized, DatasetError> {
+    synthesize_within(data, origin, config, CONTEXT_RADIUS_M)
+}
+
+/// [`synthesize`], keeping the traffic within `context_radius` m of the sample.
+fn synthesize_within(
+    data: &Dataset,
+    origin: &str,
+    config: &SynthesisConfig,
+    context_radius: f64,
+) -> Result<Synthesized, DatasetError> {
     let bad = |message: String| DatasetError::Format { path: origin.to_string(), message };
     config.validate().map_err(bad)?;
     if data.info.synthesis.is_some() {
@@ -239,7 +256,7 @@ pub fn synthesize(data: &Dataset, origin: &str, config: &SynthesisConfig) -> Res
         queue_speed: config.queue_speed,
     };
     let events = rare::find_events(&source.tracks, &config.classes, &thresholds, dt);
-    let mut out = Output::new(&scenario, data);
+    let mut out = Output::new(&scenario, data, context_radius);
     let mut tally = Tally::new(&config.classes, &source.tracks, &events);
     let mut rng = Rng::new(config.seed);
     let frames_of = |seconds: f64| (seconds / dt).round() as usize;
@@ -457,11 +474,14 @@ struct Output {
     classified: Vec<(u32, u32)>,
     window_frames: Vec<u32>,
     next_id: u32,
+    /// Vehicles farther than this from the sample vehicle are left out.
+    context_radius: f64,
 }
 
 impl Output {
-    fn new(scenario: &Scenario, data: &Dataset) -> Self {
+    fn new(scenario: &Scenario, data: &Dataset, context_radius: f64) -> Self {
         Self {
+            context_radius,
             lanes: scenario.road.lanes.len(),
             styles: data.classified_styles(),
             sim: Simulation::new(scenario, 0),
@@ -488,8 +508,15 @@ impl Output {
         let mut seen: BTreeMap<u32, (f64, f64)> = BTreeMap::new();
         for f in candidate.frames.clone() {
             let frame = &source.data.frames[f];
-            let rows: Vec<(u32, Row)> =
+            let all: Vec<(u32, Row)> =
                 (0..frame.vehicle_id.len()).map(|k| (frame.vehicle_id[k], candidate.row(source.data, f, k))).collect();
+            // The scene around the sample vehicle: what a reader of the file
+            // sees (leaders and gaps are found again on it).
+            let centre = all.iter().find(|(id, _)| *id == event.vehicle).map(|(_, r)| (r.x, r.y));
+            let rows: Vec<(u32, Row)> = all
+                .into_iter()
+                .filter(|(_, r)| centre.is_none_or(|(x, y)| (r.x - x).hypot(r.y - y) <= self.context_radius))
+                .collect();
             for (id, row) in &rows {
                 let next = &mut self.next_id;
                 ids.entry(*id).or_insert_with(|| std::mem::replace(next, *next + 1));
@@ -640,6 +667,18 @@ mod tests {
 
         let again = synthesize(&data, "d.mcap", &config).unwrap();
         assert_eq!(again.dataset.frames, out.frames, "the same seed gives the same samples");
+        // The scene around a sample holds all it observes: its samples are
+        // those of the scene left whole, in a smaller file.
+        let whole = synthesize_within(&data, "d.mcap", &config, f64::INFINITY).unwrap().dataset;
+        // (Vehicle ids differ: fewer vehicles are numbered.)
+        let anonymous = |d: &Dataset| {
+            let mut chunks = expert_samples(d, "d.mcap", 4).unwrap();
+            chunks.iter_mut().for_each(|c| (c.agent_id, c.episode_id) = (Vec::new(), Vec::new()));
+            chunks
+        };
+        assert!(anonymous(&whole) == anonymous(out), "the samples differ once the far traffic is left out");
+        let rows = |d: &Dataset| d.frames.iter().map(|f| f.vehicle_id.len()).sum::<usize>();
+        assert!(rows(out) * 2 < rows(&whole), "{} of {} vehicle rows kept", rows(out), rows(&whole));
         assert!(synthesize(out, "out.mcap", &config).unwrap_err().to_string().contains("itself a synthesized"));
     }
 

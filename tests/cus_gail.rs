@@ -12,7 +12,8 @@
 //! Collision avoidance: the actor's mechanism (given by flags, or by the
 //! experiment's `[collision_avoidance]`, whose π_exp the learner trains
 //! first) acts on some of the agents' steps, the learner sees those samples
-//! flagged, and the learner's evaluation drives with it. DSD: `cusgail data
+//! flagged, and the learner's evaluation drives with it. Stability: the
+//! discriminator skips its steps while it is ahead, σ keeps its floor. DSD: `cusgail data
 //! synthesize`'s samples reach the learner in the share `[dsd] weight` asks.
 
 mod common;
@@ -41,6 +42,8 @@ struct Training {
     _learner: common::Service,
     _replay: common::Service,
     _dir: tempfile::TempDir,
+    /// Every metrics update seen so far, oldest first.
+    updates: Vec<BTreeMap<String, f64>>,
 }
 
 impl Drop for Training {
@@ -101,10 +104,11 @@ impl Training {
             .unwrap();
         let channel = tonic::transport::Endpoint::from_shared(learner_url).unwrap().connect().await.unwrap();
         let control = ControlClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
-        Self { control, actor, _learner: learner, _replay: replay, _dir: dir }
+        Self { control, actor, updates: Vec::new(), _learner: learner, _replay: replay, _dir: dir }
     }
 
-    /// The newest value of every scalar once `iterations` updates carried `tag`.
+    /// The newest value of every scalar once `iterations` updates carried
+    /// `tag` (each update's scalars are kept in `updates`).
     async fn metrics_after(&mut self, id: &str, tag: &str, iterations: usize) -> BTreeMap<String, f64> {
         let mut metrics = self.control.stream_metrics(ExperimentRef { id: id.into() }).await.unwrap().into_inner();
         let mut latest: BTreeMap<String, f64> = BTreeMap::new();
@@ -117,6 +121,7 @@ impl Training {
                 .unwrap()
                 .expect("the metrics stream stays open");
             seen += update.scalars.iter().any(|s| s.tag == tag) as usize;
+            self.updates.push(update.scalars.iter().map(|s| (s.tag.clone(), s.value)).collect());
             latest.extend(update.scalars.into_iter().map(|s| (s.tag, s.value)));
         }
         latest
@@ -199,6 +204,26 @@ async fn an_experiments_collision_avoidance_trains_pi_exp_first_then_drives_the_
     let evaluated = training.control.evaluate(request).await.unwrap().into_inner();
     let evaluated_rate = evaluated.rows[0].avoidance_trigger_rate;
     assert!(evaluated_rate.is_some_and(|r| r > 0.0), "evaluation drives with the mechanism: {evaluated:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_discriminator_skips_its_steps_while_it_is_ahead_and_sigma_keeps_its_floor() {
+    // Any accuracy above chance counts as ahead; σ may not fall below its start.
+    let tables = common::SMALL_PS_GAIL_TABLES
+        .replace("[discriminator]\n", "[discriminator]\nmax_accuracy = 0.5\n")
+        .replace("[network]\n", "[network]\ninitial_std = [0.5, 0.2]\nmin_std = [0.5, 0.2]\n");
+    let mut training = Training::start(CUS_GAIL, &tables, |_| Vec::new(), false).await;
+    training.metrics_after("cus", "discriminator/skipped", 8).await;
+    let (skipped, updated): (Vec<_>, Vec<_>) = (training.updates.iter())
+        .filter_map(|u| Some((u.get("discriminator/skipped")?, u["discriminator/accuracy"])))
+        .partition(|(skipped, _)| **skipped == 1.0);
+    assert!(!skipped.is_empty(), "some steps skipped: {:?}", training.updates);
+    assert!(skipped.iter().all(|(_, accuracy)| *accuracy > 0.5), "only while ahead: {skipped:?}");
+    assert!(updated.iter().all(|(s, _)| **s == 0.0));
+    // A policy whose σ is at its floor from the start keeps it: entropy stays
+    // that of N(·, 0.5²) × N(·, 0.2²), ln(2πe·0.5·0.2) ≈ 0.535 per sample.
+    let entropy = training.updates.iter().filter_map(|u| u.get("ppo/entropy")).copied().collect::<Vec<_>>();
+    assert!(!entropy.is_empty() && entropy.iter().all(|e| *e >= 0.534), "σ floor: {entropy:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

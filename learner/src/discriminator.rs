@@ -8,7 +8,10 @@ use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
 use crate::epoch::run_epoch;
-use crate::losses::{dc_discriminator_loss, dc_reward, dc_unknown_style_reward, gail_discriminator_loss, gail_reward};
+use crate::losses::{
+    DiscriminatorDiagnostics, dc_discriminator_loss, dc_reward, dc_unknown_style_reward, gail_discriminator_loss,
+    gail_reward,
+};
 use crate::nets::{DC_CLASSES, Discriminator};
 use crate::optim::AdamConfig;
 use crate::parallel::Replicated;
@@ -46,6 +49,11 @@ pub struct DiscriminatorConfig {
     /// DC reward: σ of the cluster-centre weight and its floor.
     pub centre_scale: f64,
     pub centre_min_weight: f64,
+    /// The update schedule: an iteration skips the discriminator's epochs
+    /// when, before them, it already tells the iteration's pairs apart
+    /// better than this accuracy (1: never skips), so it cannot run away
+    /// from the generator.
+    pub max_accuracy: f64,
 }
 
 impl Default for DiscriminatorConfig {
@@ -57,6 +65,7 @@ impl Default for DiscriminatorConfig {
             minibatch: 512,
             centre_scale: 1.0,
             centre_min_weight: 0.5,
+            max_accuracy: 1.0,
         }
     }
 }
@@ -72,6 +81,12 @@ impl DiscriminatorConfig {
         }
         if !(self.centre_scale > 0.0 && (0.0..=1.0).contains(&self.centre_min_weight)) {
             return Err("discriminator.centre_scale must be > 0 and centre_min_weight in [0, 1]".into());
+        }
+        if !(0.5..=1.0).contains(&self.max_accuracy) {
+            return Err(format!(
+                "discriminator.max_accuracy = {}: must be in [0.5, 1] (1: never skip an update)",
+                self.max_accuracy
+            ));
         }
         Ok(())
     }
@@ -117,20 +132,7 @@ pub fn discriminator_epoch(
     shuffler: &mut Shuffler,
 ) -> DiscriminatorStats {
     let minibatches = batch.shuffled_minibatches(config.minibatch, shuffler);
-    let means = run_epoch(
-        discriminator,
-        minibatches,
-        |_| {},
-        |d, shard| {
-            let expert = d.forward(&shard.expert_observation, &shard.expert_action);
-            let generated = d.forward(&shard.generated_observation, &shard.generated_action);
-            if d.classes == 1 {
-                gail_discriminator_loss(&expert, &generated, config.balance_penalty)
-            } else {
-                dc_discriminator_loss(&expert, &shard.expert_style, &generated, config.balance_penalty)
-            }
-        },
-    );
+    let means = run_epoch(discriminator, minibatches, |_| {}, |d, shard| discriminator_loss(d, shard, config));
     let d = &means.diagnostics;
     DiscriminatorStats {
         loss: means.loss,
@@ -142,6 +144,37 @@ pub fn discriminator_epoch(
         grad_norm: means.grad_norm,
         minibatches: means.minibatches,
         pairs: means.rows,
+    }
+}
+
+/// GAIL's or DC's loss of `d` on `pairs`, with its diagnostics.
+fn discriminator_loss(
+    d: &Discriminator,
+    pairs: &PairBatch,
+    config: &DiscriminatorConfig,
+) -> (Tensor, DiscriminatorDiagnostics) {
+    let expert = d.forward(&pairs.expert_observation, &pairs.expert_action);
+    let generated = d.forward(&pairs.generated_observation, &pairs.generated_action);
+    if d.classes == 1 {
+        gail_discriminator_loss(&expert, &generated, config.balance_penalty)
+    } else {
+        dc_discriminator_loss(&expert, &pairs.expert_style, &generated, config.balance_penalty)
+    }
+}
+
+/// `d`'s loss and diagnostics on all of `batch`, without an update (no
+/// minibatches): the update schedule's test (`max_accuracy`).
+pub fn discriminator_check(d: &Discriminator, batch: &PairBatch, config: &DiscriminatorConfig) -> DiscriminatorStats {
+    let (loss, diagnostics) = tch::no_grad(|| discriminator_loss(d, batch, config));
+    DiscriminatorStats {
+        loss: loss.double_value(&[]),
+        cross_entropy: diagnostics.cross_entropy,
+        penalty: diagnostics.penalty,
+        d_expert: diagnostics.d_expert,
+        d_generated: diagnostics.d_generated,
+        accuracy: diagnostics.accuracy,
+        pairs: batch.expert_observation.size()[0] as usize,
+        ..Default::default()
     }
 }
 

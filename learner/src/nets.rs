@@ -52,6 +52,9 @@ pub struct NetworkConfig {
     /// The largest σ per action that training may reach, so PPO cannot
     /// drown the discriminator's signal in noise.
     pub max_std: [f32; 2],
+    /// The smallest σ per action (at least [`MIN_STD`]): a floor that keeps
+    /// the policy exploring where adversarial training would collapse it.
+    pub min_std: [f32; 2],
     pub value_hidden: Vec<i64>,
     pub discriminator_hidden: Vec<i64>,
 }
@@ -68,6 +71,7 @@ impl Default for NetworkConfig {
             action_high: [4.0, 0.5],
             initial_std: [0.5, 0.2],
             max_std: [2.0, 0.4],
+            min_std: [MIN_STD as f32; 2],
             value_hidden: vec![256, 256],
             discriminator_hidden: vec![256, 256],
         }
@@ -97,6 +101,12 @@ impl NetworkConfig {
                 return Err(format!("network.action_low/high[{j}] = {low}/{high}: need finite low < high"));
             }
             let (initial, max) = (self.initial_std[j] as f64, self.max_std[j] as f64);
+            let min = self.min_std[j] as f64;
+            if !(MIN_STD as f32 as f64..=initial).contains(&min) {
+                return Err(format!(
+                    "network.min_std[{j}] = {min}: need {MIN_STD} <= min_std <= initial_std ({initial})"
+                ));
+            }
             if !(MIN_STD..=1e3).contains(&max) || !(MIN_STD..=max).contains(&initial) {
                 return Err(format!(
                     "network.initial_std/max_std[{j}] = {initial}/{max}: need {MIN_STD} <= initial_std <= max_std <= 1000"
@@ -115,7 +125,7 @@ impl NetworkConfig {
     }
 }
 
-/// The range log σ is clamped to per action, [ln MIN_STD, ln max_std]: what
+/// The range log σ is clamped to per action, [ln min_std, ln max_std]: what
 /// the policy uses, and so what it exports.
 #[derive(Debug)]
 pub struct LogStdRange {
@@ -126,7 +136,7 @@ pub struct LogStdRange {
 impl LogStdRange {
     pub fn new(config: &NetworkConfig, device: tch::Device) -> Self {
         let bound = |values: [f32; 2]| Tensor::from_slice(&values.map(f32::ln)).to_device(device);
-        Self { low: bound([MIN_STD as f32; 2]), high: bound(config.max_std) }
+        Self { low: bound(config.min_std), high: bound(config.max_std) }
     }
 
     /// `log_std` ([.., A]) clamped into the range.
@@ -485,6 +495,17 @@ mod tests {
         let range = LogStdRange::new(&config, Device::Cpu);
         let exported = Vec::<f32>::try_from(&range.clamp(&policy.log_std).get(0)).unwrap();
         assert_eq!(exported, clamped);
+        // And the floor from below.
+        let floored = NetworkConfig { min_std: [0.2, 0.02], ..config.clone() };
+        let mut policy = GaussianPolicy::new(&(vs.root() / "floored"), shape, &floored);
+        tch::no_grad(|| {
+            let _ = policy.log_std.fill_(-20.0);
+        });
+        let low = log_std(&policy);
+        assert!((low[0] - 0.2f32.ln()).abs() < 1e-6 && (low[1] - 0.02f32.ln()).abs() < 1e-6, "{low:?}");
+        assert!(
+            NetworkConfig { min_std: [0.6, 0.02], ..config }.validate().unwrap_err().contains("network.min_std[0]")
+        );
     }
 
     #[test]

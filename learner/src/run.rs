@@ -34,7 +34,7 @@ use prost::Message;
 use tch::{Kind, Tensor};
 
 use crate::bc::ExpertBatch;
-use crate::discriminator::{PairBatch, generator_reward};
+use crate::discriminator::{PairBatch, discriminator_check, generator_reward};
 use crate::experiment::{Algorithm, CollisionAvoidanceConfig, ExperimentConfig};
 use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
 use crate::losses::{Discount, augmented_reward};
@@ -502,9 +502,17 @@ impl<'a> Loop<'a> {
             generated_observation: observation,
             generated_action: action,
         };
-        let mut discriminator = Default::default();
-        for _ in 0..self.config.discriminator.epochs {
-            discriminator = self.trainer.discriminator_epoch(&pairs);
+        // The update schedule: no step for a discriminator already ahead.
+        let settings = &self.config.discriminator;
+        let (mut discriminator, mut skipped) = (Default::default(), false);
+        if settings.max_accuracy < 1.0 {
+            discriminator = discriminator_check(self.trainer.discriminator(), &pairs, settings);
+            skipped = discriminator.accuracy > settings.max_accuracy;
+        }
+        if !skipped {
+            for _ in 0..settings.epochs {
+                discriminator = self.trainer.discriminator_epoch(&pairs);
+            }
         }
         let mut posterior = None;
         if let Some(pairs) = &latent_pairs {
@@ -556,6 +564,7 @@ impl<'a> Loop<'a> {
                 ("discriminator/accuracy".into(), discriminator.accuracy),
                 ("discriminator/balance_penalty".into(), discriminator.penalty),
                 ("discriminator/cross_entropy".into(), discriminator.cross_entropy),
+                ("discriminator/skipped".into(), f64::from(u8::from(skipped))),
                 ("ppo/policy_loss".into(), ppo.policy_loss),
                 ("ppo/value_loss".into(), ppo.value_loss),
                 ("ppo/entropy".into(), ppo.entropy),

@@ -461,10 +461,18 @@ mod tests {
         trainer.update_normalizer(&data.observation);
         let expert = expert_batch(&trainer, &data);
         let pairs = random_pairs(&trainer, &data, &expert);
+        let settings = trainer.config.discriminator.clone();
+        let before = crate::discriminator::discriminator_check(trainer.discriminator(), &pairs, &settings);
         let accuracy: Vec<f64> = (0..30).map(|_| trainer.discriminator_epoch(&pairs).accuracy).collect();
         let (first, last) = (accuracy[0], accuracy[accuracy.len() - 1]);
         assert!(first < 0.75 && last > 0.9, "accuracy by epoch: {accuracy:.3?}");
         assert!(accuracy[10..].iter().sum::<f64>() / 20.0 > accuracy[..10].iter().sum::<f64>() / 10.0);
+        // The update schedule's test sees the same: chance before, ahead after
+        // (so `max_accuracy = 0.9` would now skip its steps), and changes nothing.
+        let after = crate::discriminator::discriminator_check(trainer.discriminator(), &pairs, &settings);
+        assert!(before.accuracy < 0.75 && after.accuracy > 0.9, "{before:?} → {after:?}");
+        let again = crate::discriminator::discriminator_check(trainer.discriminator(), &pairs, &settings);
+        assert_eq!((again.loss, again.minibatches, again.pairs), (after.loss, 0, 512));
     }
 
     fn train(trainer: &mut Trainer, data: &Synthetic, iterations: usize) {

@@ -73,7 +73,8 @@ fn direction(feature: StyleFeature) -> f64 {
         | LaneChangesPerMinute
         | TimeHeadwayVariance
         | FreeAcceleration
-        | ImpliedMaxAcceleration => -1.0,
+        | ImpliedMaxAcceleration
+        | FreeSpeedRatio => -1.0,
         LongitudinalAccelerationMean | LateralAccelerationMean => 0.0,
     }
 }

@@ -79,10 +79,14 @@ pub enum StyleFeature {
     /// that speed up freely ([`implied_max_acceleration`]): the raw
     /// acceleration corrected for how near the limit the vehicle already is.
     ImpliedMaxAcceleration,
+    /// ln of the mean speed / limit over the frames that cruise freely
+    /// ([`is_free_cruising`]): the desired speed a driver keeps when nothing
+    /// holds it back, as a share of the limit.
+    FreeSpeedRatio,
 }
 
 impl StyleFeature {
-    pub const ALL: [StyleFeature; 14] = [
+    pub const ALL: [StyleFeature; 15] = [
         Self::LongitudinalAccelerationMean,
         Self::LongitudinalAccelerationVariance,
         Self::LateralAccelerationMean,
@@ -97,6 +101,7 @@ impl StyleFeature {
         Self::FreeAcceleration,
         Self::ImpliedTimeGap,
         Self::ImpliedMaxAcceleration,
+        Self::FreeSpeedRatio,
     ];
     /// The paper's feature set (seed 000 §3.1.2): the first eight.
     pub fn paper() -> &'static [StyleFeature] {
@@ -119,6 +124,7 @@ impl StyleFeature {
             Self::FreeAcceleration => "free_acceleration",
             Self::ImpliedTimeGap => "implied_time_gap",
             Self::ImpliedMaxAcceleration => "implied_max_acceleration",
+            Self::FreeSpeedRatio => "free_speed_ratio",
         }
     }
 
@@ -171,6 +177,23 @@ pub fn is_free_acceleration(frame: &StyleFrame) -> bool {
     !leader_close
         && frame.acceleration > FREE_MIN_ACCELERATION
         && frame.speed < STEADY_MAX_SHARE_OF_LIMIT * frame.speed_limit
+}
+
+/// Free cruising: no leader within this headway (s) …
+const CRUISING_MIN_HEADWAY_S: f64 = 6.0;
+/// … hardly accelerating (m/s²) …
+const CRUISING_MAX_ACCELERATION: f64 = 0.1;
+/// … and in a lane, not crawling (m/s).
+const CRUISING_MIN_SPEED: f64 = 5.0;
+
+/// Whether the frame cruises at a steady speed with no leader near: the
+/// speed its driver wants.
+pub fn is_free_cruising(frame: &StyleFrame) -> bool {
+    let leader_near = frame.leader.is_some_and(|(gap, _)| gap < CRUISING_MIN_HEADWAY_S * frame.speed.max(1.0));
+    !leader_near
+        && frame.lane.is_some()
+        && frame.speed > CRUISING_MIN_SPEED
+        && frame.acceleration.abs() < CRUISING_MAX_ACCELERATION
 }
 
 /// IDM (Treiber, Hennecke & Helbing 2000) with its textbook constants: the
@@ -260,6 +283,8 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
     let (time_gap_mean, _) = mean_variance(window.iter().filter_map(implied_time_gap), MIN_DEFINING_FRAMES);
     let (max_acceleration_mean, _) =
         mean_variance(window.iter().filter_map(implied_max_acceleration), MIN_DEFINING_FRAMES);
+    let cruising = window.iter().filter(|f| is_free_cruising(f)).map(|f| f.speed / f.speed_limit.max(1.0));
+    let (cruising_mean, _) = mean_variance(cruising, MIN_DEFINING_FRAMES);
     let lane_changes = window.windows(2).filter(|pair| pair[0].lane != pair[1].lane).count();
     let minutes = n as f64 * crate::traffic::DT / 60.0;
     [
@@ -277,6 +302,7 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
         free_mean.ln(),
         time_gap_mean.ln(),
         max_acceleration_mean.ln(),
+        cruising_mean.ln(),
     ]
 }
 
@@ -339,6 +365,19 @@ mod tests {
         // Near the limit the inversion is ill-posed and refused.
         assert!(implied_max_acceleration(&StyleFrame { speed: 27.0, ..free }).is_none());
         assert!(implied_time_gap(&StyleFrame { speed: 29.5, leader: Some((100.0, 29.5)), ..frame }).is_none());
+    }
+
+    #[test]
+    fn free_cruising_shows_the_desired_speed_as_a_share_of_the_limit() {
+        // A driver cruising at 33 m/s on a 30 m/s road, nobody within 6 s.
+        let cruising = StyleFrame { leader: Some((300.0, 33.0)), ..following(33.0, 300.0, 33.0) };
+        assert!(is_free_cruising(&cruising));
+        let f = moment_features(&vec![cruising; 10]);
+        let column = StyleFeature::ALL.iter().position(|&x| x == StyleFeature::FreeSpeedRatio).unwrap();
+        assert!((f[column] - 1.1f64.ln()).abs() < 1e-9);
+        // Held back by a leader 40 m ahead, or speeding up: not free cruising.
+        assert!(!is_free_cruising(&following(20.0, 40.0, 20.0)));
+        assert!(!is_free_cruising(&StyleFrame { acceleration: 0.5, ..cruising }));
     }
 
     #[test]

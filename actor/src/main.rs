@@ -156,6 +156,9 @@ struct AvoidanceArgs {
     /// Compare and replace the acceleration alone, the generator keeping its steering.
     #[arg(long, help = setting_help("keep-steering switch", AvoidanceConfig::default().keep_steering))]
     avoidance_keep_steering: Option<bool>,
+    /// Also act where the time to collision with the leader is below this, s (0: off).
+    #[arg(long, help = setting_help("time-to-collision trigger, s", AvoidanceConfig::default().time_to_collision))]
+    avoidance_time_to_collision: Option<f64>,
     /// `evaluate`: drive without the mechanism the weights carry.
     #[arg(long)]
     no_avoidance: bool,
@@ -175,6 +178,7 @@ impl AvoidanceArgs {
             ("--avoidance-features", self.avoidance_features.is_some()),
             ("--avoidance-library-size", self.avoidance_library_size.is_some()),
             ("--avoidance-keep-steering", self.avoidance_keep_steering.is_some()),
+            ("--avoidance-time-to-collision", self.avoidance_time_to_collision.is_some()),
         ]
         .into_iter()
         .find_map(|(flag, given)| given.then_some(flag))
@@ -188,9 +192,11 @@ impl AvoidanceArgs {
             features: self.avoidance_features.clone().unwrap_or(base.features),
             library_size: self.avoidance_library_size.unwrap_or(base.library_size),
             keep_steering: self.avoidance_keep_steering.unwrap_or(base.keep_steering),
+            time_to_collision: self.avoidance_time_to_collision.unwrap_or(base.time_to_collision),
         };
         config.validate().map_err(|message| {
-            let flags = ["threshold", "neighbours", "features", "library_size"].iter().fold(message, |m, key| {
+            let keys = ["threshold", "neighbours", "features", "library_size", "time_to_collision"];
+            let flags = keys.iter().fold(message, |m, key| {
                 m.replace(&format!("collision_avoidance.{key}"), &format!("--avoidance-{}", key.replace('_', "-")))
             });
             anyhow::Error::msg(flags)

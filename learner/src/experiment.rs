@@ -177,6 +177,9 @@ pub struct CollisionAvoidanceConfig {
     /// Compare and replace the acceleration alone, the generator keeping
     /// its steering (false: both actions, as the seed reads).
     pub keep_steering: bool,
+    /// Also act where the time to collision with the leader is below this,
+    /// s, whatever the policies say (0: off; the seed has no such trigger).
+    pub time_to_collision: f64,
 }
 
 impl Default for CollisionAvoidanceConfig {
@@ -189,6 +192,7 @@ impl Default for CollisionAvoidanceConfig {
             features: mechanism.features,
             library_size: mechanism.library_size,
             keep_steering: mechanism.keep_steering,
+            time_to_collision: mechanism.time_to_collision,
         }
     }
 }
@@ -202,6 +206,7 @@ impl CollisionAvoidanceConfig {
             features: self.features.clone(),
             library_size: self.library_size,
             keep_steering: self.keep_steering,
+            time_to_collision: self.time_to_collision,
         }
     }
 
@@ -475,6 +480,7 @@ mod tests {
             ("[collision_avoidance]\nfeatures = [\"speed\"]", "collision_avoidance.features"),
             ("[collision_avoidance]\nexpert_iterations = 0", "collision_avoidance.expert_iterations"),
             ("[collision_avoidance]\nradius = 3.0", "radius"),
+            ("[collision_avoidance]\ntime_to_collision = 99.0", "collision_avoidance.time_to_collision"),
             ("algorithm = \"bc\"\n[collision_avoidance]", "collision_avoidance"),
         ];
         for (text, key) in cases {

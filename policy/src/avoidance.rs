@@ -55,6 +55,10 @@ pub struct AvoidanceConfig {
     /// Watch and replace the acceleration alone, the generator keeping its
     /// steering (the library's yaw rate does not know where the lane is).
     pub keep_steering: bool,
+    /// Also act, whatever the two policies say, where the time to collision
+    /// with the leader (gap / closing speed) is below this many seconds
+    /// (0: off): a trigger on danger rather than on disagreement.
+    pub time_to_collision: f64,
 }
 
 impl Default for AvoidanceConfig {
@@ -68,10 +72,13 @@ impl Default for AvoidanceConfig {
             features: DEFAULT_LIBRARY_FEATURES.iter().map(|f| f.to_string()).collect(),
             library_size: 200_000,
             keep_steering: false,
+            time_to_collision: 0.0,
         }
     }
 }
 
+/// Longest time-to-collision trigger, s: beyond it every following vehicle is "in danger".
+const MAX_TIME_TO_COLLISION_S: f64 = 30.0;
 /// Largest k: beyond it the average blurs states that differ.
 const MAX_NEIGHBOURS: usize = 64;
 /// Largest library (states × 8 features × 4 bytes: 320 MB).
@@ -108,6 +115,12 @@ impl AvoidanceConfig {
                 format!("collision_avoidance.features: {name:?} is not an observation feature (`cusgail data schema`)")
             })?;
         }
+        if !(0.0..=MAX_TIME_TO_COLLISION_S).contains(&self.time_to_collision) {
+            return Err(format!(
+                "collision_avoidance.time_to_collision = {}: must be in 0..={MAX_TIME_TO_COLLISION_S} s (0: off)",
+                self.time_to_collision
+            ));
+        }
         if (1..columns.len()).any(|i| columns[..i].contains(&columns[i])) {
             return Err("collision_avoidance.features: names a feature twice".into());
         }
@@ -122,6 +135,7 @@ impl AvoidanceConfig {
             features: settings.features.clone(),
             library_size: settings.library_size as usize,
             keep_steering: settings.keep_steering,
+            time_to_collision: settings.time_to_collision,
         }
     }
 
@@ -134,6 +148,7 @@ impl AvoidanceConfig {
             features: self.features.clone(),
             library_size: self.library_size as u64,
             keep_steering: self.keep_steering,
+            time_to_collision: self.time_to_collision,
         }
     }
 }
@@ -276,6 +291,11 @@ impl StateLibrary {
     }
 }
 
+/// The column of the observation feature `name` (one the simulation always has).
+fn column_of(name: &str) -> usize {
+    FEATURES.iter().position(|f| f.name == name).expect("an observation feature")
+}
+
 /// π_exp and the library, applied to the generator's actions batch by batch.
 pub struct CollisionAvoidance {
     expert: Policy,
@@ -283,6 +303,10 @@ pub struct CollisionAvoidance {
     threshold: f32,
     neighbours: NonZero<usize>,
     keep_steering: bool,
+    time_to_collision: f32,
+    /// Observation columns of the gap to the leader and its relative speed.
+    gap_column: usize,
+    front_dv_column: usize,
     scratch: Scratch,
     output: PolicyOutput,
     expert_actions: Vec<f32>,
@@ -321,6 +345,9 @@ impl CollisionAvoidance {
             threshold: config.threshold as f32,
             neighbours: NonZero::new(config.neighbours).expect("validated"),
             keep_steering: config.keep_steering,
+            time_to_collision: config.time_to_collision as f32,
+            gap_column: column_of("gap"),
+            front_dv_column: column_of("front_dv"),
             scratch: Scratch::new(),
             output: PolicyOutput::default(),
             expert_actions: Vec::new(),
@@ -378,8 +405,11 @@ impl CollisionAvoidance {
         let mut replaced = 0;
         for b in 0..batch {
             let (generated, expert) = (&generated[2 * b..2 * b + 2], &self.expert_actions[2 * b..2 * b + 2]);
-            if self.library.action_distance(generated, expert, self.keep_steering) > self.threshold {
-                let newest = &input.observations[(b + 1) * width - OBSERVATION_LEN..(b + 1) * width];
+            let newest = &input.observations[(b + 1) * width - OBSERVATION_LEN..(b + 1) * width];
+            // Closing on the leader (its speed minus ours < 0) faster than the gap allows.
+            let (gap, front_dv) = (newest[self.gap_column], newest[self.front_dv_column]);
+            let in_danger = self.time_to_collision > 0.0 && front_dv < 0.0 && gap < -front_dv * self.time_to_collision;
+            if in_danger || self.library.action_distance(generated, expert, self.keep_steering) > self.threshold {
                 let [acceleration, yaw_rate] = self.library.expert_action(newest, self.neighbours);
                 actions[2 * b] = acceleration;
                 if !self.keep_steering {
@@ -486,6 +516,34 @@ mod tests {
         assert_eq!(actions[..2], generated[..2]);
         assert!(actions[2] < -2.5 && actions[2] > -3.5, "the library brakes: {actions:?}");
         assert_eq!(actions[3], generated[3], "the generator keeps steering");
+    }
+
+    #[test]
+    fn a_time_to_collision_trigger_acts_in_danger_even_where_the_policies_agree() {
+        let expert = crate::testing::random_policy(2, 0.3, 1);
+        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        let config = AvoidanceConfig { time_to_collision: 2.0, ..Default::default() };
+        let mut mechanism =
+            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        // Both 3 m behind a leader: the first closes at 5 m/s (0.6 s to
+        // collision), the second at 1 m/s (3 s), and a third falls back.
+        let frame = |front_dv: f32| {
+            let mut frame = vec![0.0f32; OBSERVATION_LEN];
+            frame[column("speed")] = 30.0;
+            frame[column("gap")] = 3.0;
+            frame[column("front_dv")] = front_dv;
+            std::iter::repeat_n(frame, 2).flatten().collect::<Vec<f32>>()
+        };
+        let observations: Vec<f32> = [frame(-5.0), frame(-1.0), frame(2.0)].concat();
+        let input = PolicyInput { observations: &observations, styles: &[1, 1, 1], latents: &[], commands: &[0, 0, 0] };
+        let mut output = PolicyOutput::default();
+        expert.forward(input, &mut Scratch::new(), &mut output).unwrap();
+        let (mut actions, mut triggered) = (output.mean.clone(), Vec::new());
+        assert_eq!(mechanism.apply(input, &output.mean, &mut actions, &mut triggered).unwrap(), 1);
+        assert_eq!(triggered, [true, false, false], "the generator agrees with π_exp: only danger acts");
+        assert!(actions[0] < -2.5, "the library's experts at 30 m/s brake: {actions:?}");
+        let e = AvoidanceConfig { time_to_collision: -1.0, ..Default::default() }.validate().unwrap_err();
+        assert!(e.contains("collision_avoidance.time_to_collision"), "{e}");
     }
 
     #[test]

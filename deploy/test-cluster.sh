@@ -79,6 +79,9 @@ resumed_at() {
 }
 # The checkpoint period of deploy/ps-gail.toml.
 period=25
+# A learner killed before its first checkpoint would start afresh: wait for
+# one (on a loaded machine the steps above can end before iteration 25).
+advances_past "$period" 600 >/dev/null
 learner=$(container learner); count=$(restarts "$learner")
 before=$(iteration); since=$(date -u +%Y-%m-%dT%H:%M:%S); crash "$learner"
 restarted "$learner" "$count"

@@ -241,7 +241,9 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
     let settings = [
         ("off".to_string(), None),
         (format!("on, threshold {} (default)", defaults.threshold), Some((defaults.threshold, &full_expert))),
-        (format!("on, threshold {}, π_exp [64, 64]", defaults.threshold), Some((defaults.threshold, &small_expert))),
+        // A fresh [64, 64] net disagrees with the generator everywhere: a
+        // threshold it never reaches isolates the cost of its forward pass.
+        ("on, π_exp [64, 64], threshold 1e9 (never acts)".to_string(), Some((1e9, &small_expert))),
         ("on, threshold 1e-6 (library every step)".to_string(), Some((1e-6, &full_expert))),
     ];
     let mut speeds: Vec<RolloutSpeed> = Vec::new();

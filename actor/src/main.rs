@@ -17,7 +17,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use cusgail_actor::run::{RunConfig, Transport, endpoint, latest_weights, run};
 use cusgail_dataset::SceneRecorder;
 use cusgail_policy::Policy;
-use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
+use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
 use cusgail_policy::env::ExpertScenes;
 use cusgail_policy::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
 use cusgail_proto::auth::load_token;
@@ -219,9 +219,8 @@ impl AvoidanceArgs {
         let config = self.config(AvoidanceConfig::default())?;
         let expert = Policy::from_weights(&read_weights(path)?)
             .with_context(|| format!("the expert policy {}", path.display()))?;
-        let library = StateLibrary::load(library, &config).map_err(anyhow::Error::msg)?;
-        tracing::info!(states = library.len(), "collision avoidance: state library built");
-        let mechanism = CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?;
+        let mechanism = CollisionAvoidance::load(expert, library, &config).map_err(anyhow::Error::msg)?;
+        tracing::info!(states = mechanism.library_states(), "collision avoidance: state library built");
         mechanism.expect_frames(history_frames).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Ok(Some(mechanism))
     }
@@ -247,11 +246,9 @@ impl AvoidanceArgs {
             );
         }
         let config = self.config(AvoidanceConfig::from_proto(settings))?;
-        let library = StateLibrary::load(&self.avoidance_library, &config).map_err(anyhow::Error::msg)?;
-        let expert =
-            settings.expert_policy.as_deref().context("the weights' collision avoidance has no expert policy")?;
-        let expert = Policy::from_weights(expert).context("the weights' expert policy")?;
-        let mechanism = CollisionAvoidance::new(expert, library, &config).map_err(anyhow::Error::msg)?;
+        let expert = CollisionAvoidance::expert_of(settings).map_err(anyhow::Error::msg)?;
+        let mechanism =
+            CollisionAvoidance::load(expert, &self.avoidance_library, &config).map_err(anyhow::Error::msg)?;
         mechanism.expect_frames(frames).map_err(anyhow::Error::msg)?;
         Ok(Some(mechanism))
     }

@@ -19,7 +19,7 @@ use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
-use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance, StateLibrary};
+use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
 use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
@@ -299,12 +299,12 @@ struct Published {
 /// The collision-avoidance mechanism `settings` publish, its library built
 /// from the actor's `avoidance_library` data.
 fn published_mechanism(settings: &CollisionAvoidanceSettings, config: &RunConfig) -> Result<CollisionAvoidance> {
-    let library = StateLibrary::load(&config.avoidance_library, &AvoidanceConfig::from_proto(settings))
+    let expert = CollisionAvoidance::expert_of(settings).map_err(anyhow::Error::msg)?;
+    let mechanism = CollisionAvoidance::load(expert, &config.avoidance_library, &AvoidanceConfig::from_proto(settings))
         .map_err(anyhow::Error::msg)?;
-    let states = library.len();
-    let mechanism = CollisionAvoidance::from_proto(settings, Arc::new(library)).map_err(anyhow::Error::msg)?;
     mechanism.expect_frames(config.history_frames).map_err(anyhow::Error::msg)?;
-    tracing::info!(expert_version = mechanism.expert_version(), states, "collision avoidance from the experiment");
+    let (expert_version, states) = (mechanism.expert_version(), mechanism.library_states());
+    tracing::info!(expert_version, states, "collision avoidance from the experiment");
     Ok(mechanism)
 }
 

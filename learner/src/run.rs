@@ -33,7 +33,7 @@ use cusgail_proto::cusgail::v1::{
 use prost::Message;
 use tch::{Kind, Tensor};
 
-use crate::bc::ExpertBatch;
+use crate::bc::{BcStats, ExpertBatch};
 use crate::discriminator::{PairBatch, discriminator_check, generator_reward};
 use crate::experiment::{Algorithm, CollisionAvoidanceConfig, ExperimentConfig};
 use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
@@ -78,8 +78,10 @@ struct Loop<'a> {
     validation: Option<Validation>,
     /// Where RAIL's penalties read their events; None without penalties.
     indicators: Option<Indicators>,
-    /// The collision-avoidance mechanism, once π_exp is trained; None without one.
-    avoidance: Option<Avoidance>,
+    /// The collision-avoidance mechanism published with every version, once
+    /// π_exp is trained; None without one. (Its state library, for the
+    /// learner's evaluations, is the experiment handle's.)
+    avoidance: Option<CollisionAvoidanceSettings>,
     started: Instant,
     /// Environment steps already counted when this run started (a resume).
     env_steps_at_start: u64,
@@ -96,13 +98,6 @@ fn require_per_sample(rollout: &TrajectoryChunk, len: usize, what: &str) -> anyh
         );
     }
     Ok(())
-}
-
-/// The collision-avoidance mechanism as published with every version, and
-/// its state library for the learner's evaluations.
-struct Avoidance {
-    settings: CollisionAvoidanceSettings,
-    library: Arc<StateLibrary>,
 }
 
 /// π_exp's weights in the experiment's directory, exported once.
@@ -175,8 +170,8 @@ impl<'a> Loop<'a> {
             // The generator's budget (`max_duration_s`, the steps per second) starts now.
             this.started = Instant::now();
         }
-        let library = this.avoidance.as_ref().map(|a| a.library.clone());
-        this.validation = Validation::load(experiment, library)?;
+        // After the mechanism's state library is built: validation drives with it.
+        this.validation = Validation::load(experiment)?;
         this.note_best();
         this.publish()?;
         Ok(this)
@@ -191,12 +186,7 @@ impl<'a> Loop<'a> {
             if self.experiment.stop_requested() {
                 return Ok(false);
             }
-            let expert = self.sample("expert", self.config.rollout.batch)?;
-            let batch = self.expert_batch(&expert);
-            let mut stats = Default::default();
-            for _ in 0..self.config.bc_epochs {
-                stats = self.trainer.bc_epoch(&batch);
-            }
+            let (_, stats) = self.fit_expert_batch(false)?;
             self.trainer.counters.expert_policy_iterations += 1;
             let done = self.trainer.counters.expert_policy_iterations;
             if done.is_multiple_of(50) || done == iterations {
@@ -214,10 +204,11 @@ impl<'a> Loop<'a> {
     }
 
     /// π_exp frozen (exported once, with the normaliser of its training, to
-    /// `expert-policy.pb`; a resume reads it back) and the state library
-    /// the learner's evaluations use: `library_size` states drawn from
-    /// replay's recorded expert samples.
-    fn prepare_avoidance(&mut self, settings: &CollisionAvoidanceConfig) -> anyhow::Result<Avoidance> {
+    /// `expert-policy.pb`; a resume reads it back) in the settings to
+    /// publish, and the state library the learner's evaluations use
+    /// (`library_size` states drawn from replay's recorded expert samples,
+    /// kept on the experiment handle).
+    fn prepare_avoidance(&mut self, settings: &CollisionAvoidanceConfig) -> anyhow::Result<CollisionAvoidanceSettings> {
         let path = self.experiment.out_dir.join(EXPERT_POLICY_FILE);
         let expert = match std::fs::read(&path) {
             Ok(bytes) => PolicyWeights::decode(bytes.as_slice())
@@ -236,21 +227,14 @@ impl<'a> Loop<'a> {
         while drawn < mechanism.library_size {
             let samples = (mechanism.library_size - drawn).min(self.config.rollout.batch as usize) as u32;
             // DSD's samples (if any) stay out, as the actors' data files do.
-            let share = self.config.dsd.as_ref().map(|_| 0.0);
-            let chunk = loop {
-                match self.try_sample("expert", samples, share)? {
-                    Some(batch) => break batch.samples,
-                    None if self.experiment.stop_requested() => bail!("stopped while building the state library"),
-                    None => {}
-                }
-            };
+            let chunk = self.sample_share("expert", samples, self.config.dsd.as_ref().map(|_| 0.0))?;
             drawn += chunk.samples as usize;
             states.push(chunk);
         }
         let library = Arc::new(StateLibrary::build(&states, &mechanism).map_err(anyhow::Error::msg)?);
         tracing::info!(states = library.len(), expert_version = expert.version, "collision avoidance: ready");
-        let _ = self.experiment.avoidance_library.set(library.clone());
-        Ok(Avoidance { settings: mechanism.to_proto(expert), library })
+        let _ = self.experiment.avoidance_library.set(library);
+        Ok(mechanism.to_proto(expert))
     }
 
     fn run(&mut self) -> anyhow::Result<()> {
@@ -319,6 +303,12 @@ impl<'a> Loop<'a> {
     fn sample(&self, table: &str, samples: u32) -> anyhow::Result<TrajectoryChunk> {
         // The expert batch's share of DSD samples, as `[dsd] weight` says.
         let share = if table == "expert" { self.config.dsd.as_ref().map(|d| d.weight) } else { None };
+        self.sample_share(table, samples, share)
+    }
+
+    /// A batch of `samples`, `share` of them synthesized by DSD when given,
+    /// waiting for replay as long as it takes (or until stop).
+    fn sample_share(&self, table: &str, samples: u32, share: Option<f64>) -> anyhow::Result<TrajectoryChunk> {
         loop {
             match self.try_sample(table, samples, share)? {
                 Some(batch) => return Ok(batch.samples),
@@ -367,13 +357,20 @@ impl<'a> Loop<'a> {
         }
     }
 
-    fn bc_iteration(&mut self, warm_start: bool) -> anyhow::Result<Vec<(String, f64)>> {
+    /// `bc_epochs` maximum-likelihood epochs over one expert batch, on the
+    /// BC net (BC, π_exp) or, for the warm start, on the generator.
+    fn fit_expert_batch(&mut self, warm_start: bool) -> anyhow::Result<(TrajectoryChunk, BcStats)> {
         let expert = self.sample("expert", self.config.rollout.batch)?;
         let batch = self.expert_batch(&expert);
         let mut stats = Default::default();
         for _ in 0..self.config.bc_epochs {
             stats = if warm_start { self.trainer.warm_start_epoch(&batch) } else { self.trainer.bc_epoch(&batch) };
         }
+        Ok((expert, stats))
+    }
+
+    fn bc_iteration(&mut self, warm_start: bool) -> anyhow::Result<Vec<(String, f64)>> {
+        let (expert, stats) = self.fit_expert_batch(warm_start)?;
         self.trainer.counters.env_steps += u64::from(expert.samples);
         self.trainer.count_branch_samples(&expert.command);
         Ok(vec![
@@ -630,7 +627,7 @@ impl<'a> Loop<'a> {
         };
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
-        weights.collision_avoidance = self.avoidance.as_ref().map(|a| Box::new(a.settings.clone()));
+        weights.collision_avoidance = self.avoidance.clone().map(Box::new);
         cusgail_dataset::atomic::write_file(&self.experiment.weights_path(), &weights.encode_to_vec())?;
         let weights = Arc::new(weights);
         self.hub.send_replace(Some(weights.clone()));

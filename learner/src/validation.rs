@@ -119,8 +119,8 @@ impl Validation {
     /// Loads `experiment`'s validation data; None when it has none. A best
     /// policy left by an earlier run of the same experiment (resume) is
     /// picked up with its loss. Policies that carry the collision-avoidance
-    /// mechanism drive with it over `library`.
-    pub fn load(experiment: &ExperimentHandle, library: Option<Arc<StateLibrary>>) -> anyhow::Result<Option<Self>> {
+    /// mechanism drive with it over the experiment's state library.
+    pub fn load(experiment: &ExperimentHandle) -> anyhow::Result<Option<Self>> {
         let settings = &experiment.config.evaluation;
         if settings.every_iterations == 0 {
             return Ok(None);
@@ -138,6 +138,7 @@ impl Validation {
             ..Default::default()
         };
         let out_dir = experiment.out_dir.clone();
+        let library = experiment.avoidance_library.get().cloned();
         let mut validation = Self { scenes, library, config, out_dir, best: None };
         if let Some(weights) = read_best(&validation.out_dir)? {
             let rows = validation.rows(&weights)?;

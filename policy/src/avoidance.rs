@@ -358,10 +358,24 @@ impl CollisionAvoidance {
     /// The mechanism a learner published with its weights, over `library`
     /// (built from the same settings, [`AvoidanceConfig::from_proto`]).
     pub fn from_proto(settings: &pb::CollisionAvoidance, library: Arc<StateLibrary>) -> Result<Self, String> {
+        Self::new(Self::expert_of(settings)?, library, &AvoidanceConfig::from_proto(settings))
+    }
+
+    /// The mechanism of `expert` with `config`, its library loaded from the
+    /// expert data sets at `library` ([`StateLibrary::load`]).
+    pub fn load(expert: Policy, library: &[PathBuf], config: &AvoidanceConfig) -> Result<Self, String> {
+        Self::new(expert, StateLibrary::load(library, config)?, config)
+    }
+
+    /// π_exp as a learner published it with its weights.
+    pub fn expert_of(settings: &pb::CollisionAvoidance) -> Result<Policy, String> {
         let weights = settings.expert_policy.as_deref().ok_or("collision_avoidance: the expert policy is missing")?;
-        let expert =
-            Policy::from_weights(weights).map_err(|e| format!("collision_avoidance: the expert policy: {e}"))?;
-        Self::new(expert, library, &AvoidanceConfig::from_proto(settings))
+        Policy::from_weights(weights).map_err(|e| format!("collision_avoidance: the expert policy: {e}"))
+    }
+
+    /// States in the library.
+    pub fn library_states(&self) -> usize {
+        self.library.len()
     }
 
     /// π_exp's version: one per experiment.
@@ -444,6 +458,14 @@ mod tests {
         chunk
     }
 
+    /// π_exp (a random policy) and a mechanism of `config` with that same
+    /// policy as its expert, over the library of [`chunk`]`(100)`.
+    fn expert_and_mechanism(config: AvoidanceConfig) -> (Policy, CollisionAvoidance) {
+        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
+        let mechanism = CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        (crate::testing::random_policy(2, 0.3, 1), mechanism)
+    }
+
     #[test]
     fn the_nearest_states_give_the_action_weighted_by_closeness() {
         let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
@@ -464,11 +486,7 @@ mod tests {
 
     #[test]
     fn only_actions_that_stray_from_the_expert_policy_are_replaced() {
-        let expert = crate::testing::random_policy(2, 0.3, 1);
-        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
-        let config = AvoidanceConfig { threshold: 2.0, ..Default::default() };
-        let mut mechanism =
-            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        let (expert, mut mechanism) = expert_and_mechanism(AvoidanceConfig { threshold: 2.0, ..Default::default() });
         // Two samples closing fast on a leader 3 m ahead at 30 m/s, two frames each.
         let mut frame = vec![0.0f32; OBSERVATION_LEN];
         frame[column("speed")] = 30.0;
@@ -494,11 +512,8 @@ mod tests {
 
     #[test]
     fn keeping_the_steering_watches_and_replaces_the_acceleration_alone() {
-        let expert = crate::testing::random_policy(2, 0.3, 1);
-        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
-        let config = AvoidanceConfig { threshold: 2.0, keep_steering: true, ..Default::default() };
-        let mut mechanism =
-            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        let (expert, mut mechanism) =
+            expert_and_mechanism(AvoidanceConfig { threshold: 2.0, keep_steering: true, ..Default::default() });
         let mut frame = vec![0.0f32; OBSERVATION_LEN];
         frame[column("speed")] = 30.0;
         frame[column("gap")] = 3.0;
@@ -520,11 +535,8 @@ mod tests {
 
     #[test]
     fn a_time_to_collision_trigger_acts_in_danger_even_where_the_policies_agree() {
-        let expert = crate::testing::random_policy(2, 0.3, 1);
-        let library = StateLibrary::build(&[chunk(100)], &AvoidanceConfig::default()).unwrap();
-        let config = AvoidanceConfig { time_to_collision: 2.0, ..Default::default() };
-        let mut mechanism =
-            CollisionAvoidance::new(crate::testing::random_policy(2, 0.3, 1), library, &config).unwrap();
+        let (expert, mut mechanism) =
+            expert_and_mechanism(AvoidanceConfig { time_to_collision: 2.0, ..Default::default() });
         // Both 3 m behind a leader: the first closes at 5 m/s (0.6 s to
         // collision), the second at 1 m/s (3 s), and a third falls back.
         let frame = |front_dv: f32| {

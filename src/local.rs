@@ -589,6 +589,12 @@ async fn supervise(
         }
     };
     bar.finish_with_message(format!("finished at iteration {}", status.iteration));
+    if status.policy_version == 0 {
+        // Stopped before the first policy (e.g. while π_exp trained): a resume goes on from the checkpoint.
+        let evaluation =
+            Err("the experiment stopped before it published a policy; the checkpoint holds the run".into());
+        return Ok(Finished { status, evaluation });
+    }
     eprintln_lossy("evaluating the run's policy (its best on validation, if validated) on the test segment…");
     let request = EvaluateRequest { id: id.id.clone(), best: true, ..Default::default() };
     let deadline = match stop_signal {

@@ -1,6 +1,7 @@
 //! Local mode's process lifecycle with the real binaries: a terminal's
-//! Ctrl-C (SIGINT to the whole process group), SIGTERM, SIGHUP, a second
-//! Ctrl-C, SIGKILL of local mode, kill -9 of each child, a bad experiment
+//! Ctrl-C (SIGINT to the whole process group), SIGTERM, SIGHUP, a Ctrl-C
+//! before the first policy (while π_exp trains), a second Ctrl-C, SIGKILL
+//! of local mode, kill -9 of each child, a bad experiment
 //! file, and the shared memory of a run killed outright. Each asserts the
 //! exit code, the checkpoint or evaluation table promised, and that no
 //! process of the run is left, by PID.
@@ -233,6 +234,32 @@ fn sigterm_checkpoints_and_evaluates_within_its_deadline() {
 #[test]
 fn sighup_checkpoints_and_evaluates_within_its_deadline() {
     stops_cleanly(|run| run.signal(libc::SIGHUP), "SIGHUP");
+}
+
+#[test]
+fn ctrl_c_while_pi_exp_trains_checkpoints_and_skips_the_evaluation() {
+    let _serial = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // π_exp trains far longer than the test waits: no policy is published yet.
+    let dir = tempfile::tempdir().unwrap();
+    let experiment = dir.path().join("lifecycle.toml");
+    let avoidance = "[collision_avoidance]\nexpert_iterations = 100000\nlibrary_size = 1000\n";
+    std::fs::write(&experiment, format!("{}{avoidance}", experiment_toml())).unwrap();
+    let mut run = Run::start(&experiment);
+    let log = run.out.path().join("logs/learner.log");
+    let deadline = Instant::now() + Duration::from_secs(180);
+    while !std::fs::read_to_string(&log).unwrap_or_default().contains("training π_exp") {
+        assert!(run.child.try_wait().unwrap().is_none(), "local mode ended early: {}", run.stderr());
+        assert!(Instant::now() < deadline, "π_exp did not train within 180 s: {}", run.stderr());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let children = children_of(run.pid());
+    run.signal_group(libc::SIGINT);
+    let status = run.wait(STOP_WITHIN);
+    assert_eq!(status.code(), Some(0), "{}", run.stderr());
+    let output = format!("{}{}", run.stdout(), run.stderr());
+    assert!(output.contains("no evaluation: the experiment stopped before it published a policy"), "{output}");
+    assert!(run.checkpoint_count() > 0, "the stop checkpoint holds π_exp's progress");
+    assert_gone(&children, Duration::from_secs(5), &run);
 }
 
 #[test]

@@ -227,6 +227,24 @@ async fn the_discriminator_skips_its_steps_while_it_is_ahead_and_sigma_keeps_its
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_gradient_penalty_and_reward_normalisation_act_on_the_dc_discriminator_and_its_rewards() {
+    let tables = common::SMALL_PS_GAIL_TABLES
+        .replace("[discriminator]\n", "[discriminator]\ngradient_penalty = 10.0\n")
+        + "[reward]\nnormalize = true\n";
+    let mut training = Training::start(CUS_GAIL, &tables, |_| Vec::new(), false).await;
+    training.metrics_after("cus", "ppo/policy_loss", 6).await;
+    let adversarial: Vec<_> = training.updates.iter().filter(|u| u.contains_key("rollout/reward_scale")).collect();
+    assert!(adversarial.len() >= 4, "{:?}", training.updates);
+    for update in adversarial {
+        let (penalty, divisor) = (update["discriminator/gradient_penalty"], update["rollout/reward_scale"]);
+        assert!(penalty > 0.0 && penalty.is_finite(), "the penalty is paid: {update:?}");
+        assert!(divisor > 0.0 && divisor.is_finite(), "{update:?}");
+        // Divided by the run's running spread, a batch's spread is near 1.
+        assert!((0.2..5.0).contains(&update["rollout/reward_std"]), "rewards on a unit scale: {update:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn dsd_samples_reach_the_learner_in_the_share_its_experiment_asks() {
     let experiment = format!("{CUS_GAIL}[dsd]\nweight = 0.5\n");
     let mut training = Training::start(&experiment, common::SMALL_PS_GAIL_TABLES, |_| Vec::new(), true).await;

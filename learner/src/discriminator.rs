@@ -9,12 +9,12 @@ use tch::Tensor;
 
 use crate::epoch::run_epoch;
 use crate::losses::{
-    DiscriminatorDiagnostics, dc_discriminator_loss, dc_reward, dc_unknown_style_reward, gail_discriminator_loss,
-    gail_reward,
+    DiscriminatorDiagnostics, dc_discriminator_loss, dc_expert_logit, dc_reward, dc_unknown_style_reward,
+    gail_discriminator_loss, gail_reward, gradient_penalty,
 };
 use crate::nets::{DC_CLASSES, Discriminator};
 use crate::optim::AdamConfig;
-use crate::parallel::Replicated;
+use crate::parallel::{Replicated, Shard};
 use crate::shuffle::Shuffler;
 
 /// Which discriminator an algorithm uses.
@@ -54,6 +54,9 @@ pub struct DiscriminatorConfig {
     /// better than this accuracy (1: never skips), so it cannot run away
     /// from the generator.
     pub max_accuracy: f64,
+    /// λ of WGAN-GP's gradient penalty λ·E[(‖∇_x̂ logit D(x̂)‖ − 1)²] on
+    /// points between expert and generated pairs; 0 turns it off.
+    pub gradient_penalty: f64,
 }
 
 impl Default for DiscriminatorConfig {
@@ -66,6 +69,7 @@ impl Default for DiscriminatorConfig {
             centre_scale: 1.0,
             centre_min_weight: 0.5,
             max_accuracy: 1.0,
+            gradient_penalty: 0.0,
         }
     }
 }
@@ -81,6 +85,12 @@ impl DiscriminatorConfig {
         }
         if !(self.centre_scale > 0.0 && (0.0..=1.0).contains(&self.centre_min_weight)) {
             return Err("discriminator.centre_scale must be > 0 and centre_min_weight in [0, 1]".into());
+        }
+        if !(0.0..=1e4).contains(&self.gradient_penalty) {
+            return Err(format!(
+                "discriminator.gradient_penalty = {}: must be in [0, 10000] (0 = off; WGAN-GP uses 10)",
+                self.gradient_penalty
+            ));
         }
         if !(0.5..=1.0).contains(&self.max_accuracy) {
             return Err(format!(
@@ -116,12 +126,34 @@ pub struct DiscriminatorStats {
     pub loss: f64,
     pub cross_entropy: f64,
     pub penalty: f64,
+    pub gradient_penalty: f64,
     pub d_expert: f64,
     pub d_generated: f64,
     pub accuracy: f64,
     pub grad_norm: f64,
     pub minibatches: usize,
     pub pairs: usize,
+}
+
+/// A minibatch of pairs with, when the gradient penalty is on, each pair's
+/// interpolation weight ε (drawn from the trainer's shuffler, so a resumed
+/// run draws the same ones).
+struct Minibatch {
+    pairs: PairBatch,
+    mix: Option<Tensor>,
+}
+
+impl Shard for Minibatch {
+    fn rows(&self) -> i64 {
+        self.pairs.rows()
+    }
+
+    fn shard(&self, start: i64, len: i64, device: tch::Device) -> Self {
+        Self {
+            pairs: self.pairs.shard(start, len, device),
+            mix: self.mix.as_ref().map(|mix| mix.narrow(0, start, len).to_device(device)),
+        }
+    }
 }
 
 /// One epoch over the pairs of `batch`, in shuffled minibatches.
@@ -131,13 +163,44 @@ pub fn discriminator_epoch(
     config: &DiscriminatorConfig,
     shuffler: &mut Shuffler,
 ) -> DiscriminatorStats {
-    let minibatches = batch.shuffled_minibatches(config.minibatch, shuffler);
-    let means = run_epoch(discriminator, minibatches, |_| {}, |d, shard| discriminator_loss(d, shard, config));
+    let minibatches = batch
+        .shuffled_minibatches(config.minibatch, shuffler)
+        .into_iter()
+        .map(|pairs| {
+            let mix = (config.gradient_penalty > 0.0)
+                .then(|| shuffler.uniform(pairs.rows() as usize, pairs.expert_observation.device()));
+            Minibatch { pairs, mix }
+        })
+        .collect();
+    let means = run_epoch(
+        discriminator,
+        minibatches,
+        |_| {},
+        |d, minibatch| {
+            let (loss, mut diagnostics) = discriminator_loss(d, &minibatch.pairs, config);
+            let Some(mix) = &minibatch.mix else { return (loss, diagnostics) };
+            let pairs = &minibatch.pairs;
+            let score = |input: &Tensor| {
+                let logits = d.logits(input);
+                if d.classes == 1 { logits } else { dc_expert_logit(&logits) }
+            };
+            let penalty = gradient_penalty(
+                score,
+                &d.input(&pairs.expert_observation, &pairs.expert_action),
+                &d.input(&pairs.generated_observation, &pairs.generated_action),
+                mix,
+                config.gradient_penalty,
+            );
+            diagnostics.gradient_penalty = penalty.double_value(&[]);
+            (loss + penalty, diagnostics)
+        },
+    );
     let d = &means.diagnostics;
     DiscriminatorStats {
         loss: means.loss,
         cross_entropy: d.cross_entropy,
         penalty: d.penalty,
+        gradient_penalty: d.gradient_penalty,
         d_expert: d.d_expert,
         d_generated: d.d_generated,
         accuracy: d.accuracy,

@@ -221,8 +221,9 @@ impl CollisionAvoidanceConfig {
     }
 }
 
-/// `[reward]`: RAIL's reward augmentation of the generator's imitation
-/// reward (`losses::augmented_reward`); 0 and 0 is pure GAIL.
+/// `[reward]`: what the generator is paid beside the discriminator's
+/// reward: reward normalisation, then RAIL's augmentation
+/// (`losses::augmented_reward`); off, 0 and 0 is pure GAIL.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardConfig {
@@ -230,6 +231,10 @@ pub struct RewardConfig {
     pub collision_penalty: f32,
     /// Subtracted on the step that leaves the drivable area.
     pub off_road_penalty: f32,
+    /// Divide the imitation reward by its running standard deviation over
+    /// the run (`normalizer::RewardScale`), before the penalties, so its
+    /// scale stays put while the discriminator sharpens.
+    pub normalize: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -370,6 +375,9 @@ impl ExperimentConfig {
                 return Err(format!("reward.{key} = {penalty}: must be in 0..=1e6 (0: no augmentation)"));
             }
         }
+        if self.algorithm == Algorithm::Bc && self.reward != RewardConfig::default() {
+            return Err("reward: BC learns from the expert's actions and is paid no reward; remove [reward]".into());
+        }
         if self.cus_gail.is_some() && self.algorithm != Algorithm::CusGail {
             return Err(format!(
                 "cus_gail: Cus-GAIL's switches apply only to algorithm = \"cus-gail\" (this is {:?})",
@@ -482,6 +490,8 @@ mod tests {
             ("[collision_avoidance]\nradius = 3.0", "radius"),
             ("[collision_avoidance]\ntime_to_collision = 99.0", "collision_avoidance.time_to_collision"),
             ("algorithm = \"bc\"\n[collision_avoidance]", "collision_avoidance"),
+            ("algorithm = \"bc\"\n[reward]\nnormalize = true", "reward"),
+            ("[discriminator]\ngradient_penalty = -1.0", "discriminator.gradient_penalty"),
         ];
         for (text, key) in cases {
             let error = ExperimentConfig::from_toml(text, "bad.toml").unwrap_err();

@@ -159,12 +159,45 @@ fn balance_penalty_term(d_expert: &Tensor, d_generated: &Tensor, gamma: f64) -> 
     gamma * (d_expert - d_generated).square().mean(Kind::Float)
 }
 
+/// WGAN-GP's gradient penalty (Gulrajani et al., 2017; the original PS-GAIL's
+/// critic had it) on the discriminator's input x = (s, a):
+///
+/// GP = λ·E[(‖∇_x̂ f(x̂)‖₂ − 1)²],  x̂ = ε·x_E + (1 − ε)·x_G,  ε ~ U[0, 1)
+///
+/// on lines between paired expert and generated inputs, f the logit of D
+/// ([`dc_expert_logit`] for DC). It keeps D's slope near 1 between the two
+/// distributions, so D cannot grow arbitrarily sharp and sure ahead of the
+/// generator. `score`: [N, L + A] → [N]; `mix`: ε, [N].
+pub fn gradient_penalty(
+    score: impl Fn(&Tensor) -> Tensor,
+    expert_input: &Tensor,
+    generated_input: &Tensor,
+    mix: &Tensor,
+    lambda: f64,
+) -> Tensor {
+    let epsilon = mix.unsqueeze(1);
+    let rest: Tensor = 1.0 - &epsilon;
+    let expert_part: Tensor = &epsilon * expert_input;
+    let between = (expert_part + rest * generated_input).detach().set_requires_grad(true);
+    let gradient = Tensor::run_backward(&[score(&between).sum(Kind::Float)], &[&between], true, true).remove(0);
+    let norm = (gradient.square().sum_dim_intlist(1, false, Kind::Float) + 1e-12).sqrt();
+    lambda * (norm - 1.0).square().mean(Kind::Float)
+}
+
+/// DC's D = 1 − p_fake as a logit, from the four logits [B, 4]:
+/// log Σ_style p_style − log p_fake = logsumexp(styles' logits) − fake's logit.
+pub fn dc_expert_logit(logits: &Tensor) -> Tensor {
+    logits.narrow(1, 1, logits.size()[1] - 1).logsumexp(1, false) - logits.select(1, 0)
+}
+
 /// What a GAIL practitioner watches to see a collapse coming.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct DiscriminatorDiagnostics {
     /// Cross-entropy part of the loss.
     pub cross_entropy: f64,
     pub penalty: f64,
+    /// The gradient penalty (0 when off).
+    pub gradient_penalty: f64,
     /// Mean D on expert and generated pairs.
     pub d_expert: f64,
     pub d_generated: f64,
@@ -176,6 +209,7 @@ impl crate::epoch::Diagnostics for DiscriminatorDiagnostics {
     fn add_weighted(&mut self, weight: f64, other: &Self) {
         self.cross_entropy += weight * other.cross_entropy;
         self.penalty += weight * other.penalty;
+        self.gradient_penalty += weight * other.gradient_penalty;
         self.d_expert += weight * other.d_expert;
         self.d_generated += weight * other.d_generated;
         self.accuracy += weight * other.accuracy;
@@ -191,6 +225,7 @@ impl DiscriminatorDiagnostics {
             Self {
                 cross_entropy: cross_entropy.double_value(&[]),
                 penalty: penalty.double_value(&[]),
+                gradient_penalty: 0.0,
                 d_expert: d_expert.mean(Kind::Float).double_value(&[]),
                 d_generated: d_generated.mean(Kind::Float).double_value(&[]),
                 accuracy: right.double_value(&[]) / pairs,
@@ -376,6 +411,32 @@ mod tests {
         let codes = Tensor::from_slice(&[1i64]);
         close(infogail_posterior_loss(&logits, &codes).double_value(&[]), 2f64.ln());
         close(infogail_reward(&logits, &codes, 0.1).double_value(&[0]), -0.1 * 2f64.ln());
+    }
+
+    #[test]
+    fn gradient_penalty_of_a_linear_critic_is_its_slope_away_from_one() {
+        // f(x) = w·x has ∇f = w at every x̂: GP = λ(‖w‖ − 1)² = 2·(5 − 1)²,
+        // and its gradient reaches w: 2λ(‖w‖ − 1)·w/‖w‖ = [9.6, 12.8].
+        let w = t(&[3.0, 4.0]).set_requires_grad(true);
+        let score = |x: &Tensor| x.matmul(&w);
+        let (expert, generated) =
+            (Tensor::randn([8, 2], tch::kind::FLOAT_CPU), Tensor::randn([8, 2], tch::kind::FLOAT_CPU));
+        let mix = Tensor::rand([8], tch::kind::FLOAT_CPU);
+        let penalty = gradient_penalty(score, &expert, &generated, &mix, 2.0);
+        close(penalty.double_value(&[]), 32.0);
+        penalty.backward();
+        let slope: Vec<f32> = Vec::try_from(&w.grad()).unwrap();
+        close(slope[0] as f64, 9.6);
+        close(slope[1] as f64, 12.8);
+    }
+
+    #[test]
+    fn dc_expert_logit_is_the_logit_of_one_minus_p_fake() {
+        // Equal logits: p_fake = ¼, D = ¾, logit ln 3.
+        close(dc_expert_logit(&Tensor::zeros([1, 4], tch::kind::FLOAT_CPU)).double_value(&[0]), 3f64.ln());
+        let logits = t(&[1.0, -0.5, 2.0, 0.3]).view([1, 4]);
+        let p_fake = logits.softmax(-1, Kind::Float).double_value(&[0, 0]);
+        close(dc_expert_logit(&logits).double_value(&[0]), ((1.0 - p_fake) / p_fake).ln());
     }
 
     #[test]

@@ -431,7 +431,18 @@ impl Discriminator {
     /// `observation` normalised [B, L], `action` [B, A]: logits [B, classes]
     /// (GAIL's single logit squeezed to [B]).
     pub fn forward(&self, observation: &Tensor, action: &Tensor) -> Tensor {
-        let logits = self.mlp.forward(&Tensor::cat(&[observation, &self.bounds.scale(action)], 1));
+        self.logits(&self.input(observation, action))
+    }
+
+    /// What the network reads: the observation beside the action scaled to
+    /// [-1, 1], [B, L + A] (the gradient penalty interpolates here).
+    pub fn input(&self, observation: &Tensor, action: &Tensor) -> Tensor {
+        Tensor::cat(&[observation, &self.bounds.scale(action)], 1)
+    }
+
+    /// Logits of an [`Self::input`].
+    pub fn logits(&self, input: &Tensor) -> Tensor {
+        let logits = self.mlp.forward(input);
         if self.classes == 1 { logits.squeeze_dim(-1) } else { logits }
     }
 }

@@ -113,6 +113,33 @@ impl NormalizerTensors {
     }
 }
 
+/// Reward normalisation (`[reward] normalize`): the running moments of every
+/// reward the generator was paid so far, merged batch by batch like the
+/// observations', and checkpointed with them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RewardScale(Normalizer);
+
+impl Default for RewardScale {
+    fn default() -> Self {
+        Self(Normalizer::new(1))
+    }
+}
+
+impl RewardScale {
+    /// Merges `rewards` into the moments and divides each by their running
+    /// standard deviation (1 while the rewards have not varied); returns the
+    /// divisor. No mean is subtracted: GAIL's reward −log(1 − D) is
+    /// positive and also pays for staying on the road, which a shift would
+    /// turn into a price.
+    pub fn apply(&mut self, rewards: &mut [f32]) -> f32 {
+        self.0.update(rewards);
+        let std = self.0.mean_and_std().1[0];
+        let divisor = if std >= UNSEEN_STD { 1.0 } else { std };
+        rewards.iter_mut().for_each(|r| *r /= divisor);
+        divisor
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,5 +180,18 @@ mod tests {
         let x = n.tensors(Device::Cpu).apply(&Tensor::from_slice(&[0.5f32, 100.0]).view([2, 1]));
         let x: Vec<f32> = Vec::try_from(&x.flatten(0, -1)).unwrap();
         assert!((x[0] - 0.5).abs() < 1e-6 && x[1] == 10.0);
+    }
+
+    #[test]
+    fn reward_scale_divides_by_the_running_std_of_every_batch_so_far() {
+        let mut scale = RewardScale::default();
+        let mut constant = vec![2.0f32; 4];
+        assert_eq!(scale.apply(&mut constant), 1.0, "no spread yet: unscaled");
+        assert_eq!(constant, [2.0; 4]);
+        // All eight rewards (five 2s, 0, 6, 4): mean 2.5, variance 22/8 = 2.75.
+        let mut rewards = vec![0.0f32, 6.0, 4.0, 2.0];
+        let divisor = scale.apply(&mut rewards);
+        assert!((divisor - 2.75f32.sqrt()).abs() < 1e-4, "{divisor}");
+        assert!((rewards[1] - 6.0 / 2.75f32.sqrt()).abs() < 1e-4 && rewards[0] == 0.0);
     }
 }

@@ -446,6 +446,7 @@ impl<'a> Loop<'a> {
             self.trainer.actor_critic().value.forward(&input)
         });
         let (mut rewards, values) = (to_vec(&reward), to_vec(&value));
+        let reward_scale = self.config.reward.normalize.then(|| self.trainer.reward_scale.apply(&mut rewards));
         if let Some(indicators) = &self.indicators {
             let flag = |column: usize| self.newest_frame_column(&rollout.observation, column);
             let (collided, off_road) = (flag(indicators.collision), flag(indicators.off_road));
@@ -531,6 +532,9 @@ impl<'a> Loop<'a> {
             ("avoidance/trigger_rate".to_string(), avoided_share),
             ("dsd/synthesized_share".to_string(), synthesized_share(&expert)),
         ];
+        if let Some(divisor) = reward_scale {
+            scalars.push(("rollout/reward_scale".into(), divisor as f64));
+        }
         if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, posterior) {
             scalars.push(("infogail/posterior_loss".into(), posterior.loss));
             scalars.push(("infogail/posterior_accuracy".into(), posterior.accuracy));
@@ -560,6 +564,7 @@ impl<'a> Loop<'a> {
                 ("discriminator/d_generated".into(), discriminator.d_generated),
                 ("discriminator/accuracy".into(), discriminator.accuracy),
                 ("discriminator/balance_penalty".into(), discriminator.penalty),
+                ("discriminator/gradient_penalty".into(), discriminator.gradient_penalty),
                 ("discriminator/cross_entropy".into(), discriminator.cross_entropy),
                 ("discriminator/skipped".into(), f64::from(u8::from(skipped))),
                 ("ppo/policy_loss".into(), ppo.policy_loss),

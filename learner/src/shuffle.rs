@@ -21,6 +21,12 @@ impl Shuffler {
         z ^ (z >> 31)
     }
 
+    /// `n` draws from U[0, 1) as f32 (24 random bits each).
+    pub fn uniform(&mut self, n: usize, device: Device) -> Tensor {
+        let draws: Vec<f32> = (0..n).map(|_| (self.next() >> 40) as f32 / (1u64 << 24) as f32).collect();
+        Tensor::from_slice(&draws).to_device(device)
+    }
+
     /// A uniform random permutation of 0..n (Fisher–Yates), as i64 indices.
     pub fn permutation(&mut self, n: usize, device: Device) -> Tensor {
         let mut order: Vec<i64> = (0..n as i64).collect();
@@ -46,5 +52,14 @@ mod tests {
         assert_ne!(p, sorted);
         let q: Vec<i64> = Vec::try_from(&Shuffler::new(7).permutation(50, Device::Cpu)).unwrap();
         assert_eq!(p, q);
+    }
+
+    #[test]
+    fn uniform_draws_lie_in_the_unit_interval_and_fill_it() {
+        let draws: Vec<f32> = Vec::try_from(&Shuffler::new(3).uniform(10_000, Device::Cpu)).unwrap();
+        assert!(draws.iter().all(|&u| (0.0..1.0).contains(&u)));
+        let mean = draws.iter().sum::<f32>() / draws.len() as f32;
+        assert!((mean - 0.5).abs() < 0.01, "mean {mean}");
+        assert!(draws.iter().any(|&u| u < 0.01) && draws.iter().any(|&u| u > 0.99));
     }
 }

@@ -17,7 +17,7 @@ use crate::discriminator::{
 };
 use crate::export::policy_weights;
 use crate::nets::{ActorCritic, Discriminator, GaussianPolicy, NetworkConfig, ObservationShape, Posterior};
-use crate::normalizer::{Normalizer, NormalizerTensors};
+use crate::normalizer::{Normalizer, NormalizerTensors, RewardScale};
 use crate::parallel::Replicated;
 use crate::posterior::{LatentBatch, PosteriorStats, posterior_epoch};
 use crate::ppo::{PpoConfig, PpoStats, RolloutBatch, ppo_epoch};
@@ -74,6 +74,8 @@ pub struct Trainer {
     bc: Replicated<GaussianPolicy>,
     posterior: Option<Replicated<Posterior>>,
     shuffler: Shuffler,
+    /// Reward normalisation's moments (unused unless `[reward] normalize`).
+    pub reward_scale: RewardScale,
 }
 
 /// What a checkpoint's `state.json` holds beside the tensors.
@@ -85,6 +87,8 @@ struct SavedState {
     normalizer: Normalizer,
     shuffler: u64,
     adam_steps: Vec<(String, u64)>,
+    #[serde(default)]
+    reward_scale: RewardScale,
 }
 
 /// `ObservationSchema` in `state.json`.
@@ -156,6 +160,7 @@ impl Trainer {
             discriminator,
             bc,
             posterior,
+            reward_scale: RewardScale::default(),
         }
     }
 
@@ -290,6 +295,7 @@ impl Trainer {
             normalizer: self.normalizer.clone(),
             shuffler: self.shuffler.state,
             adam_steps,
+            reward_scale: self.reward_scale.clone(),
         };
         checkpoint::write(
             dir,
@@ -318,6 +324,7 @@ impl Trainer {
         trainer.normalizer = state.normalizer;
         trainer.normalizer_tensors = trainer.normalizer.tensors(trainer.device());
         trainer.shuffler = Shuffler::new(state.shuffler);
+        trainer.reward_scale = state.reward_scale;
         Ok(Some((trainer, found.path)))
     }
 }
@@ -475,6 +482,41 @@ mod tests {
         assert_eq!((again.loss, again.minibatches, again.pairs), (after.loss, 0, 512));
     }
 
+    /// Mean ‖∇ logit D‖ at the midpoints of the expert and generated inputs.
+    fn discriminator_slope(trainer: &Trainer, pairs: &PairBatch) -> f64 {
+        let d = trainer.discriminator();
+        let expert = d.input(&pairs.expert_observation, &pairs.expert_action);
+        let generated = d.input(&pairs.generated_observation, &pairs.generated_action);
+        let middle = ((expert + generated) / 2.0).set_requires_grad(true);
+        let gradient = Tensor::run_backward(&[d.logits(&middle).sum(Kind::Float)], &[&middle], false, false).remove(0);
+        gradient.square().sum_dim_intlist(1, false, Kind::Float).sqrt().mean(Kind::Float).double_value(&[])
+    }
+
+    #[test]
+    fn the_gradient_penalty_holds_the_discriminators_slope_near_one() {
+        let data = synthetic(512, 2);
+        let slope_after_training = |gradient_penalty: f64| {
+            let mut config = small_config();
+            config.discriminator_kind = Some(DiscriminatorKind::Binary);
+            config.discriminator.adam.learning_rate = 3e-3;
+            config.discriminator.gradient_penalty = gradient_penalty;
+            let mut trainer = Trainer::new(config, schema(), &[Device::Cpu]);
+            trainer.update_normalizer(&data.observation);
+            let expert = expert_batch(&trainer, &data);
+            let pairs = random_pairs(&trainer, &data, &expert);
+            let stats: Vec<_> = (0..30).map(|_| trainer.discriminator_epoch(&pairs)).collect();
+            let last = stats.last().unwrap();
+            (discriminator_slope(&trainer, &pairs), last.gradient_penalty, last.accuracy)
+        };
+        let (free, free_penalty, _) = slope_after_training(0.0);
+        let (held, penalty, accuracy) = slope_after_training(10.0);
+        assert_eq!(free_penalty, 0.0);
+        assert!(penalty > 0.0 && penalty.is_finite(), "the penalty is reported: {penalty}");
+        assert!(free > held + 0.5 && (held - 1.0).abs() < 0.25, "slope {free:.2} without, {held:.2} with the penalty");
+        // Slower than without (above 0.9 by now), but it learns.
+        assert!(accuracy > 0.6, "it still tells the pairs apart: {accuracy:.3}");
+    }
+
     fn train(trainer: &mut Trainer, data: &Synthetic, iterations: usize) {
         for _ in 0..iterations {
             trainer.update_normalizer(&data.observation[..(SHAPE.len() as usize * 64)]);
@@ -484,6 +526,8 @@ mod tests {
             trainer.ppo_epoch(&rollout(&expert));
             trainer.discriminator_epoch(&pairs);
             trainer.bc_epoch(&expert);
+            let mut rewards: Vec<f32> = (0..8).map(|i| (i * (trainer.counters.iteration + 1)) as f32).collect();
+            trainer.reward_scale.apply(&mut rewards);
             trainer.counters.iteration += 1;
         }
     }
@@ -521,11 +565,17 @@ mod tests {
     #[test]
     fn resume_continues_bit_identically() {
         let data = synthetic(64, 3);
-        let mut straight = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        // The gradient penalty draws its interpolation weights too.
+        let config = || {
+            let mut config = small_config();
+            config.discriminator.gradient_penalty = 10.0;
+            config
+        };
+        let mut straight = Trainer::new(config(), schema(), &[Device::Cpu]);
         train(&mut straight, &data, 4);
 
         let dir = tempfile::tempdir().unwrap();
-        let mut first_half = Trainer::new(small_config(), schema(), &[Device::Cpu]);
+        let mut first_half = Trainer::new(config(), schema(), &[Device::Cpu]);
         train(&mut first_half, &data, 2);
         let saved = first_half.save(dir.path()).unwrap();
         drop(first_half);
@@ -536,6 +586,7 @@ mod tests {
 
         assert_eq!(resumed.counters, straight.counters);
         assert_eq!(resumed.normalizer, straight.normalizer);
+        assert_eq!(resumed.reward_scale, straight.reward_scale);
         let (a, b) = (all_variables(&straight), all_variables(&resumed));
         assert_eq!(a.len(), b.len());
         for ((name, x), (_, y)) in a.iter().zip(&b) {

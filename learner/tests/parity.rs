@@ -1,7 +1,13 @@
 //! The actors' pure-Rust forward pass (`cusgail_policy::policy`) computes what
 //! the learner's libtorch policy computes, from the exported weights alone:
-//! random batches through both agree within 1e-5 for every branch, with and
-//! without the GRU, style and latent conditioning.
+//! random batches through both agree for every branch, with and without the
+//! GRU, style and latent conditioning.
+//!
+//! The bound is 1e-4 relative: both sides add in f32, the gemm crate and
+//! libtorch's kernels in different orders that also change with the CPU's
+//! vector width (on a CI machine the CIL net's mean differed by 3e-5
+//! relative, three times what this machine shows). A wrong weight, branch or
+//! normaliser is off by far more than that.
 
 use cusgail_learner::nets::{NetworkConfig, ObservationShape, PolicyInput};
 use cusgail_learner::trainer::{Trainer, TrainerConfig};
@@ -46,14 +52,14 @@ fn check(network: NetworkConfig, shape: ObservationShape, batch: usize, seed: i6
     assert_eq!(out.mean.len(), batch * 2);
     for (i, (a, b)) in out.mean.iter().zip(&expected_mean).enumerate() {
         assert!(
-            (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+            (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
             "mean[{i}] (sample {}, branch {}): Rust {a} vs libtorch {b}",
             i / 2,
             commands[i / 2]
         );
     }
     for (i, (a, b)) in out.log_std.iter().zip(&expected_log_std).enumerate() {
-        assert!((a - b).abs() <= 1e-5, "log_std[{i}]: Rust {a} vs libtorch {b}");
+        assert!((a - b).abs() <= 1e-4, "log_std[{i}]: Rust {a} vs libtorch {b}");
     }
 }
 

@@ -1,6 +1,6 @@
 //! `cusgail exp …`: the experiment client of the learner's `Control` service.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
@@ -22,6 +22,10 @@ pub struct ExpArgs {
     /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
     #[arg(long, global = true)]
     token_file: Option<PathBuf>,
+    /// The CA certificate (PEM) that signed the learner's TLS certificate
+    /// (for an https:// address).
+    #[arg(long, global = true)]
+    tls_ca: Option<PathBuf>,
     #[command(subcommand)]
     command: ExpCommand,
 }
@@ -69,10 +73,10 @@ enum ExpCommand {
     },
 }
 
-pub async fn connect(endpoint: &str, token: &str) -> Result<Control> {
+pub async fn connect(endpoint: &str, token: &str, tls_ca: Option<&Path>) -> Result<Control> {
     let bearer = Bearer::new(token).map_err(anyhow::Error::msg)?;
-    let channel = tonic::transport::Endpoint::from_shared(endpoint.to_string())
-        .with_context(|| format!("bad learner address {endpoint:?}"))?
+    let channel = cusgail_proto::tls::endpoint(endpoint, tls_ca)
+        .map_err(|e| anyhow::anyhow!("the learner's address: {e}"))?
         .connect()
         .await
         .with_context(|| format!("cannot connect to the learner at {endpoint}"))?;
@@ -83,7 +87,7 @@ pub fn run(args: ExpArgs) -> Result<()> {
     let token = cusgail_proto::auth::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async {
-        let mut control = connect(&args.learner, &token).await?;
+        let mut control = connect(&args.learner, &token, args.tls_ca.as_deref()).await?;
         let id = |id: String| ExperimentRef { id };
         match args.command {
             ExpCommand::Start { config, name } => {

@@ -14,8 +14,11 @@ use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 #[derive(Args)]
 pub struct HealthArgs {
-    /// The service's address, e.g. http://127.0.0.1:50051.
+    /// The service's address, e.g. http://127.0.0.1:50051 (https:// with --tls-ca).
     address: String,
+    /// The CA certificate (PEM) that signed the service's TLS certificate.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
     /// One service's status (e.g. cusgail.v1.Replay); default: the server's.
     #[arg(long, default_value = "")]
     service: String,
@@ -33,8 +36,8 @@ pub fn run(args: HealthArgs) -> Result<()> {
     let timeout = Duration::try_from_secs_f64(args.timeout_s).context("--timeout-s must be a positive number")?;
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let status = runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(args.address.clone())
-            .with_context(|| format!("bad address {:?}", args.address))?
+        let channel = cusgail_proto::tls::endpoint(&args.address, args.tls_ca.as_deref())
+            .map_err(anyhow::Error::msg)?
             .connect_timeout(timeout)
             .timeout(timeout)
             .connect()

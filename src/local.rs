@@ -542,7 +542,8 @@ async fn supervise(
     // A stop signal during any call before the metrics loop is noted there
     // and sent by it; a second one aborts.
     let mut stop_signal: Option<StopSignal> = None;
-    let mut control = noting_stop(children, signals, &mut stop_signal, crate::exp::connect(learner, token)).await?;
+    let mut control =
+        noting_stop(children, signals, &mut stop_signal, crate::exp::connect(learner, token, None)).await?;
     let status = rpc(children, signals, &mut stop_signal, control.get_status(ExperimentRef::default())).await?;
     let id = ExperimentRef { id: status.id.clone() };
     let bar = ProgressBar::new_spinner()

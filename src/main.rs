@@ -7,6 +7,7 @@ mod exp;
 mod health;
 mod local;
 mod process;
+mod tls;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -30,6 +31,9 @@ enum Command {
     Data(data::DataCommand),
     /// Whether a Cusgail service serves (gRPC health, with the token): a container healthcheck.
     Health(health::HealthArgs),
+    /// TLS certificates for services reached from other hosts.
+    #[command(subcommand)]
+    Tls(tls::TlsCommand),
     /// Benchmarks, each beside the peer a user would pick instead.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -49,6 +53,7 @@ fn main() -> ExitCode {
         Command::Health(args) => health::run(args).map(|()| ExitCode::SUCCESS),
         Command::Data(command) => data::run(command).map(|()| ExitCode::SUCCESS),
         Command::Bench(command) => bench::run(command).map(|()| ExitCode::SUCCESS),
+        Command::Tls(command) => tls::run(command).map(|()| ExitCode::SUCCESS),
     };
     match result {
         Ok(code) => code,

@@ -190,7 +190,7 @@ fn the_same_chunks_through_shared_memory_and_grpc_come_back_identical() {
     let via_shm = probe.take(total as u32);
 
     let mut grpc =
-        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
+        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN, None).unwrap();
     assert_eq!(send_all(&mut grpc, &chunks), Sent { chunks: 3, samples: total }, "as replay stored them");
     assert_eq!(probe.rollout_size(), total);
     let via_grpc = probe.take(total as u32);
@@ -235,7 +235,7 @@ fn mismatched_streams_and_nan_chunks_over_shared_memory_are_refused_and_store_no
 
     // The same guard rail over gRPC ends the call with the reason.
     let mut grpc =
-        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN).unwrap();
+        GrpcSink::connect(probe.runtime.handle().clone(), &format!("http://{}", server.address), TOKEN, None).unwrap();
     grpc.open(&header(43)).unwrap();
     let refused = grpc.send(&chunk(0, 1)).and_then(|()| grpc.finish().map(drop)).unwrap_err();
     assert!(refused.to_string().contains("layout mismatch"), "{refused}");

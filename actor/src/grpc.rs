@@ -5,6 +5,7 @@ use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{
     InsertRequest, InsertResponse, StreamHeader, TrajectoryChunk, insert_request::Item, replay_client::ReplayClient,
 };
+use std::path::Path;
 use tokio::runtime::{Handle, RuntimeFlavor};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -36,16 +37,17 @@ pub struct GrpcSink {
 }
 
 impl GrpcSink {
-    /// Connects to replay at `endpoint` (e.g. `http://127.0.0.1:50051`) with
-    /// bearer `token`. `runtime` must be multi-threaded: a current-thread
-    /// runtime would not run the call while the sink blocks on it.
-    pub fn connect(runtime: Handle, endpoint: &str, token: &str) -> Result<Self, SinkError> {
+    /// Connects to replay at `endpoint` (e.g. `http://127.0.0.1:50051`, or
+    /// `https://` trusting the CA certificate `tls_ca`) with bearer `token`.
+    /// `runtime` must be multi-threaded: a current-thread runtime would not
+    /// run the call while the sink blocks on it.
+    pub fn connect(runtime: Handle, endpoint: &str, token: &str, tls_ca: Option<&Path>) -> Result<Self, SinkError> {
         let bad = |reason: String| SinkError::Endpoint { endpoint: endpoint.to_string(), reason };
         if runtime.runtime_flavor() == RuntimeFlavor::CurrentThread {
             return Err(bad("GrpcSink needs a multi-threaded tokio runtime".into()));
         }
         let bearer = Bearer::new(token).map_err(bad)?;
-        let channel = Channel::from_shared(endpoint.to_string()).map_err(|e| bad(e.to_string()))?;
+        let channel = cusgail_proto::tls::endpoint(endpoint, tls_ca).map_err(bad)?;
         let channel = runtime
             .block_on(channel.connect())
             .map_err(|source| SinkError::Connect { endpoint: endpoint.to_string(), source })?;

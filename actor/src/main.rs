@@ -86,6 +86,10 @@ struct RunArgs {
     /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// The CA certificate (PEM) that signed replay's and the learner's TLS
+    /// certificates (for https:// addresses).
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
     #[command(flatten)]
     avoidance: AvoidanceArgs,
 }
@@ -121,6 +125,10 @@ struct EvaluateArgs {
     record: Option<PathBuf>,
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// The CA certificate (PEM) that signed the learner's TLS certificate
+    /// (for an https:// --learner).
+    #[arg(long, requires = "learner")]
+    tls_ca: Option<PathBuf>,
     #[command(flatten)]
     avoidance: AvoidanceArgs,
 }
@@ -310,6 +318,7 @@ fn run_actor(args: RunArgs) -> Result<()> {
         learner: endpoint(&args.learner),
         transport,
         token: load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?,
+        tls_ca: args.tls_ca,
         avoidance_library: library.clone(),
         data: args.data,
         actor_id: args.actor_id,
@@ -342,7 +351,7 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
         (None, Some(learner)) => {
             let token = load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
             let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-            latest_weights(&runtime, &endpoint(learner), &token)?
+            latest_weights(&runtime, &endpoint(learner), &token, args.tls_ca.as_deref())?
         }
         (None, None) => unreachable!("clap requires one of --weights and --learner"),
     };

@@ -27,12 +27,12 @@ use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
 use cusgail_proto::cusgail::v1::{
     CollisionAvoidance as CollisionAvoidanceSettings, PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest,
 };
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::runtime::Runtime;
 use tokio::sync::watch;
-use tonic::transport::Channel;
+use tonic::transport::Endpoint;
 
 /// How often the loop reports its speed.
 const REPORT_EVERY: Duration = Duration::from_secs(5);
@@ -57,6 +57,9 @@ pub struct RunConfig {
     pub learner: String,
     pub transport: Transport,
     pub token: String,
+    /// The CA certificate that signed replay's and the learner's TLS
+    /// certificates, for `https://` endpoints.
+    pub tls_ca: Option<PathBuf>,
     /// Expert data sets whose scenes start the episodes (simulation `i`
     /// runs on data set `i mod n`).
     pub data: Vec<PathBuf>,
@@ -117,7 +120,9 @@ pub fn run(
         .collect::<Result<Vec<_>>>()?;
     let bearer = Bearer::new(&config.token).map_err(anyhow::Error::msg)?;
     let (weights_sender, mut weights) = watch::channel(None);
-    let watcher = runtime.spawn(watch_weights(config.learner.clone(), bearer, weights_sender));
+    let learner = cusgail_proto::tls::endpoint(&config.learner, config.tls_ca.as_deref())
+        .map_err(|e| anyhow::anyhow!("the learner's address: {e}"))?;
+    let watcher = runtime.spawn(watch_weights(learner, bearer, weights_sender));
 
     tracing::info!(learner = %config.learner, "waiting for the first weights");
     let mut stopped = stop.clone();
@@ -232,9 +237,12 @@ struct ReconnectingSink<'a> {
 impl ReconnectingSink<'_> {
     fn open(&self) -> Result<Box<dyn SampleSink>> {
         let mut sink: Box<dyn SampleSink> = match &self.config.transport {
-            Transport::Grpc { endpoint } => {
-                Box::new(GrpcSink::connect(self.runtime.handle().clone(), endpoint, &self.config.token)?)
-            }
+            Transport::Grpc { endpoint } => Box::new(GrpcSink::connect(
+                self.runtime.handle().clone(),
+                endpoint,
+                &self.config.token,
+                self.config.tls_ca.as_deref(),
+            )?),
             Transport::Shm { service } => {
                 let stop = self.stop.clone();
                 Box::new(ShmSink::with_delivery_deadline(service, DELIVERY_DEADLINE, move || *stop.borrow())?)
@@ -310,12 +318,12 @@ fn published_mechanism(settings: &CollisionAvoidanceSettings, config: &RunConfig
 
 /// Follows the learner's weights for ever, publishing each newer version
 /// that makes a valid policy.
-async fn watch_weights(learner: String, bearer: Bearer, weights: watch::Sender<Option<Arc<Published>>>) {
+async fn watch_weights(learner: Endpoint, bearer: Bearer, weights: watch::Sender<Option<Arc<Published>>>) {
     let mut backoff = Backoff::new();
     let mut newest = 0u64;
     loop {
         let result = async {
-            let channel = Channel::from_shared(learner.clone())?.connect().await?;
+            let channel = learner.connect().await?;
             let mut client = WeightsClient::with_interceptor(channel, bearer.clone());
             let mut stream = client.watch(WeightsRequest { after_version: newest }).await?.into_inner();
             while let Some(next) = stream.message().await? {
@@ -346,10 +354,11 @@ async fn watch_weights(learner: String, bearer: Bearer, weights: watch::Sender<O
 }
 
 /// The learner's newest weights (for `evaluate --learner`).
-pub fn latest_weights(runtime: &Runtime, learner: &str, token: &str) -> Result<PolicyWeights> {
+pub fn latest_weights(runtime: &Runtime, learner: &str, token: &str, tls_ca: Option<&Path>) -> Result<PolicyWeights> {
     let bearer = Bearer::new(token).map_err(anyhow::Error::msg)?;
     runtime.block_on(async {
-        let channel = Channel::from_shared(learner.to_string())?
+        let channel = cusgail_proto::tls::endpoint(learner, tls_ca)
+            .map_err(|e| anyhow::anyhow!("the learner's address: {e}"))?
             .connect()
             .await
             .with_context(|| format!("cannot connect to the learner at {learner}"))?;
@@ -450,6 +459,7 @@ mod tests {
             learner: address.clone(),
             transport: Transport::Grpc { endpoint: address.clone() },
             token: token.into(),
+            tls_ca: None,
             data: vec![dataset()],
             avoidance_library: Vec::new(),
             actor_id: 7,

@@ -3,6 +3,7 @@
 //! ```text
 //! cusgail-learner serve --replay http://127.0.0.1:50051 [--listen 127.0.0.1:50052] [--token-file FILE]
 //!                       [--out DIR] [--experiment FILE.toml]
+//!                       [--tls-cert CERT.pem --tls-key KEY.pem] [--tls-ca CA.pem]
 //! cusgail-learner check --experiment FILE.toml
 //! cusgail-learner bench [--json] ...
 //! ```
@@ -61,6 +62,16 @@ struct ServeArgs {
     /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// TLS: this server's certificate (PEM; with --tls-key), for clients on
+    /// other hosts; without it the server speaks plain HTTP/2.
+    #[arg(long)]
+    tls_cert: Option<PathBuf>,
+    /// TLS: the certificate's private key (PEM).
+    #[arg(long)]
+    tls_key: Option<PathBuf>,
+    /// TLS: the CA certificate that signed replay's, for an https:// --replay.
+    #[arg(long)]
+    tls_ca: Option<PathBuf>,
     /// Experiments write their checkpoints, weights and TensorBoard logs under DIR/<id>/.
     #[arg(long, default_value = "out/experiments")]
     out: PathBuf,
@@ -114,8 +125,12 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let experiment = args.experiment.as_deref().map(load_experiment).transpose()?;
     let hub = tokio::sync::watch::channel(None).0;
     let closing = Closing::new(false);
+    let replay_endpoint = cusgail_proto::tls::endpoint(&args.replay, args.tls_ca.as_deref())
+        .map_err(|e| anyhow::anyhow!("--replay: {e}"))?;
+    let tls = cusgail_proto::tls::server_config(args.tls_cert.as_deref(), args.tls_key.as_deref())
+        .map_err(anyhow::Error::msg)?;
     let context = LearnerContext {
-        replay_endpoint: args.replay.clone(),
+        replay_endpoint,
         token: token.clone(),
         out_root: args.out.clone(),
         hub: hub.clone(),
@@ -158,7 +173,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             tracing::error!(%error, "stopping the experiments");
         }
     };
-    tonic::transport::Server::builder()
+    cusgail_proto::tls::serve_tls(tonic::transport::Server::builder(), tls, args.tls_cert.as_deref())
+        .map_err(anyhow::Error::msg)?
         .add_service(InterceptedService::new(ControlServer::new(control), check.clone()))
         .add_service(InterceptedService::new(weights, check.clone()))
         .add_service(InterceptedService::new(health_service, check.clone()))

@@ -27,17 +27,17 @@ pub struct Batch {
 }
 
 impl ReplayConnection {
-    pub fn connect(runtime: Handle, endpoint: &str, token: &str) -> anyhow::Result<Self> {
+    /// Connects to replay at `endpoint` (its TLS, if any, already set:
+    /// `cusgail_proto::tls::endpoint`).
+    pub fn connect(runtime: Handle, endpoint: &tonic::transport::Endpoint, token: &str) -> anyhow::Result<Self> {
         let bearer = Bearer::new(token).map_err(anyhow::Error::msg)?;
-        let endpoint = endpoint.to_string();
-        let channel = runtime.block_on(async {
-            tonic::transport::Endpoint::from_shared(endpoint.clone())
-                .map_err(|e| anyhow::anyhow!("bad replay endpoint {endpoint:?}: {e}"))?
-                .tcp_nodelay(true)
-                .connect()
-                .await
-                .map_err(|e| anyhow::anyhow!("cannot connect to replay at {endpoint}: {e}"))
-        })?;
+        let channel =
+            runtime.block_on(async {
+                let uri = endpoint.uri().to_string();
+                endpoint.clone().tcp_nodelay(true).connect().await.map_err(|e| {
+                    anyhow::anyhow!("cannot connect to replay at {uri}: {}", cusgail_proto::tls::chain(&e))
+                })
+            })?;
         let client = ReplayClient::with_interceptor(channel, bearer)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);

@@ -96,7 +96,8 @@ where
 /// outputs go, and the weights hub.
 #[derive(Clone)]
 pub struct LearnerContext {
-    pub replay_endpoint: String,
+    /// Replay, with its TLS if any.
+    pub replay_endpoint: tonic::transport::Endpoint,
     pub token: String,
     pub out_root: PathBuf,
     pub hub: WeightsHub,

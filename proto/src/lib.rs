@@ -40,6 +40,7 @@ pub mod shm;
 #[cfg(feature = "iceoryx2")]
 pub mod shm_service;
 pub mod signal;
+pub mod tls;
 
 pub use prost;
 pub use prost_types;

@@ -2,6 +2,7 @@
 //!
 //! ```text
 //! cusgail-replay [--config replay.toml] [--listen 127.0.0.1:50051] [--token-file FILE]
+//!                [--tls-cert CERT.pem --tls-key KEY.pem]
 //! ```
 //! Binds to loopback unless told otherwise, prints `listening on ADDR` once
 //! it serves, and guards every RPC (replay, health, reflection) with the
@@ -35,6 +36,13 @@ struct Args {
     /// File holding the bearer token; otherwise CUSGAIL_TOKEN is used.
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// TLS: this server's certificate (PEM; with --tls-key), for actors and
+    /// learners on other hosts; without it replay speaks plain HTTP/2.
+    #[arg(long)]
+    tls_cert: Option<PathBuf>,
+    /// TLS: the certificate's private key (PEM).
+    #[arg(long)]
+    tls_key: Option<PathBuf>,
     /// Checkpoint directory; overrides the config's `checkpoint_dir`.
     #[arg(long)]
     checkpoint_dir: Option<PathBuf>,
@@ -99,6 +107,10 @@ async fn serve(args: Args) -> Result<()> {
         config.checkpoint_dir = Some(dir);
     }
     let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref())).map_err(anyhow::Error::msg)?;
+    let tls = cusgail_proto::tls::server_config(args.tls_cert.as_deref(), args.tls_key.as_deref())
+        .map_err(anyhow::Error::msg)?;
+    let mut server = cusgail_proto::tls::serve_tls(tonic::transport::Server::builder(), tls, args.tls_cert.as_deref())
+        .map_err(anyhow::Error::msg)?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
         let (restored, bad) = checkpoint::latest(dir);
@@ -160,7 +172,7 @@ async fn serve(args: Args) -> Result<()> {
     let signals = cusgail_proto::signal::StopSignals::install().context("installing the signal handlers")?;
     println!("listening on {address}");
     tracing::info!(%address, "replay serving");
-    tonic::transport::Server::builder()
+    server
         .add_service(tonic::service::interceptor::InterceptedService::new(replay, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(health_service, check.clone()))
         .add_service(tonic::service::interceptor::InterceptedService::new(reflection, check.clone()))

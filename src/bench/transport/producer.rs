@@ -141,7 +141,12 @@ pub fn produce(args: &ProducerArgs) -> Result<()> {
         Transport::Shm => Box::new(ShmSink::new(&args.service)?),
         Transport::Grpc => {
             runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-            Box::new(GrpcSink::connect(runtime.handle().clone(), &format!("http://{}", args.address), &args.token)?)
+            Box::new(GrpcSink::connect(
+                runtime.handle().clone(),
+                &format!("http://{}", args.address),
+                &args.token,
+                None,
+            )?)
         }
     };
     sink.open(&header)?;

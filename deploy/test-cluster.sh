@@ -51,6 +51,11 @@ restarted() {
 
 step "building the images"
 deploy/build.sh >/dev/null
+# The GPU override cannot run here (no GPU): it must at least merge into a
+# valid configuration that gives the learner a GPU and trains on it.
+gpu=$("${compose[@]}" -f deploy/docker-compose.gpu.yml config)
+grep -q -- '--devices=cuda:0' <<<"$gpu" && grep -q 'driver: nvidia' <<<"$gpu"
+step "GPU override: a valid configuration (docker-compose config)"
 step "up: replay, learner, 2 actors"
 "${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
 now=$(advances_past 4 300); step "training: iteration $now"

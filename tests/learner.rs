@@ -1,6 +1,7 @@
 //! Process-level tests of the `cusgail-learner` binary: it starts without
 //! manual library paths (rpath to its libtorch), keeps libtorch_cuda linked
-//! where the libtorch has it, and its bench runs end to end.
+//! where the libtorch has it, its bench runs end to end, and `serve
+//! --devices` replaces the devices of the experiments it trains.
 
 mod common;
 
@@ -57,4 +58,47 @@ fn bench_reports_every_part() {
     assert!(rollouts.iter().all(|r| r["agent_steps_per_s"].as_f64().is_some_and(|v| v > 0.0)), "{report}");
     assert_eq!(rollouts[0]["trigger_rate"], 0.0);
     assert_eq!(rollouts[3]["trigger_rate"], 1.0, "the lowest threshold hands every step to the library");
+}
+
+#[test]
+fn serve_devices_replaces_every_experiments_own_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let experiment = dir.path().join("on-a-gpu.toml");
+    std::fs::write(&experiment, "name = \"gpu\"\ndevices = \"cuda:99\"\n").unwrap();
+    let (experiment, out) = (experiment.to_str().unwrap(), dir.path().join("out"));
+    let replay = common::start(common::binary("cusgail-replay"), &[], "devices-token");
+    let replay_url = format!("http://{}", replay.address);
+    let serve = |devices: &[&str]| {
+        Command::new(common::binary("cusgail-learner"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--replay", &replay_url, "--experiment", experiment])
+            .args(devices)
+            .arg("--out")
+            .arg(&out)
+            .env("CUSGAIL_TOKEN", "devices-token")
+            .output()
+            .unwrap()
+    };
+    // The file's cuda:99 is what a learner without --devices trains on, and
+    // this machine has no such GPU.
+    let own = serve(&[]);
+    assert!(!own.status.success() && String::from_utf8_lossy(&own.stderr).contains("cuda:99"));
+    let refused = serve(&["--devices", "tpu:0"]);
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("--devices \"tpu:0\""));
+    // With --devices cpu the same file starts (and trains on the CPU).
+    let learner = common::start(
+        common::binary("cusgail-learner"),
+        &[
+            "serve",
+            "--replay",
+            &replay_url,
+            "--experiment",
+            experiment,
+            "--devices",
+            "cpu",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "devices-token",
+    );
+    drop(learner);
 }

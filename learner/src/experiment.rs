@@ -303,6 +303,12 @@ impl Default for ExperimentConfig {
 impl ExperimentConfig {
     /// Parses and validates; `origin` names the text in errors (a path).
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, String> {
+        Self::from_toml_on(text, origin, None)
+    }
+
+    /// [`Self::from_toml`] trained on `devices` instead of the file's own
+    /// `devices` (a learner's `serve --devices`), which is then not checked.
+    pub fn from_toml_on(text: &str, origin: &str, devices: Option<&str>) -> Result<Self, String> {
         let table: toml::Table = toml::from_str(text).map_err(|e| format!("experiment {origin}: {e}"))?;
         let network = table.get("network").and_then(toml::Value::as_table);
         for (key, switch) in [("style_conditioning", "driver_classes"), ("cil", "cil")] {
@@ -313,6 +319,9 @@ impl ExperimentConfig {
             }
         }
         let mut config: Self = toml::from_str(text).map_err(|e| format!("experiment {origin}: {e}"))?;
+        if let Some(devices) = devices {
+            config.devices = devices.to_string();
+        }
         config.validate().map_err(|e| format!("experiment {origin}: {e}"))?;
         config.apply_algorithm();
         Ok(config)

@@ -72,6 +72,10 @@ struct ServeArgs {
     /// TLS: the CA certificate that signed replay's, for an https:// --replay.
     #[arg(long)]
     tls_ca: Option<PathBuf>,
+    /// Devices every experiment trains on here (`cpu`, `cuda:0,cuda:1`),
+    /// instead of the `devices` of its file.
+    #[arg(long)]
+    devices: Option<String>,
     /// Experiments write their checkpoints, weights and TensorBoard logs under DIR/<id>/.
     #[arg(long, default_value = "out/experiments")]
     out: PathBuf,
@@ -95,7 +99,7 @@ fn main() -> std::process::ExitCode {
         .init();
     let result = match Cli::parse().command {
         Command::Bench(args) => cusgail_learner::bench::run(&args),
-        Command::Check { experiment } => load_experiment(&experiment).map(|config| {
+        Command::Check { experiment } => load_experiment(&experiment, None).map(|config| {
             println!("experiment {}: {} is valid", experiment.display(), config.algorithm.name());
         }),
         Command::Serve(args) => {
@@ -111,9 +115,9 @@ fn main() -> std::process::ExitCode {
     }
 }
 
-fn load_experiment(path: &std::path::Path) -> anyhow::Result<ExperimentConfig> {
+fn load_experiment(path: &std::path::Path, devices: Option<&str>) -> anyhow::Result<ExperimentConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    ExperimentConfig::from_toml(&text, &path.display().to_string()).map_err(anyhow::Error::msg)
+    ExperimentConfig::from_toml_on(&text, &path.display().to_string(), devices).map_err(anyhow::Error::msg)
 }
 
 /// How long a stopping learner may take: the iteration in flight, the
@@ -122,7 +126,11 @@ const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let token = load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
-    let experiment = args.experiment.as_deref().map(load_experiment).transpose()?;
+    if let Some(devices) = &args.devices {
+        cusgail_learner::parallel::parse_devices(devices).map_err(|e| anyhow::anyhow!("--devices {devices:?}: {e}"))?;
+    }
+    let experiment =
+        args.experiment.as_deref().map(|path| load_experiment(path, args.devices.as_deref())).transpose()?;
     let hub = tokio::sync::watch::channel(None).0;
     let closing = Closing::new(false);
     let replay_endpoint = cusgail_proto::tls::endpoint(&args.replay, args.tls_ca.as_deref())
@@ -130,6 +138,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let tls = cusgail_proto::tls::server_config(args.tls_cert.as_deref(), args.tls_key.as_deref())
         .map_err(anyhow::Error::msg)?;
     let context = LearnerContext {
+        devices: args.devices.clone(),
         replay_endpoint,
         token: token.clone(),
         out_root: args.out.clone(),

@@ -103,6 +103,9 @@ pub struct LearnerContext {
     pub hub: WeightsHub,
     pub runtime: tokio::runtime::Handle,
     pub closing: Closing,
+    /// `serve --devices`: the devices every experiment trains on here,
+    /// whatever its own `devices` says (the cluster knows its hardware).
+    pub devices: Option<String>,
 }
 
 #[derive(Clone)]
@@ -208,7 +211,8 @@ impl Control for ControlService {
     ) -> Result<Response<ExperimentStatus>, Status> {
         let request = request.into_inner();
         let mut config =
-            ExperimentConfig::from_toml(&request.config_toml, "in the request").map_err(Status::invalid_argument)?;
+            ExperimentConfig::from_toml_on(&request.config_toml, "in the request", self.context.devices.as_deref())
+                .map_err(Status::invalid_argument)?;
         if !request.name.is_empty() {
             config.name = request.name;
             config.validate().map_err(Status::invalid_argument)?;

@@ -6,8 +6,9 @@
 # libraries too, which it loads at run time) — no Python.
 FROM cusgail/base:bookworm AS runtime
 COPY target/deploy/bin/cusgail target/deploy/bin/cusgail-replay target/deploy/bin/cusgail-actor /usr/local/bin/
-RUN useradd --system --create-home cusgail && mkdir -p /data && chown cusgail /data
-USER cusgail
+# A fixed uid, so that orchestrators can require it (Kubernetes: runAsUser 10001).
+RUN useradd --system --uid 10001 --user-group --create-home cusgail && mkdir -p /data && chown cusgail:cusgail /data
+USER 10001:10001
 WORKDIR /data
 
 FROM runtime AS learner

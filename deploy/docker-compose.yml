@@ -20,21 +20,8 @@ x-token: &token ./token:/run/secrets/token:ro
 services:
   expert-data:
     image: cusgail:local
-    volumes: [data:/data]
-    # Training (merge, interchange), test (offramp) and validation (arterial) data, as local
-    # mode makes them, with the first training data set's driver classifier on all of them.
-    command:
-      - sh
-      - -c
-      - >-
-        test -s /data/merge-expert.mcap || cusgail data generate --scenario merge --minutes 10 --seed 1 --no-scene --out /data/merge-expert.mcap;
-        test -s /data/interchange-expert.mcap || cusgail data generate --scenario interchange --minutes 5 --seed 5 --no-scene --out /data/interchange-expert.mcap;
-        test -s /data/offramp-expert.mcap || cusgail data generate --scenario offramp --minutes 5 --seed 2 --no-scene --out /data/offramp-expert.mcap;
-        test -s /data/arterial-validation.mcap || cusgail data generate --scenario arterial --minutes 5 --seed 4 --no-scene --out /data/arterial-validation.mcap;
-        cusgail data styles /data/merge-expert.mcap > /dev/null 2>&1 || cusgail data classify /data/merge-expert.mcap;
-        cusgail data classify /data/interchange-expert.mcap --model-from /data/merge-expert.mcap;
-        cusgail data classify /data/offramp-expert.mcap --model-from /data/merge-expert.mcap;
-        cusgail data classify /data/arterial-validation.mcap --model-from /data/merge-expert.mcap
+    volumes: [data:/data, ./expert-data.sh:/usr/local/bin/expert-data.sh:ro]
+    command: [expert-data.sh]
 
   replay:
     image: cusgail:local

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite: unit tests of every crate, the process-level tests in
-# tests/ (they start the real binaries), and the doc tests. Sets up first.
+# tests/ (they start the real binaries), the doc tests, and the Kubernetes
+# manifests. Sets up first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -9,3 +10,5 @@ scripts/setup.sh
 # (same profile, so nothing is compiled twice).
 cargo build --workspace --release --locked --bins
 cargo test --workspace --release --locked
+# The Kubernetes manifests against the Kubernetes schemas (offline).
+deploy/test-k8s.sh

@@ -7,7 +7,10 @@
 FROM cusgail/base:bookworm AS runtime
 COPY target/deploy/bin/cusgail target/deploy/bin/cusgail-replay target/deploy/bin/cusgail-actor /usr/local/bin/
 # A fixed uid, so that orchestrators can require it (Kubernetes: runAsUser 10001).
-RUN useradd --system --uid 10001 --user-group --create-home cusgail && mkdir -p /data && chown cusgail:cusgail /data
+# /tmp/iceoryx2 becomes the compose cluster's shared iceoryx2 volume, which
+# takes this owner when Docker creates it.
+RUN useradd --system --uid 10001 --user-group --create-home cusgail \
+    && mkdir -p /data /tmp/iceoryx2 && chown cusgail:cusgail /data /tmp/iceoryx2
 USER 10001:10001
 WORKDIR /data
 

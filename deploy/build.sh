@@ -3,7 +3,8 @@
 # `cusgail-learner:local` (plus the learner and the libraries it links):
 # release binaries of the whole workspace, the local base image, then the
 # images. Writes deploy/token (the bearer token the services share, mounted
-# into the containers as a secret file, never put into an image) if missing.
+# into the containers as a secret file, never put into an image) and
+# deploy/tls (certificates for the two-host layout) if missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -25,4 +26,11 @@ docker build -q -f deploy/Dockerfile --target learner -t cusgail-learner:local .
 # Readable by the unprivileged service user in the containers: the token
 # guards the network, the host's users are trusted.
 [ -s deploy/token ] || { head -c 24 /dev/urandom | base64 > deploy/token; chmod 644 deploy/token; }
+# TLS for docker-compose.two-hosts.yml: a CA of the cluster's own and a
+# server certificate for replay and the learner (the key readable by the
+# containers' user, like the token; the CA's key stays the owner's).
+if [ ! -s deploy/tls/server.pem ]; then
+    target/release/cusgail tls make-ca --out deploy/tls --names replay,learner,localhost,127.0.0.1 >/dev/null
+    chmod 644 deploy/tls/server-key.pem
+fi
 docker images --format '{{.Repository}}:{{.Tag}} {{.Size}}' | grep -E '^cusgail(-learner)?:local '

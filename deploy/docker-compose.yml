@@ -1,5 +1,6 @@
 # One host: the expert data job, replay, the learner and the actors (scale
-# them with `--scale actor=N`), built by deploy/build.sh. Inside the compose
+# them with `--scale actor=N` for gRPC, `--scale actor-shm=N` for shared
+# memory), built by deploy/build.sh. Inside the compose
 # network the services listen on all interfaces so that the others reach
 # them; on the host, replay and the learner's Control are published on
 # loopback only. Every RPC, health checks included, needs the bearer token
@@ -8,12 +9,15 @@
 # The learner starts deploy/ps-gail.toml itself, and resumes it from its
 # newest checkpoint whenever it (re)starts.
 #
-#   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d --scale actor=2
+#   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d --scale actor=1 --scale actor-shm=1
 #   cusgail exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail
 version: "2.4"
 
 volumes:
   data:
+  # iceoryx2's node and service files, shared by replay and the shm actors
+  # (its shared memory itself is the IPC namespace they share).
+  iceoryx2:
 
 x-token: &token ./token:/run/secrets/token:ro
 
@@ -23,12 +27,26 @@ services:
     volumes: [data:/data, ./expert-data.sh:/usr/local/bin/expert-data.sh:ro]
     command: [expert-data.sh]
 
+  # Holds the IPC and PID namespaces that replay and the shm actors share.
+  # Replay cannot hold them itself: a restarted replay container gets new
+  # namespaces, and actors that had joined the old ones would never reach it.
+  namespaces:
+    image: cusgail:local
+    ipc: shareable
+    command: [sh, -c, 'trap "exit 0" TERM; sleep infinity & wait']
+    restart: unless-stopped
+
   replay:
     image: cusgail:local
     depends_on:
       expert-data:
         condition: service_completed_successfully
-    volumes: [data:/data, *token, ./replay.toml:/etc/cusgail/replay.toml:ro]
+      namespaces:
+        condition: service_started
+    volumes: [data:/data, *token, ./replay.toml:/etc/cusgail/replay.toml:ro, iceoryx2:/tmp/iceoryx2]
+    # Its shared memory is actor-shm's: the same IPC and PID namespaces.
+    ipc: service:namespaces
+    pid: service:namespaces
     ports: ["127.0.0.1:50051:50051"]
     command: [cusgail-replay, --config=/etc/cusgail/replay.toml, --listen=0.0.0.0:50051, --token-file=/run/secrets/token]
     healthcheck:
@@ -79,6 +97,28 @@ services:
       - -c
       - >-
         exec cusgail-actor run --learner http://learner:50052 --replay http://replay:50051 --transport grpc
+        --data /data/merge-expert.mcap --data /data/interchange-expert.mcap --sims 4 --history-frames 4 --token-file /run/secrets/token
+        --actor-id $$(( $$(cksum < /etc/hostname | cut -d ' ' -f 1) % 16777216 ))
+    stop_grace_period: 15s
+    restart: unless-stopped
+
+  # Actors on replay's host that send their samples through iceoryx2 shared
+  # memory (`--scale actor-shm=N`): replay's IPC and PID namespaces, and
+  # iceoryx2's files, are theirs too. They still take the weights from the
+  # learner by gRPC.
+  actor-shm:
+    image: cusgail:local
+    depends_on:
+      learner:
+        condition: service_healthy
+    ipc: service:namespaces
+    pid: service:namespaces
+    volumes: [data:/data, *token, iceoryx2:/tmp/iceoryx2]
+    command:
+      - sh
+      - -c
+      - >-
+        exec cusgail-actor run --learner http://learner:50052 --transport shm --shm-service cusgail-compose
         --data /data/merge-expert.mcap --data /data/interchange-expert.mcap --sims 4 --history-frames 4 --token-file /run/secrets/token
         --actor-id $$(( $$(cksum < /etc/hostname | cut -d ' ' -f 1) % 16777216 ))
     stop_grace_period: 15s

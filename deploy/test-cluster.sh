@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The compose cluster under faults, step by step with timings: an experiment
-# advances; `docker kill` of an actor, of replay and of the learner, each
-# survived (restart policy, checkpoints, reconnects); `down` and `up` resume
+# advances, on shared-memory and on gRPC actors each alone; a 20 s network
+# cut of an actor; kill -9 of an actor, of replay and of the learner, each
+# survived (restart policy, checkpoints, reconnects); `stop` and `up` resume
 # the experiment. Each step asserts on `cusgail exp status`, not on sleeps.
 # Needs docker and docker-compose; run by .ci/run where they work.
 set -euo pipefail
@@ -56,9 +57,34 @@ deploy/build.sh >/dev/null
 gpu=$("${compose[@]}" -f deploy/docker-compose.gpu.yml config)
 grep -q -- '--devices=cuda:0' <<<"$gpu" && grep -q 'driver: nvidia' <<<"$gpu"
 step "GPU override: a valid configuration (docker-compose config)"
-step "up: replay, learner, 2 actors"
-"${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
+step "up: replay, learner, an actor on gRPC and one on shared memory"
+up() { "${compose[@]}" up -d --no-recreate --scale actor="$1" --scale actor-shm="$2" >/dev/null 2>&1; }
+up 1 1
 now=$(advances_past 4 300); step "training: iteration $now"
+# The BC warm start's iterations need no rollouts: what follows is about
+# adversarial iterations, which wait for the actors' samples.
+warm_start=$(sed -n 's/^bc_warm_start_iterations *= *\([0-9]*\).*/\1/p' deploy/ps-gail.toml)
+now=$(advances_past $(( warm_start + 1 )) 600); step "past the BC warm start: iteration $now"
+
+# Each transport alone drives training.
+up 0 1; before=$(iteration)
+now=$(advances_past "$before" 60); step "the shared-memory actor alone: iteration $before → $now"
+up 1 0; before=$(iteration)
+now=$(advances_past "$before" 60); step "the gRPC actor alone: iteration $before → $now"
+
+# A network cut of 20 s: the gRPC actor (the only one now) reconnects by
+# itself and training, which waited for its samples, goes on.
+actor=$(container actor); network="${project}_default"
+docker network disconnect "$network" "$actor"; cut=$(iteration)
+sleep 20
+docker network connect "$network" "$actor"; back=$(iteration)
+# Replay's rate limiter lets the learner run at most a batch or two ahead.
+[ "$back" -le $(( cut + 2 )) ] || { echo "training went on without the cut actor's samples: $cut → $back" >&2; exit 1; }
+now=$(advances_past "$back" 120)
+step "network cut of the gRPC actor for 20 s (training waits: iteration $cut → $back): reconnected, advancing ($now)"
+up 1 1
+# Both actors streaming again before one of them is killed.
+now=$(advances_past $(( now + 2 )) 120); step "both actors again: iteration $now"
 
 actor=$(container actor); count=$(restarts "$actor")
 before=$(iteration); crash "$actor"
@@ -100,8 +126,30 @@ before=$(iteration); since=$(date -u +%Y-%m-%dT%H:%M:%S)
 stopped=$(docker inspect -f '{{.Name}} {{.State.ExitCode}}' $("${compose[@]}" ps -q) | grep -v expert-data | awk '$2 != 0')
 [ -z "$stopped" ] || { echo "containers that did not exit 0 on stop: $stopped" >&2; exit 1; }
 step "stop: every container exited 0"
-"${compose[@]}" up -d --scale actor=2 >/dev/null 2>&1
+up 1 1
 first=$(resumed_at "$(container learner)" "$since")
 [ "$first" -ge "$before" ] || { echo "after down and up the experiment resumed at $first, before $before" >&2; exit 1; }
 now=$(advances_past "$first" 120); step "up again: the experiment resumed at iteration $first and advances ($now)"
+"${compose[@]}" down -v >/dev/null 2>&1
+
+# Two hosts over TLS: actors on a network of their own that reaches replay
+# and the learner through their gRPC ports alone.
+compose=(docker-compose -p "$project" -f deploy/docker-compose.yml -f deploy/docker-compose.two-hosts.yml)
+tls=(--learner https://127.0.0.1:50052 --tls-ca deploy/tls/ca.pem)
+iteration() {
+    "$cli" exp "${tls[@]}" --token-file deploy/token status ps-gail 2>/dev/null |
+        sed -n 's/.*: running — iteration \([0-9]*\),.*/\1/p'
+}
+up 2 0
+now=$(advances_past 4 400); step "two hosts over TLS: 2 actors on their own network, training (iteration $now)"
+for actor in $("${compose[@]}" ps -q actor); do
+    networks=$(docker inspect -f '{{range $name, $_ := .NetworkSettings.Networks}}{{$name}} {{end}}' "$actor")
+    volumes=$(docker inspect -f '{{range .Mounts}}{{if .Name}}{{.Name}} {{end}}{{end}}' "$actor")
+    ipc=$(docker inspect -f '{{.HostConfig.IpcMode}}' "$actor")
+    [ "$networks" = "${project}_edge " ] && [ "$volumes" = "${project}_edge-data " ] && [ "${ipc#container:}" = "$ipc" ] ||
+        { echo "an edge actor shares more than the gRPC ports: networks '$networks', volumes '$volumes', ipc $ipc" >&2; exit 1; }
+done
+plain=$("$cli" exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail 2>&1 || true)
+! grep -q "running" <<<"$plain" || { echo "the learner answered plain HTTP/2 in the TLS layout" >&2; exit 1; }
+step "the edge actors have their own network and data volume only; the learner refuses plain HTTP/2"
 step "passed"

@@ -6,8 +6,9 @@ use cusgail_proto::cusgail::v1::{
     InsertRequest, InsertResponse, StreamHeader, TrajectoryChunk, insert_request::Item, replay_client::ReplayClient,
 };
 use std::path::Path;
+use std::time::Instant;
 use tokio::runtime::{Handle, RuntimeFlavor};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
@@ -34,6 +35,11 @@ pub struct GrpcSink {
     runtime: Handle,
     client: ReplayClient<InterceptedService<Channel, Bearer>>,
     call: Option<Call>,
+    /// Set by [`SampleSink::hurry`]: no wait on replay past it.
+    deadline: Option<Instant>,
+    /// Set by [`GrpcSink::stopping_on`]: a send held back by replay gives
+    /// up when it turns true.
+    stop: Option<watch::Receiver<bool>>,
 }
 
 impl GrpcSink {
@@ -52,13 +58,41 @@ impl GrpcSink {
             .block_on(channel.connect())
             .map_err(|source| SinkError::Connect { endpoint: endpoint.to_string(), source })?;
         tracing::debug!(endpoint, "connected to replay");
-        Ok(Self { runtime, client: ReplayClient::with_interceptor(channel, bearer), call: None })
+        Ok(Self {
+            runtime,
+            client: ReplayClient::with_interceptor(channel, bearer),
+            call: None,
+            deadline: None,
+            stop: None,
+        })
     }
 
-    /// Ends the call: waits for replay's answer.
+    /// A send that replay holds back gives up ([`SinkError::Hurried`]) as
+    /// soon as `stop` turns true, so that a stopping actor is not held up
+    /// by a replay waiting for the learner.
+    pub fn stopping_on(mut self, stop: watch::Receiver<bool>) -> Self {
+        self.stop = Some(stop);
+        self
+    }
+
+    /// Ends the call: waits for replay's answer (until the deadline, if hurried).
     fn end(&mut self, call: Call) -> Result<InsertResponse, SinkError> {
         drop(call.chunks); // closes the request stream
-        self.runtime.block_on(call.task)?.map_err(SinkError::Refused)
+        let mut task = call.task;
+        let answer = match self.deadline {
+            None => self.runtime.block_on(&mut task),
+            // The timer is made inside the runtime: it needs its clock.
+            Some(deadline) => {
+                match self.runtime.block_on(async { tokio::time::timeout_at(deadline.into(), &mut task).await }) {
+                    Ok(answer) => answer,
+                    Err(_) => {
+                        task.abort();
+                        return Err(SinkError::Hurried);
+                    }
+                }
+            }
+        };
+        answer?.map_err(SinkError::Refused)
     }
 }
 
@@ -79,7 +113,20 @@ impl SampleSink for GrpcSink {
     fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError> {
         let call = self.call.as_ref().ok_or(SinkError::NotOpen)?;
         let request = InsertRequest { item: Some(Item::Chunk(chunk.clone())) };
-        if call.chunks.blocking_send(request).is_ok() {
+        let queued = match (self.deadline, self.stop.clone()) {
+            (None, None) => call.chunks.blocking_send(request).is_ok(),
+            (None, Some(mut stop)) => self.runtime.block_on(async {
+                tokio::select! {
+                    sent = call.chunks.send(request) => Ok(sent.is_ok()),
+                    _ = stop.wait_for(|stopping| *stopping) => Err(SinkError::Hurried),
+                }
+            })?,
+            (Some(deadline), _) => {
+                let send = async { tokio::time::timeout_at(deadline.into(), call.chunks.send(request)).await };
+                self.runtime.block_on(send).map_err(|_| SinkError::Hurried)?.is_ok()
+            }
+        };
+        if queued {
             return Ok(());
         }
         // The call has ended before its stream did: replay refused something.
@@ -92,5 +139,9 @@ impl SampleSink for GrpcSink {
         let call = self.call.take().ok_or(SinkError::NotOpen)?;
         let response = self.end(call)?;
         Ok(Sent { chunks: response.chunks, samples: response.samples })
+    }
+
+    fn hurry(&mut self, deadline: Instant) {
+        self.deadline = Some(deadline);
     }
 }

@@ -51,6 +51,13 @@ pub trait SampleSink {
 
     /// Ends the stream and says what was sent on it.
     fn finish(&mut self) -> Result<Sent, SinkError>;
+
+    /// The actor is stopping: from now on `send` and `finish` wait on
+    /// replay until `deadline` at most, and what replay has not taken in by
+    /// then is dropped ([`SinkError::Hurried`]) — a stop must not wait on a
+    /// replay that holds inserts back. The shared-memory sink already gives
+    /// up on the actor's stop signal, so this is for the gRPC sink.
+    fn hurry(&mut self, _deadline: std::time::Instant) {}
 }
 
 /// What one stream carried: for [`GrpcSink`] as replay stored it, for
@@ -85,4 +92,6 @@ pub enum SinkError {
     Shm(String),
     #[error("no replay subscribes to the shared-memory service {service:?}; the message was not delivered")]
     NoSubscriber { service: String },
+    #[error("replay did not take the stream's last messages in before the actor's stop deadline; they were dropped")]
+    Hurried,
 }

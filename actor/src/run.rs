@@ -217,6 +217,8 @@ pub fn run(
             (report_at, reported) = (Instant::now(), (steps, samples));
         }
     }
+    // Stopping: what replay takes in within FLUSH_PATIENCE is kept.
+    replay.hurry(Instant::now() + FLUSH_PATIENCE);
     if rollouts.take_chunk(&mut chunk) {
         replay.send(&chunk);
     }
@@ -234,15 +236,29 @@ struct ReconnectingSink<'a> {
     stop: watch::Receiver<bool>,
 }
 
+/// How long a stopping actor waits for replay to take its last samples in
+/// (replay may be holding inserts back for the learner); well inside the
+/// binary's own stop deadline.
+const FLUSH_PATIENCE: Duration = Duration::from_secs(5);
+
 impl ReconnectingSink<'_> {
+    fn hurry(&mut self, deadline: Instant) {
+        if let Some(sink) = self.sink.as_mut() {
+            sink.hurry(deadline);
+        }
+    }
+
     fn open(&self) -> Result<Box<dyn SampleSink>> {
         let mut sink: Box<dyn SampleSink> = match &self.config.transport {
-            Transport::Grpc { endpoint } => Box::new(GrpcSink::connect(
-                self.runtime.handle().clone(),
-                endpoint,
-                &self.config.token,
-                self.config.tls_ca.as_deref(),
-            )?),
+            Transport::Grpc { endpoint } => Box::new(
+                GrpcSink::connect(
+                    self.runtime.handle().clone(),
+                    endpoint,
+                    &self.config.token,
+                    self.config.tls_ca.as_deref(),
+                )?
+                .stopping_on(self.stop.clone()),
+            ),
             Transport::Shm { service } => {
                 let stop = self.stop.clone();
                 Box::new(ShmSink::with_delivery_deadline(service, DELIVERY_DEADLINE, move || *stop.borrow())?)
@@ -255,6 +271,10 @@ impl ReconnectingSink<'_> {
     /// Sends `chunk`, reopening the sink (with backoff) as often as sending
     /// fails, until it is sent or the actor stops.
     fn send(&mut self, chunk: &TrajectoryChunk) {
+        if self.sink.is_none() && *self.stop.borrow() {
+            tracing::warn!(samples = chunk.samples, "replay is not connected; stopping without these samples");
+            return;
+        }
         let mut backoff = Backoff::new();
         loop {
             let sent = match self.sink.as_mut() {
@@ -406,19 +426,21 @@ mod tests {
         }
     }
 
-    /// Passes on what is inserted.
-    struct FakeReplay(mpsc::UnboundedSender<Item>);
+    /// Passes on what is inserted; `None` holds every insert stream open
+    /// without reading it (a replay that holds inserts back).
+    struct FakeReplay(Option<mpsc::UnboundedSender<Item>>);
 
     #[tonic::async_trait]
     impl ReplayRpc for FakeReplay {
         async fn insert(&self, request: Request<Streaming<InsertRequest>>) -> Result<Response<InsertResponse>, Status> {
+            let Some(inserted) = &self.0 else { return std::future::pending().await };
             let mut stream = request.into_inner();
             let (mut chunks, mut samples) = (0, 0);
             while let Some(item) = stream.message().await?.and_then(|r| r.item) {
                 if let Item::Chunk(chunk) = &item {
                     (chunks, samples) = (chunks + 1, samples + chunk.samples as u64);
                 }
-                let _ = self.0.send(item);
+                let _ = inserted.send(item);
             }
             Ok(Response::new(InsertResponse { chunks, samples }))
         }
@@ -451,7 +473,7 @@ mod tests {
         servers.spawn(
             tonic::transport::Server::builder()
                 .add_service(WeightsServer::with_interceptor(FakeLearner(weights.clone()), move |r| learner.check(r)))
-                .add_service(ReplayServer::with_interceptor(FakeReplay(inserted), move |r| replay.check(r)))
+                .add_service(ReplayServer::with_interceptor(FakeReplay(Some(inserted)), move |r| replay.check(r)))
                 .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
         );
 
@@ -501,5 +523,49 @@ mod tests {
         }
         // The weights ask for 2 agents per simulation: 2 sims × 2 × 10 steps.
         assert!(chunks.iter().all(|c| c.samples <= 40), "{:?}", chunks.iter().map(|c| c.samples).collect::<Vec<_>>());
+    }
+
+    /// A replay that holds every insert back, and a sink streaming into it
+    /// 400 KB chunks (the connection's buffers fill after a few).
+    fn sink_into_a_holding_replay() -> (tokio::runtime::Runtime, GrpcSink, TrajectoryChunk) {
+        let servers = tokio::runtime::Runtime::new().unwrap();
+        let listener = servers.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
+        let address = format!("http://{}", listener.local_addr().unwrap());
+        let guard = BearerToken::new("t");
+        servers.spawn(
+            tonic::transport::Server::builder()
+                .add_service(ReplayServer::with_interceptor(FakeReplay(None), move |r| guard.check(r)))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        let mut sink = GrpcSink::connect(servers.handle().clone(), &address, "t", None).unwrap();
+        sink.open(&StreamHeader::default()).unwrap();
+        (servers, sink, TrajectoryChunk { observation: vec![0.5; 100_000], ..Default::default() })
+    }
+
+    #[test]
+    fn a_stopping_actor_waits_for_a_replay_that_holds_inserts_back_only_until_its_deadline() {
+        let (_servers, mut sink, chunk) = sink_into_a_holding_replay();
+        let started = Instant::now();
+        sink.hurry(started + Duration::from_millis(300));
+        let refused = (0..50).find_map(|_| sink.send(&chunk).err());
+        assert!(matches!(refused, Some(crate::SinkError::Hurried)), "{refused:?}");
+        assert!(matches!(sink.finish(), Err(crate::SinkError::Hurried)));
+        assert!(started.elapsed() < Duration::from_secs(3), "gave up in {:?}", started.elapsed());
+    }
+
+    #[test]
+    fn a_send_held_back_by_replay_gives_up_when_the_actor_stops() {
+        let (_servers, sink, chunk) = sink_into_a_holding_replay();
+        let (stop_sender, stop) = watch::channel(false);
+        let mut sink = sink.stopping_on(stop);
+        let stopping = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            stop_sender.send(true).unwrap();
+        });
+        let started = Instant::now();
+        let refused = (0..50).find_map(|_| sink.send(&chunk).err());
+        assert!(matches!(refused, Some(crate::SinkError::Hurried)), "{refused:?}");
+        assert!(started.elapsed() < Duration::from_secs(3), "gave up in {:?}", started.elapsed());
+        stopping.join().unwrap();
     }
 }

@@ -182,7 +182,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             tracing::error!(%error, "stopping the experiments");
         }
     };
-    cusgail_proto::tls::serve_tls(tonic::transport::Server::builder(), tls, args.tls_cert.as_deref())
+    cusgail_proto::tls::server(tls, args.tls_cert.as_deref())
         .map_err(anyhow::Error::msg)?
         .add_service(InterceptedService::new(ControlServer::new(control), check.clone()))
         .add_service(InterceptedService::new(weights, check.clone()))

@@ -1,4 +1,4 @@
-//! TLS on Cusgail's gRPC connections (rustls, through tonic), for processes
+//! Cusgail's gRPC connections: TLS (rustls, through tonic) for processes
 //! on other hosts: a server presents a certificate and its key (PEM files),
 //! a client trusts the CA certificate that signed it. The bearer token
 //! ([`crate::auth`]) still travels, now inside the encrypted stream, and is
@@ -6,9 +6,12 @@
 //! loopback and one host's private network use.
 //!
 //! A URL says which: `https://` needs a CA and `http://` refuses one, so a
-//! TLS setting is never silently left unused.
+//! TLS setting is never silently left unused. Clients ([`endpoint`]) and
+//! servers ([`server`]) made here also ping each other ([`KEEPALIVE`]), so
+//! that a connection a network cut broke is dropped and made anew.
 
 use std::path::Path;
+use std::time::Duration;
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig};
 
 fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
@@ -16,7 +19,7 @@ fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
 }
 
 /// A server's TLS from its `--tls-cert` and `--tls-key`: both or neither
-/// (`None`: plain HTTP/2). Apply it with [`serve_tls`].
+/// (`None`: plain HTTP/2). Apply it with [`server`].
 pub fn server_config(cert: Option<&Path>, key: Option<&Path>) -> Result<Option<ServerTlsConfig>, String> {
     match (cert, key) {
         (None, None) => Ok(None),
@@ -30,13 +33,14 @@ pub fn server_config(cert: Option<&Path>, key: Option<&Path>) -> Result<Option<S
     }
 }
 
-/// `builder` with `tls` applied, the certificate files named if rustls
-/// refuses them (a key that is not PEM, a certificate that does not parse).
-pub fn serve_tls<L>(
-    builder: tonic::transport::Server<L>,
-    tls: Option<ServerTlsConfig>,
-    cert: Option<&Path>,
-) -> Result<tonic::transport::Server<L>, String> {
+/// Every Cusgail server: [`KEEPALIVE`] pings to its clients (a client cut
+/// off by the network lets go of its streams), and `tls` applied, the
+/// certificate file named if rustls refuses it or its key (a key that is not
+/// PEM, a certificate that does not parse).
+pub fn server(tls: Option<ServerTlsConfig>, cert: Option<&Path>) -> Result<tonic::transport::Server, String> {
+    let builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(KEEPALIVE.0))
+        .http2_keepalive_timeout(Some(KEEPALIVE.1));
     match tls {
         None => Ok(builder),
         Some(config) => builder.tls_config(config).map_err(|e| {
@@ -46,10 +50,23 @@ pub fn serve_tls<L>(
     }
 }
 
-/// The endpoint of `url`, trusting the CA certificate in `ca` for an
-/// `https://` URL.
+/// How often a client pings its server on an HTTP/2 connection, and how
+/// long it waits for the answer: a connection that a network cut broke is
+/// noticed within their sum (without pings, a stream held open — an
+/// actor's insert, a weights watch — would wait on it for TCP's
+/// retransmission timeout, a quarter of an hour).
+pub const KEEPALIVE: (Duration, Duration) = (Duration::from_secs(10), Duration::from_secs(10));
+
+/// The endpoint of every Cusgail client for `url`: trusting the CA
+/// certificate in `ca` for an `https://` URL, with [`KEEPALIVE`] pings and
+/// a bounded connect.
 pub fn endpoint(url: &str, ca: Option<&Path>) -> Result<Endpoint, String> {
-    let endpoint = Endpoint::from_shared(url.to_string()).map_err(|e| format!("bad URL {url:?}: {e}"))?;
+    let endpoint = Endpoint::from_shared(url.to_string())
+        .map_err(|e| format!("bad URL {url:?}: {e}"))?
+        .connect_timeout(Duration::from_secs(10))
+        .http2_keep_alive_interval(KEEPALIVE.0)
+        .keep_alive_timeout(KEEPALIVE.1)
+        .keep_alive_while_idle(true);
     let https = url.starts_with("https://");
     match (https, ca) {
         (false, None) => Ok(endpoint),

@@ -85,19 +85,11 @@ fn serve_devices_replaces_every_experiments_own_devices() {
     let refused = serve(&["--devices", "tpu:0"]);
     assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("--devices \"tpu:0\""));
     // With --devices cpu the same file starts (and trains on the CPU).
-    let learner = common::start(
-        common::binary("cusgail-learner"),
-        &[
-            "serve",
-            "--replay",
-            &replay_url,
-            "--experiment",
-            experiment,
-            "--devices",
-            "cpu",
-            "--out",
-            out.to_str().unwrap(),
-        ],
+    let learner = common::serve_learner_with(
+        &replay_url,
+        &out,
+        std::path::Path::new(experiment),
+        &["--devices", "cpu"],
         "devices-token",
     );
     drop(learner);

@@ -88,23 +88,11 @@ fn replay_learner_and_actors_train_over_tls_and_wrong_trust_is_refused_by_name()
     let keys = "name = \"tls\"\nalgorithm = \"ps-gail\"\niterations = 0\nbc_warm_start_iterations = 1\n";
     std::fs::write(&experiment, format!("{keys}{}", common::SMALL_PS_GAIL_TABLES)).unwrap();
     let out = dir.path().join("out");
-    let learner = common::start(
-        common::binary("cusgail-learner"),
-        &[
-            "serve",
-            "--replay",
-            &replay_url,
-            "--tls-ca",
-            &ca,
-            "--tls-cert",
-            &cert,
-            "--tls-key",
-            &key,
-            "--out",
-            out.to_str().unwrap(),
-            "--experiment",
-            experiment.to_str().unwrap(),
-        ],
+    let learner = common::serve_learner_with(
+        &replay_url,
+        &out,
+        &experiment,
+        &["--tls-ca", &ca, "--tls-cert", &cert, "--tls-key", &key],
         TOKEN,
     );
     let learner_url = format!("https://{}", learner.address);

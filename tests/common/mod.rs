@@ -67,9 +67,22 @@ pub fn start_at(binary: PathBuf, args: &[&str], token: &str, address: &str) -> S
 /// `cusgail-learner serve` on 127.0.0.1 for replay at `replay` (host:port),
 /// writing under `out` and training `experiment`.
 pub fn serve_learner(replay: &str, out: &std::path::Path, experiment: &std::path::Path, token: &str) -> Service {
-    let replay = format!("http://{replay}");
+    serve_learner_with(&format!("http://{replay}"), out, experiment, &[], token)
+}
+
+/// [`serve_learner`] for replay at the URL `replay`, with `extra` flags
+/// (TLS, devices).
+pub fn serve_learner_with(
+    replay: &str,
+    out: &std::path::Path,
+    experiment: &std::path::Path,
+    extra: &[&str],
+    token: &str,
+) -> Service {
     let (out, experiment) = (out.to_str().expect("a UTF-8 path"), experiment.to_str().expect("a UTF-8 path"));
-    start(binary("cusgail-learner"), &["serve", "--replay", &replay, "--out", out, "--experiment", experiment], token)
+    let mut args = vec!["serve", "--replay", replay, "--out", out, "--experiment", experiment];
+    args.extend_from_slice(extra);
+    start(binary("cusgail-learner"), &args, token)
 }
 
 /// Features per observation in the tests' small layout.

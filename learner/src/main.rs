@@ -135,8 +135,8 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let closing = Closing::new(false);
     let replay_endpoint = cusgail_proto::tls::endpoint(&args.replay, args.tls_ca.as_deref())
         .map_err(|e| anyhow::anyhow!("--replay: {e}"))?;
-    let tls = cusgail_proto::tls::server_config(args.tls_cert.as_deref(), args.tls_key.as_deref())
-        .map_err(anyhow::Error::msg)?;
+    let mut server =
+        cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref()).map_err(anyhow::Error::msg)?;
     let context = LearnerContext {
         devices: args.devices.clone(),
         replay_endpoint,
@@ -182,8 +182,7 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             tracing::error!(%error, "stopping the experiments");
         }
     };
-    cusgail_proto::tls::server(tls, args.tls_cert.as_deref())
-        .map_err(anyhow::Error::msg)?
+    server
         .add_service(InterceptedService::new(ControlServer::new(control), check.clone()))
         .add_service(InterceptedService::new(weights, check.clone()))
         .add_service(InterceptedService::new(health_service, check.clone()))

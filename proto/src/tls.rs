@@ -19,8 +19,8 @@ fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
 }
 
 /// A server's TLS from its `--tls-cert` and `--tls-key`: both or neither
-/// (`None`: plain HTTP/2). Apply it with [`server`].
-pub fn server_config(cert: Option<&Path>, key: Option<&Path>) -> Result<Option<ServerTlsConfig>, String> {
+/// (`None`: plain HTTP/2).
+fn server_config(cert: Option<&Path>, key: Option<&Path>) -> Result<Option<ServerTlsConfig>, String> {
     match (cert, key) {
         (None, None) => Ok(None),
         (Some(cert), Some(key)) => {
@@ -34,10 +34,12 @@ pub fn server_config(cert: Option<&Path>, key: Option<&Path>) -> Result<Option<S
 }
 
 /// Every Cusgail server: [`KEEPALIVE`] pings to its clients (a client cut
-/// off by the network lets go of its streams), and `tls` applied, the
-/// certificate file named if rustls refuses it or its key (a key that is not
-/// PEM, a certificate that does not parse).
-pub fn server(tls: Option<ServerTlsConfig>, cert: Option<&Path>) -> Result<tonic::transport::Server, String> {
+/// off by the network lets go of its streams), and TLS with `cert` and
+/// `key` when given (both or neither), the certificate file named if rustls
+/// refuses it or its key (a key that is not PEM, a certificate that does
+/// not parse).
+pub fn server(cert: Option<&Path>, key: Option<&Path>) -> Result<tonic::transport::Server, String> {
+    let tls = server_config(cert, key)?;
     let builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(KEEPALIVE.0))
         .http2_keepalive_timeout(Some(KEEPALIVE.1));

@@ -107,9 +107,8 @@ async fn serve(args: Args) -> Result<()> {
         config.checkpoint_dir = Some(dir);
     }
     let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref())).map_err(anyhow::Error::msg)?;
-    let tls = cusgail_proto::tls::server_config(args.tls_cert.as_deref(), args.tls_key.as_deref())
-        .map_err(anyhow::Error::msg)?;
-    let mut server = cusgail_proto::tls::server(tls, args.tls_cert.as_deref()).map_err(anyhow::Error::msg)?;
+    let mut server =
+        cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref()).map_err(anyhow::Error::msg)?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
         let (restored, bad) = checkpoint::latest(dir);

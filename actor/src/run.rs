@@ -12,11 +12,11 @@
 //! gathered.
 //!
 //! What this module must not do: bind a port (actors are clients), or exit
-//! because a peer is away: only bad configuration or incompatible weights
-//! stop it.
+//! because a peer is away: only bad configuration (a peer that refuses the
+//! bearer token among it) or incompatible weights stop it.
 
 use crate::shm::DELIVERY_DEADLINE;
-use crate::{GrpcSink, SampleSink, ShmSink};
+use crate::{GrpcSink, SampleSink, ShmSink, SinkError};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
 use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
@@ -122,7 +122,7 @@ pub fn run(
     let (weights_sender, mut weights) = watch::channel(None);
     let learner = cusgail_proto::tls::endpoint(&config.learner, config.tls_ca.as_deref())
         .map_err(|e| anyhow::anyhow!("the learner's address: {e}"))?;
-    let watcher = runtime.spawn(watch_weights(learner, bearer, weights_sender));
+    let watcher = runtime.spawn(watch_weights(learner, config.learner.clone(), bearer, weights_sender));
 
     tracing::info!(learner = %config.learner, "waiting for the first weights");
     let mut stopped = stop.clone();
@@ -133,8 +133,11 @@ pub fn run(
         }
     });
     let Some(mut current) = first else {
-        watcher.abort();
-        return Ok(());
+        if *stop.borrow() {
+            watcher.abort();
+            return Ok(());
+        }
+        return Err(refusal(runtime, watcher));
     };
     weights.mark_unchanged();
     check_policy(&current.policy, config.history_frames).context("the learner's first weights")?;
@@ -178,9 +181,10 @@ pub fn run(
     let (mut steps, mut samples) = (0u64, 0u64);
     let (mut report_at, mut reported) = (Instant::now(), (0u64, 0u64));
     while !*stop.borrow() {
-        if weights.has_changed().unwrap_or(false)
-            && let Some(next) = weights.borrow_and_update().clone()
-        {
+        let Ok(changed) = weights.has_changed() else {
+            return Err(refusal(runtime, watcher));
+        };
+        if changed && let Some(next) = weights.borrow_and_update().clone() {
             let version = next.policy.version();
             match check_policy(&next.policy, config.history_frames) {
                 Err(error) => tracing::error!(version, "refusing weights: {error}"),
@@ -203,7 +207,7 @@ pub fn run(
         samples += rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
         steps += 1;
         if steps.is_multiple_of(config.chunk_steps as u64) && rollouts.take_chunk(&mut chunk) {
-            replay.send(&chunk);
+            replay.send(&chunk)?;
         }
         if report_at.elapsed() >= REPORT_EVERY {
             let seconds = report_at.elapsed().as_secs_f64();
@@ -220,7 +224,7 @@ pub fn run(
     // Stopping: what replay takes in within FLUSH_PATIENCE is kept.
     replay.hurry(Instant::now() + FLUSH_PATIENCE);
     if rollouts.take_chunk(&mut chunk) {
-        replay.send(&chunk);
+        replay.send(&chunk)?;
     }
     replay.finish();
     watcher.abort();
@@ -269,11 +273,12 @@ impl ReconnectingSink<'_> {
     }
 
     /// Sends `chunk`, reopening the sink (with backoff) as often as sending
-    /// fails, until it is sent or the actor stops.
-    fn send(&mut self, chunk: &TrajectoryChunk) {
+    /// fails, until it is sent or the actor stops. Fails only when replay
+    /// refuses the bearer token: retrying cannot mend that.
+    fn send(&mut self, chunk: &TrajectoryChunk) -> Result<()> {
         if self.sink.is_none() && *self.stop.borrow() {
             tracing::warn!(samples = chunk.samples, "replay is not connected; stopping without these samples");
-            return;
+            return Ok(());
         }
         let mut backoff = Backoff::new();
         loop {
@@ -286,11 +291,20 @@ impl ReconnectingSink<'_> {
                     Ok(sent?)
                 }),
             };
-            let Err(error) = sent else { return };
+            let Err(error) = sent else { return Ok(()) };
             self.sink = None;
+            if let Some(SinkError::Refused(status)) = error.downcast_ref::<SinkError>()
+                && refuses_token(status)
+            {
+                let replay = match &self.config.transport {
+                    Transport::Grpc { endpoint } => endpoint.as_str(),
+                    Transport::Shm { service } => service.as_str(),
+                };
+                bail!("replay at {replay} refused this actor's bearer token ({}): {}", TOKEN_SOURCE, status.message());
+            }
             if *self.stop.borrow() {
                 tracing::warn!(samples = chunk.samples, "replay: {error:#}; stopping without these samples");
-                return;
+                return Ok(());
             }
             let wait = backoff.next();
             tracing::warn!(retry_in_s = wait.as_secs_f64(), "replay: {error:#}");
@@ -336,9 +350,28 @@ fn published_mechanism(settings: &CollisionAvoidanceSettings, config: &RunConfig
     Ok(mechanism)
 }
 
-/// Follows the learner's weights for ever, publishing each newer version
-/// that makes a valid policy.
-async fn watch_weights(learner: Endpoint, bearer: Bearer, weights: watch::Sender<Option<Arc<Published>>>) {
+/// Where the actor's token comes from, for the errors that refuse it.
+const TOKEN_SOURCE: &str = "--token-file or CUSGAIL_TOKEN";
+
+/// A peer's answer that says it will never take this actor's token.
+fn refuses_token(status: &tonic::Status) -> bool {
+    status.code() == tonic::Code::Unauthenticated
+}
+
+/// Why the weights watcher ended (it ends only on a refused token).
+fn refusal(runtime: &Runtime, watcher: tokio::task::JoinHandle<anyhow::Error>) -> anyhow::Error {
+    runtime.block_on(watcher).unwrap_or_else(anyhow::Error::from)
+}
+
+/// Follows the learner's weights, publishing each newer version that makes
+/// a valid policy, until the learner refuses the bearer token: returns that
+/// error (any other failure is retried with backoff).
+async fn watch_weights(
+    learner: Endpoint,
+    address: String,
+    bearer: Bearer,
+    weights: watch::Sender<Option<Arc<Published>>>,
+) -> anyhow::Error {
     let mut backoff = Backoff::new();
     let mut newest = 0u64;
     loop {
@@ -364,10 +397,22 @@ async fn watch_weights(learner: Endpoint, bearer: Bearer, weights: watch::Sender
             Ok::<_, anyhow::Error>(())
         }
         .await;
+        if let Err(error) = &result
+            && let Some(status) = error.downcast_ref::<tonic::Status>()
+            && refuses_token(status)
+        {
+            return anyhow::anyhow!(
+                "the learner at {address} refused this actor's bearer token ({TOKEN_SOURCE}): {}",
+                status.message()
+            );
+        }
         let wait = backoff.next();
         match result {
             Ok(()) => tracing::info!(retry_in_s = wait.as_secs_f64(), "the learner ended the weights stream"),
-            Err(error) => tracing::warn!(retry_in_s = wait.as_secs_f64(), "learner weights: {error:#}"),
+            Err(error) => {
+                let error = cusgail_proto::tls::chain(error.as_ref());
+                tracing::warn!(retry_in_s = wait.as_secs_f64(), "learner {address}: {error}");
+            }
         }
         tokio::time::sleep(wait).await;
     }
@@ -460,26 +505,31 @@ mod tests {
         }
     }
 
-    #[test]
-    fn an_actor_takes_the_learners_weights_and_streams_its_samples_to_replay() {
-        let weights = random_weights(2, 0.3, 1);
-        let token = "s3cret";
+    /// A learner publishing `weights` and a replay passing on what is
+    /// inserted, on one address, each taking its own bearer token.
+    fn serve(
+        weights: &PolicyWeights,
+        learner_token: &str,
+        replay_token: &str,
+    ) -> (tokio::runtime::Runtime, String, mpsc::UnboundedReceiver<Item>) {
         let servers = tokio::runtime::Runtime::new().unwrap();
-        let (inserted, mut received) = mpsc::unbounded_channel();
+        let (inserted, received) = mpsc::unbounded_channel();
         let listener = servers.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
         let address = format!("http://{}", listener.local_addr().unwrap());
-        let guard = BearerToken::new(token);
-        let (learner, replay) = (guard.clone(), guard);
+        let (learner, replay) = (BearerToken::new(learner_token), BearerToken::new(replay_token));
         servers.spawn(
             tonic::transport::Server::builder()
                 .add_service(WeightsServer::with_interceptor(FakeLearner(weights.clone()), move |r| learner.check(r)))
                 .add_service(ReplayServer::with_interceptor(FakeReplay(Some(inserted)), move |r| replay.check(r)))
                 .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
         );
+        (servers, address, received)
+    }
 
-        let config = RunConfig {
-            learner: address.clone(),
-            transport: Transport::Grpc { endpoint: address.clone() },
+    fn actor_config(address: &str, token: &str) -> RunConfig {
+        RunConfig {
+            learner: address.to_string(),
+            transport: Transport::Grpc { endpoint: address.to_string() },
             token: token.into(),
             tls_ca: None,
             data: vec![dataset()],
@@ -490,12 +540,24 @@ mod tests {
             horizon_steps: 40,
             chunk_steps: 10,
             seed: 1,
-        };
+        }
+    }
+
+    /// Runs an actor on its own thread; stops it when the sender says so.
+    fn start_actor(config: RunConfig) -> (watch::Sender<bool>, std::thread::JoinHandle<Result<()>>) {
         let (stop_sender, stop) = watch::channel(false);
         let actor = std::thread::spawn(move || {
             let runtime = tokio::runtime::Runtime::new().unwrap();
             run(config, None, &runtime, stop)
         });
+        (stop_sender, actor)
+    }
+
+    #[test]
+    fn an_actor_takes_the_learners_weights_and_streams_its_samples_to_replay() {
+        let weights = random_weights(2, 0.3, 1);
+        let (servers, address, mut received) = serve(&weights, "s3cret", "s3cret");
+        let (stop_sender, actor) = start_actor(actor_config(&address, "s3cret"));
         let (mut header, mut chunks) = (None, Vec::new());
         servers.block_on(async {
             let deadline = tokio::time::sleep(Duration::from_secs(60));
@@ -523,6 +585,23 @@ mod tests {
         }
         // The weights ask for 2 agents per simulation: 2 sims × 2 × 10 steps.
         assert!(chunks.iter().all(|c| c.samples <= 40), "{:?}", chunks.iter().map(|c| c.samples).collect::<Vec<_>>());
+    }
+
+    /// A wrong token is bad configuration, not a peer that is away: the
+    /// actor stops at once with an error that says which peer refused it
+    /// (a container's log then says why it restarts).
+    #[test]
+    fn an_actor_whose_token_a_peer_refuses_stops_naming_that_peer() {
+        let weights = random_weights(2, 0.3, 1);
+        for (learner, replay, refused_by) in [("other", "s3cret", "the learner at"), ("s3cret", "other", "replay at")] {
+            let (_servers, address, _received) = serve(&weights, learner, replay);
+            let started = Instant::now();
+            let (_stop, actor) = start_actor(actor_config(&address, "s3cret"));
+            let error = format!("{:#}", actor.join().unwrap().expect_err("a refused token stops the actor"));
+            assert!(error.contains(&format!("{refused_by} {address} refused this actor's bearer token")), "{error}");
+            assert!(error.contains("wrong bearer token"), "{error}");
+            assert!(started.elapsed() < Duration::from_secs(20), "stopped after {:?}", started.elapsed());
+        }
     }
 
     /// A replay that holds every insert back, and a sink streaming into it

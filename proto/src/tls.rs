@@ -90,13 +90,17 @@ pub fn endpoint(url: &str, ca: Option<&Path>) -> Result<Endpoint, String> {
 
 /// An error and its sources on one line: tonic's own message alone is only
 /// "transport error", and the cause (an unknown issuer, a wrong name) is
-/// what a user needs.
+/// what a user needs. A cause that says what its error said already (hyper's
+/// DNS errors wrap one another: "dns error: dns error: ...") is said once.
 pub fn chain(error: &dyn std::error::Error) -> String {
     let mut text = error.to_string();
     let mut source = error.source();
     while let Some(cause) = source {
-        text.push_str(": ");
-        text.push_str(&cause.to_string());
+        let said = cause.to_string();
+        if !text.ends_with(&said) {
+            text.push_str(": ");
+            text.push_str(&said);
+        }
         source = cause.source();
     }
     text
@@ -124,5 +128,27 @@ mod tests {
         assert!(server_config(None, Some(Path::new("k.pem"))).unwrap_err().contains("--tls-cert"));
         let missing = server_config(Some(Path::new("/nonexistent/c.pem")), Some(Path::new("k.pem"))).unwrap_err();
         assert!(missing.contains("/nonexistent/c.pem"), "{missing}");
+    }
+
+    #[derive(Debug)]
+    struct Wrapping(&'static str, Option<Box<Wrapping>>);
+
+    impl std::fmt::Display for Wrapping {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            f.write_str(self.0)
+        }
+    }
+
+    impl std::error::Error for Wrapping {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            self.1.as_deref().map(|e| e as _)
+        }
+    }
+
+    #[test]
+    fn a_chain_says_each_cause_once() {
+        let lookup = Wrapping("dns error", Some(Box::new(Wrapping("failed to lookup address", None))));
+        let error = Wrapping("transport error", Some(Box::new(Wrapping("dns error", Some(Box::new(lookup))))));
+        assert_eq!(chain(&error), "transport error: dns error: failed to lookup address");
     }
 }

@@ -1,14 +1,87 @@
-//! `cusgail data …`: generate, inspect, classify and synthesize expert data sets.
+//! `cusgail data …`: generate, import, inspect, classify and synthesize expert data sets.
 
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
+use cusgail_dataset::import::{ImportOptions, ImportReport, highd, ngsim, sumo_fcd};
 use cusgail_dataset::styles::{self, FitOptions, StyleModel, StyleReport};
+use cusgail_proto::cusgail::v1::DriverStyle;
 use cusgail_dataset::synthesis::{SynthesisConfig, SynthesisReport};
 use cusgail_dataset::{GenerateOptions, Summary};
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::StyleFeature;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
+
+/// Formats `cusgail data import` reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ImportFormat {
+    /// NGSIM trajectory CSVs (US-101, I-80, Lankershim, Peachtree).
+    Ngsim,
+    /// highD recordings (give XX_tracks.csv; its meta files sit beside it).
+    Highd,
+    /// SUMO floating car data (`sumo --fcd-output`).
+    SumoFcd,
+}
+
+/// Formats `cusgail data export` writes.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// SUMO floating car data XML.
+    SumoFcd,
+}
+
+/// highD's carriageways (`--direction`).
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum HighdDirection {
+    /// drivingDirection 1: the upper lanes.
+    Upper,
+    /// drivingDirection 2: the lower lanes.
+    Lower,
+}
+
+/// `cusgail data import`.
+#[derive(clap::Args)]
+pub struct ImportArgs {
+    #[arg(long, value_enum)]
+    format: ImportFormat,
+    /// Input files, read in order as parts of one recording.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+    /// The road the tracks drive on, in their coordinates: a built-in
+    /// scenario name or a scenario TOML file. Needed for sumo-fcd; ngsim
+    /// and highd fit one to the data where it is not given (written beside
+    /// OUT as OUT's stem + `.road.toml`).
+    #[arg(long)]
+    road: Option<String>,
+    /// Passes of the [1 2 1]/4 position filter before actions are derived
+    /// (default: 20 for ngsim, whose positions are noisy; 1 otherwise).
+    #[arg(long)]
+    smoothing: Option<usize>,
+    /// ngsim: the location to keep from a file that holds several
+    /// (the Location column: us-101, i-80, lankershim, peachtree).
+    #[arg(long)]
+    location: Option<String>,
+    /// highd: the carriageway to import (one data set each).
+    #[arg(long, value_enum)]
+    direction: Option<HighdDirection>,
+    /// The driving style a source class stands for, e.g.
+    /// `cautious=conservative,standard=normal,sporty=aggressive`: the
+    /// vehicles' ground truth, which only scores the driver classifier
+    /// (`cusgail data styles`).
+    #[arg(long, value_delimiter = ',')]
+    class_styles: Vec<String>,
+    /// Length and width (m) of vehicles the file gives no size.
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [5.0, 1.8])]
+    vehicle_size: Vec<f64>,
+    /// Leave out the Foxglove scene channel.
+    #[arg(long)]
+    no_scene: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
+}
 
 #[derive(Subcommand)]
 pub enum DataCommand {
@@ -76,6 +149,18 @@ pub enum DataCommand {
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
+    },
+    /// Import recorded trajectories into a data set on a given road, and
+    /// print what was kept and dropped: NGSIM CSVs, highD recordings, SUMO
+    /// FCD XML (streamed).
+    Import(ImportArgs),
+    /// Write a data set's frames in another format (`sumo-fcd`: SUMO FCD XML).
+    Export {
+        file: PathBuf,
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Score a data set's driver-style classification against the
     /// simulator's ground truth: confusion matrix, accuracy per class and
@@ -158,6 +243,21 @@ pub fn run(command: DataCommand) -> Result<()> {
             }
             Ok(())
         }
+        DataCommand::Import(args) => {
+            let report = import(&args)?;
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&report).context("encoding the report")?);
+            } else {
+                println!("wrote {}\n{report}", args.out.display());
+            }
+            Ok(())
+        }
+        DataCommand::Export { file, format: ExportFormat::SumoFcd, out } => {
+            let data = cusgail_dataset::read(&file)?;
+            sumo_fcd::export(&data, &out).with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {}: {} frames of {} vehicles", out.display(), data.frames.len(), data.vehicles.len());
+            Ok(())
+        }
         DataCommand::Styles { file, json } => {
             let data = cusgail_dataset::read(&file)?;
             let Some(report) = StyleReport::of(&data) else {
@@ -175,6 +275,109 @@ pub fn run(command: DataCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `cusgail data import`: parses, builds and writes (nothing is written
+/// when any input is bad).
+fn import(args: &ImportArgs) -> Result<ImportReport> {
+    let ImportArgs { format, inputs, out, class_styles, vehicle_size, no_scene, .. } = args;
+    if inputs.iter().any(|input| input == out) {
+        bail!("--out {} is one of the inputs: write the data set elsewhere", out.display());
+    }
+    let smoothing = args.smoothing.unwrap_or(match format {
+        ImportFormat::Ngsim => ngsim::DEFAULT_SMOOTHING_PASSES,
+        _ => cusgail_sim::kinematics::DEFAULT_SMOOTHING_PASSES,
+    });
+    if smoothing > 200 {
+        bail!("--smoothing must be at most 200 passes, got {smoothing}");
+    }
+    let [length, width] = vehicle_size[..] else { bail!("--vehicle-size takes LENGTH,WIDTH") };
+    if !(length.is_finite() && width.is_finite() && length > 0.0 && width > 0.0) {
+        bail!("--vehicle-size {length},{width}: both must be above 0 m");
+    }
+    let refuse = |flag: &str, only: &str| bail!("{flag} is for --format {only} only");
+    if args.location.is_some() && *format != ImportFormat::Ngsim {
+        return refuse("--location", "ngsim");
+    }
+    if args.direction.is_some() && *format != ImportFormat::Highd {
+        return refuse("--direction", "highd");
+    }
+    let options = ImportOptions { smoothing_passes: smoothing, class_styles: class_styles_of(class_styles)? };
+    let paths: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    // The parsed tracks, the format's name and the road it fitted (if any).
+    let (parsed, format_name, fitted) = match format {
+        ImportFormat::SumoFcd => {
+            let sizes = sumo_fcd::FcdOptions { default_length: length, default_width: width };
+            (sumo_fcd::parse(&paths, &sizes)?, "sumo-fcd", None)
+        }
+        ImportFormat::Ngsim => {
+            let data = ngsim::parse(&paths, args.location.as_deref())?;
+            if data.duplicate_rows > 0 {
+                println!("dropped {} rows repeated exactly", data.duplicate_rows);
+            }
+            (data.parsed, "ngsim", Some(data.road_toml))
+        }
+        ImportFormat::Highd => {
+            let [tracks] = paths[..] else { bail!("--format highd reads one recording: give its XX_tracks.csv") };
+            let direction = match args.direction {
+                Some(HighdDirection::Upper) => highd::Direction::Upper,
+                Some(HighdDirection::Lower) => highd::Direction::Lower,
+                None => bail!(
+                    "a highD recording holds two carriageways: give --direction upper (drivingDirection 1) or lower (2), one data set each"
+                ),
+            };
+            let recording = highd::parse(tracks, direction)?;
+            (recording.parsed, "highd", Some(recording.road_toml))
+        }
+    };
+    let scenario = match (&args.road, fitted) {
+        (Some(road), _) => Scenario::load(road)?,
+        (None, Some(toml)) => {
+            let road_file = out.with_extension("road.toml");
+            cusgail_dataset::atomic::write_file(&road_file, toml.as_bytes())
+                .with_context(|| format!("writing the fitted road {}", road_file.display()))?;
+            println!("fitted road written to {} (pass it back with --road after fixing it)", road_file.display());
+            Scenario::from_toml(&toml, &road_file.display().to_string())
+                .with_context(|| format!("the road fitted to {}", inputs[0].display()))?
+        }
+        (None, None) => bail!(
+            "--format {format_name} needs --road: the file holds no road (a built-in scenario name or a scenario TOML in the tracks' coordinates)"
+        ),
+    };
+    let meta = cusgail_proto::cusgail::v1::Import {
+        format: format_name.into(),
+        files: inputs.iter().map(|p| p.display().to_string()).collect(),
+        source_dt: parsed.source_dt,
+        smoothing_passes: smoothing as u32,
+    };
+    let (data, report) = cusgail_dataset::import::build(&scenario, parsed, meta, &options);
+    if data.vehicles.is_empty() {
+        bail!("no track of {} could be imported on the road {}:\n{report}", inputs[0].display(), scenario.name);
+    }
+    if *no_scene {
+        cusgail_dataset::write_dataset(out, &data)?;
+    } else {
+        cusgail_dataset::write_dataset_with_scene(out, &data, &scenario.road)?;
+    }
+    Ok(report)
+}
+
+/// `--class-styles CLASS=STYLE,...`.
+fn class_styles_of(pairs: &[String]) -> Result<std::collections::BTreeMap<String, DriverStyle>> {
+    let mut styles = std::collections::BTreeMap::new();
+    for pair in pairs {
+        let Some((class, style)) = pair.split_once('=') else {
+            bail!("--class-styles {pair:?}: give CLASS=STYLE (conservative, normal or aggressive)");
+        };
+        let style = match style {
+            "conservative" => DriverStyle::Conservative,
+            "normal" => DriverStyle::Normal,
+            "aggressive" => DriverStyle::Aggressive,
+            other => bail!("--class-styles {pair:?}: unknown style {other:?} (conservative, normal or aggressive)"),
+        };
+        styles.insert(class.to_string(), style);
+    }
+    Ok(styles)
 }
 
 fn fit_options(features: &[String], window_s: f64, stride_s: f64, seed: u64) -> Result<FitOptions> {

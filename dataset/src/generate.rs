@@ -6,7 +6,6 @@ use crate::{DatasetError, FORMAT_VERSION};
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::driver::{Manoeuvre, Style};
 use cusgail_sim::kinematics::{self, DEFAULT_SMOOTHING_PASSES};
-use cusgail_sim::observation::{FEATURES, schema_hash};
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::traffic::{DT, DepartureReason, Simulation, Vehicle};
 use std::path::Path;
@@ -220,15 +219,9 @@ pub fn generate(
         dt: DT,
         duration: end - start,
         generator: concat!("cusgail-dataset ", env!("CARGO_PKG_VERSION"), " expert drivers (IDM + MOBIL)").into(),
-        observation: Some(pb::ObservationSchema {
-            features: FEATURES
-                .iter()
-                .map(|f| pb::ObservationFeature { name: f.name.into(), unit: f.unit.into(), group: f.group.into() })
-                .collect(),
-            history_frames: 1,
-            hash: schema_hash(),
-        }),
+        observation: Some(crate::observation_schema()),
         synthesis: None,
+        import: None,
     };
     writer.write(channels.dataset, start, &info)?;
     if options.scene {

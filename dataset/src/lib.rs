@@ -17,7 +17,8 @@
 //! samples by observing every recorded scene; [`SceneRecorder`] writes the
 //! Foxglove scene alone, for recordings of simulated traffic; [`styles`] is
 //! the driver classifier (k-means over style features); [`synthesis`] is
-//! DSD, more samples of the rare behaviours a data set holds few of.
+//! DSD, more samples of the rare behaviours a data set holds few of;
+//! [`import`] turns recorded trajectories (SUMO FCD) into a data set.
 //! Writes are atomic (temporary file, then rename), so an existing file is
 //! never left half-written.
 
@@ -25,6 +26,7 @@
 
 pub mod atomic;
 mod generate;
+pub mod import;
 mod read;
 mod samples;
 mod scene;
@@ -38,7 +40,7 @@ pub use read::{Dataset, read};
 pub use samples::{ACTION_WIDTH, expert_samples, recorded_vehicle, stream_header};
 pub use scene::{SceneRecorder, VehicleBox};
 pub use summary::{Distribution, Summary};
-pub use write::write_dataset;
+pub use write::{write_dataset, write_dataset_with_scene};
 
 /// MCAP topics of a data set.
 pub mod topics {
@@ -51,6 +53,22 @@ pub mod topics {
 
 /// Version of the layout above; readers refuse other versions.
 pub const FORMAT_VERSION: u32 = 1;
+
+/// The observation layout of this build's simulation, as data sets record it.
+fn observation_schema() -> cusgail_proto::cusgail::v1::ObservationSchema {
+    use cusgail_sim::observation::{FEATURES, schema_hash};
+    cusgail_proto::cusgail::v1::ObservationSchema {
+        features: (FEATURES.iter())
+            .map(|f| cusgail_proto::cusgail::v1::ObservationFeature {
+                name: f.name.into(),
+                unit: f.unit.into(),
+                group: f.group.into(),
+            })
+            .collect(),
+        history_frames: 1,
+        hash: schema_hash(),
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {

@@ -2,9 +2,13 @@
 //! each file written atomically ([`crate::atomic`]).
 
 use crate::atomic::AtomicFile;
+use crate::scene::{VehicleBox, road_update, traffic_update};
 use crate::{DatasetError, topics};
 use cusgail_proto::DESCRIPTORS;
-use std::collections::BTreeMap;
+use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::driver::Style;
+use cusgail_sim::road::Road;
+use std::collections::{BTreeMap, HashMap};
 use std::io::BufWriter;
 use std::path::Path;
 
@@ -94,12 +98,43 @@ impl McapWriter {
 /// Writes `data` as a data set at `path` (atomically): its info, frames,
 /// vehicles and classification, each frame at its own time.
 pub fn write_dataset(path: &Path, data: &crate::Dataset) -> Result<(), DatasetError> {
+    write(path, data, None)
+}
+
+/// [`write_dataset`] with the Foxglove scene on `road` too (the road once,
+/// then every frame's traffic, coloured by the vehicles' recorded styles),
+/// as generated data sets have it.
+pub fn write_dataset_with_scene(path: &Path, data: &crate::Dataset, road: &Road) -> Result<(), DatasetError> {
+    write(path, data, Some(road))
+}
+
+fn write(path: &Path, data: &crate::Dataset, scene: Option<&Road>) -> Result<(), DatasetError> {
     let mut writer = McapWriter::create(path)?;
     let channels = Channels::add(&mut writer)?;
     let start = data.frames.first().map_or(0.0, |f| f.time);
     writer.write(channels.dataset, start, &data.info)?;
+    if let Some(road) = scene {
+        writer.write(channels.scene, start, &road_update(road, start))?;
+    }
+    let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
     for frame in &data.frames {
         writer.write(channels.frames, frame.time, frame)?;
+        if let Some(road) = scene {
+            let boxes = (0..frame.vehicle_id.len()).filter_map(|k| {
+                let label = labels.get(&frame.vehicle_id[k])?;
+                Some(VehicleBox {
+                    x: frame.x[k],
+                    y: frame.y[k],
+                    heading: frame.heading[k] as f64,
+                    length: label.length as f64,
+                    width: label.width as f64,
+                    style: Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal),
+                    wrong_way: frame.manoeuvre[k] == pb::Manoeuvre::WrongWay as i32,
+                    controlled: false,
+                })
+            });
+            writer.write(channels.scene, frame.time, &traffic_update(road, frame.time, boxes))?;
+        }
     }
     let last = data.frames.iter().map(|f| f.time).fold(start, f64::max);
     for vehicle in &data.vehicles {

@@ -99,9 +99,55 @@ impl ReferenceLine {
         let (sin, cos) = pose.heading.sin_cos();
         (pose.x - d * sin, pose.y + d * cos)
     }
+
+    /// The road-frame point (s, d) of the world position (x, y): the
+    /// inverse of [`Self::to_world`] for points nearer the reference line
+    /// than the radius of any arc. Each piece offers the foot of the
+    /// perpendicular from the point, clamped to the piece (the first and
+    /// last pieces extend straight beyond the ends, as `pose_at` does); the
+    /// piece whose foot needed the least clamping wins, then the one nearer
+    /// the point (the inside of a bend is covered by two pieces).
+    pub fn to_road(&self, x: f64, y: f64) -> (f64, f64) {
+        let last = self.pieces.len() - 1;
+        let mut best = (f64::INFINITY, f64::INFINITY, 0.0, 0.0);
+        for (i, p) in self.pieces.iter().enumerate() {
+            let ds = p.foot(x, y);
+            let low = if i == 0 { f64::NEG_INFINITY } else { 0.0 };
+            let high = if i == last { f64::INFINITY } else { p.length };
+            let clamped = ds.clamp(low, high);
+            let s = p.s0 + clamped;
+            let pose = self.pose_at(s);
+            let (sin, cos) = pose.heading.sin_cos();
+            let d = -(x - pose.x) * sin + (y - pose.y) * cos;
+            let candidate = ((ds - clamped).abs(), d.abs(), s, d);
+            if (candidate.0, candidate.1) < (best.0, best.1) {
+                best = candidate;
+            }
+        }
+        (best.2, best.3)
+    }
 }
 
 impl PlacedPiece {
+    /// Arc length from the piece's start to the foot of the perpendicular
+    /// from (x, y), unclamped (an arc's within half a turn of its middle).
+    fn foot(&self, x: f64, y: f64) -> f64 {
+        let (sin, cos) = self.heading0.sin_cos();
+        if self.curvature.abs() < 1e-12 {
+            return (x - self.x0) * cos + (y - self.y0) * sin;
+        }
+        // The arc's centre, 1/k to the left of its start; the point's
+        // heading around it gives the arc length.
+        let k = self.curvature;
+        let (cx, cy) = (self.x0 - sin / k, self.y0 + cos / k);
+        let turn = k.signum();
+        let heading = (turn * (x - cx)).atan2(-turn * (y - cy));
+        let middle = self.heading0 + k * self.length / 2.0;
+        let unwrapped = middle + (heading - middle + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        (unwrapped - self.heading0) / k
+    }
+
     fn pose(&self, ds: f64) -> Pose {
         let heading = self.heading0 + self.curvature * ds;
         if self.curvature.abs() < 1e-12 {
@@ -702,6 +748,21 @@ impl Section {
 mod tests {
     use super::*;
     use crate::scenario::Scenario;
+
+    #[test]
+    fn world_positions_map_back_onto_the_road_frame() {
+        for name in ["merge", "interchange", "offramp", "arterial"] {
+            let road = Scenario::load(name).unwrap().road;
+            for i in 0..=600 {
+                let s = -50.0 + i as f64 * (road.length() + 100.0) / 600.0;
+                for d in [-12.0, -3.7, 0.0, 1.875, 9.4, 15.0] {
+                    let (x, y) = road.reference.to_world(s, d);
+                    let (s2, d2) = road.reference.to_road(x, y);
+                    assert!((s2 - s).abs() < 1e-6 && (d2 - d).abs() < 1e-6, "{name}: ({s}, {d}) came back as ({s2}, {d2})");
+                }
+            }
+        }
+    }
 
     /// Every section answer equals the direct query, at the cuts, one ulp to
     /// either side of them, in between, off both ends and at NaN.

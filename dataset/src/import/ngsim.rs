@@ -1,0 +1,437 @@
+//! NGSIM trajectory CSVs (US-101, I-80, Lankershim, Peachtree): the
+//! 18-column layout (Vehicle_ID, Frame_ID, Total_Frames, Global_Time,
+//! Local_X, Local_Y, Global_X, Global_Y, v_Length, v_Width, v_Class, v_Vel,
+//! v_Acc, Lane_ID, Preceding, Following, Space_Headway, Time_Headway) and
+//! the extended 25-column one (with Location, O_Zone, D_Zone, Int_ID,
+//! Section_ID, Direction, Movement). Columns are found by header name, in
+//! any case; only Vehicle_ID, Frame_ID, Local_X, Local_Y, v_Length, v_Width
+//! and v_Class are read (and Lane_ID and Location where present).
+//!
+//! - Units: feet converted to metres; time = Frame_ID × 0.1 s (10 Hz).
+//! - Frame: the study area's local coordinates, Local_Y along the road and
+//!   Local_X to the right of the left edge: x = Local_Y, y = −Local_X, so
+//!   traffic drives along +x with the left positive, and lanes sit at
+//!   negative d of a reference line on the left edge.
+//! - Local_Y is the front bumper: the centre is half a length behind it
+//!   along the track's own heading (from its positions 0.5 s either side).
+//! - Rows may come in any order: each vehicle's are sorted by frame. Rows
+//!   repeated exactly are dropped (counted); the same vehicle twice in a
+//!   frame at different places is an error. An id reused by a later
+//!   vehicle splits at the time gap ([`super::MAX_GAP_S`]).
+//! - A file holding several locations (the combined download) needs
+//!   `location` to pick one.
+//! - The raw positions are noisy: their accelerations are unusable.
+//!   [`DEFAULT_SMOOTHING_PASSES`] passes of kinematics' [1 2 1]/4 filter
+//!   (a Gaussian of σ ≈ 0.32 s, about ±1 s of support) precede the actions.
+
+use super::csv_table::CsvTable;
+use super::{ImportError, Parsed, Point, Track};
+use csv::ByteRecord;
+use std::collections::{BTreeMap, HashMap};
+use std::fmt::Write;
+use std::path::Path;
+
+const FOOT: f64 = 0.3048;
+const FRAME_S: f64 = 0.1;
+/// Passes of the [1 2 1]/4 filter for NGSIM positions (σ = √(20/2) frames).
+pub const DEFAULT_SMOOTHING_PASSES: usize = 20;
+/// Frames either side of a position whose difference gives its heading.
+const HEADING_SPAN: usize = 5;
+/// Speed limit of the fitted road: 65 mph on the freeways (US-101, I-80),
+/// 35 mph on the arterials (Lankershim, Peachtree).
+const FREEWAY_LIMIT: f64 = 65.0 * 0.44704;
+const ARTERIAL_LIMIT: f64 = 35.0 * 0.44704;
+
+/// What an NGSIM file holds beyond its tracks.
+pub struct NgsimData {
+    pub parsed: Parsed,
+    /// Exactly repeated rows that were dropped.
+    pub duplicate_rows: usize,
+    /// The road fitted to the tracks' lanes, as a scenario TOML.
+    pub road_toml: String,
+}
+
+struct Sample {
+    frame: u64,
+    x: f64,
+    y: f64,
+    lane: i32,
+    line: u64,
+}
+
+/// Reads the NGSIM files `paths`, keeping only `location` where the file
+/// names its locations.
+pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, ImportError> {
+    let mut vehicles: BTreeMap<String, (String, f64, f64, Vec<Sample>)> = BTreeMap::new();
+    let (mut rows, mut seen_location) = (0, None::<String>);
+    for path in paths {
+        let mut table = CsvTable::open(path)?;
+        let columns = Columns::of(&table)?;
+        let mut record = ByteRecord::new();
+        while table.next(&mut record)? {
+            rows += 1;
+            if let Some(column) = columns.location {
+                let here = table.text(&record, column)?.to_ascii_lowercase();
+                match location {
+                    Some(wanted) if !here.eq_ignore_ascii_case(wanted) => continue,
+                    Some(_) => {}
+                    None => match &seen_location {
+                        Some(first) if *first != here => {
+                            return Err(table.bad(&record, format!("the file holds more than one location ({first}, {here}): pick one with --location")));
+                        }
+                        Some(_) => {}
+                        None => seen_location = Some(here),
+                    },
+                }
+            }
+            let number = |column: usize| table.number(&record, column);
+            let id = table.text(&record, columns.vehicle)?.to_string();
+            let frame = number(columns.frame)?;
+            if frame < 0.0 || frame.fract() != 0.0 {
+                return Err(table.bad(&record, format!("Frame_ID {frame} is not a frame number")));
+            }
+            let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
+            if !(length > 0.0 && width > 0.0) {
+                return Err(table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0")));
+            }
+            let class = match table.text(&record, columns.class)? {
+                "1" => "motorcycle".to_string(),
+                "2" => "auto".to_string(),
+                "3" => "truck".to_string(),
+                other => other.to_string(),
+            };
+            let lane = match columns.lane {
+                Some(column) => number(column)? as i32,
+                None => 0,
+            };
+            let sample = Sample {
+                frame: frame as u64,
+                x: number(columns.local_y)? * FOOT,
+                y: -number(columns.local_x)? * FOOT,
+                lane,
+                line: record.position().map_or(0, csv::Position::line),
+            };
+            vehicles.entry(id).or_insert_with(|| (class, length, width, Vec::new())).3.push(sample);
+        }
+        if let Some(wanted) = location
+            && columns.location.is_none()
+        {
+            return Err(ImportError::io(path, format!("--location {wanted}: the file has no Location column")));
+        }
+    }
+    let mut duplicate_rows = 0;
+    let mut tracks = Vec::with_capacity(vehicles.len());
+    let mut lanes: BTreeMap<i32, Vec<(f64, f64)>> = BTreeMap::new();
+    for (id, (class, length, width, mut samples)) in vehicles {
+        samples.sort_by_key(|s| s.frame);
+        let mut kept: Vec<Sample> = Vec::with_capacity(samples.len());
+        for sample in samples {
+            match kept.last() {
+                Some(last) if last.frame == sample.frame => {
+                    if (last.x, last.y) != (sample.x, sample.y) {
+                        return Err(ImportError::At {
+                            file: paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+                            line: sample.line,
+                            message: format!(
+                                "vehicle {id} twice in frame {} at different places (also at line {}): a duplicate id in a frame",
+                                sample.frame, last.line
+                            ),
+                        });
+                    }
+                    duplicate_rows += 1;
+                }
+                _ => kept.push(sample),
+            }
+        }
+        let centres = centres_behind_bumper(&kept, length);
+        for (sample, centre) in kept.iter().zip(&centres) {
+            if sample.lane > 0 {
+                lanes.entry(sample.lane).or_default().push((centre.x, centre.y));
+            }
+        }
+        tracks.push(Track { source_id: id, class, length, width, points: centres });
+    }
+    let limit = match seen_location.as_deref().or(location) {
+        Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => ARTERIAL_LIMIT,
+        _ => FREEWAY_LIMIT,
+    };
+    let road_toml = fitted_road(paths, &lanes, &tracks, limit);
+    Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, road_toml })
+}
+
+struct Columns {
+    vehicle: usize,
+    frame: usize,
+    local_x: usize,
+    local_y: usize,
+    length: usize,
+    width: usize,
+    class: usize,
+    lane: Option<usize>,
+    location: Option<usize>,
+}
+
+impl Columns {
+    fn of(table: &CsvTable) -> Result<Self, ImportError> {
+        Ok(Self {
+            vehicle: table.column(&["Vehicle_ID"])?,
+            frame: table.column(&["Frame_ID"])?,
+            local_x: table.column(&["Local_X"])?,
+            local_y: table.column(&["Local_Y"])?,
+            length: table.column(&["v_Length", "v_length"])?,
+            width: table.column(&["v_Width", "v_width"])?,
+            class: table.column(&["v_Class", "v_class"])?,
+            lane: table.optional_column(&["Lane_ID", "lane_id"]),
+            location: table.optional_column(&["Location"]),
+        })
+    }
+}
+
+/// The box centres of a front-bumper track: half a length back along the
+/// heading of the positions [`HEADING_SPAN`] frames either side.
+fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
+    let n = samples.len();
+    (0..n)
+        .map(|i| {
+            let (a, b) = (&samples[i.saturating_sub(HEADING_SPAN)], &samples[(i + HEADING_SPAN).min(n - 1)]);
+            let (dx, dy) = (b.x - a.x, b.y - a.y);
+            // Standing (or a single sample): along the road.
+            let heading = if dx.hypot(dy) > 0.05 { dy.atan2(dx) } else { 0.0 };
+            let s = &samples[i];
+            Point {
+                time: s.frame as f64 * FRAME_S,
+                x: s.x - length / 2.0 * heading.cos(),
+                y: s.y - length / 2.0 * heading.sin(),
+            }
+        })
+        .collect()
+}
+
+/// A straight road fitted to the recorded lanes: each Lane_ID a lane at the
+/// median lateral position of its samples, as wide as the gap to its
+/// neighbours (3.66 m, 12 ft, alone), existing over the 1st–99th
+/// percentile of its samples along the road. A lane that ends before the
+/// stretch does is an exit where most vehicles in its last 10 % leave the
+/// recording there, an on-ramp (acceleration lane) where most change lanes
+/// before its end; the rest are through lanes.
+fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
+    let along: Vec<f64> = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).collect();
+    let stretch = along.iter().copied().fold(0.0f64, f64::max);
+    let length = (stretch / 10.0).ceil() * 10.0 + 10.0;
+    let mut fitted: Vec<(i32, f64, f64, f64)> = lanes
+        .iter()
+        .filter(|(_, points)| points.len() >= 10)
+        .map(|(&id, points)| {
+            let mut lateral: Vec<f64> = points.iter().map(|p| p.1).collect();
+            let mut longitudinal: Vec<f64> = points.iter().map(|p| p.0).collect();
+            lateral.sort_by(f64::total_cmp);
+            longitudinal.sort_by(f64::total_cmp);
+            let at = |v: &[f64], q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+            (id, at(&lateral, 0.5), at(&longitudinal, 0.01), at(&longitudinal, 0.99))
+        })
+        .collect();
+    fitted.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let ends_by_lane = track_ends(tracks, lanes);
+    let mut toml = String::new();
+    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+    let _ = writeln!(toml, "# Road fitted to the NGSIM lanes of {} by `cusgail data import --format ngsim`:", files.join(", "));
+    let _ = writeln!(toml, "# straight, the reference line on the left edge (Local_X = 0), lanes to its right.");
+    let _ = writeln!(toml, "name = \"ngsim\"\ndescription = \"NGSIM, {} lanes, {length:.0} m\"\nspeed_limit = {limit:.2}", fitted.len());
+    let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
+    for (i, &(id, centre, from, to)) in fitted.iter().enumerate() {
+        let gap = |j: Option<usize>| j.and_then(|j| fitted.get(j)).map(|n| (n.1 - centre).abs());
+        let width = match (gap(i.checked_sub(1)), gap(Some(i + 1))) {
+            (Some(a), Some(b)) => a.min(b),
+            (Some(a), None) | (None, Some(a)) => a,
+            (None, None) => 12.0 * FOOT,
+        }
+        .clamp(2.5, 4.5);
+        let starts = from > 0.05 * length;
+        let ends = to < length - 0.05 * length;
+        let kind = match ends_by_lane.get(&id) {
+            Some(&(left, changed)) if ends && left > changed => "exit",
+            Some(&(left, changed)) if ends && changed >= left => "acceleration",
+            _ => "driving",
+        };
+        let _ = writeln!(toml, "\n[[lanes]]\nid = \"lane_{id}\"\nkind = \"{kind}\"\ncenter = {centre:.3}\nwidth = {width:.3}");
+        if starts {
+            let _ = writeln!(toml, "from = {from:.1}");
+        }
+        if ends {
+            let _ = writeln!(toml, "to = {to:.1}");
+        }
+        let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", if i == 0 { "solid" } else { "dashed" });
+        let _ = writeln!(toml, "right_line = [{{ style = \"{}\" }}]", if i + 1 == fitted.len() { "solid" } else { "dashed" });
+    }
+    let duration = {
+        let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
+        let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));
+        (high - low).max(1.0)
+    };
+    for &(id, centre, from, _) in &fitted {
+        let entering = tracks
+            .iter()
+            .filter_map(|t| t.points.first())
+            .filter(|p| p.x < from + 50.0 && (p.y - centre).abs() < 12.0 * FOOT / 2.0)
+            .count();
+        if entering > 0 {
+            let _ = writeln!(toml, "\n[[entries]]\nlane = \"lane_{id}\"\nflow = {:.1}", entering as f64 * 3600.0 / duration);
+        }
+    }
+    toml
+}
+
+/// Per lane: how many tracks ended in its last 10 % (left the recording
+/// there) and how many were in it there but ended in another lane.
+fn track_ends(tracks: &[Track], lanes: &BTreeMap<i32, Vec<(f64, f64)>>) -> HashMap<i32, (usize, usize)> {
+    let ends: HashMap<i32, f64> = lanes
+        .iter()
+        .map(|(&id, points)| (id, points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max)))
+        .collect();
+    let centre_of = |id: i32| -> f64 {
+        let mut lateral: Vec<f64> = lanes[&id].iter().map(|p| p.1).collect();
+        lateral.sort_by(f64::total_cmp);
+        lateral[lateral.len() / 2]
+    };
+    let centres: HashMap<i32, f64> = lanes.keys().map(|&id| (id, centre_of(id))).collect();
+    let lane_of = |p: &Point| centres.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|(&id, _)| id);
+    let mut counts: HashMap<i32, (usize, usize)> = HashMap::new();
+    for track in tracks {
+        let Some(last) = track.points.last() else { continue };
+        let final_lane = lane_of(last);
+        for (&id, &end) in &ends {
+            let near_end = track.points.iter().any(|p| p.x > 0.9 * end && p.x <= end && lane_of(p) == Some(id));
+            if !near_end {
+                continue;
+            }
+            let entry = counts.entry(id).or_default();
+            if final_lane == Some(id) && last.x <= end + 5.0 { entry.0 += 1 } else { entry.1 += 1 }
+        }
+    }
+    counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::import::{ImportOptions, build};
+    use crate::{GenerateOptions, generate, read};
+    use cusgail_proto::cusgail::v1 as pb;
+    use cusgail_sim::scenario::Scenario;
+
+    const HEADER: &str = "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_Length,v_Width,v_Class,v_Vel,v_Acc,Lane_ID,Preceding,Following,Space_Headway,Time_Headway";
+
+    /// A generated data set's straight first 650 m written as NGSIM rows
+    /// (front bumpers in feet, Local_X to the right), shuffled, with every
+    /// 50th row repeated.
+    fn as_ngsim(data: &crate::Dataset) -> String {
+        let lengths: HashMap<u32, f32> = data.vehicles.iter().map(|v| (v.id, v.length)).collect();
+        let mut rows = Vec::new();
+        for frame in &data.frames {
+            for k in 0..frame.vehicle_id.len() {
+                if frame.x[k] > 650.0 {
+                    continue;
+                }
+                let (length, heading) = (lengths[&frame.vehicle_id[k]] as f64, frame.heading[k] as f64);
+                let bumper = (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin());
+                rows.push(format!(
+                    "{},{},0,0,{:.4},{:.4},0,0,{:.4},6.0,2,0,0,{},0,0,0,0",
+                    frame.vehicle_id[k],
+                    (frame.time / 0.1).round() as u64,
+                    -bumper.1 / FOOT,
+                    bumper.0 / FOOT,
+                    length / FOOT,
+                    frame.lane[k] + 1
+                ));
+            }
+        }
+        let repeated: Vec<String> = rows.iter().step_by(50).cloned().collect();
+        rows.extend(repeated);
+        // A fixed shuffle: rows in any order.
+        let n = rows.len();
+        for i in 0..n {
+            rows.swap(i, (i * 7919 + 13) % n);
+        }
+        format!("{HEADER}\n{}\n", rows.join("\n"))
+    }
+
+    #[test]
+    fn ngsim_rows_in_any_order_come_back_as_the_traffic_they_recorded_on_a_fitted_road() {
+        let dir = tempfile::tempdir().unwrap();
+        let (recorded, csv) = (dir.path().join("merge.mcap"), dir.path().join("trajectories.csv"));
+        let options = GenerateOptions { minutes: 1.0, seed: 3, warmup_s: 60.0, scene: false };
+        generate(&Scenario::load("merge").unwrap(), &options, &recorded, &mut |_| {}).unwrap();
+        let original = read(&recorded).unwrap();
+        std::fs::write(&csv, as_ngsim(&original)).unwrap();
+
+        let ngsim = parse(&[&csv], None).unwrap();
+        assert!(ngsim.duplicate_rows > 100, "{}", ngsim.duplicate_rows);
+        let road = Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", ngsim.road_toml));
+        // merge's ramp (from 300 m) and its three main lanes.
+        let mut centres: Vec<f64> = road.road.lanes.iter().map(|l| l.center).collect();
+        centres.sort_by(f64::total_cmp);
+        for (fitted, true_centre) in centres.iter().zip([-1.875, 1.875, 5.625, 9.375]) {
+            assert!((fitted - true_centre).abs() < 0.3, "{centres:?}\n{}", ngsim.road_toml);
+        }
+        let ramp = road.road.lanes.iter().find(|l| (l.center + 1.875).abs() < 0.3).unwrap();
+        assert!((ramp.from - 300.0).abs() < 20.0, "ramp from {}", ramp.from);
+
+        let options = ImportOptions { smoothing_passes: DEFAULT_SMOOTHING_PASSES, ..ImportOptions::default() };
+        let (imported, report) = build(&road, ngsim.parsed, pb::Import::default(), &options);
+        assert!(report.dropped.keys().all(|reason| reason == "shorter than 1 s"), "{report}");
+        let source_of: HashMap<u32, u32> =
+            imported.vehicles.iter().map(|v| (v.id, v.source_id.parse::<u32>().unwrap())).collect();
+        let at: HashMap<(i64, u32), (f64, f64)> = (imported.frames.iter())
+            .flat_map(|f| {
+                let k = (f.time / 0.1).round() as i64;
+                (0..f.vehicle_id.len()).map(move |j| ((k, f.vehicle_id[j]), (f.x[j], f.y[j])))
+            })
+            .map(|((k, id), xy)| ((k, source_of[&id]), xy))
+            .collect();
+        let mut compared = 0;
+        for frame in &original.frames {
+            let k = (frame.time / 0.1).round() as i64;
+            for j in 0..frame.vehicle_id.len() {
+                let Some(&(x, y)) = at.get(&(k, frame.vehicle_id[j])) else { continue };
+                compared += 1;
+                // The centre comes from the bumper along the heading of the
+                // track over ±0.5 s, a few cm off in lane changes.
+                let off = (frame.x[j] - x).hypot(frame.y[j] - y);
+                assert!(off < 0.08, "vehicle {} at {}: {off} m off", frame.vehicle_id[j], frame.time);
+            }
+        }
+        assert!(compared > 5_000, "{compared}");
+    }
+
+    #[test]
+    fn bad_ngsim_files_are_refused_naming_the_file_the_line_and_the_problem() {
+        let row = |id: u32, frame: u32, x: &str| format!("{id},{frame},0,0,{x},100,0,0,15,6,2,0,0,1,0,0,0,0");
+        let cases = [
+            (format!("{HEADER}\n{}\n1,2,3\n", row(1, 1, "5")), "line 3", "wrong column count"),
+            (format!("{HEADER}\n{}\n{}\n", row(1, 1, "5"), row(1, 2, "five")), "line 3", "column `Local_X`: \"five\" is not a finite number"),
+            (format!("{HEADER}\n{}\n{}\n", row(1, 1, "5"), row(1, 1, "6")), "line 3", "twice in frame 1"),
+            ("Vehicle_ID,Frame_ID\n1,1\n".to_string(), "line 1", "no column `Local_X`"),
+            (String::new(), "trajectories.csv", "no header row"),
+        ];
+        for (text, place, problem) in cases {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("trajectories.csv");
+            std::fs::write(&path, &text).unwrap();
+            let error = parse(&[&path], None).err().expect("refused").to_string();
+            assert!(error.contains("trajectories.csv") && error.contains(place) && error.contains(problem), "{text:?}: {error}");
+        }
+    }
+
+    #[test]
+    fn a_file_of_several_locations_needs_one_picked() {
+        let header = format!("{HEADER},Location");
+        let row = |id: u32, place: &str| format!("{id},1,0,0,5,100,0,0,15,6,2,0,0,1,0,0,0,0,{place}");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("all.csv");
+        std::fs::write(&path, format!("{header}\n{}\n{}\n", row(1, "us-101"), row(2, "i-80"))).unwrap();
+        let error = parse(&[&path], None).err().expect("refused").to_string();
+        assert!(error.contains("line 3") && error.contains("--location"), "{error}");
+        let picked = parse(&[&path], Some("I-80")).unwrap();
+        assert_eq!(picked.parsed.tracks.iter().map(|t| t.source_id.as_str()).collect::<Vec<_>>(), ["2"]);
+    }
+}

@@ -6,7 +6,8 @@
 # loopback only. Every RPC, health checks included, needs the bearer token
 # in deploy/token, mounted as a secret file.
 #
-# The learner starts deploy/ps-gail.toml itself, and resumes it from its
+# The learner starts deploy/ps-gail.toml itself (or the experiment file that
+# CUSGAIL_EXPERIMENT names), and resumes it from its
 # newest checkpoint whenever it (re)starts.
 #
 #   deploy/build.sh && docker-compose -p cusgail -f deploy/docker-compose.yml up -d --scale actor=1 --scale actor-shm=1
@@ -33,6 +34,9 @@ services:
   namespaces:
     image: cusgail:local
     ipc: shareable
+    # The shared /dev/shm holds iceoryx2's segments, about 40 MB per shm
+    # actor: Docker's default of 64 MB holds one (a second dies of SIGBUS).
+    shm_size: 1gb
     command: [sh, -c, 'trap "exit 0" TERM; sleep infinity & wait']
     restart: unless-stopped
 
@@ -64,7 +68,7 @@ services:
     depends_on:
       replay:
         condition: service_healthy
-    volumes: [data:/data, *token, ./ps-gail.toml:/etc/cusgail/experiment.toml:ro]
+    volumes: [data:/data, *token, "${CUSGAIL_EXPERIMENT:-./ps-gail.toml}:/etc/cusgail/experiment.toml:ro"]
     ports: ["127.0.0.1:50052:50052"]
     command:
       - cusgail-learner

@@ -6,6 +6,11 @@
 # bytes), so every Kubernetes pod that makes its own copy gets the same data.
 set -eu
 cd /data
+# Several containers may share the volume (the two-host layout's edge
+# actors make their copy as they start): one generates, the others wait and
+# then find the files there. Two writers of one file would mix their bytes.
+exec 9> .expert-data.lock
+flock 9
 generate() { test -s "$1" || cusgail data generate --scenario "$2" --minutes "$3" --seed "$4" --no-scene --out "$1"; }
 generate merge-expert.mcap merge 10 1
 generate interchange-expert.mcap interchange 5 5

@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # The compose cluster under faults, step by step with timings: an experiment
-# advances, on shared-memory and on gRPC actors each alone; a 20 s network
-# cut of an actor; kill -9 of an actor, of replay and of the learner, each
-# survived (restart policy, checkpoints, reconnects); `stop` and `up` resume
-# the experiment. Each step asserts on `cusgail exp status`, not on sleeps.
+# advances, on two shared-memory and on one gRPC actor each alone; a 20 s
+# network cut of an actor; kill -9 of an actor, of replay and of the learner,
+# each survived (restart policy, checkpoints, reconnects); `stop` and `up`
+# resume the experiment; the two-host layout over TLS; bad input (a wrong
+# token, a missing certificate, an unreachable learner) said in the
+# containers' logs. Each step asserts on `cusgail exp status` or the logs,
+# not on sleeps.
 # Needs docker and docker-compose; run by .ci/run where they work.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,7 +15,13 @@ compose=(docker-compose -p "$project" -f deploy/docker-compose.yml)
 cli=target/release/cusgail
 started=$(date +%s)
 step() { printf '\033[1mcluster test [%3ds]:\033[0m %s\n' $(( $(date +%s) - started )) "$*"; }
-cleanup() { [ -n "${CUSGAIL_KEEP_CLUSTER:-}" ] || "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true; }
+# The bad-input step's one-off containers and their secrets directory.
+bad_input=$(mktemp -d)
+cleanup() {
+    docker ps -aq --filter "label=cusgail-test=$project" | xargs -r docker rm -f >/dev/null 2>&1 || true
+    [ -n "${CUSGAIL_KEEP_CLUSTER:-}" ] || "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
+    rm -rf "$bad_input"
+}
 trap cleanup EXIT
 
 iteration() {
@@ -67,8 +76,15 @@ warm_start=$(sed -n 's/^bc_warm_start_iterations *= *\([0-9]*\).*/\1/p' deploy/p
 now=$(advances_past $(( warm_start + 1 )) 600); step "past the BC warm start: iteration $now"
 
 # Each transport alone drives training.
-up 0 1; before=$(iteration)
-now=$(advances_past "$before" 60); step "the shared-memory actor alone: iteration $before → $now"
+# Two of them: their iceoryx2 segments must fit the shared /dev/shm (an
+# actor that outgrows it dies of SIGBUS and restarts, silently).
+up 0 2; before=$(iteration)
+now=$(advances_past "$before" 60)
+now=$(advances_past $(( now + 2 )) 60)
+for shm_actor in $("${compose[@]}" ps -q actor-shm); do
+    [ "$(restarts "$shm_actor")" -eq 0 ] || { echo "a shared-memory actor restarted:" >&2; docker logs --tail 5 "$shm_actor" >&2; exit 1; }
+done
+step "two shared-memory actors alone, neither restarted: iteration $before → $now"
 up 1 0; before=$(iteration)
 now=$(advances_past "$before" 60); step "the gRPC actor alone: iteration $before → $now"
 
@@ -152,4 +168,49 @@ done
 plain=$("$cli" exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail 2>&1 || true)
 ! grep -q "running" <<<"$plain" || { echo "the learner answered plain HTTP/2 in the TLS layout" >&2; exit 1; }
 step "the edge actors have their own network and data volume only; the learner refuses plain HTTP/2"
+
+# Bad input, as a user gets it wrong: one-off containers beside the cluster
+# on the edge network, under the services' restart policy. Each must say
+# in its log what is wrong, and a container that cannot start must not
+# restart in a tight loop without saying so each time.
+mkdir -p "$bad_input/tls" && cp deploy/tls/ca.pem "$bad_input/tls/"
+echo "not-the-cluster-token" > "$bad_input/token"
+chmod -R a+rX "$bad_input"
+bad() {
+    local name="$project-$1"; shift
+    docker run -d --name "$name" --label "cusgail-test=$project" --restart unless-stopped --network "${project}_edge" \
+        -v "${project}_edge-data:/data:ro" -v "$bad_input:/run/secrets:ro" cusgail:local "$@" >/dev/null
+    echo "$name"
+}
+actor_args=(--replay https://replay:50051 --tls-ca /run/secrets/tls/ca.pem --data /data/merge-expert.mcap
+    --sims 1 --history-frames 4 --token-file /run/secrets/token --actor-id 99)
+wrong_token=$(bad wrong-token cusgail-actor run --learner https://learner:50052 "${actor_args[@]}")
+missing_cert=$(bad missing-cert cusgail-replay --listen 0.0.0.0:50051 --token-file /run/secrets/token \
+    --tls-cert /run/secrets/tls/server.pem --tls-key /run/secrets/tls/server-key.pem)
+unreachable=$(bad unreachable cusgail-actor run --learner https://learner-gone:50052 "${actor_args[@]}")
+# Waits up to 60 s until container $1's log says $2; prints the line.
+says() {
+    local deadline=$(( $(date +%s) + 60 )) line
+    while [ "$(date +%s)" -lt "$deadline" ]; do
+        line=$(docker logs "$1" 2>&1 | grep -F -- "$2" | tail -n 1 || true)
+        if [ -n "$line" ]; then echo "$line"; return 0; fi
+        sleep 1
+    done
+    echo "container $1 never said '$2'; its log:" >&2; docker logs --tail 20 "$1" >&2; return 1
+}
+says "$wrong_token" "refused this actor's bearer token" >/dev/null
+says "$missing_cert" "cannot read the TLS certificate /run/secrets/tls/server.pem" >/dev/null
+unreachable_line=$(says "$unreachable" "learner https://learner-gone:50052")
+sleep 30
+for container in "$wrong_token" "$missing_cert"; do
+    count=$(restarts "$container")
+    said=$(docker logs "$container" 2>&1 | grep -c '^error: ' || true)
+    # Docker doubles its wait before each restart (from 100 ms); each run says why it stopped.
+    [ "$said" -ge "$count" ] && [ "$count" -le 12 ] ||
+        { echo "$container restarted $count times in about 40 s, its log says why $said times" >&2; exit 1; }
+    step "bad input: ${container#"$project"-} restarted $count times, each saying why: $(docker logs "$container" 2>&1 | grep '^error: ' | tail -n 1)"
+done
+[ "$(restarts "$unreachable")" -eq 0 ] && [ "$(docker inspect -f '{{.State.Running}}' "$unreachable")" = true ] ||
+    { echo "an actor whose learner is unreachable should keep retrying, not exit" >&2; exit 1; }
+step "bad input: unreachable learner, the actor keeps retrying with backoff: ${unreachable_line#*WARN }"
 step "passed"

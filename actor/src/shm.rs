@@ -15,6 +15,23 @@ use std::time::Duration;
 const INITIAL_MESSAGE_BYTES: usize = 64 << 10;
 /// How long `send` waits for replay to make room before it fails, by default.
 pub const DELIVERY_DEADLINE: Duration = Duration::from_secs(30);
+/// Where iceoryx2 keeps its segments (POSIX shared memory on Linux).
+const SHARED_MEMORY: &str = "/dev/shm";
+/// Less free space there than this is warned about when a sink opens: an
+/// actor's segment takes about 40 MB, and one that cannot grow dies of
+/// SIGBUS without a word (a container gets 64 MB unless given more).
+const SHARED_MEMORY_WARNING: u64 = 128 << 20;
+
+/// The warning for `free` bytes of shared memory, if they are too few.
+fn shortage(free: u64) -> Option<String> {
+    (free < SHARED_MEMORY_WARNING).then(|| {
+        format!(
+            "{SHARED_MEMORY} has only {} MB free: the shared-memory transport may die of SIGBUS when its segment grows; \
+             give it more (docker run --shm-size, compose `shm_size`) or use --transport grpc",
+            free >> 20
+        )
+    })
+}
 
 /// The stream being published: its sender id and what went out on it.
 struct Open {
@@ -58,6 +75,11 @@ impl ShmSink {
         deadline: Duration,
         give_up: impl Fn() -> bool + Send + 'static,
     ) -> Result<Self, SinkError> {
+        if let Ok(space) = rustix::fs::statvfs(SHARED_MEMORY)
+            && let Some(warning) = shortage(space.f_bavail * space.f_frsize)
+        {
+            tracing::warn!("{warning}");
+        }
         let IngestServices { messages, events, node } =
             cusgail_proto::shm_service::open(service).map_err(SinkError::Shm)?;
         let publisher = messages
@@ -138,6 +160,13 @@ mod tests {
 
     fn header() -> StreamHeader {
         StreamHeader { action_width: 2, sender: 3, table: "rollout".into(), ..Default::default() }
+    }
+
+    #[test]
+    fn too_little_shared_memory_is_warned_about_with_the_remedy() {
+        assert_eq!(shortage(1 << 30), None);
+        let warning = shortage(60 << 20).expect("64 MB, Docker's default, is too little");
+        assert!(warning.contains("/dev/shm has only 60 MB free") && warning.contains("shm_size"), "{warning}");
     }
 
     #[test]

@@ -665,7 +665,13 @@ impl<'a> Loop<'a> {
         // Iteration and env steps went into the status with the weights (publish).
         self.experiment.status.lock().unwrap().env_steps_per_second = steps_per_s;
         let line: Vec<String> = scalars.iter().map(|(t, v)| format!("{t}={v:.4}")).collect();
-        tracing::info!(experiment = %self.experiment.id, iteration = counters.iteration, "{}", line.join(" "));
+        tracing::info!(
+            experiment = %self.experiment.id,
+            iteration = counters.iteration,
+            env_steps = counters.env_steps,
+            "{}",
+            line.join(" ")
+        );
         let _ = self.experiment.metrics.send(MetricsUpdate {
             id: self.experiment.id.clone(),
             iteration: counters.iteration,

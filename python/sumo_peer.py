@@ -84,10 +84,16 @@ def format_shape(points):
     return " ".join(f"{x:.3f},{y:.3f}" for x, y in points)
 
 
-def reference_shape(s0, s1, step=20.0):
-    """Return a SUMO shape string sampling the reference line from s0 to s1."""
+def offset_point(s, d):
+    """Return (x, y) of the point d metres left of the reference line at s."""
+    x, y, heading = reference_point(s)
+    return x - d * math.sin(heading), y + d * math.cos(heading)
+
+
+def reference_shape(s0, s1, step=20.0, d=0.0):
+    """Return a SUMO shape string sampling the line d metres left of the reference line from s0 to s1."""
     n = max(1, math.ceil((s1 - s0) / step))
-    return format_shape(reference_point(s0 + (s1 - s0) * i / n)[:2] for i in range(n + 1))
+    return format_shape(offset_point(s0 + (s1 - s0) * i / n, d) for i in range(n + 1))
 
 
 def write_xml(path, root_tag, children):
@@ -100,14 +106,19 @@ def write_xml(path, root_tag, children):
     ET.ElementTree(root).write(path, encoding="utf-8", xml_declaration=True)
 
 
-def build_network(workdir, netconvert):
-    """Write plain nodes/edges/connections and build merge.net.xml with netconvert."""
+def build_network(workdir, netconvert, left_border_d=0.0, normalize=True):
+    """Write plain nodes/edges/connections and build merge.net.xml with netconvert.
+
+    The main lanes spread to the right of their edges' shape (SUMO's default), which
+    lies left_border_d metres left of the reference line; normalize=False keeps
+    netconvert from moving the network to the origin (so that positions stay ours).
+    """
     cuts = [0.0] + [e[2] for e in MAIN_EDGES]
     nodes = [("node", {"id": f"n{int(s)}", "x": f"{x:.3f}", "y": f"{y:.3f}"}, [])
-             for s, (x, y, _) in ((s, reference_point(s)) for s in cuts)]
+             for s, (x, y) in ((s, offset_point(s, left_border_d)) for s in cuts)]
     # The ramp comes in from the right and ends flush with the acceleration lane
     # (its left border on that of lane 0), so that the merge junction stays small.
-    x, y, _ = reference_point(ACCEL_LANE_FROM_M)
+    x, y = offset_point(ACCEL_LANE_FROM_M, left_border_d)
     y_join = y - MAIN_LANES * LANE_WIDTH_M
     ramp_shape = [(x - RAMP_LENGTH_M, y_join - 4 * LANE_WIDTH_M), (x - RAMP_LENGTH_M / 3, y_join), (x, y_join)]
     nodes.append(("node", {"id": "ramp_start", "x": f"{ramp_shape[0][0]:.3f}",
@@ -118,7 +129,7 @@ def build_network(workdir, netconvert):
         accel_lane = [("lane", {"index": "0", "speed": f"{RAMP_SPEED_MPS}"}, [])] if has_accel_lane else []
         edges.append(("edge", {"id": edge_id, "from": f"n{int(s0)}", "to": f"n{int(s1)}",
                                "numLanes": str(lanes), "speed": f"{speed}", "width": f"{LANE_WIDTH_M}",
-                               "shape": reference_shape(s0, s1)}, accel_lane))
+                               "shape": reference_shape(s0, s1, d=left_border_d)}, accel_lane))
     edges.append(("edge", {"id": "ramp", "from": "ramp_start", "to": f"n{int(ACCEL_LANE_FROM_M)}",
                            "numLanes": "1", "speed": f"{RAMP_SPEED_MPS}", "width": f"{LANE_WIDTH_M}",
                            "length": f"{RAMP_LENGTH_M}", "shape": format_shape(ramp_shape)}, []))
@@ -136,6 +147,7 @@ def build_network(workdir, netconvert):
     net = workdir / "merge.net.xml"
     result = subprocess.run([netconvert, "--node-files", "merge.nod.xml", "--edge-files", "merge.edg.xml",
                              "--connection-files", "merge.con.xml", "--no-turnarounds", "true",
+                             "--offset.disable-normalization", "false" if normalize else "true",
                              "--output-file", net.name],
                             cwd=workdir, capture_output=True, text=True)
     if result.returncode != 0 or not net.exists():
@@ -143,10 +155,12 @@ def build_network(workdir, netconvert):
     return net
 
 
-def write_routes(workdir, end_s, main_flow_vph, ramp_flow_vph):
-    """Write the vehicle types and the Poisson main/ramp flows; return the file path."""
-    types = [("vType", {"id": f"car{i}", "accel": f"{a}", "carFollowModel": "IDM", **VEHICLE}, [])
-             for i, a in enumerate(ACCEL_VALUES)]
+def write_routes(workdir, end_s, main_flow_vph, ramp_flow_vph, types=None):
+    """Write the vehicle types (default: IDM cars of ACCEL_VALUES, equally likely) and the
+    Poisson main/ramp flows drawing from them; return the file path."""
+    if types is None:
+        types = [("vType", {"id": f"car{i}", "accel": f"{a}", "carFollowModel": "IDM", **VEHICLE}, [])
+                 for i, a in enumerate(ACCEL_VALUES)]
     distribution = ("vTypeDistribution", {"id": "car", "vTypes": " ".join(t[1]["id"] for t in types)}, [])
     rest = " ".join(e[0] for e in MAIN_EDGES[1:])
     routes = [("route", {"id": "main", "edges": f"main_a {rest}"}, []),

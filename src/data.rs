@@ -4,9 +4,9 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 use cusgail_dataset::import::{ImportOptions, ImportReport, highd, ngsim, sumo_fcd};
 use cusgail_dataset::styles::{self, FitOptions, StyleModel, StyleReport};
-use cusgail_proto::cusgail::v1::DriverStyle;
 use cusgail_dataset::synthesis::{SynthesisConfig, SynthesisReport};
 use cusgail_dataset::{GenerateOptions, Summary};
+use cusgail_proto::cusgail::v1::DriverStyle;
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::StyleFeature;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -26,6 +26,8 @@ pub enum ImportFormat {
 /// Formats `cusgail data export` writes.
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum ExportFormat {
+    /// NGSIM's 18-column trajectory CSV (feet, front bumpers).
+    Ngsim,
     /// SUMO floating car data XML.
     SumoFcd,
 }
@@ -73,7 +75,7 @@ pub struct ImportArgs {
     #[arg(long, value_delimiter = ',')]
     class_styles: Vec<String>,
     /// Length and width (m) of vehicles the file gives no size.
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [5.0, 1.8])]
+    #[arg(long, value_delimiter = ',', default_values_t = [5.0, 1.8])]
     vehicle_size: Vec<f64>,
     /// Leave out the Foxglove scene channel.
     #[arg(long)]
@@ -154,7 +156,7 @@ pub enum DataCommand {
     /// print what was kept and dropped: NGSIM CSVs, highD recordings, SUMO
     /// FCD XML (streamed).
     Import(ImportArgs),
-    /// Write a data set's frames in another format (`sumo-fcd`: SUMO FCD XML).
+    /// Write a data set's frames in another format (NGSIM CSV, SUMO FCD XML).
     Export {
         file: PathBuf,
         #[arg(long, value_enum)]
@@ -252,9 +254,13 @@ pub fn run(command: DataCommand) -> Result<()> {
             }
             Ok(())
         }
-        DataCommand::Export { file, format: ExportFormat::SumoFcd, out } => {
+        DataCommand::Export { file, format, out } => {
             let data = cusgail_dataset::read(&file)?;
-            sumo_fcd::export(&data, &out).with_context(|| format!("writing {}", out.display()))?;
+            match format {
+                ExportFormat::Ngsim => ngsim::export(&data, &out),
+                ExportFormat::SumoFcd => sumo_fcd::export(&data, &out),
+            }
+            .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {}: {} frames of {} vehicles", out.display(), data.frames.len(), data.vehicles.len());
             Ok(())
         }

@@ -306,3 +306,60 @@ fn avoidance_flags_are_refused_by_their_name_and_weights_bring_their_mechanism()
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert!(report["rows"][0]["avoidance_trigger_rate"].is_null(), "--no-avoidance drives without: {report}");
 }
+
+/// Our own traffic out as SUMO FCD and in again through `cusgail data
+/// import`: a data set every other command reads, with the classes as
+/// ground truth for the classifier; bad input refused, nothing written.
+#[test]
+fn exported_fcd_imports_into_a_data_set_the_other_commands_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let recorded = generate(dir.path(), "merge.mcap", "merge", 4, 2.0);
+    let (fcd, imported) = (dir.path().join("merge.fcd.xml"), dir.path().join("imported.mcap"));
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    let output = cusgail(&["data", "export", "--format", "sumo-fcd", &path(&recorded), "--out", &path(&fcd)]);
+    assert!(output.status.success(), "export failed: {}", stderr(&output));
+    let import = |extra: &[&str]| {
+        let mut args = vec!["data", "import", "--format", "sumo-fcd"];
+        args.extend_from_slice(extra);
+        cusgail(&args)
+    };
+    let classes = "conservative=conservative,normal=normal,aggressive=aggressive";
+    let output =
+        import(&[&path(&fcd), "--road", "merge", "--class-styles", classes, "--json", "--out", &path(&imported)]);
+    assert!(output.status.success(), "import failed: {}", stderr(&output));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).expect("--json prints the report");
+    assert!(report["vehicles"].as_u64().unwrap() > 100, "{report}");
+
+    let (original, again) = (info_json(&recorded), info_json(&imported));
+    assert_eq!(again["scenario"], "merge");
+    assert_eq!(again["frames"], original["frames"], "{again}");
+    let output = cusgail(&["data", "classify", &path(&imported)]);
+    assert!(output.status.success(), "classify failed: {}", stderr(&output));
+    let output = cusgail(&["data", "styles", "--json", &path(&imported)]);
+    assert!(output.status.success(), "styles failed: {}", stderr(&output));
+    let styles: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert!(styles["accuracy"].as_f64().unwrap() > 0.5, "the classes scored the classifier: {styles}");
+
+    // Bad input: a file without its road, a broken file, the input as output.
+    let refused = import(&[&path(&fcd), "--out", &path(&dir.path().join("no-road.mcap"))]);
+    assert!(!refused.status.success() && stderr(&refused).contains("needs --road"), "{}", stderr(&refused));
+    let broken = dir.path().join("broken.xml");
+    std::fs::write(
+        &broken,
+        "<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"1\" x=\"1\" y=\"oops\" angle=\"0\"/>\n",
+    )
+    .unwrap();
+    let out = dir.path().join("broken.mcap");
+    let refused = import(&[&path(&broken), "--road", "merge", "--out", &path(&out)]);
+    assert!(
+        stderr(&refused).contains("broken.xml: line 3") && stderr(&refused).contains("y=\"oops\""),
+        "{}",
+        stderr(&refused)
+    );
+    assert!(!out.exists(), "nothing is written for a bad input");
+    let refused = import(&[&path(&fcd), "--road", "merge", "--out", &path(&fcd)]);
+    assert!(stderr(&refused).contains("is one of the inputs"), "{}", stderr(&refused));
+    assert!(std::fs::read_to_string(&fcd).unwrap().starts_with("<?xml"), "the input is untouched");
+    let refused = import(&[&path(&fcd), "--road", "merge", "--direction", "lower", "--out", &path(&out)]);
+    assert!(stderr(&refused).contains("--direction is for --format highd only"), "{}", stderr(&refused));
+}

@@ -19,7 +19,8 @@ pub(super) struct CsvTable {
 impl CsvTable {
     pub(super) fn open(path: &Path) -> Result<Self, ImportError> {
         let file = File::open(path).map_err(|e| ImportError::io(path, e))?;
-        let mut reader = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(BufReader::with_capacity(1 << 20, file));
+        let mut reader =
+            csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(BufReader::with_capacity(1 << 20, file));
         let headers: Vec<String> = match reader.headers() {
             Ok(headers) => headers.iter().map(str::to_string).collect(),
             Err(e) => return Err(csv_error(path, e)),
@@ -61,7 +62,8 @@ impl CsvTable {
     /// Field `column` of `record` as text.
     pub(super) fn text<'r>(&self, record: &'r ByteRecord, column: usize) -> Result<&'r str, ImportError> {
         let field = record.get(column).unwrap_or_default();
-        std::str::from_utf8(field).map_err(|_| self.bad(record, format!("column `{}`: not UTF-8 text", self.headers[column])))
+        std::str::from_utf8(field)
+            .map_err(|_| self.bad(record, format!("column `{}`: not UTF-8 text", self.headers[column])))
     }
 
     /// An error at `record`'s line.

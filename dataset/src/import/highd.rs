@@ -101,12 +101,22 @@ pub fn parse(tracks: &Path, direction: Direction) -> Result<Recording, ImportErr
             return Err(table.bad(&record, format!("vehicle {vehicle}: frame {} does not come after its previous frame (time goes backwards, or a duplicate frame)", table.number(&record, frame)?)));
         }
         last = Some((vehicle, time));
-        let (left, top, length, breadth) =
-            (table.number(&record, x)?, table.number(&record, y)?, table.number(&record, width)?, table.number(&record, height)?);
+        let (left, top, length, breadth) = (
+            table.number(&record, x)?,
+            table.number(&record, y)?,
+            table.number(&record, width)?,
+            table.number(&record, height)?,
+        );
         far_end = far_end.max(left + length);
         let Some(class) = classes.get(&vehicle) else { continue };
         let track = *tracks_by_id.entry(vehicle).or_insert_with(|| {
-            found.push(Track { source_id: vehicle.to_string(), class: class.clone(), length, width: breadth, points: Vec::new() });
+            found.push(Track {
+                source_id: vehicle.to_string(),
+                class: class.clone(),
+                length,
+                width: breadth,
+                points: Vec::new(),
+            });
             found.len() - 1
         });
         found[track].points.push(Point { time, x: left + length / 2.0, y: top + breadth / 2.0 });
@@ -255,8 +265,14 @@ fn road_toml(
     let widths = range(found.iter().map(|t| t.width).collect(), [1.7, 2.0]);
 
     let mut toml = String::new();
-    let name = format!("highd-{}-{}", if recording.id.is_empty() { "recording" } else { &recording.id }, direction.name());
-    let _ = writeln!(toml, "# The {} carriageway of highD recording {}, built from its lane markings", direction.name(), tracks.display());
+    let name =
+        format!("highd-{}-{}", if recording.id.is_empty() { "recording" } else { &recording.id }, direction.name());
+    let _ = writeln!(
+        toml,
+        "# The {} carriageway of highD recording {}, built from its lane markings",
+        direction.name(),
+        tracks.display()
+    );
     let _ = writeln!(toml, "# by `cusgail data import --format highd`: traffic along +x, the right edge at d = 0.");
     let _ = writeln!(toml, "name = {name:?}");
     let _ = writeln!(toml, "description = \"highD, {} lanes, {:.0} m\"", lanes.len(), length);
@@ -264,14 +280,21 @@ fn road_toml(
     let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
     for (i, (centre, width)) in lanes.iter().enumerate() {
         let line = |outermost: bool| if outermost { "solid" } else { "dashed" };
-        let _ = writeln!(toml, "\n[[lanes]]\nid = \"lane_{i}\"\nkind = \"driving\"\ncenter = {centre:.3}\nwidth = {width:.3}");
+        let _ = writeln!(
+            toml,
+            "\n[[lanes]]\nid = \"lane_{i}\"\nkind = \"driving\"\ncenter = {centre:.3}\nwidth = {width:.3}"
+        );
         let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", line(i + 1 == lanes.len()));
         let _ = writeln!(toml, "right_line = [{{ style = \"{}\" }}]", line(i == 0));
     }
     for (i, &count) in entering.iter().enumerate().filter(|(_, c)| **c > 0) {
         let _ = writeln!(toml, "\n[[entries]]\nlane = \"lane_{i}\"\nflow = {:.1}", count as f64 * 3600.0 / duration);
     }
-    let _ = writeln!(toml, "\n[vehicles]\nlength = [{:.2}, {:.2}]\nwidth = [{:.2}, {:.2}]", lengths[0], lengths[1], widths[0], widths[1]);
+    let _ = writeln!(
+        toml,
+        "\n[vehicles]\nlength = [{:.2}, {:.2}]\nwidth = [{:.2}, {:.2}]",
+        lengths[0], lengths[1], widths[0], widths[1]
+    );
     toml
 }
 
@@ -293,7 +316,11 @@ mod tests {
             "id,frameRate,locationId,speedLimit,upperLaneMarkings,lowerLaneMarkings,duration\n7,25,2,-1.00,8.5;12.0;15.5,20.0;23.5;27.0,8\n",
         )
         .unwrap();
-        std::fs::write(dir.join("07_tracksMeta.csv"), "id,width,height,class,drivingDirection\n1,4.5,2.0,Car,2\n2,12.0,2.5,Truck,1\n").unwrap();
+        std::fs::write(
+            dir.join("07_tracksMeta.csv"),
+            "id,width,height,class,drivingDirection\n1,4.5,2.0,Car,2\n2,12.0,2.5,Truck,1\n",
+        )
+        .unwrap();
         let path = dir.join("07_tracks.csv");
         std::fs::write(&path, tracks).unwrap();
         path
@@ -322,7 +349,8 @@ mod tests {
         assert_eq!((car.class.as_str(), car.length, car.width), ("Car", 4.5, 2.0));
         // Centre (x + 2.25, 24 + 1) with the right edge (27.0) at y = 0.
         assert!((car.points[0].x - 12.25).abs() < 1e-9 && (car.points[0].y - 2.0).abs() < 1e-9, "{:?}", car.points[0]);
-        let road = Scenario::from_toml(&lower.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", lower.road_toml));
+        let road =
+            Scenario::from_toml(&lower.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", lower.road_toml));
         let lanes: Vec<(f64, f64)> = road.road.lanes.iter().map(|l| (l.center, l.width)).collect();
         assert_eq!(lanes, [(1.75, 3.5), (5.25, 3.5)], "{}", lower.road_toml);
         assert!((road.road.default_speed_limit - 130.0 / 3.6).abs() < 0.01);
@@ -336,7 +364,11 @@ mod tests {
         let upper = parse(&path, Direction::Upper).unwrap();
         let [truck] = &upper.parsed.tracks[..] else { panic!("{:?}", upper.parsed.tracks) };
         // Turned: driving along +x, the centre 1.25 m left of the edge at 8.5 m.
-        assert!(truck.points[1].x > truck.points[0].x && (truck.points[0].y - 1.75).abs() < 1e-9, "{:?}", truck.points[0]);
+        assert!(
+            truck.points[1].x > truck.points[0].x && (truck.points[0].y - 1.75).abs() < 1e-9,
+            "{:?}",
+            truck.points[0]
+        );
         assert!(Scenario::from_toml(&upper.road_toml, "fitted").is_ok(), "{}", upper.road_toml);
     }
 
@@ -344,7 +376,8 @@ mod tests {
     fn bad_recordings_are_refused_naming_the_file_the_line_and_the_problem() {
         let backwards = format!("{TRACKS_HEADER}\n2,1,10,24,4.5,2,30,0,5\n1,1,11,24,4.5,2,30,0,5\n");
         let short_row = format!("{TRACKS_HEADER}\n1,1,10,24\n");
-        let cases = [(backwards, "07_tracks.csv: line 3", "time goes backwards"), (short_row, "line 2", "wrong column count")];
+        let cases =
+            [(backwards, "07_tracks.csv: line 3", "time goes backwards"), (short_row, "line 2", "wrong column count")];
         for (text, place, problem) in cases {
             let dir = tempfile::tempdir().unwrap();
             let error = parse(&recording(dir.path(), &text), Direction::Lower).err().expect("refused").to_string();

@@ -229,7 +229,12 @@ struct Vehicle {
 
 /// The data set of `parsed` on `scenario`'s road (see the module's steps),
 /// with `import` recorded in its info.
-pub fn build(scenario: &Scenario, parsed: Parsed, import: pb::Import, options: &ImportOptions) -> (Dataset, ImportReport) {
+pub fn build(
+    scenario: &Scenario,
+    parsed: Parsed,
+    import: pb::Import,
+    options: &ImportOptions,
+) -> (Dataset, ImportReport) {
     let road = &scenario.road;
     let mut report = ImportReport { rows: parsed.rows, ..Default::default() };
     let mut vehicles = Vec::new();
@@ -280,8 +285,11 @@ fn split_at_gaps(track: Track) -> Vec<Track> {
     let points = &track.points;
     for i in 1..=points.len() {
         if i == points.len() || points[i].time - points[i - 1].time > MAX_GAP_S {
-            let source_id =
-                if pieces.is_empty() { track.source_id.clone() } else { format!("{}#{}", track.source_id, pieces.len() + 1) };
+            let source_id = if pieces.is_empty() {
+                track.source_id.clone()
+            } else {
+                format!("{}#{}", track.source_id, pieces.len() + 1)
+            };
             pieces.push(Track { source_id, points: points[start..i].to_vec(), ..track.clone() });
             start = i;
         }
@@ -508,7 +516,9 @@ mod tests {
     #[test]
     fn resampling_interpolates_onto_the_ten_hertz_grid() {
         // 25 Hz samples of x = 3t from t = 0.02 s: the grid starts at 0.1 s.
-        let points: Vec<Point> = (0..50).map(|i| Point { time: 0.02 + i as f64 * 0.04, x: 3.0 * (0.02 + i as f64 * 0.04), y: 1.0 }).collect();
+        let points: Vec<Point> = (0..50)
+            .map(|i| Point { time: 0.02 + i as f64 * 0.04, x: 3.0 * (0.02 + i as f64 * 0.04), y: 1.0 })
+            .collect();
         let (first, xy) = resample(&points);
         assert_eq!(first, 1);
         assert_eq!(xy.len(), 19, "0.1 s to 1.9 s");
@@ -539,7 +549,13 @@ mod tests {
             point.y += [0.0, 1.0, 0.0, -1.0][i % 4];
         }
         let parsed = Parsed {
-            tracks: vec![drive("fine", 5.6, 10.0), drive("short", 1.9, 0.5), drive("in a field", 80.0, 10.0), teleporting, shaky],
+            tracks: vec![
+                drive("fine", 5.6, 10.0),
+                drive("short", 1.9, 0.5),
+                drive("in a field", 80.0, 10.0),
+                teleporting,
+                shaky,
+            ],
             rows: 0,
             source_dt: 0.1,
         };
@@ -576,7 +592,10 @@ mod tests {
         assert_eq!(report.vehicles, 2, "{report}");
         let manoeuvres_of = |source: &str| -> Vec<i32> {
             let id = data.vehicles.iter().find(|v| v.source_id == source).unwrap().id;
-            data.frames.iter().filter_map(|f| f.vehicle_id.iter().position(|&v| v == id).map(|k| f.manoeuvre[k])).collect()
+            data.frames
+                .iter()
+                .filter_map(|f| f.vehicle_id.iter().position(|&v| v == id).map(|k| f.manoeuvre[k]))
+                .collect()
         };
         let changer = manoeuvres_of("changer");
         let left = changer.iter().filter(|&&m| m == pb::Manoeuvre::LaneChangeLeft as i32).count();

@@ -75,13 +75,15 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
                 match location {
                     Some(wanted) if !here.eq_ignore_ascii_case(wanted) => continue,
                     Some(_) => {}
-                    None => match &seen_location {
-                        Some(first) if *first != here => {
-                            return Err(table.bad(&record, format!("the file holds more than one location ({first}, {here}): pick one with --location")));
+                    None => {
+                        match &seen_location {
+                            Some(first) if *first != here => {
+                                return Err(table.bad(&record, format!("the file holds more than one location ({first}, {here}): pick one with --location")));
+                            }
+                            Some(_) => {}
+                            None => seen_location = Some(here),
                         }
-                        Some(_) => {}
-                        None => seen_location = Some(here),
-                    },
+                    }
                 }
             }
             let number = |column: usize| table.number(&record, column);
@@ -92,7 +94,9 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
             }
             let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
             if !(length > 0.0 && width > 0.0) {
-                return Err(table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0")));
+                return Err(
+                    table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0"))
+                );
             }
             let class = match table.text(&record, columns.class)? {
                 "1" => "motorcycle".to_string(),
@@ -152,7 +156,9 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         tracks.push(Track { source_id: id, class, length, width, points: centres });
     }
     let limit = match seen_location.as_deref().or(location) {
-        Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => ARTERIAL_LIMIT,
+        Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => {
+            ARTERIAL_LIMIT
+        }
         _ => FREEWAY_LIMIT,
     };
     let road_toml = fitted_road(paths, &lanes, &tracks, limit);
@@ -234,9 +240,17 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
     let ends_by_lane = track_ends(tracks, lanes);
     let mut toml = String::new();
     let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-    let _ = writeln!(toml, "# Road fitted to the NGSIM lanes of {} by `cusgail data import --format ngsim`:", files.join(", "));
+    let _ = writeln!(
+        toml,
+        "# Road fitted to the NGSIM lanes of {} by `cusgail data import --format ngsim`:",
+        files.join(", ")
+    );
     let _ = writeln!(toml, "# straight, the reference line on the left edge (Local_X = 0), lanes to its right.");
-    let _ = writeln!(toml, "name = \"ngsim\"\ndescription = \"NGSIM, {} lanes, {length:.0} m\"\nspeed_limit = {limit:.2}", fitted.len());
+    let _ = writeln!(
+        toml,
+        "name = \"ngsim\"\ndescription = \"NGSIM, {} lanes, {length:.0} m\"\nspeed_limit = {limit:.2}",
+        fitted.len()
+    );
     let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
     for (i, &(id, centre, from, to)) in fitted.iter().enumerate() {
         let gap = |j: Option<usize>| j.and_then(|j| fitted.get(j)).map(|n| (n.1 - centre).abs());
@@ -253,7 +267,10 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
             Some(&(left, changed)) if ends && changed >= left => "acceleration",
             _ => "driving",
         };
-        let _ = writeln!(toml, "\n[[lanes]]\nid = \"lane_{id}\"\nkind = \"{kind}\"\ncenter = {centre:.3}\nwidth = {width:.3}");
+        let _ = writeln!(
+            toml,
+            "\n[[lanes]]\nid = \"lane_{id}\"\nkind = \"{kind}\"\ncenter = {centre:.3}\nwidth = {width:.3}"
+        );
         if starts {
             let _ = writeln!(toml, "from = {from:.1}");
         }
@@ -261,7 +278,11 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
             let _ = writeln!(toml, "to = {to:.1}");
         }
         let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", if i == 0 { "solid" } else { "dashed" });
-        let _ = writeln!(toml, "right_line = [{{ style = \"{}\" }}]", if i + 1 == fitted.len() { "solid" } else { "dashed" });
+        let _ = writeln!(
+            toml,
+            "right_line = [{{ style = \"{}\" }}]",
+            if i + 1 == fitted.len() { "solid" } else { "dashed" }
+        );
     }
     let duration = {
         let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
@@ -275,7 +296,11 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
             .filter(|p| p.x < from + 50.0 && (p.y - centre).abs() < 12.0 * FOOT / 2.0)
             .count();
         if entering > 0 {
-            let _ = writeln!(toml, "\n[[entries]]\nlane = \"lane_{id}\"\nflow = {:.1}", entering as f64 * 3600.0 / duration);
+            let _ = writeln!(
+                toml,
+                "\n[[entries]]\nlane = \"lane_{id}\"\nflow = {:.1}",
+                entering as f64 * 3600.0 / duration
+            );
         }
     }
     toml
@@ -284,17 +309,16 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
 /// Per lane: how many tracks ended in its last 10 % (left the recording
 /// there) and how many were in it there but ended in another lane.
 fn track_ends(tracks: &[Track], lanes: &BTreeMap<i32, Vec<(f64, f64)>>) -> HashMap<i32, (usize, usize)> {
-    let ends: HashMap<i32, f64> = lanes
-        .iter()
-        .map(|(&id, points)| (id, points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max)))
-        .collect();
+    let ends: HashMap<i32, f64> =
+        lanes.iter().map(|(&id, points)| (id, points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max))).collect();
     let centre_of = |id: i32| -> f64 {
         let mut lateral: Vec<f64> = lanes[&id].iter().map(|p| p.1).collect();
         lateral.sort_by(f64::total_cmp);
         lateral[lateral.len() / 2]
     };
     let centres: HashMap<i32, f64> = lanes.keys().map(|&id| (id, centre_of(id))).collect();
-    let lane_of = |p: &Point| centres.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|(&id, _)| id);
+    let lane_of =
+        |p: &Point| centres.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|(&id, _)| id);
     let mut counts: HashMap<i32, (usize, usize)> = HashMap::new();
     for track in tracks {
         let Some(last) = track.points.last() else { continue };
@@ -311,6 +335,58 @@ fn track_ends(tracks: &[Track], lanes: &BTreeMap<i32, Vec<(f64, f64)>>) -> HashM
     counts
 }
 
+/// Writes `data`'s frames as an NGSIM trajectory CSV (the 18-column
+/// layout) at `out`, atomically: feet, front bumpers, Local_X to the right
+/// of the reference line, Lane_ID = lane + 1 (0 off every lane), the leader
+/// as Preceding, its gap as Space_Headway (and over the speed,
+/// Time_Headway; 9999.99 with no leader or standing, as NGSIM writes).
+pub fn export(data: &crate::Dataset, out: &Path) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let labels: HashMap<u32, &cusgail_proto::cusgail::v1::VehicleInfo> =
+        data.vehicles.iter().map(|v| (v.id, v)).collect();
+    let mut frames_of: HashMap<u32, usize> = HashMap::new();
+    for frame in &data.frames {
+        for &id in &frame.vehicle_id {
+            *frames_of.entry(id).or_default() += 1;
+        }
+    }
+    let mut csv = std::io::BufWriter::new(crate::atomic::AtomicFile::create(out)?);
+    writeln!(csv, "{HEADER}")?;
+    for frame in &data.frames {
+        let frame_id = (frame.time / FRAME_S).round() as u64;
+        for k in 0..frame.vehicle_id.len() {
+            let id = frame.vehicle_id[k];
+            let label = labels.get(&id);
+            let (length, width) = label.map_or((5.0, 1.8), |l| (l.length as f64, l.width as f64));
+            let heading = frame.heading[k] as f64;
+            let bumper = (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin());
+            let speed = frame.speed[k] as f64;
+            let (leader, gap) = (frame.leader_id[k], frame.gap[k] as f64);
+            let time_headway = if leader != 0 && speed > 0.1 { gap / speed } else { 9999.99 };
+            writeln!(
+                csv,
+                "{id},{frame_id},{},{},{:.4},{:.4},{:.4},{:.4},{:.3},{:.3},2,{:.4},{:.4},{},{leader},0,{:.3},{time_headway:.2}",
+                frames_of[&id],
+                (frame.time * 1000.0).round() as u64,
+                -bumper.1 / FOOT,
+                bumper.0 / FOOT,
+                bumper.0 / FOOT,
+                bumper.1 / FOOT,
+                length / FOOT,
+                width / FOOT,
+                speed / FOOT,
+                frame.acceleration[k] as f64 / FOOT,
+                frame.lane[k] + 1,
+                if leader != 0 { gap / FOOT } else { 0.0 },
+            )?;
+        }
+    }
+    csv.into_inner().map_err(|e| e.into_error())?.commit()
+}
+
+/// The header [`export`] writes: NGSIM's 18 columns.
+const HEADER: &str = "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_Length,v_Width,v_Class,v_Vel,v_Acc,Lane_ID,Preceding,Following,Space_Headway,Time_Headway";
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -319,32 +395,19 @@ mod tests {
     use cusgail_proto::cusgail::v1 as pb;
     use cusgail_sim::scenario::Scenario;
 
-    const HEADER: &str = "Vehicle_ID,Frame_ID,Total_Frames,Global_Time,Local_X,Local_Y,Global_X,Global_Y,v_Length,v_Width,v_Class,v_Vel,v_Acc,Lane_ID,Preceding,Following,Space_Headway,Time_Headway";
-
-    /// A generated data set's straight first 650 m written as NGSIM rows
-    /// (front bumpers in feet, Local_X to the right), shuffled, with every
-    /// 50th row repeated.
-    fn as_ngsim(data: &crate::Dataset) -> String {
-        let lengths: HashMap<u32, f32> = data.vehicles.iter().map(|v| (v.id, v.length)).collect();
-        let mut rows = Vec::new();
-        for frame in &data.frames {
-            for k in 0..frame.vehicle_id.len() {
-                if frame.x[k] > 650.0 {
-                    continue;
-                }
-                let (length, heading) = (lengths[&frame.vehicle_id[k]] as f64, frame.heading[k] as f64);
-                let bumper = (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin());
-                rows.push(format!(
-                    "{},{},0,0,{:.4},{:.4},0,0,{:.4},6.0,2,0,0,{},0,0,0,0",
-                    frame.vehicle_id[k],
-                    (frame.time / 0.1).round() as u64,
-                    -bumper.1 / FOOT,
-                    bumper.0 / FOOT,
-                    length / FOOT,
-                    frame.lane[k] + 1
-                ));
-            }
-        }
+    /// `data`'s straight first 650 m as NGSIM rows (by [`export`]),
+    /// shuffled, with every 50th row repeated.
+    fn as_ngsim(data: &crate::Dataset, dir: &Path) -> String {
+        let exported = dir.join("exported.csv");
+        export(data, &exported).unwrap();
+        let text = std::fs::read_to_string(&exported).unwrap();
+        let mut lines = text.lines();
+        let header = lines.next().unwrap().to_string();
+        // Local_Y (column 6) in feet: the bumper within 650 m.
+        let mut rows: Vec<String> = lines
+            .filter(|l| l.split(',').nth(5).unwrap().parse::<f64>().unwrap() * FOOT <= 650.0)
+            .map(str::to_string)
+            .collect();
         let repeated: Vec<String> = rows.iter().step_by(50).cloned().collect();
         rows.extend(repeated);
         // A fixed shuffle: rows in any order.
@@ -352,7 +415,7 @@ mod tests {
         for i in 0..n {
             rows.swap(i, (i * 7919 + 13) % n);
         }
-        format!("{HEADER}\n{}\n", rows.join("\n"))
+        format!("{header}\n{}\n", rows.join("\n"))
     }
 
     #[test]
@@ -362,11 +425,12 @@ mod tests {
         let options = GenerateOptions { minutes: 1.0, seed: 3, warmup_s: 60.0, scene: false };
         generate(&Scenario::load("merge").unwrap(), &options, &recorded, &mut |_| {}).unwrap();
         let original = read(&recorded).unwrap();
-        std::fs::write(&csv, as_ngsim(&original)).unwrap();
+        std::fs::write(&csv, as_ngsim(&original, dir.path())).unwrap();
 
         let ngsim = parse(&[&csv], None).unwrap();
         assert!(ngsim.duplicate_rows > 100, "{}", ngsim.duplicate_rows);
-        let road = Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", ngsim.road_toml));
+        let road =
+            Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", ngsim.road_toml));
         // merge's ramp (from 300 m) and its three main lanes.
         let mut centres: Vec<f64> = road.road.lanes.iter().map(|l| l.center).collect();
         centres.sort_by(f64::total_cmp);
@@ -408,7 +472,11 @@ mod tests {
         let row = |id: u32, frame: u32, x: &str| format!("{id},{frame},0,0,{x},100,0,0,15,6,2,0,0,1,0,0,0,0");
         let cases = [
             (format!("{HEADER}\n{}\n1,2,3\n", row(1, 1, "5")), "line 3", "wrong column count"),
-            (format!("{HEADER}\n{}\n{}\n", row(1, 1, "5"), row(1, 2, "five")), "line 3", "column `Local_X`: \"five\" is not a finite number"),
+            (
+                format!("{HEADER}\n{}\n{}\n", row(1, 1, "5"), row(1, 2, "five")),
+                "line 3",
+                "column `Local_X`: \"five\" is not a finite number",
+            ),
             (format!("{HEADER}\n{}\n{}\n", row(1, 1, "5"), row(1, 1, "6")), "line 3", "twice in frame 1"),
             ("Vehicle_ID,Frame_ID\n1,1\n".to_string(), "line 1", "no column `Local_X`"),
             (String::new(), "trajectories.csv", "no header row"),
@@ -418,7 +486,10 @@ mod tests {
             let path = dir.path().join("trajectories.csv");
             std::fs::write(&path, &text).unwrap();
             let error = parse(&[&path], None).err().expect("refused").to_string();
-            assert!(error.contains("trajectories.csv") && error.contains(place) && error.contains(problem), "{text:?}: {error}");
+            assert!(
+                error.contains("trajectories.csv") && error.contains(place) && error.contains(problem),
+                "{text:?}: {error}"
+            );
         }
     }
 

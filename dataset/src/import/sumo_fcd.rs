@@ -71,7 +71,9 @@ impl State {
             let at = reader.buffer_position();
             let event = match reader.read_event_into(&mut buf) {
                 Ok(event) => event,
-                Err(e) => return Err(ImportError::at(path, reader.error_position(), format!("not well-formed XML: {e}"))),
+                Err(e) => {
+                    return Err(ImportError::at(path, reader.error_position(), format!("not well-formed XML: {e}")));
+                }
             };
             let here = |message: String| ImportError::at(path, at, message);
             match event {
@@ -267,11 +269,27 @@ mod tests {
     #[test]
     fn bad_files_are_refused_naming_the_file_the_line_and_the_problem() {
         let cases = [
-            ("<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"abc\" y=\"0\" angle=\"0\"/>", "line 3", "x=\"abc\" is not a finite number"),
-            ("<fcd-export>\n<timestep time=\"1\">\n</timestep>\n<timestep time=\"0.5\">", "line 4", "time goes backwards"),
-            ("<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"0\" y=\"0\" angle=\"0\"/>\n<vehicle id=\"a\" x=\"1\" y=\"0\" angle=\"0\"/>", "line 4", "appears twice"),
+            (
+                "<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"abc\" y=\"0\" angle=\"0\"/>",
+                "line 3",
+                "x=\"abc\" is not a finite number",
+            ),
+            (
+                "<fcd-export>\n<timestep time=\"1\">\n</timestep>\n<timestep time=\"0.5\">",
+                "line 4",
+                "time goes backwards",
+            ),
+            (
+                "<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"0\" y=\"0\" angle=\"0\"/>\n<vehicle id=\"a\" x=\"1\" y=\"0\" angle=\"0\"/>",
+                "line 4",
+                "appears twice",
+            ),
             ("<fcd-export>\n<vehicle id=\"a\" x=\"0\" y=\"0\" angle=\"0\"/>", "line 2", "outside a <timestep>"),
-            ("<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"0\" angle=\"0\"/>", "line 3", "without its y attribute"),
+            (
+                "<fcd-export>\n<timestep time=\"0\">\n<vehicle id=\"a\" x=\"0\" angle=\"0\"/>",
+                "line 3",
+                "without its y attribute",
+            ),
             ("<fcd-export>\n<timestep time=\"0\">\n</vehicle>", "line 3", "not well-formed XML"),
             ("<routes>\n</routes>", "fcd.xml", "not a SUMO FCD file"),
         ];
@@ -310,7 +328,8 @@ mod tests {
         let (mut compared, mut same_leader) = (0, 0);
         for frame in &original.frames {
             let Some(again) = frame_at.get(&((frame.time / 0.1).round() as i64)) else { continue };
-            let rows: HashMap<u32, usize> = (0..again.vehicle_id.len()).map(|k| (source_of[&again.vehicle_id[k]], k)).collect();
+            let rows: HashMap<u32, usize> =
+                (0..again.vehicle_id.len()).map(|k| (source_of[&again.vehicle_id[k]], k)).collect();
             for k in 0..frame.vehicle_id.len() {
                 let Some(&j) = rows.get(&frame.vehicle_id[k]) else { continue };
                 compared += 1;
@@ -320,8 +339,21 @@ mod tests {
                 assert_eq!(frame.lane[k], again.lane[j]);
                 // (Speeds are not compared: the recorded one is the simulation's
                 // own, the imported one derived from the positions.)
-                assert!((frame.acceleration[k] - again.acceleration[j]).abs() < 0.05, "{} vs {}", frame.acceleration[k], again.acceleration[j]);
-                assert!((frame.yaw_rate[k] - again.yaw_rate[j]).abs() < 0.01, "yaw {} vs {} at {} of {}: speed {}", frame.yaw_rate[k], again.yaw_rate[j], frame.time, frame.vehicle_id[k], frame.speed[k]);
+                assert!(
+                    (frame.acceleration[k] - again.acceleration[j]).abs() < 0.05,
+                    "{} vs {}",
+                    frame.acceleration[k],
+                    again.acceleration[j]
+                );
+                assert!(
+                    (frame.yaw_rate[k] - again.yaw_rate[j]).abs() < 0.01,
+                    "yaw {} vs {} at {} of {}: speed {}",
+                    frame.yaw_rate[k],
+                    again.yaw_rate[j],
+                    frame.time,
+                    frame.vehicle_id[k],
+                    frame.speed[k]
+                );
                 let leader = |id: u32| if id == 0 { 0 } else { source_of[&id] };
                 same_leader += usize::from(frame.leader_id[k] == leader(again.leader_id[j]));
             }

@@ -143,8 +143,8 @@ impl PlacedPiece {
         let turn = k.signum();
         let heading = (turn * (x - cx)).atan2(-turn * (y - cy));
         let middle = self.heading0 + k * self.length / 2.0;
-        let unwrapped = middle + (heading - middle + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-            - std::f64::consts::PI;
+        let unwrapped =
+            middle + (heading - middle + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
         (unwrapped - self.heading0) / k
     }
 
@@ -758,7 +758,10 @@ mod tests {
                 for d in [-12.0, -3.7, 0.0, 1.875, 9.4, 15.0] {
                     let (x, y) = road.reference.to_world(s, d);
                     let (s2, d2) = road.reference.to_road(x, y);
-                    assert!((s2 - s).abs() < 1e-6 && (d2 - d).abs() < 1e-6, "{name}: ({s}, {d}) came back as ({s2}, {d2})");
+                    assert!(
+                        (s2 - s).abs() < 1e-6 && (d2 - d).abs() < 1e-6,
+                        "{name}: ({s}, {d}) came back as ({s2}, {d2})"
+                    );
                 }
             }
         }

@@ -58,6 +58,9 @@ pub const MIN_TRACK_S: f64 = 1.0;
 pub const MAX_CLIPPED_SHARE: f64 = 0.05;
 /// A track with more of its samples off every drivable area is dropped.
 pub const MAX_OFF_ROAD_SHARE: f64 = 0.5;
+/// A track that ends this close to the road's end reached it (a source
+/// stops recording a vehicle as its bumper, not its centre, leaves).
+pub const REACHED_END_M: f64 = 10.0;
 /// Frames on either side of a change of lane labelled as the lane change
 /// (1.5 s: about half the time a lane change takes).
 pub const LANE_CHANGE_HALF_FRAMES: usize = 15;
@@ -409,7 +412,7 @@ fn vehicle_info(
     class_styles: &BTreeMap<String, pb::DriverStyle>,
 ) -> pb::VehicleInfo {
     let last = vehicle.rows.last().expect("a kept track has rows");
-    let departure = if last.s >= road.length() - 1.0 {
+    let departure = if last.s >= road.length() - REACHED_END_M {
         pb::DepartureReason::ReachedEnd
     } else if usize::try_from(last.lane).is_ok_and(|l| road.lanes[l].kind == LaneKind::Exit) {
         pb::DepartureReason::TookExit
@@ -573,6 +576,27 @@ mod tests {
         assert_eq!(frame.lane[0], 3, "main_1 is the fourth lane of merge");
         assert!((frame.speed[0] - 25.0).abs() < 1e-4 && frame.acceleration[0].abs() < 1e-3, "{frame:?}");
         assert!((frame.s[0] - frame.x[0]).abs() < 1e-9 && (frame.d[0] as f64 - 5.6).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_track_that_stops_at_the_end_of_the_road_reached_it() {
+        let scenario = merge();
+        let end = scenario.road.length();
+        let driving_to = |id: &str, last_s: f64| {
+            let reference = &scenario.road.reference;
+            track(
+                id,
+                (0..=30).map(|i| {
+                    let (x, y) = reference.to_world(last_s - 75.0 + 2.5 * i as f64, 5.625);
+                    (i as f64 * 0.1, x, y)
+                }),
+            )
+        };
+        let parsed = Parsed { tracks: vec![driving_to("out", end - 2.25), driving_to("gone", end - 300.0)], rows: 0, source_dt: 0.1 };
+        let (data, _) = build(&scenario, parsed, pb::Import::default(), &ImportOptions::default());
+        let departure = |id: &str| data.vehicles.iter().find(|v| v.source_id == id).unwrap().departure;
+        assert_eq!(departure("out"), pb::DepartureReason::ReachedEnd as i32);
+        assert_eq!(departure("gone"), pb::DepartureReason::RecordingEnded as i32);
     }
 
     #[test]

@@ -150,8 +150,8 @@ pub fn recorded_vehicle(
 
 /// Vehicle `id` with its `/cusgail/vehicles` record `label`, moving as
 /// `motion` in `lane` (-1: none) of a scenario of `lanes` lanes, as
-/// [`Simulation::replace_vehicles`] takes it (DSD builds its synthesized
-/// scenes with it too).
+/// [`Simulation::replace_vehicles`] takes it (the frames DSD and imports
+/// write are built on scenes of it: [`frame_on_scene`]).
 pub(crate) fn labelled_vehicle(
     id: u32,
     label: &pb::VehicleInfo,
@@ -168,6 +168,53 @@ pub(crate) fn labelled_vehicle(
         lane: usize::try_from(lane).ok().filter(|&l| l < lanes),
         exit_lane: usize::try_from(label.exit_lane).ok().filter(|&l| l < lanes),
         motion,
+    }
+}
+
+/// A vehicle of a frame being written: its id, its `/cusgail/vehicles`
+/// record and its state (manoeuvre as the `Frame` column holds it).
+pub(crate) struct FrameVehicle<'a> {
+    pub id: u32,
+    pub label: &'a pb::VehicleInfo,
+    pub x: f64,
+    pub y: f64,
+    pub heading: f64,
+    pub motion: Motion,
+    pub lane: i32,
+    pub manoeuvre: i32,
+}
+
+/// The frame of `vehicles` at `time`, their leaders and gaps found on the
+/// scene `sim` builds of them, as expert samples will see it (imports and
+/// DSD write frames with it). `lanes` is the scenario's lane count.
+pub(crate) fn frame_on_scene(
+    sim: &mut Simulation,
+    index: u64,
+    time: f64,
+    vehicles: &[FrameVehicle<'_>],
+    lanes: usize,
+) -> pb::Frame {
+    sim.replace_vehicles(time, vehicles.iter().map(|v| labelled_vehicle(v.id, v.label, v.motion, v.lane, lanes)));
+    let leaders: Vec<(u32, f32)> = (0..vehicles.len())
+        .map(|k| sim.leader(k).map_or((0, 0.0), |l| (sim.vehicles()[l.index as usize].id, l.gap as f32)))
+        .collect();
+    pb::Frame {
+        index,
+        time,
+        vehicle_id: vehicles.iter().map(|v| v.id).collect(),
+        s: vehicles.iter().map(|v| v.motion.s).collect(),
+        d: vehicles.iter().map(|v| v.motion.d as f32).collect(),
+        x: vehicles.iter().map(|v| v.x).collect(),
+        y: vehicles.iter().map(|v| v.y).collect(),
+        heading: vehicles.iter().map(|v| v.heading as f32).collect(),
+        heading_to_lane: vehicles.iter().map(|v| v.motion.heading as f32).collect(),
+        speed: vehicles.iter().map(|v| v.motion.speed as f32).collect(),
+        acceleration: vehicles.iter().map(|v| v.motion.acceleration as f32).collect(),
+        yaw_rate: vehicles.iter().map(|v| v.motion.yaw_rate as f32).collect(),
+        lane: vehicles.iter().map(|v| v.lane).collect(),
+        manoeuvre: vehicles.iter().map(|v| v.manoeuvre).collect(),
+        leader_id: leaders.iter().map(|l| l.0).collect(),
+        gap: leaders.iter().map(|l| l.1).collect(),
     }
 }
 

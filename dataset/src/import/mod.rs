@@ -37,7 +37,7 @@ pub mod highd;
 pub mod ngsim;
 pub mod sumo_fcd;
 
-use crate::samples::labelled_vehicle;
+use crate::samples::{FrameVehicle, frame_on_scene};
 use crate::{Dataset, FORMAT_VERSION};
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::kinematics;
@@ -453,42 +453,29 @@ fn frames_of(scenario: &Scenario, vehicles: &[Vehicle], infos: &[pb::VehicleInfo
     let mut frames = Vec::with_capacity(present.len());
     for (f, here) in present.iter().enumerate() {
         let time = (start + f as i64) as f64 * DT;
-        let rows: Vec<(u32, Row)> = here.iter().map(|&(v, r)| (infos[v].id, vehicles[v].rows[r])).collect();
-        sim.replace_vehicles(
-            time,
-            rows.iter().zip(here).map(|((id, r), &(v, _))| {
-                let motion = Motion {
-                    s: r.s,
-                    d: r.d,
-                    heading: r.heading_to_lane,
-                    speed: r.speed,
-                    acceleration: r.acceleration,
-                    yaw_rate: r.yaw_rate,
-                };
-                labelled_vehicle(*id, &infos[v], motion, r.lane, lanes)
-            }),
-        );
-        let leaders: Vec<(u32, f32)> = (0..rows.len())
-            .map(|k| sim.leader(k).map_or((0, 0.0), |l| (sim.vehicles()[l.index as usize].id, l.gap as f32)))
+        let rows: Vec<FrameVehicle<'_>> = (here.iter())
+            .map(|&(v, r)| {
+                let row = &vehicles[v].rows[r];
+                FrameVehicle {
+                    id: infos[v].id,
+                    label: &infos[v],
+                    x: row.x,
+                    y: row.y,
+                    heading: row.heading,
+                    motion: Motion {
+                        s: row.s,
+                        d: row.d,
+                        heading: row.heading_to_lane,
+                        speed: row.speed,
+                        acceleration: row.acceleration,
+                        yaw_rate: row.yaw_rate,
+                    },
+                    lane: row.lane,
+                    manoeuvre: row.manoeuvre as i32,
+                }
+            })
             .collect();
-        frames.push(pb::Frame {
-            index: f as u64,
-            time,
-            vehicle_id: rows.iter().map(|(id, _)| *id).collect(),
-            s: rows.iter().map(|(_, r)| r.s).collect(),
-            d: rows.iter().map(|(_, r)| r.d as f32).collect(),
-            x: rows.iter().map(|(_, r)| r.x).collect(),
-            y: rows.iter().map(|(_, r)| r.y).collect(),
-            heading: rows.iter().map(|(_, r)| r.heading as f32).collect(),
-            heading_to_lane: rows.iter().map(|(_, r)| r.heading_to_lane as f32).collect(),
-            speed: rows.iter().map(|(_, r)| r.speed as f32).collect(),
-            acceleration: rows.iter().map(|(_, r)| r.acceleration as f32).collect(),
-            yaw_rate: rows.iter().map(|(_, r)| r.yaw_rate as f32).collect(),
-            lane: rows.iter().map(|(_, r)| r.lane).collect(),
-            manoeuvre: rows.iter().map(|(_, r)| r.manoeuvre as i32).collect(),
-            leader_id: leaders.iter().map(|l| l.0).collect(),
-            gap: leaders.iter().map(|l| l.1).collect(),
-        });
+        frames.push(frame_on_scene(&mut sim, f as u64, time, &rows, lanes));
     }
     frames
 }
@@ -592,7 +579,11 @@ mod tests {
                 }),
             )
         };
-        let parsed = Parsed { tracks: vec![driving_to("out", end - 2.25), driving_to("gone", end - 300.0)], rows: 0, source_dt: 0.1 };
+        let parsed = Parsed {
+            tracks: vec![driving_to("out", end - 2.25), driving_to("gone", end - 300.0)],
+            rows: 0,
+            source_dt: 0.1,
+        };
         let (data, _) = build(&scenario, parsed, pb::Import::default(), &ImportOptions::default());
         let departure = |id: &str| data.vehicles.iter().find(|v| v.source_id == id).unwrap().departure;
         assert_eq!(departure("out"), pb::DepartureReason::ReachedEnd as i32);

@@ -36,7 +36,7 @@ pub use report::{ClassReport, SynthesisReport};
 
 use crate::DatasetError;
 use crate::read::Dataset;
-use crate::samples::labelled_vehicle;
+use crate::samples::{FrameVehicle, frame_on_scene};
 use cusgail_proto::cusgail::v1 as pb;
 use cusgail_sim::kinematics::{self, DEFAULT_SMOOTHING_PASSES};
 use cusgail_sim::rng::Rng;
@@ -522,44 +522,30 @@ impl Output {
                 ids.entry(*id).or_insert_with(|| std::mem::replace(next, *next + 1));
                 seen.entry(*id).and_modify(|span| span.1 = row.time).or_insert((row.time, row.time));
             }
-            let recorded = rows.iter().map(|(id, r)| {
-                let motion = Motion {
-                    s: r.s,
-                    d: r.d,
-                    heading: r.heading_to_lane,
-                    speed: r.speed,
-                    acceleration: r.acceleration,
-                    yaw_rate: r.yaw_rate,
-                };
-                labelled_vehicle(ids[id], source.labels[id], motion, r.lane, self.lanes)
-            });
-            self.sim.replace_vehicles(frame.time, recorded);
-            let leaders: Vec<(u32, f32)> = (0..rows.len())
-                .map(|k| {
-                    self.sim.leader(k).map_or((0, 0.0), |l| (self.sim.vehicles()[l.index as usize].id, l.gap as f32))
+            let vehicles: Vec<FrameVehicle<'_>> = (rows.iter())
+                .map(|(id, r)| FrameVehicle {
+                    id: ids[id],
+                    label: &source.labels[id],
+                    x: r.x,
+                    y: r.y,
+                    heading: r.heading,
+                    motion: Motion {
+                        s: r.s,
+                        d: r.d,
+                        heading: r.heading_to_lane,
+                        speed: r.speed,
+                        acceleration: r.acceleration,
+                        yaw_rate: r.yaw_rate,
+                    },
+                    lane: r.lane,
+                    manoeuvre: r.manoeuvre as i32,
                 })
                 .collect();
+            let written = frame_on_scene(&mut self.sim, self.frames.len() as u64, frame.time, &vehicles, self.lanes);
             if let Some(k) = rows.iter().position(|(id, _)| *id == event.vehicle) {
-                sample.push(Row { leader: leaders[k].0, gap: leaders[k].1 as f64, ..rows[k].1 });
+                sample.push(Row { leader: written.leader_id[k], gap: written.gap[k] as f64, ..rows[k].1 });
             }
-            self.frames.push(pb::Frame {
-                index: self.frames.len() as u64,
-                time: frame.time,
-                vehicle_id: rows.iter().map(|(id, _)| ids[id]).collect(),
-                s: rows.iter().map(|(_, r)| r.s).collect(),
-                d: rows.iter().map(|(_, r)| r.d as f32).collect(),
-                x: rows.iter().map(|(_, r)| r.x).collect(),
-                y: rows.iter().map(|(_, r)| r.y).collect(),
-                heading: rows.iter().map(|(_, r)| r.heading as f32).collect(),
-                heading_to_lane: rows.iter().map(|(_, r)| r.heading_to_lane as f32).collect(),
-                speed: rows.iter().map(|(_, r)| r.speed as f32).collect(),
-                acceleration: rows.iter().map(|(_, r)| r.acceleration as f32).collect(),
-                yaw_rate: rows.iter().map(|(_, r)| r.yaw_rate as f32).collect(),
-                lane: rows.iter().map(|(_, r)| r.lane).collect(),
-                manoeuvre: rows.iter().map(|(_, r)| r.manoeuvre as i32).collect(),
-                leader_id: leaders.iter().map(|l| l.0).collect(),
-                gap: leaders.iter().map(|l| l.1).collect(),
-            });
+            self.frames.push(written);
         }
         self.window_frames.push(candidate.frames.clone().count() as u32);
         for (from, id) in ids {

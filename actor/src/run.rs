@@ -302,12 +302,14 @@ impl ReconnectingSink<'_> {
                 };
                 bail!("replay at {replay} refused this actor's bearer token ({}): {}", TOKEN_SOURCE, status.message());
             }
+            // Each cause once (tonic's and hyper's errors repeat their sources).
+            let error = cusgail_proto::tls::chain(error.as_ref());
             if *self.stop.borrow() {
-                tracing::warn!(samples = chunk.samples, "replay: {error:#}; stopping without these samples");
+                tracing::warn!(samples = chunk.samples, "replay: {error}; stopping without these samples");
                 return Ok(());
             }
             let wait = backoff.next();
-            tracing::warn!(retry_in_s = wait.as_secs_f64(), "replay: {error:#}");
+            tracing::warn!(retry_in_s = wait.as_secs_f64(), "replay: {error}");
             self.sleep(wait);
         }
     }

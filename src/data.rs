@@ -7,6 +7,7 @@ use cusgail_dataset::styles::{self, FitOptions, StyleModel, StyleReport};
 use cusgail_dataset::synthesis::{SynthesisConfig, SynthesisReport};
 use cusgail_dataset::{GenerateOptions, Summary};
 use cusgail_proto::cusgail::v1::DriverStyle;
+use cusgail_sim::driver::Style;
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::StyleFeature;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -375,13 +376,11 @@ fn class_styles_of(pairs: &[String]) -> Result<std::collections::BTreeMap<String
         let Some((class, style)) = pair.split_once('=') else {
             bail!("--class-styles {pair:?}: give CLASS=STYLE (conservative, normal or aggressive)");
         };
-        let style = match style {
-            "conservative" => DriverStyle::Conservative,
-            "normal" => DriverStyle::Normal,
-            "aggressive" => DriverStyle::Aggressive,
-            other => bail!("--class-styles {pair:?}: unknown style {other:?} (conservative, normal or aggressive)"),
+        let Some(style) = Style::ALL.into_iter().find(|s| s.name() == style) else {
+            bail!("--class-styles {pair:?}: unknown style {style:?} (conservative, normal or aggressive)");
         };
-        styles.insert(class.to_string(), style);
+        // The simulator's styles carry the wire values.
+        styles.insert(class.to_string(), DriverStyle::try_from(style as i32).expect("a style's wire value"));
     }
     Ok(styles)
 }

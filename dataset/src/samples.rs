@@ -161,7 +161,7 @@ pub(crate) fn labelled_vehicle(
 ) -> RecordedVehicle {
     RecordedVehicle {
         id,
-        style: Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal),
+        style: recorded_style(label).unwrap_or(Style::Normal),
         length: label.length as f64,
         width: label.width as f64,
         wrong_way: motion.heading.cos() < 0.0,
@@ -169,6 +169,12 @@ pub(crate) fn labelled_vehicle(
         exit_lane: usize::try_from(label.exit_lane).ok().filter(|&l| l < lanes),
         motion,
     }
+}
+
+/// The style a `/cusgail/vehicles` record carries (the simulator's ground
+/// truth, or an import's `--class-styles`), if any.
+pub(crate) fn recorded_style(label: &pb::VehicleInfo) -> Option<Style> {
+    Style::ALL.into_iter().find(|s| *s as i32 == label.style)
 }
 
 /// A vehicle of a frame being written: its id, its `/cusgail/vehicles`

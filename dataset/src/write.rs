@@ -2,6 +2,7 @@
 //! each file written atomically ([`crate::atomic`]).
 
 use crate::atomic::AtomicFile;
+use crate::samples::recorded_style;
 use crate::scene::{VehicleBox, road_update, traffic_update};
 use crate::{DatasetError, topics};
 use cusgail_proto::DESCRIPTORS;
@@ -128,7 +129,7 @@ fn write(path: &Path, data: &crate::Dataset, scene: Option<&Road>) -> Result<(),
                     heading: frame.heading[k] as f64,
                     length: label.length as f64,
                     width: label.width as f64,
-                    style: Style::ALL.into_iter().find(|s| *s as i32 == label.style).unwrap_or(Style::Normal),
+                    style: recorded_style(label).unwrap_or(Style::Normal),
                     wrong_way: frame.manoeuvre[k] == pb::Manoeuvre::WrongWay as i32,
                     controlled: false,
                 })

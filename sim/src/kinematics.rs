@@ -20,6 +20,12 @@
 //! vehicle stands (speed below 0.1 m/s) its heading is undefined and the last
 //! known one is held.
 
+/// `angle` brought into [−π, π): the turn from one heading to another the
+/// short way round.
+pub fn wrap_angle(angle: f64) -> f64 {
+    (angle + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
 /// Positions are smoothed this many times by default (real and synthetic alike).
 pub const DEFAULT_SMOOTHING_PASSES: usize = 1;
 
@@ -60,9 +66,7 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
         let angle = match last {
             _ if speed >= STANDING_SPEED => match last {
                 // Unwrap so yaw rates never jump by 2π.
-                Some(prev) => {
-                    prev + (raw - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-                }
+                Some(prev) => prev + wrap_angle(raw - prev),
                 None => raw,
             },
             Some(prev) => prev,

@@ -143,8 +143,7 @@ impl PlacedPiece {
         let turn = k.signum();
         let heading = (turn * (x - cx)).atan2(-turn * (y - cy));
         let middle = self.heading0 + k * self.length / 2.0;
-        let unwrapped =
-            middle + (heading - middle + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        let unwrapped = middle + crate::kinematics::wrap_angle(heading - middle);
         (unwrapped - self.heading0) / k
     }
 

@@ -46,7 +46,6 @@ use cusgail_sim::scenario::Scenario;
 use cusgail_sim::traffic::{DT, Simulation};
 use cusgail_sim::vehicle::{MAX_ACCELERATION, MAX_DECELERATION, MAX_YAW_RATE, Motion};
 use std::collections::BTreeMap;
-use std::f64::consts::{PI, TAU};
 use std::path::Path;
 
 /// Samples of one track further apart than this split it in two.
@@ -345,7 +344,7 @@ fn vehicle_of(road: &Road, track: Track, smoothing_passes: usize) -> Result<(Veh
                 x,
                 y,
                 heading,
-                heading_to_lane: (heading - road.reference.pose_at(s).heading + PI).rem_euclid(TAU) - PI,
+                heading_to_lane: kinematics::wrap_angle(heading - road.reference.pose_at(s).heading),
                 speed: motion.speed[k],
                 acceleration: motion.acceleration[k].clamp(-MAX_DECELERATION, MAX_ACCELERATION),
                 yaw_rate: motion.yaw_rate[k].clamp(-MAX_YAW_RATE, MAX_YAW_RATE),

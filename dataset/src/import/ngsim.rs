@@ -71,19 +71,23 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         while table.next(&mut record)? {
             rows += 1;
             if let Some(column) = columns.location {
-                let here = table.text(&record, column)?.to_ascii_lowercase();
+                let here = table.text(&record, column)?;
                 match location {
                     Some(wanted) if !here.eq_ignore_ascii_case(wanted) => continue,
                     Some(_) => {}
-                    None => {
-                        match &seen_location {
-                            Some(first) if *first != here => {
-                                return Err(table.bad(&record, format!("the file holds more than one location ({first}, {here}): pick one with --location")));
-                            }
-                            Some(_) => {}
-                            None => seen_location = Some(here),
+                    None => match &seen_location {
+                        Some(first) if !first.eq_ignore_ascii_case(here) => {
+                            return Err(table.bad(
+                                &record,
+                                format!(
+                                    "the file holds more than one location ({first}, {}): pick one with --location",
+                                    here.to_ascii_lowercase()
+                                ),
+                            ));
                         }
-                    }
+                        Some(_) => {}
+                        None => seen_location = Some(here.to_ascii_lowercase()),
+                    },
                 }
             }
             let number = |column: usize| table.number(&record, column);
@@ -184,10 +188,10 @@ impl Columns {
             frame: table.column(&["Frame_ID"])?,
             local_x: table.column(&["Local_X"])?,
             local_y: table.column(&["Local_Y"])?,
-            length: table.column(&["v_Length", "v_length"])?,
-            width: table.column(&["v_Width", "v_width"])?,
-            class: table.column(&["v_Class", "v_class"])?,
-            lane: table.optional_column(&["Lane_ID", "lane_id"]),
+            length: table.column(&["v_Length"])?,
+            width: table.column(&["v_Width"])?,
+            class: table.column(&["v_Class"])?,
+            lane: table.optional_column(&["Lane_ID"]),
             location: table.optional_column(&["Location"]),
         })
     }

@@ -226,12 +226,7 @@ fn class_of(label: &pb::VehicleInfo) -> String {
     if !label.source_class.is_empty() {
         return label.source_class.clone();
     }
-    match pb::DriverStyle::try_from(label.style) {
-        Ok(pb::DriverStyle::Conservative) => "conservative".into(),
-        Ok(pb::DriverStyle::Normal) => "normal".into(),
-        Ok(pb::DriverStyle::Aggressive) => "aggressive".into(),
-        _ => String::new(),
-    }
+    crate::samples::recorded_style(label).map_or(String::new(), |style| style.name().to_string())
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 //! manoeuvre — the lanes it drives through, in order — stays the recorded one.
 
 use super::tracks::Row;
+use cusgail_sim::kinematics::wrap_angle;
 use cusgail_sim::road::Road;
 use cusgail_sim::vehicle::{Action, Motion};
 
@@ -69,8 +70,7 @@ pub fn resimulate(
         let wanted = ratio.atan2(forward * (1.0 - ratio * ratio).sqrt());
         let curvature = road.reference.curvature_at(motion.s);
         let s_dot = speed * motion.heading.cos() / (1.0 - curvature * motion.d);
-        let turn =
-            (wanted - motion.heading + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        let turn = wrap_angle(wanted - motion.heading);
         let yaw_rate = curvature * s_dot + turn / dt;
         motion.advance(Action { acceleration, yaw_rate }, curvature, dt);
         motions.push(motion);

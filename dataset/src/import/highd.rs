@@ -20,7 +20,7 @@
 //!   recorded vehicle sizes: a scenario TOML a person can read and fix.
 
 use super::csv_table::CsvTable;
-use super::{ImportError, Parsed, Point, Track};
+use super::{FittedLane, ImportError, Parsed, Point, Track, road_length, time_span, write_entry, write_lanes};
 use csv::ByteRecord;
 use std::collections::HashMap;
 use std::fmt::Write;
@@ -245,12 +245,8 @@ fn road_toml(
     let mut lanes: Vec<(f64, f64)> =
         markings.windows(2).map(|w| (((w[0] + w[1]) / 2.0 - outer).abs(), w[1] - w[0])).collect();
     lanes.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let length = (far_end / 10.0).ceil() * 10.0 + 10.0;
-    let duration = recording.duration.filter(|d| *d > 0.0).unwrap_or_else(|| {
-        let times = found.iter().flat_map(|t| t.points.iter().map(|p| p.time));
-        let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));
-        (high - low).max(1.0)
-    });
+    let length = road_length(far_end);
+    let duration = recording.duration.filter(|d| *d > 0.0).unwrap_or_else(|| time_span(found));
     let mut entering = vec![0usize; lanes.len()];
     for first in found.iter().filter_map(|t| t.points.first()).filter(|p| p.x < ENTRY_ZONE_M) {
         if let Some(lane) = lanes.iter().position(|&(centre, width)| (first.y - centre).abs() <= width / 2.0) {
@@ -278,17 +274,19 @@ fn road_toml(
     let _ = writeln!(toml, "description = \"highD, {} lanes, {:.0} m\"", lanes.len(), length);
     let _ = writeln!(toml, "speed_limit = {:.2}", recording.speed_limit);
     let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
-    for (i, (centre, width)) in lanes.iter().enumerate() {
-        let line = |outermost: bool| if outermost { "solid" } else { "dashed" };
-        let _ = writeln!(
-            toml,
-            "\n[[lanes]]\nid = \"lane_{i}\"\nkind = \"driving\"\ncenter = {centre:.3}\nwidth = {width:.3}"
-        );
-        let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", line(i + 1 == lanes.len()));
-        let _ = writeln!(toml, "right_line = [{{ style = \"{}\" }}]", line(i == 0));
-    }
+    let fitted: Vec<FittedLane> = (lanes.iter().enumerate())
+        .map(|(i, &(centre, width))| FittedLane {
+            id: format!("lane_{i}"),
+            kind: "driving",
+            centre,
+            width,
+            from: None,
+            to: None,
+        })
+        .collect();
+    write_lanes(&mut toml, &fitted);
     for (i, &count) in entering.iter().enumerate().filter(|(_, c)| **c > 0) {
-        let _ = writeln!(toml, "\n[[entries]]\nlane = \"lane_{i}\"\nflow = {:.1}", count as f64 * 3600.0 / duration);
+        write_entry(&mut toml, &format!("lane_{i}"), count, duration);
     }
     let _ = writeln!(
         toml,

@@ -25,7 +25,7 @@
 //!   (a Gaussian of σ ≈ 0.32 s, about ±1 s of support) precede the actions.
 
 use super::csv_table::CsvTable;
-use super::{ImportError, Parsed, Point, Track};
+use super::{FittedLane, ImportError, Parsed, Point, Track, road_length, time_span, write_entry, write_lanes};
 use csv::ByteRecord;
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
@@ -225,9 +225,8 @@ fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
 /// recording there, an on-ramp (acceleration lane) where most change lanes
 /// before its end; the rest are through lanes.
 fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
-    let along: Vec<f64> = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).collect();
-    let stretch = along.iter().copied().fold(0.0f64, f64::max);
-    let length = (stretch / 10.0).ceil() * 10.0 + 10.0;
+    let stretch = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).fold(0.0f64, f64::max);
+    let length = road_length(stretch);
     let mut fitted: Vec<(i32, f64, f64, f64)> = lanes
         .iter()
         .filter(|(_, points)| points.len() >= 10)
@@ -256,43 +255,34 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
         fitted.len()
     );
     let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
-    for (i, &(id, centre, from, to)) in fitted.iter().enumerate() {
-        let gap = |j: Option<usize>| j.and_then(|j| fitted.get(j)).map(|n| (n.1 - centre).abs());
-        let width = match (gap(i.checked_sub(1)), gap(Some(i + 1))) {
-            (Some(a), Some(b)) => a.min(b),
-            (Some(a), None) | (None, Some(a)) => a,
-            (None, None) => 12.0 * FOOT,
-        }
-        .clamp(2.5, 4.5);
-        let starts = from > 0.05 * length;
-        let ends = to < length - 0.05 * length;
-        let kind = match ends_by_lane.get(&id) {
-            Some(&(left, changed)) if ends && left > changed => "exit",
-            Some(&(left, changed)) if ends && changed >= left => "acceleration",
-            _ => "driving",
-        };
-        let _ = writeln!(
-            toml,
-            "\n[[lanes]]\nid = \"lane_{id}\"\nkind = \"{kind}\"\ncenter = {centre:.3}\nwidth = {width:.3}"
-        );
-        if starts {
-            let _ = writeln!(toml, "from = {from:.1}");
-        }
-        if ends {
-            let _ = writeln!(toml, "to = {to:.1}");
-        }
-        let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", if i == 0 { "solid" } else { "dashed" });
-        let _ = writeln!(
-            toml,
-            "right_line = [{{ style = \"{}\" }}]",
-            if i + 1 == fitted.len() { "solid" } else { "dashed" }
-        );
-    }
-    let duration = {
-        let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
-        let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));
-        (high - low).max(1.0)
-    };
+    // Right to left: the most negative d first.
+    let lanes: Vec<FittedLane> = (fitted.iter().enumerate())
+        .map(|(i, &(id, centre, from, to))| {
+            let gap = |j: Option<usize>| j.and_then(|j| fitted.get(j)).map(|n| (n.1 - centre).abs());
+            let width = match (gap(i.checked_sub(1)), gap(Some(i + 1))) {
+                (Some(a), Some(b)) => a.min(b),
+                (Some(a), None) | (None, Some(a)) => a,
+                (None, None) => 12.0 * FOOT,
+            }
+            .clamp(2.5, 4.5);
+            let ends = to < length - 0.05 * length;
+            let kind = match ends_by_lane.get(&id) {
+                Some(&(left, changed)) if ends && left > changed => "exit",
+                Some(&(left, changed)) if ends && changed >= left => "acceleration",
+                _ => "driving",
+            };
+            FittedLane {
+                id: format!("lane_{id}"),
+                kind,
+                centre,
+                width,
+                from: (from > 0.05 * length).then_some(from),
+                to: ends.then_some(to),
+            }
+        })
+        .collect();
+    write_lanes(&mut toml, &lanes);
+    let duration = time_span(tracks);
     for &(id, centre, from, _) in &fitted {
         let entering = tracks
             .iter()
@@ -300,11 +290,7 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
             .filter(|p| p.x < from + 50.0 && (p.y - centre).abs() < 12.0 * FOOT / 2.0)
             .count();
         if entering > 0 {
-            let _ = writeln!(
-                toml,
-                "\n[[entries]]\nlane = \"lane_{id}\"\nflow = {:.1}",
-                entering as f64 * 3600.0 / duration
-            );
+            write_entry(&mut toml, &format!("lane_{id}"), entering, duration);
         }
     }
     toml
@@ -443,6 +429,12 @@ mod tests {
         }
         let ramp = road.road.lanes.iter().find(|l| (l.center + 1.875).abs() < 0.3).unwrap();
         assert!((ramp.from - 300.0).abs() < 20.0, "ramp from {}", ramp.from);
+        // The carriageway's edges are solid, the lines between lanes dashed.
+        let style = |lane: &cusgail_sim::road::Lane, left: bool| lane.line_at(left, 400.0).map(|l| l.style);
+        let leftmost = road.road.lanes.iter().max_by(|a, b| a.center.total_cmp(&b.center)).unwrap();
+        use cusgail_sim::road::LineStyle::{Dashed, Solid};
+        assert_eq!((style(ramp, false), style(ramp, true)), (Some(Solid), Some(Dashed)), "{}", ngsim.road_toml);
+        assert_eq!((style(leftmost, false), style(leftmost, true)), (Some(Dashed), Some(Solid)), "{}", ngsim.road_toml);
 
         let options = ImportOptions { smoothing_passes: DEFAULT_SMOOTHING_PASSES, ..ImportOptions::default() };
         let (imported, report) = build(&road, ngsim.parsed, pb::Import::default(), &options);

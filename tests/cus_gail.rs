@@ -23,7 +23,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cusgail_proto::auth::Bearer;
-use cusgail_proto::cusgail::v1::{EvaluateRequest, ExperimentRef, control_client::ControlClient};
+use cusgail_proto::cusgail::v1::{
+    EvaluateRequest, ExperimentRef, WeightsRequest, control_client::ControlClient, weights_client::WeightsClient,
+};
 
 const TOKEN: &str = "cus-gail-test-token";
 
@@ -39,7 +41,7 @@ struct Training {
     control: ControlClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>>,
     actor: std::process::Child,
     // Fields drop in order: the services stop before their files go.
-    _learner: common::Service,
+    learner: common::Service,
     _replay: common::Service,
     _dir: tempfile::TempDir,
     /// Every metrics update seen so far, oldest first.
@@ -104,7 +106,7 @@ impl Training {
             .unwrap();
         let channel = tonic::transport::Endpoint::from_shared(learner_url).unwrap().connect().await.unwrap();
         let control = ControlClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
-        Self { control, actor, updates: Vec::new(), _learner: learner, _replay: replay, _dir: dir }
+        Self { control, actor, updates: Vec::new(), learner, _replay: replay, _dir: dir }
     }
 
     /// The newest value of every scalar once `iterations` updates carried
@@ -204,6 +206,23 @@ async fn an_experiments_collision_avoidance_trains_pi_exp_first_then_drives_the_
     let evaluated = training.control.evaluate(request).await.unwrap().into_inner();
     let evaluated_rate = evaluated.rows[0].avoidance_trigger_rate;
     assert!(evaluated_rate.is_some_and(|r| r > 0.0), "evaluation drives with the mechanism: {evaluated:?}");
+
+    // A weights stream carries π_exp once: with its first version, not with the next.
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", training.learner.address))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut weights = WeightsClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
+    let mut stream = weights.watch(WeightsRequest { after_version: 0 }).await.unwrap().into_inner();
+    let mut next = async || {
+        let message = tokio::time::timeout(Duration::from_secs(120), stream.message()).await;
+        *message.expect("a version within 2 minutes").unwrap().unwrap().collision_avoidance.unwrap()
+    };
+    let (first, second) = (next().await, next().await);
+    assert_eq!(first.expert_policy.as_ref().map(|e| e.version), Some(3), "the first message carries π_exp");
+    assert!(second.expert_policy.is_none(), "the next one leaves it out");
+    assert_eq!((first.expert_version, second.expert_version), (3, 3), "both name its version");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -23,6 +23,7 @@ use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
 use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
+use cusgail_proto::weights_stream::ExpertKept;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
 use cusgail_proto::cusgail::v1::{
     CollisionAvoidance as CollisionAvoidanceSettings, PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest,
@@ -381,13 +382,16 @@ async fn watch_weights(
             let channel = learner.connect().await?;
             let mut client = WeightsClient::with_interceptor(channel, bearer.clone());
             let mut stream = client.watch(WeightsRequest { after_version: newest }).await?.into_inner();
-            while let Some(next) = stream.message().await? {
+            let mut expert_kept = ExpertKept::default();
+            while let Some(mut next) = stream.message().await? {
+                // Before skipping anything: a message may carry π_exp for the next ones.
+                let restored = expert_kept.restore(&mut next);
                 if next.version <= newest {
                     continue;
                 }
                 newest = next.version;
                 backoff = Backoff::new();
-                match Policy::from_weights(&next) {
+                match restored.map_err(anyhow::Error::msg).and_then(|()| Ok(Policy::from_weights(&next)?)) {
                     Ok(policy) => {
                         let controlled_agents = (next.controlled_agents as usize).max(1);
                         let avoidance = next.collision_avoidance.map(|settings| *settings);

@@ -11,6 +11,7 @@ use cusgail_proto::cusgail::v1::{
     ListExperimentsRequest, ListExperimentsResponse, MetricsUpdate, PolicyWeights, StartExperimentRequest,
     WeightsRequest, control_server::Control, weights_server::Weights,
 };
+use cusgail_proto::weights_stream::ExpertSent;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
@@ -57,12 +58,13 @@ impl Weights for WeightsService {
         let mut receiver = self.hub.subscribe();
         let closing = self.closing.clone();
         let stream = channel_stream(move |tx| async move {
+            let mut expert_sent = ExpertSent::default();
             let follow = async {
                 loop {
                     let newest = receiver.borrow_and_update().clone();
                     if let Some(weights) = newest.filter(|w| w.version > after) {
                         after = weights.version;
-                        if tx.send(Ok((*weights).clone())).await.is_err() {
+                        if tx.send(Ok(expert_sent.thin(&weights))).await.is_err() {
                             return;
                         }
                     }

@@ -41,6 +41,7 @@ pub mod shm;
 pub mod shm_service;
 pub mod signal;
 pub mod tls;
+pub mod weights_stream;
 
 pub use prost;
 pub use prost_types;

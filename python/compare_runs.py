@@ -16,7 +16,7 @@ import statistics
 import sys
 from pathlib import Path
 
-RUN = re.compile(r"(?P<algorithm>[a-z-]+)-seed(?P<seed>\d+)$")
+RUN = re.compile(r"(?P<algorithm>[a-z0-9-]+)-seed(?P<seed>\d+)$")
 
 
 def fail(message):

@@ -312,6 +312,7 @@ fn avoidance_flags_are_refused_by_their_name_and_weights_bring_their_mechanism()
 /// ground truth for the classifier; bad input refused, nothing written.
 #[test]
 fn exported_fcd_imports_into_a_data_set_the_other_commands_read() {
+    use cusgail_proto::prost::Message;
     let dir = tempfile::tempdir().unwrap();
     let recorded = generate(dir.path(), "merge.mcap", "merge", 4, 2.0);
     let (fcd, imported) = (dir.path().join("merge.fcd.xml"), dir.path().join("imported.mcap"));
@@ -339,6 +340,18 @@ fn exported_fcd_imports_into_a_data_set_the_other_commands_read() {
     assert!(output.status.success(), "styles failed: {}", stderr(&output));
     let styles: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert!(styles["accuracy"].as_f64().unwrap() > 0.5, "the classes scored the classifier: {styles}");
+    // Episodes on imported data replay the vehicles the policy does not drive.
+    let weights = dir.path().join("w.pb");
+    std::fs::write(&weights, cusgail_policy::testing::random_weights(1, 0.01, 7).encode_to_vec()).unwrap();
+    let output = Command::new(common::binary("cusgail-actor"))
+        .args(["evaluate", "--weights", &path(&weights), "--data", &path(&imported), "--agents", "3"])
+        .args(["--episodes", "2", "--json"])
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "evaluate failed: {}", stderr(&output));
+    assert!(stderr(&output).contains("are replayed from the log (imported data)"), "{}", stderr(&output));
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(report["rows"][0]["agents"], 3, "{report}");
 
     // Bad input: a file without its road, a broken file, the input as output.
     let refused = import(&[&path(&fcd), "--out", &path(&dir.path().join("no-road.mcap"))]);

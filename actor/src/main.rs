@@ -357,6 +357,8 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
     };
     let policy = Policy::from_weights(&weights).context("the policy weights")?;
     let scenes = ExpertScenes::load(&args.data)?;
+    let others = scenes.others_driven_by();
+    tracing::info!(data = %args.data.display(), "episodes: the vehicles the policy does not drive are {others}");
     let config = EvalConfig {
         agent_counts: args.agents,
         episodes: args.episodes,

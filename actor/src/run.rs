@@ -23,11 +23,11 @@ use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
 use cusgail_policy::env::{EnvConfig, ExpertScenes, check_policy, check_styles};
 use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
-use cusgail_proto::weights_stream::ExpertKept;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
 use cusgail_proto::cusgail::v1::{
     CollisionAvoidance as CollisionAvoidanceSettings, PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest,
 };
+use cusgail_proto::weights_stream::ExpertKept;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -119,6 +119,10 @@ pub fn run(
     let scenes = (config.data.iter())
         .map(|path| ExpertScenes::load(path).with_context(|| format!("loading expert scenes from {}", path.display())))
         .collect::<Result<Vec<_>>>()?;
+    for (path, scenes) in config.data.iter().zip(&scenes) {
+        let others = scenes.others_driven_by();
+        tracing::info!(data = %path.display(), "episodes: the vehicles the policy does not drive are {others}");
+    }
     let bearer = Bearer::new(&config.token).map_err(anyhow::Error::msg)?;
     let (weights_sender, mut weights) = watch::channel(None);
     let learner = cusgail_proto::tls::endpoint(&config.learner, config.tls_ca.as_deref())

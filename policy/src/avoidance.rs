@@ -142,6 +142,7 @@ impl AvoidanceConfig {
     /// The settings to publish with the generator's weights, π_exp beside them.
     pub fn to_proto(&self, expert_policy: pb::PolicyWeights) -> pb::CollisionAvoidance {
         pb::CollisionAvoidance {
+            expert_version: expert_policy.version,
             expert_policy: Some(Box::new(expert_policy)),
             threshold: self.threshold,
             neighbours: self.neighbours as u32,

@@ -1,7 +1,10 @@
 //! Episodes on expert scenes, PS-GAIL style: an episode starts from one
-//! recorded frame of a data set, hands up to N of its vehicles to the policy
-//! and leaves the rest, and every vehicle that arrives later, to the
-//! simulation's own expert drivers.
+//! recorded frame of a data set and hands up to N of its vehicles to the
+//! policy. The rest, and every vehicle that arrives later, are either left
+//! to the simulation's own expert drivers (data the simulation generated:
+//! its drivers are the recording's) or replayed from the log (imported
+//! data: real drivers, whom no model of ours reproduces; the recorded
+//! vehicles do not react to the agents, as in PS-GAIL's NGSIM episodes).
 //!
 //! [`ExpertScenes`] holds a data set as episodes need it: the scenario, the
 //! frames, and each vehicle's expert track (world positions and controls per
@@ -91,6 +94,9 @@ pub struct ExpertScenes {
     /// The driver classifier's style per vehicle and its model, if the
     /// data set is classified.
     styles: Option<(HashMap<u32, u32>, StyleModel)>,
+    /// The vehicles the policy does not drive are replayed from the log
+    /// rather than driven by the simulation's drivers.
+    log_replay: bool,
 }
 
 /// Where an episode starts and whom the policy drives.
@@ -146,7 +152,26 @@ impl ExpertScenes {
                 track.columns.push(k as u32);
             }
         }
-        Ok(Self { scenario, frames: data.frames, labels, tracks, styles })
+        // Imported data were driven by people, the simulation's by its own drivers.
+        let log_replay = data.info.import.is_some();
+        Ok(Self { scenario, frames: data.frames, labels, tracks, styles, log_replay })
+    }
+
+    /// Whether episodes replay the uncontrolled vehicles from the log (by
+    /// default: the data set is imported) or leave them to the simulation's drivers.
+    pub fn log_replay(&self) -> bool {
+        self.log_replay
+    }
+
+    /// Who drives the vehicles the policy does not, in words for the logs.
+    pub fn others_driven_by(&self) -> &'static str {
+        if self.log_replay { "replayed from the log (imported data)" } else { "the simulation's drivers" }
+    }
+
+    /// These scenes with log replay on or off.
+    pub fn with_log_replay(mut self, log_replay: bool) -> Self {
+        self.log_replay = log_replay;
+        self
     }
 
     pub fn scenario(&self) -> &Scenario {
@@ -590,7 +615,16 @@ impl<'s> Env<'s> {
             let index = self.agents[a].index.expect("observed agents drive");
             self.actions.push((index, Action { acceleration: action[0] as f64, yaw_rate: action[1] as f64 }));
         }
-        self.sim.step_with(&self.actions);
+        if self.scenes.log_replay {
+            // The recording's next frame (none past its end), but for the agents' own records.
+            let next = self.start + self.steps + 1;
+            let recorded = self.scenes.frames.get(next).map(|_| self.scenes.scene(next)).into_iter().flatten();
+            let agents = &self.agents;
+            let others = recorded.filter(|v| !agents.iter().any(|a| a.id == v.id));
+            self.sim.step_replayed(&self.actions, others);
+        } else {
+            self.sim.step_with(&self.actions);
+        }
         self.steps += 1;
         let road = &self.scenes.scenario.road;
         let record = self.config.record;
@@ -688,6 +722,54 @@ mod tests {
         }
         let drivers = env.simulation().vehicles().iter().filter(|v| !v.controlled).count();
         assert!(drivers > 5, "the rest of the scene is driven by the experts' models");
+    }
+
+    #[test]
+    fn imported_scenes_replay_the_other_vehicles_from_the_log() {
+        let mut data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
+        assert!(!ExpertScenes::new(data.clone(), "generated").unwrap().log_replay(), "generated: the drivers");
+        data.info.import = Some(pb::Import::default());
+        let scenes = ExpertScenes::new(data, "imported").unwrap();
+        assert!(scenes.log_replay(), "imported: the log");
+        let config = EnvConfig { history_frames: 1, horizon_steps: 50, ..EnvConfig::default() };
+        let mut env = Env::new(&scenes, config, 4);
+        env.reset(3, &mut Rng::new(5));
+        let start = env.start_frame();
+        let experts: Vec<ExpertWindow> = env.agents().iter().map(|a| scenes.expert_window(a.id, start, 50)).collect();
+        let agent_ids: Vec<u32> = env.agents().iter().map(|a| a.id).collect();
+        let (mut batch, mut actions, mut results) = (Batch::default(), Vec::new(), Vec::new());
+        while !env.finished() {
+            batch.clear();
+            env.observe(&mut batch);
+            actions.clear();
+            for &id in &batch.agent_ids {
+                let a = env.agents().iter().position(|a| a.id == id).unwrap();
+                let [acceleration, yaw_rate] = experts[a].controls[env.steps()];
+                actions.extend([acceleration as f32, yaw_rate as f32]);
+            }
+            results.clear();
+            env.step(&actions, &mut results);
+            // Everyone but the agents is exactly where the recording has them.
+            let frame = &scenes.frames[start + env.steps()];
+            let mut want: Vec<(u32, f64)> = frame
+                .vehicle_id
+                .iter()
+                .zip(&frame.s)
+                .filter(|(id, _)| !agent_ids.contains(id))
+                .map(|(&id, &s)| (id, s))
+                .collect();
+            let mut got: Vec<(u32, f64)> = env
+                .simulation()
+                .vehicles()
+                .iter()
+                .filter(|v| !agent_ids.contains(&v.id))
+                .map(|v| (v.id, v.motion.s))
+                .collect();
+            want.sort_by_key(|w| w.0);
+            got.sort_by_key(|g| g.0);
+            assert_eq!(got, want, "step {}", env.steps());
+        }
+        assert!(env.agents().iter().all(|a| a.end == Some(AgentEnd::Horizon)), "nobody crashed replaying its expert");
     }
 
     #[test]

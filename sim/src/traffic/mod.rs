@@ -261,6 +261,19 @@ impl Simulation {
         self.time = time;
         self.vehicles.clear();
         self.terms.clear();
+        self.add_recorded(recorded);
+        self.departing.clear();
+        self.departing.resize(self.vehicles.len(), None);
+        for entry in &mut self.entries {
+            entry.restart(time);
+        }
+        self.rebuild_occupancy();
+        self.find_leaders();
+    }
+
+    /// Appends `recorded` as the recording has them now, each driven (if
+    /// its driver ever drives it) by its style's central parameters.
+    fn add_recorded(&mut self, recorded: impl IntoIterator<Item = RecordedVehicle>) {
         for r in recorded {
             let wrong_way = r.wrong_way;
             let v = Vehicle {
@@ -277,7 +290,7 @@ impl Simulation {
                 exit_lane: r.exit_lane,
                 wrong_way,
                 controlled: false,
-                entered_at: time,
+                entered_at: self.time,
                 events: BehaviourEvents::default(),
                 overtaking: None,
                 change_label: Manoeuvre::LaneKeeping,
@@ -286,14 +299,52 @@ impl Simulation {
             self.terms.push(MotionTerms::of(&v, self.sections.locate(v.motion.s)));
             self.vehicles.push(v);
         }
-        self.departing.clear();
-        self.departing.resize(self.vehicles.len(), None);
-        for entry in &mut self.entries {
-            entry.restart(time);
-        }
+        // Vehicles the simulation adds get ids above the recorded ones.
         let above_recorded = self.vehicles.iter().map(|v| v.id + 1).max().unwrap_or(1);
         self.next_id = self.next_id.max(above_recorded);
+    }
+
+    /// Advances the simulation by [`DT`] in log replay: the controlled
+    /// vehicles take `actions` as in [`Self::step_with`], and every other
+    /// vehicle is where `recorded` (the recording's frame at the new time,
+    /// the controlled vehicles' own records left out by the caller) has it.
+    /// Vehicles the recording no longer holds leave without a departure,
+    /// those it newly holds enter, the demand adds none. Only controlled
+    /// vehicles collide: a recorded vehicle goes on as recorded (a
+    /// recording's own overlaps, from measurement noise, end nothing).
+    ///
+    /// # Panics
+    /// If an index is out of range or its vehicle is not controlled.
+    pub fn step_replayed(&mut self, actions: &[(usize, Action)], recorded: impl IntoIterator<Item = RecordedVehicle>) {
+        self.decisions.clear();
+        self.decisions.resize(self.vehicles.len(), Decision { action: Action::default(), lane_change: None });
+        for &(i, action) in actions {
+            assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
+            self.decisions[i].action = action;
+        }
+        self.move_vehicles();
+        self.time += DT;
+        self.steps += 1;
+        // The controlled vehicles stay in their order; the recording replaces the rest.
+        let controlled: Vec<bool> = self.vehicles.iter().map(|v| v.controlled).collect();
+        let mut keep = controlled.iter();
+        self.terms.retain(|_| *keep.next().expect("one flag per vehicle"));
+        let mut keep = controlled.iter();
+        self.departing.retain(|_| *keep.next().expect("one flag per vehicle"));
+        self.vehicles.retain(|v| v.controlled);
+        self.remove_departed();
+        self.add_recorded(recorded);
+        self.departing.resize(self.vehicles.len(), None);
         self.rebuild_occupancy();
+        if self.detect_collisions() {
+            for (departing, v) in self.departing.iter_mut().zip(&self.vehicles) {
+                if !v.controlled {
+                    *departing = None;
+                }
+            }
+            self.remove_departed();
+            self.rebuild_occupancy();
+        }
         self.find_leaders();
     }
 
@@ -519,8 +570,19 @@ mod tests {
     #[test]
     fn a_recorded_scene_observes_like_the_simulated_one() {
         let (sim, _) = run("merge", 2, 1200);
-        let recorded: Vec<RecordedVehicle> = sim
-            .vehicles()
+        let mut replayed = Simulation::new(&Scenario::load("merge").unwrap(), 0);
+        replayed.replace_vehicles(sim.time(), recorded(&sim));
+        let (mut a, mut b) = (vec![0.0; OBSERVATION_LEN], vec![0.0; OBSERVATION_LEN]);
+        for i in 0..sim.vehicles().len() {
+            observe(&sim, i, Terminal::default(), &mut a);
+            observe(&replayed, i, Terminal::default(), &mut b);
+            assert_eq!(a, b, "vehicle {i}");
+        }
+    }
+
+    /// The simulation's vehicles as a recording of it has them.
+    fn recorded(sim: &Simulation) -> Vec<RecordedVehicle> {
+        sim.vehicles()
             .iter()
             .map(|v| RecordedVehicle {
                 id: v.id,
@@ -532,14 +594,67 @@ mod tests {
                 exit_lane: v.exit_lane,
                 motion: v.motion,
             })
-            .collect();
-        let mut replayed = Simulation::new(&Scenario::load("merge").unwrap(), 0);
-        replayed.replace_vehicles(sim.time(), recorded);
-        let (mut a, mut b) = (vec![0.0; OBSERVATION_LEN], vec![0.0; OBSERVATION_LEN]);
-        for i in 0..sim.vehicles().len() {
-            observe(&sim, i, Terminal::default(), &mut a);
-            observe(&replayed, i, Terminal::default(), &mut b);
-            assert_eq!(a, b, "vehicle {i}");
+            .collect()
+    }
+
+    #[test]
+    fn log_replay_puts_every_uncontrolled_vehicle_where_the_recording_has_it() {
+        // A recording of 30 s of merge traffic, frame by frame.
+        let (mut source, _) = run("merge", 5, 1200);
+        let mut frames = vec![recorded(&source)];
+        for _ in 0..300 {
+            source.step();
+            frames.push(recorded(&source));
         }
+        // The car on main_1 with the longest way ahead.
+        let on_main = frames[0].iter().filter(|v| v.lane == Some(MAIN_1));
+        let agent = on_main.min_by(|a, b| a.motion.s.total_cmp(&b.motion.s)).expect("a car on main_1").id;
+        let without_agent = |f: &[RecordedVehicle]| f.iter().filter(|v| v.id != agent).cloned().collect::<Vec<_>>();
+        let mut sim = Simulation::new(&Scenario::load("merge").unwrap(), 9);
+        sim.replace_vehicles(source.time() - 30.0, frames[0].clone());
+        let index = sim.vehicles().iter().position(|v| v.id == agent).unwrap();
+        sim.set_controlled(index, true);
+        let (mut arrived, mut left, mut driven) = (0, 0, 0);
+        for step in 1..=300 {
+            let before: Vec<u32> = sim.vehicles().iter().map(|v| v.id).collect();
+            // The agent drives its recorded actions, so that nobody runs into it.
+            let Some(own) = frames[step].iter().find(|v| v.id == agent) else { break };
+            let action = Action { acceleration: own.motion.acceleration, yaw_rate: own.motion.yaw_rate };
+            let index = sim.vehicles().iter().position(|v| v.id == agent).expect("the agent drives on");
+            sim.step_replayed(&[(index, action)], without_agent(&frames[step]));
+            assert!(sim.drain_departures().all(|d| d.vehicle.controlled), "recorded vehicles only come and go");
+            let others: Vec<(u32, Motion)> =
+                sim.vehicles().iter().filter(|v| !v.controlled).map(|v| (v.id, v.motion)).collect();
+            let want: Vec<(u32, Motion)> = without_agent(&frames[step]).iter().map(|v| (v.id, v.motion)).collect();
+            assert_eq!(others, want, "step {step}: every other vehicle as recorded, no arrival of its own");
+            let controlled: Vec<u32> = sim.vehicles().iter().filter(|v| v.controlled).map(|v| v.id).collect();
+            assert_eq!(controlled, [agent]);
+            arrived += want.iter().filter(|(id, _)| !before.contains(id)).count();
+            left += before.iter().filter(|id| !sim.vehicles().iter().any(|v| v.id == **id)).count();
+            driven += 1;
+        }
+        assert!(driven >= 100, "the agent drove {driven} steps");
+        assert!(arrived > 0 && left > 0, "the recording's vehicles came ({arrived}) and went ({left})");
+    }
+
+    #[test]
+    fn in_log_replay_an_agent_that_stops_is_hit_by_its_recorded_follower_which_drives_on() {
+        let follower = car(2, 150.0, 5.625, MAIN_1, 25.0);
+        let mut sim = scene(vec![car(1, 200.0, 5.625, MAIN_1, 25.0), follower.clone()]);
+        sim.set_controlled(0, true);
+        let mut recorded_follower = follower;
+        let brake = Action { acceleration: -6.0, yaw_rate: 0.0 };
+        let mut departures = Vec::new();
+        for _ in 0..60 {
+            let Some(index) = sim.vehicles().iter().position(|v| v.id == 1) else { break };
+            // The recording's follower keeps its speed: it never saw this agent brake.
+            let curvature = sim.road().reference.curvature_at(recorded_follower.motion.s);
+            recorded_follower.motion.advance(Action::default(), curvature, DT);
+            sim.step_replayed(&[(index, brake)], [recorded_follower.clone()]);
+            departures.extend(sim.drain_departures());
+        }
+        let hit = departures.iter().find(|d| d.vehicle.id == 1).expect("the agent was hit");
+        assert_eq!((hit.reason, departures.len()), (DepartureReason::Collision, 1), "the agent alone departs");
+        assert_eq!(sim.vehicles().iter().map(|v| v.id).collect::<Vec<_>>(), [2], "the follower drives on");
     }
 }

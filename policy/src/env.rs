@@ -168,12 +168,6 @@ impl ExpertScenes {
         if self.log_replay { "replayed from the log (imported data)" } else { "the simulation's drivers" }
     }
 
-    /// These scenes with log replay on or off.
-    pub fn with_log_replay(mut self, log_replay: bool) -> Self {
-        self.log_replay = log_replay;
-        self
-    }
-
     pub fn scenario(&self) -> &Scenario {
         &self.scenario
     }

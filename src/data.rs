@@ -59,7 +59,7 @@ pub struct ImportArgs {
     #[arg(long)]
     road: Option<String>,
     /// Passes of the [1 2 1]/4 position filter before actions are derived
-    /// (default: 20 for ngsim, whose positions are noisy; 1 otherwise).
+    /// (default: 40 for ngsim, whose positions are noisy; none otherwise).
     #[arg(long)]
     smoothing: Option<usize>,
     /// ngsim: the location to keep from a file that holds several
@@ -293,7 +293,7 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     }
     let smoothing = args.smoothing.unwrap_or(match format {
         ImportFormat::Ngsim => ngsim::DEFAULT_SMOOTHING_PASSES,
-        _ => cusgail_sim::kinematics::DEFAULT_SMOOTHING_PASSES,
+        _ => cusgail_dataset::import::DEFAULT_SMOOTHING_PASSES,
     });
     if smoothing > 200 {
         bail!("--smoothing must be at most 200 passes, got {smoothing}");
@@ -309,7 +309,12 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     if args.direction.is_some() && *format != ImportFormat::Highd {
         return refuse("--direction", "highd");
     }
-    let options = ImportOptions { smoothing_passes: smoothing, class_styles: class_styles_of(class_styles)? };
+    let standing_speed = match format {
+        ImportFormat::Ngsim => ngsim::STANDING_SPEED,
+        _ => cusgail_sim::kinematics::STANDING_SPEED,
+    };
+    let options =
+        ImportOptions { smoothing_passes: smoothing, standing_speed, class_styles: class_styles_of(class_styles)? };
     let paths: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
     // The parsed tracks, the format's name and the road it fitted (if any).
     let (parsed, format_name, fitted) = match format {

@@ -29,11 +29,15 @@ pub fn wrap_angle(angle: f64) -> f64 {
 /// Positions are smoothed this many times by default (real and synthetic alike).
 pub const DEFAULT_SMOOTHING_PASSES: usize = 1;
 
-const STANDING_SPEED: f64 = 0.1;
+/// Below this speed (m/s) a vehicle stands: its heading is held.
+pub const STANDING_SPEED: f64 = 0.1;
 
 /// Per-sample motion derived from a track; every vector has the track's length.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct DerivedMotion {
+    /// The positions after smoothing: those the rest is derived from, and
+    /// so the ones that agree with it (the raw ones keep their noise).
+    pub position: Vec<[f64; 2]>,
     pub speed: Vec<f64>,
     pub heading: Vec<f64>,
     pub acceleration: Vec<f64>,
@@ -43,9 +47,36 @@ pub struct DerivedMotion {
 /// Derives speeds, headings and actions from world positions sampled every
 /// `dt` seconds. Tracks of fewer than two samples have no motion: zeros.
 pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotion {
+    derive_with(xy, dt, smoothing_passes, Noise::None)
+}
+
+/// [`derive`] for measured positions with errors of their own (NGSIM's
+/// video tracking): each smoothing pass also carries the track's two end
+/// points along with the smoothed positions next to them (linearly
+/// extrapolated; [`derive`] keeps them, which for noisy ends makes the
+/// first and last actions the noise's), and the heading is held wherever
+/// the speed is below `standing_speed` (m/s) rather than [`STANDING_SPEED`]:
+/// a vehicle that stands or creeps moves by noise, in noise's direction.
+pub fn derive_noisy(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize, standing_speed: f64) -> DerivedMotion {
+    derive_with(xy, dt, smoothing_passes, Noise::Measured { standing_speed })
+}
+
+/// What [`derive_with`] assumes of the positions' errors.
+#[derive(Clone, Copy)]
+enum Noise {
+    None,
+    Measured { standing_speed: f64 },
+}
+
+fn derive_with(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize, noise: Noise) -> DerivedMotion {
+    let standing_speed = match noise {
+        Noise::None => STANDING_SPEED,
+        Noise::Measured { standing_speed } => standing_speed,
+    };
     let n = xy.len();
     if n < 2 {
         return DerivedMotion {
+            position: xy.to_vec(),
             speed: vec![0.0; n],
             heading: vec![0.0; n],
             acceleration: vec![0.0; n],
@@ -55,6 +86,10 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
     let mut p = xy.to_vec();
     for _ in 0..smoothing_passes {
         smooth(&mut p);
+        if let (Noise::Measured { .. }, 3..) = (noise, n) {
+            p[0] = [2.0 * p[1][0] - p[2][0], 2.0 * p[1][1] - p[2][1]];
+            p[n - 1] = [2.0 * p[n - 2][0] - p[n - 3][0], 2.0 * p[n - 2][1] - p[n - 3][1]];
+        }
     }
     // Segment velocities u_t for t in 0..n-1.
     let segments: Vec<[f64; 2]> = p.windows(2).map(|w| [(w[1][0] - w[0][0]) / dt, (w[1][1] - w[0][1]) / dt]).collect();
@@ -64,7 +99,7 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
         let speed = u[0].hypot(u[1]);
         let raw = u[1].atan2(u[0]);
         let angle = match last {
-            _ if speed >= STANDING_SPEED => match last {
+            _ if speed >= standing_speed => match last {
                 // Unwrap so yaw rates never jump by 2π.
                 Some(prev) => prev + wrap_angle(raw - prev),
                 None => raw,
@@ -99,7 +134,7 @@ pub fn derive(xy: &[[f64; 2]], dt: f64, smoothing_passes: usize) -> DerivedMotio
             if n < 3 { 0.0 } else { (heading_of_segment[t + 1] - heading_of_segment[t]) / dt }
         })
         .collect();
-    DerivedMotion { speed, heading, acceleration, yaw_rate }
+    DerivedMotion { position: p, speed, heading, acceleration, yaw_rate }
 }
 
 /// One pass of [1 2 1]/4; the end points keep their values.
@@ -207,6 +242,23 @@ mod tests {
     }
 
     #[test]
+    fn the_positions_returned_are_the_smoothed_ones_the_actions_come_from() {
+        // A straight line at 20 m/s with ±0.3 m of alternating noise across it.
+        let truth: Vec<[f64; 2]> = (0..60).map(|t| [2.0 * t as f64, 0.0]).collect();
+        let noisy: Vec<[f64; 2]> =
+            truth.iter().enumerate().map(|(t, p)| [p[0], if t % 2 == 0 { 0.3 } else { -0.3 }]).collect();
+        assert_eq!(derive(&noisy, 0.1, 0).position, noisy, "no smoothing: the positions as given");
+        let smoothed = derive(&noisy, 0.1, 10);
+        let off = |p: &[[f64; 2]]| p[5..55].iter().map(|q| q[1].abs()).fold(0.0, f64::max);
+        assert!(off(&smoothed.position) < 0.01, "the noise is filtered out: {}", off(&smoothed.position));
+        // Their speeds are the smoothed positions' own.
+        let speed = (smoothed.position[31][0] - smoothed.position[30][0])
+            .hypot(smoothed.position[31][1] - smoothed.position[30][1])
+            / 0.1;
+        assert!((smoothed.speed[31] - speed).abs() < 1e-9);
+    }
+
+    #[test]
     fn standing_vehicle_keeps_its_heading_and_short_tracks_are_zero() {
         let xy = [[0.0, 0.0], [0.0, 1.0], [0.0, 2.0], [0.0, 2.0], [0.0, 2.0], [0.0, 3.0]];
         let m = derive(&xy, 0.1, 0);
@@ -214,7 +266,13 @@ mod tests {
         assert!(m.yaw_rate.iter().all(|w| w.abs() < 1e-12));
         assert_eq!(
             derive(&[[1.0, 2.0]], 0.1, 1),
-            DerivedMotion { speed: vec![0.0], heading: vec![0.0], acceleration: vec![0.0], yaw_rate: vec![0.0] }
+            DerivedMotion {
+                position: vec![[1.0, 2.0]],
+                speed: vec![0.0],
+                heading: vec![0.0],
+                acceleration: vec![0.0],
+                yaw_rate: vec![0.0]
+            }
         );
         // Two samples: a speed but no second difference; three: one of each.
         let two = derive(&[[0.0, 0.0], [1.0, 0.0]], 0.1, 0);

@@ -13,7 +13,8 @@
 //!    interpolation,
 //! 3. derives speeds, headings and actions by `sim::kinematics::derive`,
 //!    after `smoothing_passes` of its [1 2 1]/4 position filter,
-//! 4. maps positions onto the road frame (`ReferenceLine::to_road`) and its
+//! 4. maps the smoothed positions (those the actions come from, so that the
+//!    two agree) onto the road frame (`ReferenceLine::to_road`) and its
 //!    lanes, and labels manoeuvres from what the track does (below),
 //! 5. drops the tracks that cannot be expert data, counted by reason: too
 //!    short, off the road (the road does not fit them; reported by id), or
@@ -183,6 +184,9 @@ pub struct ImportOptions {
     /// Passes of kinematics' [1 2 1]/4 filter over positions before
     /// differencing (noisy sources need more).
     pub smoothing_passes: usize,
+    /// Below this speed (m/s) a track's heading is held
+    /// (`kinematics::derive_noisy`): noisy sources need more.
+    pub standing_speed: f64,
     /// The style a source class stands for, if the source's classes are
     /// driving styles (e.g. SUMO vTypes made so): written as the vehicles'
     /// ground truth, which only scores the driver classifier
@@ -190,9 +194,18 @@ pub struct ImportOptions {
     pub class_styles: BTreeMap<String, pb::DriverStyle>,
 }
 
+/// Smoothing passes for sources whose positions are already smooth (SUMO's
+/// FCD, highD's, our own export): none, so that their positions are kept
+/// as they are (NGSIM's noisy ones have `ngsim::DEFAULT_SMOOTHING_PASSES`).
+pub const DEFAULT_SMOOTHING_PASSES: usize = 0;
+
 impl Default for ImportOptions {
     fn default() -> Self {
-        Self { smoothing_passes: kinematics::DEFAULT_SMOOTHING_PASSES, class_styles: BTreeMap::new() }
+        Self {
+            smoothing_passes: DEFAULT_SMOOTHING_PASSES,
+            standing_speed: kinematics::STANDING_SPEED,
+            class_styles: BTreeMap::new(),
+        }
     }
 }
 
@@ -291,7 +304,7 @@ pub fn build(
     let mut vehicles = Vec::new();
     for track in parsed.tracks.into_iter().flat_map(split_at_gaps) {
         report.tracks += 1;
-        match vehicle_of(road, track, options.smoothing_passes) {
+        match vehicle_of(road, track, options) {
             Ok((vehicle, clipped)) => {
                 report.clipped_samples += clipped;
                 vehicles.push(vehicle);
@@ -371,12 +384,12 @@ fn resample(points: &[Point]) -> (i64, Vec<[f64; 2]>) {
 
 /// A track resampled, derived and mapped onto `road`, with the number of
 /// samples whose actions were clipped; or why it is dropped.
-fn vehicle_of(road: &Road, track: Track, smoothing_passes: usize) -> Result<(Vehicle, usize), (Dropped, Track)> {
+fn vehicle_of(road: &Road, track: Track, options: &ImportOptions) -> Result<(Vehicle, usize), (Dropped, Track)> {
     let (first, xy) = resample(&track.points);
     if (xy.len() as f64) < MIN_TRACK_S / DT + 1.0 {
         return Err((Dropped::TooShort, track));
     }
-    let motion = kinematics::derive(&xy, DT, smoothing_passes);
+    let motion = kinematics::derive_noisy(&xy, DT, options.smoothing_passes, options.standing_speed);
     let beyond = |a: f64, w: f64| !(-MAX_DECELERATION..=MAX_ACCELERATION).contains(&a) || w.abs() > MAX_YAW_RATE;
     let clipped = (motion.acceleration.iter().zip(&motion.yaw_rate)).filter(|&(&a, &w)| beyond(a, w)).count();
     if clipped as f64 > MAX_CLIPPED_SHARE * xy.len() as f64 {
@@ -384,7 +397,8 @@ fn vehicle_of(road: &Road, track: Track, smoothing_passes: usize) -> Result<(Veh
     }
     let mut rows: Vec<Row> = (0..xy.len())
         .map(|k| {
-            let [x, y] = xy[k];
+            // Smoothed, as the actions are: the data set's positions and actions agree.
+            let [x, y] = motion.position[k];
             let (s, d) = road.reference.to_road(x, y);
             let heading = motion.heading[k];
             Row {

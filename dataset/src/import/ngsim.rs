@@ -22,7 +22,8 @@
 //!   `location` to pick one.
 //! - The raw positions are noisy: their accelerations are unusable.
 //!   [`DEFAULT_SMOOTHING_PASSES`] passes of kinematics' [1 2 1]/4 filter
-//!   (a Gaussian of σ ≈ 0.32 s, about ±1 s of support) precede the actions.
+//!   (a Gaussian of σ ≈ 0.45 s, about ±1.3 s of support) precede the actions
+//!   and give the data set's positions.
 
 use super::csv_table::CsvTable;
 use super::{FittedLane, ImportError, Parsed, Point, Track, road_length, time_span, write_entry, write_lanes};
@@ -33,10 +34,23 @@ use std::path::Path;
 
 const FOOT: f64 = 0.3048;
 const FRAME_S: f64 = 0.1;
-/// Passes of the [1 2 1]/4 filter for NGSIM positions (σ = √(20/2) frames).
-pub const DEFAULT_SMOOTHING_PASSES: usize = 20;
+/// Passes of the [1 2 1]/4 filter for NGSIM positions (σ = √(40/2) frames):
+/// on traffic with known actions and 0.5–2 ft of position noise, 40 passes
+/// derive accelerations 2× closer to the truth than 20 and positions as close
+/// (EXPERIMENTS.md, "NGSIM's smoothing", `python/smoothing_study.py`).
+pub const DEFAULT_SMOOTHING_PASSES: usize = 40;
+/// Below this speed (m/s) an NGSIM track's heading is held: the smoothed
+/// noise of a vehicle standing in a queue still moves it by ~0.2 m/s in
+/// random directions, which would make its yaw rate noise beyond the
+/// action bounds (the tracks that queue were all dropped).
+pub const STANDING_SPEED: f64 = 1.0;
 /// Frames either side of a position whose difference gives its heading.
 const HEADING_SPAN: usize = 5;
+/// Least travel (m) over those frames that gives a heading: NGSIM's
+/// positions err by about a foot, so a vehicle standing still seems to move
+/// by up to a metre in any direction over them (2 m: once in 50 000 frames
+/// at 1 ft of noise).
+const HEADING_MIN_TRAVEL: f64 = 2.0;
 /// Speed limit of the fitted road: 65 mph on the freeways (US-101, I-80),
 /// 35 mph on the arterials (Lankershim, Peachtree).
 const FREEWAY_LIMIT: f64 = 65.0 * 0.44704;
@@ -198,20 +212,31 @@ impl Columns {
 }
 
 /// The box centres of a front-bumper track: half a length back along the
-/// heading of the positions [`HEADING_SPAN`] frames either side.
+/// heading of the positions [`HEADING_SPAN`] frames either side. Where the
+/// vehicle moves less than [`HEADING_MIN_TRAVEL`] over that span (standing
+/// in a queue, where the positions' noise would point anywhere), the heading
+/// it last moved with is held (the next one before it first moves; along the
+/// road, +x, if it never does).
 fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
     let n = samples.len();
-    (0..n)
+    let moving: Vec<Option<f64>> = (0..n)
         .map(|i| {
             let (a, b) = (&samples[i.saturating_sub(HEADING_SPAN)], &samples[(i + HEADING_SPAN).min(n - 1)]);
             let (dx, dy) = (b.x - a.x, b.y - a.y);
-            // Standing (or a single sample): along the road.
-            let heading = if dx.hypot(dy) > 0.05 { dy.atan2(dx) } else { 0.0 };
+            (dx.hypot(dy) > HEADING_MIN_TRAVEL).then(|| dy.atan2(dx))
+        })
+        .collect();
+    let mut held = moving.iter().flatten().next().copied().unwrap_or(0.0);
+    (0..n)
+        .map(|i| {
+            if let Some(heading) = moving[i] {
+                held = heading;
+            }
             let s = &samples[i];
             Point {
                 time: s.frame as f64 * FRAME_S,
-                x: s.x - length / 2.0 * heading.cos(),
-                y: s.y - length / 2.0 * heading.sin(),
+                x: s.x - length / 2.0 * held.cos(),
+                y: s.y - length / 2.0 * held.sin(),
             }
         })
         .collect()
@@ -409,6 +434,50 @@ mod tests {
     }
 
     #[test]
+    fn a_vehicle_standing_in_a_queue_under_a_foot_of_noise_is_kept_and_stands_still() {
+        // Two lanes, 60 s: a car standing at Local_Y 500 ft in lane 1, a car
+        // driving by at 40 ft/s in lane 2, both measured with ~1 ft of noise.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("queue.csv");
+        let noise = |k: u64, axis: u64| ((k * 7919 + axis * 104_729) % 1000) as f64 / 1000.0 * 3.4 - 1.7;
+        let mut text = format!("{HEADER}\n");
+        for k in 0..600u64 {
+            let frame = k + 1;
+            for (id, lane, x, y) in [(1, 1, 6.0, 500.0), (2, 2, 18.0, 100.0 + 4.0 * k as f64)] {
+                let (x, y) = (x + noise(k + id, 0), y + noise(k + id, 1));
+                text.push_str(&format!(
+                    "{id},{frame},600,{},{x:.3},{y:.3},{x:.3},{y:.3},15,6,2,0,0,{lane},0,0,0,0\n",
+                    frame * 100
+                ));
+            }
+        }
+        std::fs::write(&path, text).unwrap();
+        let ngsim = parse(&[&path], None).unwrap();
+        let road = Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap();
+        let options = ImportOptions {
+            smoothing_passes: DEFAULT_SMOOTHING_PASSES,
+            standing_speed: STANDING_SPEED,
+            ..ImportOptions::default()
+        };
+        let (imported, report) = build(&road, ngsim.parsed, pb::Import::default(), &options);
+        assert!(report.dropped.is_empty(), "{report}");
+        let standing = imported.vehicles.iter().find(|v| v.source_id == "1").expect("the standing car").id;
+        let column = |f: &pb::Frame| f.vehicle_id.iter().position(|&id| id == standing).unwrap();
+        for frame in &imported.frames {
+            let k = column(frame);
+            // Before: its noisy bumper turned the box centre every which way.
+            assert_eq!(frame.yaw_rate[k], 0.0, "at {}", frame.time);
+            assert!(
+                frame.acceleration[k].abs() < 1.5 && frame.speed[k] < STANDING_SPEED as f32,
+                "at {}: {} m/s, {} m/s²",
+                frame.time,
+                frame.speed[k],
+                frame.acceleration[k]
+            );
+        }
+    }
+
+    #[test]
     fn ngsim_rows_in_any_order_come_back_as_the_traffic_they_recorded_on_a_fitted_road() {
         let dir = tempfile::tempdir().unwrap();
         let (recorded, csv) = (dir.path().join("merge.mcap"), dir.path().join("trajectories.csv"));
@@ -436,7 +505,10 @@ mod tests {
         assert_eq!((style(ramp, false), style(ramp, true)), (Some(Solid), Some(Dashed)), "{}", ngsim.road_toml);
         assert_eq!((style(leftmost, false), style(leftmost, true)), (Some(Dashed), Some(Solid)), "{}", ngsim.road_toml);
 
-        let options = ImportOptions { smoothing_passes: DEFAULT_SMOOTHING_PASSES, ..ImportOptions::default() };
+        // Unsmoothed: the conversion alone (the smoothing of noisy NGSIM
+        // positions would round off these exact ones by up to ~0.5 m where
+        // vehicles brake hard: python/smoothing_study.py measures it on noisy copies).
+        let options = ImportOptions { smoothing_passes: 0, ..ImportOptions::default() };
         let (imported, report) = build(&road, ngsim.parsed, pb::Import::default(), &options);
         assert!(report.dropped.keys().all(|reason| reason == "shorter than 1 s"), "{report}");
         let source_of: HashMap<u32, u32> =
@@ -448,19 +520,20 @@ mod tests {
             })
             .map(|((k, id), xy)| ((k, source_of[&id]), xy))
             .collect();
-        let mut compared = 0;
+        let mut offs = Vec::new();
         for frame in &original.frames {
             let k = (frame.time / 0.1).round() as i64;
             for j in 0..frame.vehicle_id.len() {
                 let Some(&(x, y)) = at.get(&(k, frame.vehicle_id[j])) else { continue };
-                compared += 1;
-                // The centre comes from the bumper along the heading of the
-                // track over ±0.5 s, a few cm off in lane changes.
-                let off = (frame.x[j] - x).hypot(frame.y[j] - y);
-                assert!(off < 0.08, "vehicle {} at {}: {off} m off", frame.vehicle_id[j], frame.time);
+                offs.push((frame.x[j] - x).hypot(frame.y[j] - y));
             }
         }
-        assert!(compared > 5_000, "{compared}");
+        assert!(offs.len() > 5_000, "{} compared", offs.len());
+        offs.sort_by(f64::total_cmp);
+        // The centre comes from the bumper along the heading of the track over
+        // ±0.5 s, a few cm off in lane changes.
+        let (p99, max) = (offs[offs.len() * 99 / 100], offs[offs.len() - 1]);
+        assert!(p99 < 0.03 && max < 0.08, "positions off by {p99} m (99th percentile), {max} m at most");
     }
 
     #[test]

@@ -232,8 +232,9 @@ fn class_of(label: &pb::VehicleInfo) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::import::{ImportOptions, build};
+    use crate::import::{DEFAULT_SMOOTHING_PASSES, ImportOptions, build};
     use crate::{GenerateOptions, generate, read};
+    use cusgail_sim::kinematics;
     use cusgail_sim::scenario::Scenario;
 
     fn fcd(text: &str) -> (tempfile::TempDir, std::path::PathBuf) {
@@ -298,7 +299,10 @@ mod tests {
     }
 
     /// Our own traffic written as FCD and read back is the same traffic:
-    /// positions within 1 cm, the same lanes, leaders and actions.
+    /// positions within 1 cm, the same lanes and leaders, and the actions
+    /// its positions give (the importer, by default, does not smooth exact
+    /// positions, where the generator smooths once: those differ by up to
+    /// 0.1 m/s² where a vehicle brakes hard).
     #[test]
     fn generated_traffic_exported_as_fcd_and_imported_again_keeps_its_trajectories() {
         let dir = tempfile::tempdir().unwrap();
@@ -318,6 +322,16 @@ mod tests {
 
         let source_of: HashMap<u32, u32> =
             imported.vehicles.iter().map(|v| (v.id, v.source_id.parse::<u32>().unwrap())).collect();
+        // The actions of the recorded positions, derived without smoothing as the import does.
+        let mut tracks: HashMap<u32, Vec<[f64; 2]>> = HashMap::new();
+        for frame in &original.frames {
+            for k in 0..frame.vehicle_id.len() {
+                tracks.entry(frame.vehicle_id[k]).or_default().push([frame.x[k], frame.y[k]]);
+            }
+        }
+        let derived: HashMap<u32, kinematics::DerivedMotion> =
+            tracks.iter().map(|(&id, xy)| (id, kinematics::derive(xy, 0.1, DEFAULT_SMOOTHING_PASSES))).collect();
+        let mut sample_of_track: HashMap<u32, usize> = HashMap::new();
         let frame_at: HashMap<i64, &pb::Frame> =
             imported.frames.iter().map(|f| ((f.time / 0.1).round() as i64, f)).collect();
         let (mut compared, mut same_leader) = (0, 0);
@@ -326,6 +340,9 @@ mod tests {
             let rows: HashMap<u32, usize> =
                 (0..again.vehicle_id.len()).map(|k| (source_of[&again.vehicle_id[k]], k)).collect();
             for k in 0..frame.vehicle_id.len() {
+                let sample = sample_of_track.entry(frame.vehicle_id[k]).or_default();
+                let (recorded, own) = (&derived[&frame.vehicle_id[k]], *sample);
+                *sample += 1;
                 let Some(&j) = rows.get(&frame.vehicle_id[k]) else { continue };
                 compared += 1;
                 let moved = (frame.x[k] - again.x[j]).hypot(frame.y[k] - again.y[j]);
@@ -334,16 +351,15 @@ mod tests {
                 assert_eq!(frame.lane[k], again.lane[j]);
                 // (Speeds are not compared: the recorded one is the simulation's
                 // own, the imported one derived from the positions.)
+                let (acceleration, yaw_rate) = (recorded.acceleration[own] as f32, recorded.yaw_rate[own] as f32);
                 assert!(
-                    (frame.acceleration[k] - again.acceleration[j]).abs() < 0.05,
-                    "{} vs {}",
-                    frame.acceleration[k],
+                    (acceleration - again.acceleration[j]).abs() < 0.05,
+                    "{acceleration} vs {}",
                     again.acceleration[j]
                 );
                 assert!(
-                    (frame.yaw_rate[k] - again.yaw_rate[j]).abs() < 0.01,
-                    "yaw {} vs {} at {} of {}: speed {}",
-                    frame.yaw_rate[k],
+                    (yaw_rate - again.yaw_rate[j]).abs() < 0.01,
+                    "yaw {yaw_rate} vs {} at {} of {}: speed {}",
                     again.yaw_rate[j],
                     frame.time,
                     frame.vehicle_id[k],

@@ -176,7 +176,7 @@ impl RecordingMeta {
             return Err(ImportError::io(path, "no recording row under the header"));
         }
         let frame_rate = table.number(&record, columns[0])?;
-        if !(frame_rate > 0.0) {
+        if frame_rate.is_nan() || frame_rate <= 0.0 {
             return Err(table.bad(&record, format!("frameRate {frame_rate}: must be above 0")));
         }
         let speed_limit = match table.number(&record, columns[1])? {

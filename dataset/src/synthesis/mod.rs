@@ -525,7 +525,7 @@ impl Output {
             let vehicles: Vec<FrameVehicle<'_>> = (rows.iter())
                 .map(|(id, r)| FrameVehicle {
                     id: ids[id],
-                    label: &source.labels[id],
+                    label: source.labels[id],
                     x: r.x,
                     y: r.y,
                     heading: r.heading,

@@ -126,7 +126,7 @@ def main():
         else:
             dropped = sum(report["dropped"].values()) if isinstance(report.get("dropped"), dict) else report.get("dropped")
             kept = f"{report['vehicles']} / {dropped}"
-            both = table.join(truth, how="inner", rsuffix="_true")
+            both = table.join(truth.add_suffix("_true"), how="inner")
             rmse = lambda a, b: np.sqrt(np.mean((both[a] - both[b]) ** 2))
             position = np.sqrt(np.mean((both["x"] - both["x_true"]) ** 2 + (both["y"] - both["y_true"]) ** 2))
             errors = [f"{rmse('acceleration', 'acceleration_true'):.3f}", f"{rmse('yaw_rate', 'yaw_rate_true'):.4f}",

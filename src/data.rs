@@ -291,10 +291,12 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     if inputs.iter().any(|input| input == out) {
         bail!("--out {} is one of the inputs: write the data set elsewhere", out.display());
     }
-    let smoothing = args.smoothing.unwrap_or(match format {
-        ImportFormat::Ngsim => ngsim::DEFAULT_SMOOTHING_PASSES,
-        _ => cusgail_dataset::import::DEFAULT_SMOOTHING_PASSES,
-    });
+    // NGSIM's positions are noisy; the other formats' are exact.
+    let (default_smoothing, standing_speed) = match format {
+        ImportFormat::Ngsim => (ngsim::DEFAULT_SMOOTHING_PASSES, ngsim::STANDING_SPEED),
+        _ => (cusgail_dataset::import::DEFAULT_SMOOTHING_PASSES, cusgail_sim::kinematics::STANDING_SPEED),
+    };
+    let smoothing = args.smoothing.unwrap_or(default_smoothing);
     if smoothing > 200 {
         bail!("--smoothing must be at most 200 passes, got {smoothing}");
     }
@@ -309,10 +311,6 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     if args.direction.is_some() && *format != ImportFormat::Highd {
         return refuse("--direction", "highd");
     }
-    let standing_speed = match format {
-        ImportFormat::Ngsim => ngsim::STANDING_SPEED,
-        _ => cusgail_sim::kinematics::STANDING_SPEED,
-    };
     let options =
         ImportOptions { smoothing_passes: smoothing, standing_speed, class_styles: class_styles_of(class_styles)? };
     let paths: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();

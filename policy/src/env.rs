@@ -718,6 +718,16 @@ mod tests {
         assert!(drivers > 5, "the rest of the scene is driven by the experts' models");
     }
 
+    /// Into `actions`, each observed agent's recorded control at this step.
+    fn expert_controls(env: &Env<'_>, experts: &[ExpertWindow], batch: &Batch, actions: &mut Vec<f32>) {
+        actions.clear();
+        for &id in &batch.agent_ids {
+            let a = env.agents().iter().position(|a| a.id == id).unwrap();
+            let [acceleration, yaw_rate] = experts[a].controls[env.steps()];
+            actions.extend([acceleration as f32, yaw_rate as f32]);
+        }
+    }
+
     #[test]
     fn imported_scenes_replay_the_other_vehicles_from_the_log() {
         let mut data = cusgail_dataset::read(&crate::testing::dataset()).unwrap();
@@ -735,12 +745,7 @@ mod tests {
         while !env.finished() {
             batch.clear();
             env.observe(&mut batch);
-            actions.clear();
-            for &id in &batch.agent_ids {
-                let a = env.agents().iter().position(|a| a.id == id).unwrap();
-                let [acceleration, yaw_rate] = experts[a].controls[env.steps()];
-                actions.extend([acceleration as f32, yaw_rate as f32]);
-            }
+            expert_controls(&env, &experts, &batch, &mut actions);
             results.clear();
             env.step(&actions, &mut results);
             // Everyone but the agents is exactly where the recording has them.
@@ -790,12 +795,7 @@ mod tests {
             assert_eq!(batch.style_distances.len(), batch.len());
             assert!(batch.style_distances.iter().all(|d| d.is_finite() && *d >= 0.0));
             assert!(batch.agent_ids.iter().zip(&batch.styles).all(|(id, s)| classified[id] == *s));
-            actions.clear();
-            for &id in &batch.agent_ids {
-                let a = env.agents().iter().position(|a| a.id == id).unwrap();
-                let [acceleration, yaw_rate] = experts[a].controls[env.steps()];
-                actions.extend([acceleration as f32, yaw_rate as f32]);
-            }
+            expert_controls(&env, &experts, &batch, &mut actions);
             results.clear();
             env.step(&actions, &mut results);
         }

@@ -318,20 +318,20 @@ impl Simulation {
     pub fn step_replayed(&mut self, actions: &[(usize, Action)], recorded: impl IntoIterator<Item = RecordedVehicle>) {
         self.decisions.clear();
         self.decisions.resize(self.vehicles.len(), Decision { action: Action::default(), lane_change: None });
-        for &(i, action) in actions {
-            assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
-            self.decisions[i].action = action;
-        }
-        self.move_vehicles();
-        self.time += DT;
-        self.steps += 1;
+        self.move_with(actions);
         // The controlled vehicles stay in their order; the recording replaces the rest.
-        let controlled: Vec<bool> = self.vehicles.iter().map(|v| v.controlled).collect();
-        let mut keep = controlled.iter();
-        self.terms.retain(|_| *keep.next().expect("one flag per vehicle"));
-        let mut keep = controlled.iter();
-        self.departing.retain(|_| *keep.next().expect("one flag per vehicle"));
-        self.vehicles.retain(|v| v.controlled);
+        let mut kept = 0;
+        for i in 0..self.vehicles.len() {
+            if self.vehicles[i].controlled {
+                self.vehicles.swap(kept, i);
+                self.terms.swap(kept, i);
+                self.departing.swap(kept, i);
+                kept += 1;
+            }
+        }
+        self.vehicles.truncate(kept);
+        self.terms.truncate(kept);
+        self.departing.truncate(kept);
         self.remove_departed();
         self.add_recorded(recorded);
         self.departing.resize(self.vehicles.len(), None);
@@ -366,6 +366,18 @@ impl Simulation {
         self.departures.drain(..)
     }
 
+    /// Moves every vehicle by this step's decisions, the controlled ones at
+    /// `actions`' indices by those actions, and advances the clock.
+    fn move_with(&mut self, actions: &[(usize, Action)]) {
+        for &(i, action) in actions {
+            assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
+            self.decisions[i].action = action;
+        }
+        self.move_vehicles();
+        self.time += DT;
+        self.steps += 1;
+    }
+
     /// Advances the simulation by [`DT`], every vehicle driven by its driver
     /// (controlled ones coast: see [`Self::step_with`]).
     pub fn step(&mut self) {
@@ -386,13 +398,7 @@ impl Simulation {
             let decision = self.decide(i);
             self.decisions.push(decision);
         }
-        for &(i, action) in actions {
-            assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
-            self.decisions[i].action = action;
-        }
-        self.move_vehicles();
-        self.time += DT;
-        self.steps += 1;
+        self.move_with(actions);
         self.remove_departed();
         self.rebuild_occupancy();
         if self.detect_collisions() {

@@ -125,15 +125,15 @@ pub enum DataCommand {
         #[arg(long)]
         model_from: Option<PathBuf>,
         /// Style features to cluster, comma-separated (`paper` for the
-        /// paper's eight); default: implied_time_gap.
+        /// paper's eight); default: calibrated_time_gap,calibrated_max_acceleration.
         #[arg(long, value_delimiter = ',')]
         features: Vec<String>,
-        /// Length of a moment, s.
-        #[arg(long, default_value_t = 3.0)]
-        window_s: f64,
-        /// Time between moments, s.
-        #[arg(long, default_value_t = 1.0)]
-        stride_s: f64,
+        /// Length of a moment, s; default 20.
+        #[arg(long)]
+        window_s: Option<f64>,
+        /// Time between moments, s; default 1.
+        #[arg(long)]
+        stride_s: Option<f64>,
         /// Seeds k-means' initialisations.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -388,8 +388,10 @@ fn class_styles_of(pairs: &[String]) -> Result<std::collections::BTreeMap<String
     Ok(styles)
 }
 
-fn fit_options(features: &[String], window_s: f64, stride_s: f64, seed: u64) -> Result<FitOptions> {
-    let frames = |seconds: f64, flag: &str| -> Result<usize> {
+fn fit_options(features: &[String], window_s: Option<f64>, stride_s: Option<f64>, seed: u64) -> Result<FitOptions> {
+    let defaults = FitOptions::default();
+    let frames = |seconds: Option<f64>, flag: &str, default: usize| -> Result<usize> {
+        let Some(seconds) = seconds else { return Ok(default) };
         let frames = (seconds / cusgail_sim::traffic::DT).round();
         if !(seconds.is_finite() && (1.0..=36_000.0).contains(&frames)) {
             bail!("{flag} must be between 0.1 and 3600 s, got {seconds}");
@@ -397,10 +399,10 @@ fn fit_options(features: &[String], window_s: f64, stride_s: f64, seed: u64) -> 
         Ok(frames as usize)
     };
     let mut options = FitOptions {
-        window_frames: frames(window_s, "--window-s")?,
-        stride_frames: frames(stride_s, "--stride-s")?,
+        window_frames: frames(window_s, "--window-s", defaults.window_frames)?,
+        stride_frames: frames(stride_s, "--stride-s", defaults.stride_frames)?,
         seed,
-        ..FitOptions::default()
+        ..defaults
     };
     if !features.is_empty() {
         options.features = Vec::new();

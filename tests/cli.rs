@@ -137,8 +137,14 @@ fn classify_labels_data_sets_and_styles_scores_them() {
         .sum();
     assert_eq!(confusion, vehicles, "every vehicle is labelled and scored");
     let accuracy = report["accuracy"].as_f64().unwrap();
-    assert!(accuracy > 0.5, "k-means recovers more than the majority style: {report}");
-    assert!(report["moments"].as_u64().unwrap() > vehicles);
+    assert!(accuracy > 0.85, "k-means on calibrated IDM parameters recovers the styles: {report}");
+    assert!(report["moments"].as_u64().unwrap() > vehicles, "moments of 20 s, 1 s apart");
+    let too_short = cusgail(&["data", "classify", train_path, "--window-s", "2"]);
+    assert_clean_failure(&too_short, "a calibrated feature needs moments of at least 4 s");
+    let whole = cusgail(&["data", "classify", train_path, "--window-s", "600"]);
+    assert!(whole.status.success(), "classify --window-s 600 failed: {}", stderr(&whole));
+    assert_eq!(styles(train_path)["moments"].as_u64().unwrap(), vehicles, "a moment longer than any track");
+    assert!(cusgail(&["data", "classify", train_path]).status.success());
 
     let labelled = cusgail(&["data", "classify", test_path, "--model-from", train_path]);
     assert!(labelled.status.success(), "classify --model-from failed: {}", stderr(&labelled));

@@ -76,6 +76,9 @@ pub enum DatasetError {
     Io { path: String, message: String },
     #[error("{path}: not a readable MCAP data set: {message}")]
     Format { path: String, message: String },
+    /// A readable data set that cannot do what was asked of it.
+    #[error("{path}: {message}")]
+    Unsuitable { path: String, message: String },
 }
 
 impl DatasetError {

@@ -51,9 +51,17 @@ pub struct FitOptions {
 
 impl Default for FitOptions {
     /// The set that recovered the styles best on the default training data
-    /// (EXPERIMENTS.md, "Driver classifier"): 3 s moments, 1 s apart.
+    /// (EXPERIMENTS.md, "Driver classifier"): IDM's time gap and maximum
+    /// acceleration calibrated to moments of 20 s, 1 s apart — as long as
+    /// a training episode, so that an agent's distance from its style's
+    /// centre is measured on moments like those the centres come from.
     fn default() -> Self {
-        Self { features: vec![StyleFeature::ImpliedTimeGap], window_frames: 30, stride_frames: 10, seed: 1 }
+        Self {
+            features: vec![StyleFeature::CalibratedTimeGap, StyleFeature::CalibratedMaxAcceleration],
+            window_frames: 200,
+            stride_frames: 10,
+            seed: 1,
+        }
     }
 }
 
@@ -64,7 +72,7 @@ impl Default for FitOptions {
 fn direction(feature: StyleFeature) -> f64 {
     use StyleFeature::*;
     match feature {
-        TimeHeadwayMean | SteadyTimeHeadway | ImpliedTimeGap => 1.0,
+        TimeHeadwayMean | SteadyTimeHeadway | ImpliedTimeGap | CalibratedTimeGap => 1.0,
         LongitudinalAccelerationVariance
         | LateralAccelerationVariance
         | HeadingRate
@@ -74,7 +82,9 @@ fn direction(feature: StyleFeature) -> f64 {
         | TimeHeadwayVariance
         | FreeAcceleration
         | ImpliedMaxAcceleration
-        | FreeSpeedRatio => -1.0,
+        | FreeSpeedRatio
+        | CalibratedMaxAcceleration
+        | CalibratedSpeedFactor => -1.0,
         LongitudinalAccelerationMean | LateralAccelerationMean => 0.0,
     }
 }
@@ -120,12 +130,13 @@ fn style_tracks(data: &Dataset, road: &Road) -> BTreeMap<u32, Vec<StyleFrame>> {
 }
 
 /// The moments of a track: windows of `window` frames ending every `stride`
-/// frames; a track shorter than a window is one moment.
-fn moments(track: &[StyleFrame], window: usize, stride: usize) -> Vec<[f64; StyleFeature::ALL.len()]> {
+/// frames; a track shorter than a window is one moment. `calibrate` as in
+/// [`moment_features`].
+fn moments(track: &[StyleFrame], window: usize, stride: usize, calibrate: bool) -> Vec<[f64; StyleFeature::ALL.len()]> {
     if track.len() <= window {
-        return vec![moment_features(track)];
+        return vec![moment_features(track, calibrate)];
     }
-    (window..=track.len()).step_by(stride).map(|end| moment_features(&track[end - window..end])).collect()
+    (window..=track.len()).step_by(stride).map(|end| moment_features(&track[end - window..end], calibrate)).collect()
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -154,9 +165,12 @@ fn select(
     let scenario = Scenario::from_toml(&data.info.scenario_toml, &format!("embedded in {origin}"))
         .map_err(|e| DatasetError::Format { path: origin.into(), message: e.to_string() })?;
     let mut out = Moments { vehicle: Vec::new(), rows: Vec::new() };
+    let calibrate = columns.iter().any(|&c| StyleFeature::ALL[c].is_calibrated());
     for (id, track) in style_tracks(data, &scenario.road) {
-        let mut rows: Vec<Vec<f64>> =
-            moments(&track, window, stride).iter().map(|m| columns.iter().map(|&c| m[c]).collect()).collect();
+        let mut rows: Vec<Vec<f64>> = moments(&track, window, stride, calibrate)
+            .iter()
+            .map(|m| columns.iter().map(|&c| m[c]).collect())
+            .collect();
         for j in 0..columns.len() {
             let mut defined: Vec<f64> = rows.iter().map(|r| r[j]).filter(|x| x.is_finite()).collect();
             let own = median(&mut defined);
@@ -171,7 +185,7 @@ fn select(
 /// Fits the classifier on `data` (read from `origin`, named in errors) and
 /// labels its vehicles.
 pub fn fit(data: &Dataset, origin: &str, options: &FitOptions) -> Result<pb::StyleClassification, DatasetError> {
-    let bad = |message: String| DatasetError::Format { path: origin.into(), message };
+    let bad = |message: String| DatasetError::Unsuitable { path: origin.into(), message };
     if options.features.is_empty() || options.features.iter().all(|&f| direction(f) == 0.0) {
         return Err(bad("the driver classifier needs at least one feature that orders the styles \
                         (a headway, a variance, speed over limit or lane changes)"
@@ -188,7 +202,15 @@ pub fn fit(data: &Dataset, origin: &str, options: &FitOptions) -> Result<pb::Sty
     for j in 0..width {
         let mut defined: Vec<f64> = moments.rows.iter().map(|r| r[j]).filter(|x| x.is_finite()).collect();
         if defined.is_empty() {
-            return Err(bad(format!("style feature {} is undefined in every moment", options.features[j].name())));
+            let hint = if options.features[j].is_calibrated() {
+                " (a calibrated feature needs moments of at least 4 s in which a vehicle drives in its lane)"
+            } else {
+                ""
+            };
+            return Err(bad(format!(
+                "style feature {} is undefined in every moment{hint}",
+                options.features[j].name()
+            )));
         }
         let n = defined.len() as f64;
         mean[j] = defined.iter().sum::<f64>() / n;
@@ -285,6 +307,17 @@ impl StyleModel {
     /// Frames in one moment.
     pub fn window_frames(&self) -> usize {
         self.window_frames
+    }
+
+    /// Frames between one moment's end and the next's.
+    pub fn stride_frames(&self) -> usize {
+        self.stride_frames
+    }
+
+    /// Whether a moment's features must be computed with its car-following
+    /// calibration ([`moment_features`]' `calibrate`).
+    pub fn needs_calibration(&self) -> bool {
+        self.features.iter().any(|f| f.is_calibrated())
     }
 
     /// Feature `j` of a moment, filled if missing, standardised.

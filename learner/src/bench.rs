@@ -86,6 +86,9 @@ struct Report {
     /// Pure Rust / libtorch.
     inference_ratio: f64,
     rollouts: Vec<RolloutSpeed>,
+    /// One DC moment of 20 s (an IDM calibration), µs; actors take one per
+    /// agent a second in style-conditioned runs.
+    dc_moment_us: f64,
 }
 
 /// Actor rollouts in one setting of the collision-avoidance mechanism.
@@ -174,6 +177,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     }) / 10.0;
     let flops = policy.flops_per_sample() as f64 * b as f64;
     let rollouts = rollout_speeds(args, &cpu_trainer)?;
+    let dc_moment_us = dc_moment_micros()?;
     let report = Report {
         device: format!("{device:?}"),
         threads: args.threads,
@@ -192,6 +196,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         libtorch_gflops: flops / torch_s / 1e9,
         inference_ratio: torch_s / rust_s,
         rollouts,
+        dc_moment_us,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -288,6 +293,39 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
     Ok(speeds)
 }
 
+/// Part 3b: what the driver classifier adds to a DC run's actors. Each
+/// agent's distance from its style's centre needs one moment a second,
+/// whose default features calibrate IDM to the agent's frames so far: the
+/// median time of one calibration over 20 s (a whole training episode) of
+/// each expert-driven vehicle of `merge` that drove all of them.
+fn dc_moment_micros() -> anyhow::Result<f64> {
+    use cusgail_sim::style::{StyleFrame, style_frame};
+    let scenario = cusgail_sim::scenario::Scenario::load("merge").map_err(anyhow::Error::msg)?;
+    let mut sim = cusgail_sim::traffic::Simulation::new(&scenario, 1);
+    for _ in 0..1200 {
+        sim.step();
+    }
+    let mut tracks: std::collections::HashMap<u32, Vec<StyleFrame>> = Default::default();
+    for _ in 0..200 {
+        for (index, v) in sim.vehicles().iter().enumerate() {
+            tracks.entry(v.id).or_default().push(style_frame(&sim, index));
+        }
+        sim.step();
+    }
+    let windows: Vec<Vec<StyleFrame>> = tracks.into_values().filter(|t| t.len() == 200).collect();
+    anyhow::ensure!(!windows.is_empty(), "no vehicle drove the 20 s on merge");
+    let mut micros: Vec<f64> = windows
+        .iter()
+        .map(|w| {
+            let start = Instant::now();
+            std::hint::black_box(cusgail_sim::style::moment_features(w, true));
+            start.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    micros.sort_by(f64::total_cmp);
+    Ok(micros[micros.len() / 2])
+}
+
 fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
     work(); // warm-up
     let mut times: Vec<f64> = (0..repeats.max(1))
@@ -356,4 +394,11 @@ fn print_table(r: &Report) {
             s.avoidance, s.agent_steps_per_s, s.trigger_rate, s.relative_to_off
         );
     }
+    let off_us = r.rollouts.first().map_or(f64::NAN, |s| 1e6 / s.agent_steps_per_s);
+    println!(
+        "driver classifier: one 20 s moment (IDM calibration) {:.0} µs = {:.1} µs an agent-step at one a second, beside {:.1} µs an agent-step of rollout",
+        r.dc_moment_us,
+        r.dc_moment_us / 10.0,
+        off_us
+    );
 }

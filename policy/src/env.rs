@@ -445,8 +445,12 @@ pub struct Agent {
     index: Option<usize>,
     pub end: Option<AgentEnd>,
     history: History,
-    /// Its last moment's style frames (with [`EnvConfig::style_distance`]).
+    /// Its last moment's style frames and the distance of its latest
+    /// moment from its style's centre (with [`EnvConfig::style_distance`]).
     style_window: VecDeque<StyleFrame>,
+    style_distance: f32,
+    /// Steps it has been observed.
+    observed_steps: usize,
     pub record: AgentRecord,
 }
 
@@ -533,6 +537,8 @@ impl<'s> Env<'s> {
                 end: None,
                 history: History::new(self.config.history_frames),
                 style_window: VecDeque::new(),
+                style_distance: 0.0,
+                observed_steps: 0,
                 record: AgentRecord::default(),
             });
         }
@@ -582,10 +588,15 @@ impl<'s> Env<'s> {
                     agent.style_window.pop_front();
                 }
                 agent.style_window.push_back(style_frame(&self.sim, index));
-                let moment = moment_features(agent.style_window.make_contiguous());
-                let distance = if agent.style == 0 { 0.0 } else { model.distance(&moment, agent.style) };
-                batch.style_distances.push(distance as f32);
+                // A new moment every stride, as the classifier takes them
+                // from recorded tracks; its distance holds until the next.
+                if agent.observed_steps % model.stride_frames() == 0 && agent.style != 0 {
+                    let moment = moment_features(agent.style_window.make_contiguous(), model.needs_calibration());
+                    agent.style_distance = model.distance(&moment, agent.style) as f32;
+                }
+                batch.style_distances.push(agent.style_distance);
             }
+            agent.observed_steps += 1;
             if self.config.latent_codes > 0 {
                 batch.latents.push(agent.latent);
             }

@@ -22,6 +22,7 @@
 
 #![forbid(unsafe_code)]
 
+pub mod calibration;
 pub mod driver;
 pub mod kinematics;
 pub mod metrics;

@@ -83,10 +83,17 @@ pub enum StyleFeature {
     /// ([`is_free_cruising`]): the desired speed a driver keeps when nothing
     /// holds it back, as a share of the limit.
     FreeSpeedRatio,
+    /// ln of the desired time gap, maximum acceleration and desired speed
+    /// (as a share of the limit) of IDM calibrated to the moment's frames
+    /// ([`crate::calibration`]); the time gap only where the moment follows
+    /// a leader, the desired speed only where it drives free.
+    CalibratedTimeGap,
+    CalibratedMaxAcceleration,
+    CalibratedSpeedFactor,
 }
 
 impl StyleFeature {
-    pub const ALL: [StyleFeature; 15] = [
+    pub const ALL: [StyleFeature; 18] = [
         Self::LongitudinalAccelerationMean,
         Self::LongitudinalAccelerationVariance,
         Self::LateralAccelerationMean,
@@ -102,6 +109,9 @@ impl StyleFeature {
         Self::ImpliedTimeGap,
         Self::ImpliedMaxAcceleration,
         Self::FreeSpeedRatio,
+        Self::CalibratedTimeGap,
+        Self::CalibratedMaxAcceleration,
+        Self::CalibratedSpeedFactor,
     ];
     /// The paper's feature set (seed 000 §3.1.2): the first eight.
     pub fn paper() -> &'static [StyleFeature] {
@@ -125,11 +135,20 @@ impl StyleFeature {
             Self::ImpliedTimeGap => "implied_time_gap",
             Self::ImpliedMaxAcceleration => "implied_max_acceleration",
             Self::FreeSpeedRatio => "free_speed_ratio",
+            Self::CalibratedTimeGap => "calibrated_time_gap",
+            Self::CalibratedMaxAcceleration => "calibrated_max_acceleration",
+            Self::CalibratedSpeedFactor => "calibrated_speed_factor",
         }
     }
 
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|f| f.name() == name)
+    }
+
+    /// Whether the feature needs a car-following calibration of the moment
+    /// (a few hundred passes over its frames, not one).
+    pub fn is_calibrated(self) -> bool {
+        matches!(self, Self::CalibratedTimeGap | Self::CalibratedMaxAcceleration | Self::CalibratedSpeedFactor)
     }
 }
 
@@ -266,8 +285,9 @@ fn mean_variance(values: impl Iterator<Item = f64>, min: usize) -> (f64, f64) {
 }
 
 /// The features of the moment `window` (oldest frame first), in
-/// [`StyleFeature::ALL`] order; NaN where the window does not define one.
-pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] {
+/// [`StyleFeature::ALL`] order; NaN where the window does not define one,
+/// and the calibrated ones NaN unless `calibrate` asks for them.
+pub fn moment_features(window: &[StyleFrame], calibrate: bool) -> [f64; StyleFeature::ALL.len()] {
     let n = window.len();
     if n == 0 {
         return [f64::NAN; StyleFeature::ALL.len()];
@@ -287,6 +307,11 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
     let (cruising_mean, _) = mean_variance(cruising, MIN_DEFINING_FRAMES);
     let lane_changes = window.windows(2).filter(|pair| pair[0].lane != pair[1].lane).count();
     let minutes = n as f64 * crate::traffic::DT / 60.0;
+    let calibration = if calibrate { crate::calibration::calibrate(window) } else { None };
+    let calibrated = |value: Option<f64>| value.map_or(f64::NAN, f64::ln);
+    let calibrated_time_gap = calibrated(calibration.and_then(|c| c.determined_time_gap()));
+    let calibrated_max_acceleration = calibrated(calibration.and_then(|c| c.determined_max_accel()));
+    let calibrated_speed_factor = calibrated(calibration.and_then(|c| c.determined_speed_factor()));
     [
         acceleration_mean,
         acceleration_variance,
@@ -303,6 +328,9 @@ pub fn moment_features(window: &[StyleFrame]) -> [f64; StyleFeature::ALL.len()] 
         time_gap_mean.ln(),
         max_acceleration_mean.ln(),
         cruising_mean.ln(),
+        calibrated_time_gap,
+        calibrated_max_acceleration,
+        calibrated_speed_factor,
     ]
 }
 
@@ -325,7 +353,7 @@ mod tests {
     #[test]
     fn steady_following_gives_the_log_headway_and_free_driving_none() {
         let window = vec![following(20.0, 30.0, 20.0); 30];
-        let f = moment_features(&window);
+        let f = moment_features(&window, false);
         let at = |feature: StyleFeature| f[StyleFeature::ALL.iter().position(|&x| x == feature).unwrap()];
         assert!((at(StyleFeature::SteadyTimeHeadway) - 1.5f64.ln()).abs() < 1e-12);
         assert!((at(StyleFeature::TimeHeadwayMean) - 1.5).abs() < 1e-12);
@@ -333,9 +361,9 @@ mod tests {
         assert!((at(StyleFeature::SpeedOverLimit) - 2.0 / 3.0).abs() < 1e-12);
         // Closing fast on the leader is not steady; no leader defines no headway.
         let closing = vec![following(20.0, 30.0, 15.0); 30];
-        assert!(moment_features(&closing)[10].is_nan());
+        assert!(moment_features(&closing, false)[10].is_nan());
         let free = vec![StyleFrame { leader: None, ..following(20.0, 0.0, 0.0) }; 30];
-        let f = moment_features(&free);
+        let f = moment_features(&free, false);
         assert!(f[4].is_nan() && f[5].is_nan() && f[10].is_nan());
         assert!(f[..4].iter().all(|x| x.is_finite()));
     }
@@ -372,7 +400,7 @@ mod tests {
         // A driver cruising at 33 m/s on a 30 m/s road, nobody within 6 s.
         let cruising = StyleFrame { leader: Some((300.0, 33.0)), ..following(33.0, 300.0, 33.0) };
         assert!(is_free_cruising(&cruising));
-        let f = moment_features(&vec![cruising; 10]);
+        let f = moment_features(&vec![cruising; 10], false);
         let column = StyleFeature::ALL.iter().position(|&x| x == StyleFeature::FreeSpeedRatio).unwrap();
         assert!((f[column] - 1.1f64.ln()).abs() < 1e-9);
         // Held back by a leader 40 m ahead, or speeding up: not free cruising.
@@ -386,7 +414,7 @@ mod tests {
             .map(|k| StyleFrame { acceleration: if k % 2 == 0 { 1.0 } else { -1.0 }, ..following(10.0, 20.0, 10.0) })
             .collect();
         window[15].lane = Some(2);
-        let f = moment_features(&window);
+        let f = moment_features(&window, false);
         assert!(f[0].abs() < 1e-12 && (f[1] - 1.0).abs() < 1e-12);
         // Two changes (onto lane 2 and back) in 3 s.
         assert!((f[9] - 40.0).abs() < 1e-9);

@@ -58,7 +58,9 @@ fn bench_reports_every_part() {
     assert!(rollouts.iter().all(|r| r["agent_steps_per_s"].as_f64().is_some_and(|v| v > 0.0)), "{report}");
     assert_eq!(rollouts[0]["trigger_rate"], 0.0);
     assert_eq!(rollouts[3]["trigger_rate"], 1.0, "the lowest threshold hands every step to the library");
-    assert!(report["dc_moment_us"].as_f64().is_some_and(|us| us > 0.0), "the DC moment part: {report}");
+    for figure in ["episode_moment_us", "cold_20s_moment_us"] {
+        assert!(report["dc_moments"][figure].as_f64().is_some_and(|us| us > 0.0), "the DC moment part: {report}");
+    }
 }
 
 #[test]

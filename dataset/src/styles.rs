@@ -24,6 +24,7 @@
 use crate::DatasetError;
 use crate::read::Dataset;
 use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::calibration;
 use cusgail_sim::road::Road;
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::style::{StyleFeature, StyleFrame, moment_features};
@@ -130,13 +131,15 @@ fn style_tracks(data: &Dataset, road: &Road) -> BTreeMap<u32, Vec<StyleFrame>> {
 }
 
 /// The moments of a track: windows of `window` frames ending every `stride`
-/// frames; a track shorter than a window is one moment. `calibrate` as in
-/// [`moment_features`].
+/// frames; a track shorter than a window is one moment. `calibrate`: with
+/// each window's car-following calibration (the calibrated features).
 fn moments(track: &[StyleFrame], window: usize, stride: usize, calibrate: bool) -> Vec<[f64; StyleFeature::ALL.len()]> {
+    let moment =
+        |w: &[StyleFrame]| moment_features(w, calibrate.then(|| calibration::calibrate(w, None)).flatten().as_ref());
     if track.len() <= window {
-        return vec![moment_features(track, calibrate)];
+        return vec![moment(track)];
     }
-    (window..=track.len()).step_by(stride).map(|end| moment_features(&track[end - window..end], calibrate)).collect()
+    (window..=track.len()).step_by(stride).map(|end| moment(&track[end - window..end])).collect()
 }
 
 fn median(values: &mut [f64]) -> f64 {
@@ -315,7 +318,7 @@ impl StyleModel {
     }
 
     /// Whether a moment's features must be computed with its car-following
-    /// calibration ([`moment_features`]' `calibrate`).
+    /// calibration ([`moment_features`]' `calibration`).
     pub fn needs_calibration(&self) -> bool {
         self.features.iter().any(|f| f.is_calibrated())
     }

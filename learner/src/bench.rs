@@ -86,9 +86,9 @@ struct Report {
     /// Pure Rust / libtorch.
     inference_ratio: f64,
     rollouts: Vec<RolloutSpeed>,
-    /// One DC moment of 20 s (an IDM calibration), µs; actors take one per
-    /// agent a second in style-conditioned runs.
-    dc_moment_us: f64,
+    /// A DC moment's cost; actors take one per agent a second in
+    /// style-conditioned runs.
+    dc_moments: DcMoments,
 }
 
 /// Actor rollouts in one setting of the collision-avoidance mechanism.
@@ -177,7 +177,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     }) / 10.0;
     let flops = policy.flops_per_sample() as f64 * b as f64;
     let rollouts = rollout_speeds(args, &cpu_trainer)?;
-    let dc_moment_us = dc_moment_micros()?;
+    let dc_moments = dc_moment_micros()?;
     let report = Report {
         device: format!("{device:?}"),
         threads: args.threads,
@@ -196,7 +196,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         libtorch_gflops: flops / torch_s / 1e9,
         inference_ratio: torch_s / rust_s,
         rollouts,
-        dc_moment_us,
+        dc_moments,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -295,11 +295,14 @@ fn rollout_speeds(args: &BenchArgs, trainer: &Trainer) -> anyhow::Result<Vec<Rol
 
 /// Part 3b: what the driver classifier adds to a DC run's actors. Each
 /// agent's distance from its style's centre needs one moment a second,
-/// whose default features calibrate IDM to the agent's frames so far: the
-/// median time of one calibration over 20 s (a whole training episode) of
-/// each expert-driven vehicle of `merge` that drove all of them.
-fn dc_moment_micros() -> anyhow::Result<f64> {
-    use cusgail_sim::style::{StyleFrame, style_frame};
+/// whose default features calibrate IDM to the agent's frames so far. Over
+/// 20 s (a training episode) of each expert-driven vehicle of `merge` that
+/// drove all of it: the mean time of one moment as agents take them
+/// (windows of 1, 2, … 20 s, each calibration started from the last), and
+/// the median time of one cold calibration of the whole 20 s.
+fn dc_moment_micros() -> anyhow::Result<DcMoments> {
+    use cusgail_sim::calibration::calibrate;
+    use cusgail_sim::style::{StyleFrame, moment_features, style_frame};
     let scenario = cusgail_sim::scenario::Scenario::load("merge").map_err(anyhow::Error::msg)?;
     let mut sim = cusgail_sim::traffic::Simulation::new(&scenario, 1);
     for _ in 0..1200 {
@@ -314,16 +317,35 @@ fn dc_moment_micros() -> anyhow::Result<f64> {
     }
     let windows: Vec<Vec<StyleFrame>> = tracks.into_values().filter(|t| t.len() == 200).collect();
     anyhow::ensure!(!windows.is_empty(), "no vehicle drove the 20 s on merge");
-    let mut micros: Vec<f64> = windows
+    let start = Instant::now();
+    for w in &windows {
+        let mut previous = None;
+        for end in (10..=w.len()).step_by(10) {
+            let calibration = calibrate(&w[..end], previous.as_ref());
+            previous = calibration.or(previous);
+            std::hint::black_box(moment_features(&w[..end], calibration.as_ref()));
+        }
+    }
+    let episode_moment_us = start.elapsed().as_secs_f64() * 1e6 / (windows.len() * 20) as f64;
+    let mut cold: Vec<f64> = windows
         .iter()
         .map(|w| {
             let start = Instant::now();
-            std::hint::black_box(cusgail_sim::style::moment_features(w, true));
+            std::hint::black_box(moment_features(w, calibrate(w, None).as_ref()));
             start.elapsed().as_secs_f64() * 1e6
         })
         .collect();
-    micros.sort_by(f64::total_cmp);
-    Ok(micros[micros.len() / 2])
+    cold.sort_by(f64::total_cmp);
+    Ok(DcMoments { episode_moment_us, cold_20s_moment_us: cold[cold.len() / 2] })
+}
+
+/// Part 3b's figures, µs.
+#[derive(Debug, Serialize)]
+struct DcMoments {
+    /// One moment as an agent takes them over an episode (warm-started).
+    episode_moment_us: f64,
+    /// One cold calibration of 20 s.
+    cold_20s_moment_us: f64,
 }
 
 fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
@@ -395,10 +417,12 @@ fn print_table(r: &Report) {
         );
     }
     let off_us = r.rollouts.first().map_or(f64::NAN, |s| 1e6 / s.agent_steps_per_s);
+    let m = &r.dc_moments;
     println!(
-        "driver classifier: one 20 s moment (IDM calibration) {:.0} µs = {:.1} µs an agent-step at one a second, beside {:.1} µs an agent-step of rollout",
-        r.dc_moment_us,
-        r.dc_moment_us / 10.0,
+        "driver classifier: a moment over an episode {:.0} µs = {:.1} µs an agent-step at one a second (a cold 20 s moment {:.0} µs), beside {:.1} µs an agent-step of rollout",
+        m.episode_moment_us,
+        m.episode_moment_us / 10.0,
+        m.cold_20s_moment_us,
         off_us
     );
 }

@@ -26,6 +26,7 @@ use crate::policy::{Policy, PolicyInput};
 use cusgail_dataset::styles::StyleModel;
 use cusgail_dataset::{Dataset, DatasetError, recorded_vehicle};
 use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::calibration::{Calibration, calibrate};
 use cusgail_sim::driver::RareBehaviours;
 use cusgail_sim::metrics::FrameSample;
 use cusgail_sim::observation::{Feature, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
@@ -449,6 +450,9 @@ pub struct Agent {
     /// moment from its style's centre (with [`EnvConfig::style_distance`]).
     style_window: VecDeque<StyleFrame>,
     style_distance: f32,
+    /// Its latest moment's calibration, where the classifier uses one: the
+    /// next moment's starts from it.
+    calibration: Option<Calibration>,
     /// Steps it has been observed.
     observed_steps: usize,
     pub record: AgentRecord,
@@ -538,6 +542,7 @@ impl<'s> Env<'s> {
                 history: History::new(self.config.history_frames),
                 style_window: VecDeque::new(),
                 style_distance: 0.0,
+                calibration: None,
                 observed_steps: 0,
                 record: AgentRecord::default(),
             });
@@ -591,7 +596,11 @@ impl<'s> Env<'s> {
                 // A new moment every stride, as the classifier takes them
                 // from recorded tracks; its distance holds until the next.
                 if agent.observed_steps % model.stride_frames() == 0 && agent.style != 0 {
-                    let moment = moment_features(agent.style_window.make_contiguous(), model.needs_calibration());
+                    let window = agent.style_window.make_contiguous();
+                    let calibration =
+                        model.needs_calibration().then(|| calibrate(window, agent.calibration.as_ref())).flatten();
+                    agent.calibration = calibration.or(agent.calibration);
+                    let moment = moment_features(window, calibration.as_ref());
                     agent.style_distance = model.distance(&moment, agent.style) as f32;
                 }
                 batch.style_distances.push(agent.style_distance);

@@ -42,13 +42,15 @@ const MIN_SPEED: f64 = 1.0;
 const MAX_HEADING_TO_LANE: f64 = 0.01;
 /// A leader farther than this (s of headway) no longer holds the driver back
 /// measurably; the frame counts as free driving for [`Calibration::free_frames`].
-const FOLLOWING_MAX_HEADWAY_S: f64 = 4.0;
+const CLOSE_LEADER_HEADWAY_S: f64 = 4.0;
 /// Nelder–Mead's iteration budget, the spread of the simplex's costs it
 /// stops at, and the spread of its first simplex (in the logarithm of each
-/// parameter).
+/// parameter) from the normal style's parameters, or from a previous
+/// calibration of the same driver (a warm start).
 const MAX_ITERATIONS: u64 = 600;
 const SD_TOLERANCE: f64 = 1e-5;
 const SIMPLEX_STEP: f64 = 0.2;
+const WARM_SIMPLEX_STEP: f64 = 0.05;
 
 /// (lowest, highest) of time gap (s), maximum acceleration (m/s²), desired
 /// speed as a share of the limit, jam gap (m), comfortable deceleration (m/s²).
@@ -144,21 +146,27 @@ impl CostFunction for Problem<'_> {
     }
 }
 
-/// Calibrates IDM to `window`; `None` with fewer than [`MIN_FRAMES`] usable
+/// Calibrates IDM to `window`, starting from `previous` (the same driver's
+/// calibration over an earlier, overlapping window: an agent's moments
+/// each second) if given; `None` with fewer than [`MIN_FRAMES`] usable
 /// frames (counted at [`FRAME_STEP`]).
-pub fn calibrate(window: &[StyleFrame]) -> Option<Calibration> {
+pub fn calibrate(window: &[StyleFrame], previous: Option<&Calibration>) -> Option<Calibration> {
     let frames: Vec<StyleFrame> = window.iter().step_by(FRAME_STEP).copied().filter(usable).collect();
     if frames.len() < MIN_FRAMES {
         return None;
     }
-    let normal = DriverParams::of_style(Style::Normal);
-    let start = [normal.time_gap, normal.max_accel, normal.speed_factor, normal.min_gap, normal.comfort_decel]
-        .map(f64::ln)
-        .to_vec();
+    let (start, step) = match previous {
+        Some(c) => ([c.time_gap, c.max_accel, c.speed_factor, c.min_gap, c.comfort_decel], WARM_SIMPLEX_STEP),
+        None => {
+            let p = DriverParams::of_style(Style::Normal);
+            ([p.time_gap, p.max_accel, p.speed_factor, p.min_gap, p.comfort_decel], SIMPLEX_STEP)
+        }
+    };
+    let start = start.map(f64::ln).to_vec();
     let simplex = std::iter::once(start.clone())
         .chain((0..start.len()).map(|k| {
             let mut vertex = start.clone();
-            vertex[k] += SIMPLEX_STEP;
+            vertex[k] += step;
             vertex
         }))
         .collect();
@@ -171,7 +179,7 @@ pub fn calibrate(window: &[StyleFrame]) -> Option<Calibration> {
     let p = driver(&best);
     let squared: f64 = frames.iter().map(|f| (f.acceleration - predicted(&p, f)).powi(2)).sum();
     let following_frames =
-        frames.iter().filter(|f| f.leader.is_some_and(|(gap, _)| gap <= FOLLOWING_MAX_HEADWAY_S * f.speed)).count();
+        frames.iter().filter(|f| f.leader.is_some_and(|(gap, _)| gap <= CLOSE_LEADER_HEADWAY_S * f.speed)).count();
     Some(Calibration {
         time_gap: p.time_gap,
         max_accel: p.max_accel,
@@ -229,7 +237,7 @@ mod tests {
             ..DriverParams::of_style(Style::Normal)
         };
         let mut frames = drive(&truth, 30.0);
-        let c = calibrate(&frames).expect("enough frames");
+        let c = calibrate(&frames, None).expect("enough frames");
         for (found, true_value) in [(c.time_gap, 1.1), (c.max_accel, 1.9), (c.speed_factor, 1.08)] {
             assert!((found / true_value - 1.0).abs() < 0.02, "{c:?}");
         }
@@ -244,7 +252,7 @@ mod tests {
         for f in &mut frames[100..110] {
             f.acceleration = -6.0;
         }
-        let robust = calibrate(&frames).unwrap();
+        let robust = calibrate(&frames, None).unwrap();
         assert!(
             (robust.time_gap / 1.1 - 1.0).abs() < 0.05 && (robust.max_accel / 1.9 - 1.0).abs() < 0.05,
             "{robust:?}"
@@ -259,6 +267,13 @@ mod tests {
                 _ => StyleFrame { lane: None, ..*f },
             })
             .collect();
-        assert!(calibrate(&unusable).is_none());
+        assert!(calibrate(&unusable, None).is_none());
+        // Started from a nearby calibration (an agent's previous moment), the
+        // same optimum.
+        let near = Calibration { time_gap: 1.2, max_accel: 1.8, ..c };
+        let warm = calibrate(&frames[..400], Some(&near)).unwrap();
+        let cold = calibrate(&frames[..400], None).unwrap();
+        assert!((warm.time_gap / cold.time_gap - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
+        assert!((warm.max_accel / cold.max_accel - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
     }
 }

@@ -285,9 +285,15 @@ fn mean_variance(values: impl Iterator<Item = f64>, min: usize) -> (f64, f64) {
 }
 
 /// The features of the moment `window` (oldest frame first), in
-/// [`StyleFeature::ALL`] order; NaN where the window does not define one,
-/// and the calibrated ones NaN unless `calibrate` asks for them.
-pub fn moment_features(window: &[StyleFrame], calibrate: bool) -> [f64; StyleFeature::ALL.len()] {
+/// [`StyleFeature::ALL`] order; NaN where the window does not define one.
+/// The calibrated ones come from `calibration`, the caller's
+/// [`crate::calibration::calibrate`] of this window (NaN without one: the
+/// calibration costs a few hundred passes over the frames, so only callers
+/// whose classifier uses it pay for it).
+pub fn moment_features(
+    window: &[StyleFrame],
+    calibration: Option<&crate::calibration::Calibration>,
+) -> [f64; StyleFeature::ALL.len()] {
     let n = window.len();
     if n == 0 {
         return [f64::NAN; StyleFeature::ALL.len()];
@@ -307,7 +313,6 @@ pub fn moment_features(window: &[StyleFrame], calibrate: bool) -> [f64; StyleFea
     let (cruising_mean, _) = mean_variance(cruising, MIN_DEFINING_FRAMES);
     let lane_changes = window.windows(2).filter(|pair| pair[0].lane != pair[1].lane).count();
     let minutes = n as f64 * crate::traffic::DT / 60.0;
-    let calibration = if calibrate { crate::calibration::calibrate(window) } else { None };
     let calibrated = |value: Option<f64>| value.map_or(f64::NAN, f64::ln);
     let calibrated_time_gap = calibrated(calibration.and_then(|c| c.determined_time_gap()));
     let calibrated_max_acceleration = calibrated(calibration.and_then(|c| c.determined_max_accel()));
@@ -353,7 +358,7 @@ mod tests {
     #[test]
     fn steady_following_gives_the_log_headway_and_free_driving_none() {
         let window = vec![following(20.0, 30.0, 20.0); 30];
-        let f = moment_features(&window, false);
+        let f = moment_features(&window, None);
         let at = |feature: StyleFeature| f[StyleFeature::ALL.iter().position(|&x| x == feature).unwrap()];
         assert!((at(StyleFeature::SteadyTimeHeadway) - 1.5f64.ln()).abs() < 1e-12);
         assert!((at(StyleFeature::TimeHeadwayMean) - 1.5).abs() < 1e-12);
@@ -361,9 +366,9 @@ mod tests {
         assert!((at(StyleFeature::SpeedOverLimit) - 2.0 / 3.0).abs() < 1e-12);
         // Closing fast on the leader is not steady; no leader defines no headway.
         let closing = vec![following(20.0, 30.0, 15.0); 30];
-        assert!(moment_features(&closing, false)[10].is_nan());
+        assert!(moment_features(&closing, None)[10].is_nan());
         let free = vec![StyleFrame { leader: None, ..following(20.0, 0.0, 0.0) }; 30];
-        let f = moment_features(&free, false);
+        let f = moment_features(&free, None);
         assert!(f[4].is_nan() && f[5].is_nan() && f[10].is_nan());
         assert!(f[..4].iter().all(|x| x.is_finite()));
     }
@@ -400,7 +405,7 @@ mod tests {
         // A driver cruising at 33 m/s on a 30 m/s road, nobody within 6 s.
         let cruising = StyleFrame { leader: Some((300.0, 33.0)), ..following(33.0, 300.0, 33.0) };
         assert!(is_free_cruising(&cruising));
-        let f = moment_features(&vec![cruising; 10], false);
+        let f = moment_features(&vec![cruising; 10], None);
         let column = StyleFeature::ALL.iter().position(|&x| x == StyleFeature::FreeSpeedRatio).unwrap();
         assert!((f[column] - 1.1f64.ln()).abs() < 1e-9);
         // Held back by a leader 40 m ahead, or speeding up: not free cruising.
@@ -414,7 +419,7 @@ mod tests {
             .map(|k| StyleFrame { acceleration: if k % 2 == 0 { 1.0 } else { -1.0 }, ..following(10.0, 20.0, 10.0) })
             .collect();
         window[15].lane = Some(2);
-        let f = moment_features(&window, false);
+        let f = moment_features(&window, None);
         assert!(f[0].abs() < 1e-12 && (f[1] - 1.0).abs() < 1e-12);
         // Two changes (onto lane 2 and back) in 3 s.
         assert!((f[9] - 40.0).abs() < 1e-9);

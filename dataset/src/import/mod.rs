@@ -136,6 +136,35 @@ pub(super) fn write_entry(toml: &mut String, lane: &str, count: usize, seconds: 
 }
 
 /// Seconds from the first sample of `tracks` to the last (at least 1).
+/// What the exports (NGSIM CSV, SUMO FCD) need of every vehicle-frame of a
+/// data set: its label, its size (5 × 1.8 m without a label) and the
+/// middle of its front bumper, where both formats place a vehicle.
+pub(super) struct ExportedVehicles<'a> {
+    labels: std::collections::HashMap<u32, &'a pb::VehicleInfo>,
+}
+
+impl<'a> ExportedVehicles<'a> {
+    pub(super) fn new(data: &'a Dataset) -> Self {
+        Self { labels: data.vehicles.iter().map(|v| (v.id, v)).collect() }
+    }
+
+    pub(super) fn label(&self, id: u32) -> Option<&'a pb::VehicleInfo> {
+        self.labels.get(&id).copied()
+    }
+
+    /// (length, width), m.
+    pub(super) fn size(&self, id: u32) -> (f64, f64) {
+        self.label(id).map_or((5.0, 1.8), |l| (l.length as f64, l.width as f64))
+    }
+
+    /// The front bumper's middle of vehicle `k` of `frame`, m.
+    pub(super) fn front_bumper(&self, frame: &pb::Frame, k: usize) -> (f64, f64) {
+        let (length, _) = self.size(frame.vehicle_id[k]);
+        let heading = frame.heading[k] as f64;
+        (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin())
+    }
+}
+
 pub(super) fn time_span(tracks: &[Track]) -> f64 {
     let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
     let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));

@@ -357,8 +357,7 @@ fn track_ends(tracks: &[Track], lanes: &BTreeMap<i32, Vec<(f64, f64)>>) -> HashM
 /// Time_Headway; 9999.99 with no leader or standing, as NGSIM writes).
 pub fn export(data: &crate::Dataset, out: &Path) -> std::io::Result<()> {
     use std::io::Write as _;
-    let labels: HashMap<u32, &cusgail_proto::cusgail::v1::VehicleInfo> =
-        data.vehicles.iter().map(|v| (v.id, v)).collect();
+    let vehicles = super::ExportedVehicles::new(data);
     let mut frames_of: HashMap<u32, usize> = HashMap::new();
     for frame in &data.frames {
         for &id in &frame.vehicle_id {
@@ -371,10 +370,8 @@ pub fn export(data: &crate::Dataset, out: &Path) -> std::io::Result<()> {
         let frame_id = (frame.time / FRAME_S).round() as u64;
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
-            let label = labels.get(&id);
-            let (length, width) = label.map_or((5.0, 1.8), |l| (l.length as f64, l.width as f64));
-            let heading = frame.heading[k] as f64;
-            let bumper = (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin());
+            let (length, width) = vehicles.size(id);
+            let bumper = vehicles.front_bumper(frame, k);
             let speed = frame.speed[k] as f64;
             let (leader, gap) = (frame.leader_id[k], frame.gap[k] as f64);
             let time_headway = if leader != 0 && speed > 0.1 { gap / speed } else { 9999.99 };

@@ -194,7 +194,7 @@ impl Attributes {
 /// vehicle's front bumper, navigation angle, speed, size and class (its
 /// source class, else its recorded style's name), positions to 1 µm (actions derived again at low speed are that sensitive).
 pub fn export(data: &Dataset, out: &Path) -> std::io::Result<()> {
-    let labels: HashMap<u32, &pb::VehicleInfo> = data.vehicles.iter().map(|v| (v.id, v)).collect();
+    let vehicles = super::ExportedVehicles::new(data);
     let mut xml = BufWriter::new(AtomicFile::create(out)?);
     writeln!(xml, r#"<?xml version="1.0" encoding="UTF-8"?>"#)?;
     writeln!(xml, r#"<fcd-export>"#)?;
@@ -202,13 +202,11 @@ pub fn export(data: &Dataset, out: &Path) -> std::io::Result<()> {
         writeln!(xml, r#"    <timestep time="{:.3}">"#, frame.time)?;
         for k in 0..frame.vehicle_id.len() {
             let id = frame.vehicle_id[k];
-            let label = labels.get(&id);
-            let (length, width) = label.map_or((5.0, 1.8), |l| (l.length as f64, l.width as f64));
-            let class = label.map_or(String::new(), |l| class_of(l));
+            let (length, width) = vehicles.size(id);
+            let class = vehicles.label(id).map_or(String::new(), class_of);
             let class = quick_xml::escape::escape(class.as_str());
-            let heading = frame.heading[k] as f64;
-            let (x, y) = (frame.x[k] + length / 2.0 * heading.cos(), frame.y[k] + length / 2.0 * heading.sin());
-            let angle = (90.0 - heading.to_degrees()).rem_euclid(360.0);
+            let (x, y) = vehicles.front_bumper(frame, k);
+            let angle = (90.0 - (frame.heading[k] as f64).to_degrees()).rem_euclid(360.0);
             writeln!(
                 xml,
                 r#"        <vehicle id="{id}" x="{x:.6}" y="{y:.6}" angle="{angle:.6}" type="{class}" speed="{:.4}" length="{length:.3}" width="{width:.3}"/>"#,

@@ -453,9 +453,10 @@ fn vehicle_of(road: &Road, track: Track, options: &ImportOptions) -> Result<(Veh
     Ok((Vehicle { track, first, rows }, clipped))
 }
 
-/// The manoeuvre of every row, as the module's documentation says; the
-/// first that applies of wrong way, red light, restricted area, lane change.
-fn label_manoeuvres(road: &Road, first: i64, rows: &mut [Row]) {
+/// The lane changes of a track: (the first row on the new lane, whether it
+/// lies left of the old), the old lane being the last one the track was on
+/// (rows between lanes, on none, are passed over).
+fn lane_changes(road: &Road, rows: &[Row]) -> Vec<(usize, bool)> {
     let mut changes = Vec::new();
     let mut previous: Option<usize> = None;
     for (k, row) in rows.iter().enumerate() {
@@ -463,12 +464,17 @@ fn label_manoeuvres(road: &Road, first: i64, rows: &mut [Row]) {
         if let Some(from) = previous
             && from != lane
         {
-            let left = road.lanes[lane].center > road.lanes[from].center;
-            changes.push((k, left));
+            changes.push((k, road.lanes[lane].center > road.lanes[from].center));
         }
         previous = Some(lane);
     }
-    for (k, left) in changes {
+    changes
+}
+
+/// The manoeuvre of every row, as the module's documentation says; the
+/// first that applies of wrong way, red light, restricted area, lane change.
+fn label_manoeuvres(road: &Road, first: i64, rows: &mut [Row]) {
+    for (k, left) in lane_changes(road, rows) {
         let label = if left { pb::Manoeuvre::LaneChangeLeft } else { pb::Manoeuvre::LaneChangeRight };
         let span = k.saturating_sub(LANE_CHANGE_HALF_FRAMES)..(k + LANE_CHANGE_HALF_FRAMES).min(rows.len());
         for row in &mut rows[span] {
@@ -511,7 +517,7 @@ fn vehicle_info(
         // Gone from the recorded area, or still there when it ended.
         pb::DepartureReason::RecordingEnded
     };
-    let events = vehicle.rows.windows(2).filter(|w| w[0].lane >= 0 && w[1].lane >= 0 && w[0].lane != w[1].lane).count();
+    let events = lane_changes(road, &vehicle.rows).len();
     pb::VehicleInfo {
         id,
         style: class_styles.get(&vehicle.track.class).copied().unwrap_or(pb::DriverStyle::Unspecified) as i32,

@@ -265,7 +265,7 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
         })
         .collect();
     fitted.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let ends_by_lane = track_ends(tracks, lanes);
+    let ends_by_lane = track_ends(tracks, &fitted);
     let mut toml = String::new();
     let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
     let _ = writeln!(
@@ -323,22 +323,14 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
 
 /// Per lane: how many tracks ended in its last 10 % (left the recording
 /// there) and how many were in it there but ended in another lane.
-fn track_ends(tracks: &[Track], lanes: &BTreeMap<i32, Vec<(f64, f64)>>) -> HashMap<i32, (usize, usize)> {
-    let ends: HashMap<i32, f64> =
-        lanes.iter().map(|(&id, points)| (id, points.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max))).collect();
-    let centre_of = |id: i32| -> f64 {
-        let mut lateral: Vec<f64> = lanes[&id].iter().map(|p| p.1).collect();
-        lateral.sort_by(f64::total_cmp);
-        lateral[lateral.len() / 2]
-    };
-    let centres: HashMap<i32, f64> = lanes.keys().map(|&id| (id, centre_of(id))).collect();
+fn track_ends(tracks: &[Track], fitted: &[(i32, f64, f64, f64)]) -> HashMap<i32, (usize, usize)> {
     let lane_of =
-        |p: &Point| centres.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|(&id, _)| id);
+        |p: &Point| fitted.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|&(id, ..)| id);
     let mut counts: HashMap<i32, (usize, usize)> = HashMap::new();
     for track in tracks {
         let Some(last) = track.points.last() else { continue };
         let final_lane = lane_of(last);
-        for (&id, &end) in &ends {
+        for &(id, _, _, end) in fitted {
             let near_end = track.points.iter().any(|p| p.x > 0.9 * end && p.x <= end && lane_of(p) == Some(id));
             if !near_end {
                 continue;
@@ -406,6 +398,43 @@ mod tests {
     use crate::{GenerateOptions, generate, read};
     use cusgail_proto::cusgail::v1 as pb;
     use cusgail_sim::scenario::Scenario;
+
+    /// A lane that ends where its vehicles move over is an acceleration lane;
+    /// one that ends where they leave the recording, an exit.
+    #[test]
+    fn a_fitted_lane_that_ends_is_an_acceleration_lane_or_an_exit_by_where_its_tracks_go() {
+        let (through, merging, leaving) = (-1.875, -5.625, -9.375);
+        let track = |id: usize, path: &dyn Fn(f64) -> Option<f64>| Track {
+            source_id: id.to_string(),
+            class: "2".into(),
+            length: 4.5,
+            width: 1.8,
+            points: (0..=50)
+                .filter_map(|i| {
+                    let x = 10.0 * i as f64;
+                    path(x).map(|y| Point { time: id as f64 + 0.5 * i as f64, x, y })
+                })
+                .collect(),
+        };
+        let mut tracks = Vec::new();
+        for k in 0..10 {
+            tracks.push(track(3 * k, &|_| Some(through)));
+            tracks.push(track(3 * k + 1, &|x| Some(if x <= 280.0 { merging } else { through })));
+            tracks.push(track(3 * k + 2, &|x| (x <= 300.0).then_some(leaving)));
+        }
+        let mut lanes: BTreeMap<i32, Vec<(f64, f64)>> = BTreeMap::new();
+        for p in tracks.iter().flat_map(|t| &t.points) {
+            let id = [(1, through), (2, merging), (3, leaving)].iter().find(|l| l.1 == p.y).unwrap().0;
+            lanes.entry(id).or_default().push((p.x, p.y));
+        }
+        let toml = fitted_road(&[Path::new("t.csv")], &lanes, &tracks, 25.0);
+        let road = Scenario::from_toml(&toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{toml}")).road;
+        let kind = |centre: f64| road.lanes.iter().find(|l| (l.center - centre).abs() < 0.1).unwrap().kind;
+        use cusgail_sim::road::LaneKind;
+        assert_eq!(kind(through), LaneKind::Driving, "{toml}");
+        assert_eq!(kind(merging), LaneKind::Acceleration, "{toml}");
+        assert_eq!(kind(leaving), LaneKind::Exit, "{toml}");
+    }
 
     /// `data`'s straight first 650 m as NGSIM rows (by [`export`]),
     /// shuffled, with every 50th row repeated.

@@ -15,12 +15,13 @@ use crate::env::{
 };
 use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, deterministic};
 use cusgail_dataset::{DatasetError, SceneRecorder, VehicleBox};
-use cusgail_proto::cusgail::v1::EvaluationRow;
+use cusgail_proto::cusgail::v1::{self as pb, EvaluationRow};
 use cusgail_sim::metrics::{
     AgentOutcome, AgentRun, FrameSample, RMSE_HORIZONS_S, is_hard_brake, macro_metrics, micro_metrics,
 };
 use cusgail_sim::rng::Rng;
 use cusgail_sim::traffic::{DT, DepartureReason};
+use std::collections::{BTreeMap, HashMap};
 
 /// Agent counts of the papers' tables.
 pub const DEFAULT_AGENT_COUNTS: [usize; 6] = [1, 5, 10, 20, 50, 100];
@@ -112,7 +113,12 @@ pub fn evaluate(
     for &agents in &config.agent_counts {
         let mut runs = Vec::new();
         let (mut agent_steps, mut avoided_steps) = (0usize, 0usize);
+        // Per CIL command: agent-steps, then collisions and departures from
+        // the road under it (an agent's failure goes to its last command).
+        let mut by_command: BTreeMap<u32, pb::CommandOutcomes> = BTreeMap::new();
+        let mut last_command: HashMap<u32, u32> = HashMap::new();
         for episode in 0..config.episodes {
+            last_command.clear();
             let (seed, mut rng) = episode_stream(config.seed, agents, episode);
             let mut env = Env::new(scenes, env_config, seed);
             env.reset(agents, &mut rng);
@@ -136,6 +142,10 @@ pub fn evaluate(
                     avoided_steps += avoidance.apply(batch.input(), &output.mean, &mut actions, &mut triggered)?;
                 }
                 agent_steps += batch.len();
+                for (&id, &command) in batch.agent_ids.iter().zip(&batch.commands) {
+                    last_command.insert(id, command);
+                    by_command.entry(command).or_default().agent_steps += 1;
+                }
                 results.clear();
                 env.step(&actions, &mut results);
                 record(&env)?;
@@ -143,6 +153,10 @@ pub fn evaluate(
             clock += env.steps() as f64 * DT + RECORDING_GAP_S;
             for agent in env.agents() {
                 let departed = |reason| agent.end == Some(AgentEnd::Departed(reason));
+                if let Some(outcomes) = last_command.get(&agent.id).and_then(|c| by_command.get_mut(c)) {
+                    outcomes.collisions += departed(DepartureReason::Collision) as u32;
+                    outcomes.off_road += departed(DepartureReason::OffRoad) as u32;
+                }
                 runs.push(Run {
                     xy: agent.record.xy.clone(),
                     controls: agent.record.controls.clone(),
@@ -156,6 +170,12 @@ pub fn evaluate(
         }
         let mut row = row(agents as u32, &runs, architecture.latent_codes);
         row.avoidance_trigger_rate = avoidance.is_some().then(|| avoided_steps as f64 / agent_steps.max(1) as f64);
+        row.by_command = (by_command.into_iter())
+            .map(|(command, outcomes)| pb::CommandOutcomes {
+                command: cusgail_sim::road::Command::name_of(command),
+                ..outcomes
+            })
+            .collect();
         rows.push(row);
     }
     Ok(rows)
@@ -249,6 +269,7 @@ fn row(agents: u32, runs: &[Run], latent_codes: u32) -> EvaluationRow {
         afs: value(macros.afs),
         agents_per_latent_code,
         avoidance_trigger_rate: None,
+        by_command: Vec::new(),
     }
 }
 
@@ -343,6 +364,12 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
             "afs": number(r.afs),
             "agents_per_latent_code": r.agents_per_latent_code,
             "avoidance_trigger_rate": r.avoidance_trigger_rate.map(number),
+            "by_command": r.by_command.iter().map(|c| serde_json::json!({
+                "command": c.command,
+                "agent_steps": c.agent_steps,
+                "collisions": c.collisions,
+                "off_road": c.off_road,
+            })).collect::<Vec<_>>(),
         })
     };
     serde_json::json!({
@@ -379,6 +406,13 @@ mod tests {
             }
             assert_eq!(r.rmse_at_horizon.len(), RMSE_HORIZONS_S.len());
             assert!(r.rmse_at_horizon[0].is_finite() && r.rmse_episode.is_finite() && r.mce.is_finite(), "{r:?}");
+            // Every failure is put to a command, and every agent-step.
+            let episodes_agents = (config.episodes * r.agents as usize) as f64;
+            let collisions: u32 = r.by_command.iter().map(|c| c.collisions).sum();
+            let off_road: u32 = r.by_command.iter().map(|c| c.off_road).sum();
+            assert!((collisions as f64 - r.cr * episodes_agents).abs() < 1e-9, "{r:?}");
+            assert!((off_road as f64 - r.off_road_rate * episodes_agents).abs() < 1e-9, "{r:?}");
+            assert!(!r.by_command.is_empty() && r.by_command.iter().all(|c| c.agent_steps > 0), "{r:?}");
         }
         // Compared as text: a missing value is NaN, which equals nothing.
         let again = evaluate(&policy, scenes, &config, None, None).unwrap();
@@ -391,6 +425,7 @@ mod tests {
         let report = json(&rows, Some(&oracle));
         assert_eq!(report["rows"].as_array().unwrap().len(), 2);
         assert_eq!(report["oracle"]["mce"], 0.0);
+        assert_eq!(report["rows"][0]["by_command"].as_array().unwrap().len(), rows[0].by_command.len());
         // The recording holds the road and one frame per step of every episode.
         let bytes = std::fs::read(&path).unwrap();
         let topics: Vec<String> =

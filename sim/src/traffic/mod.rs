@@ -621,17 +621,17 @@ mod tests {
         let index = sim.vehicles().iter().position(|v| v.id == agent).unwrap();
         sim.set_controlled(index, true);
         let (mut arrived, mut left, mut driven) = (0, 0, 0);
-        for step in 1..=300 {
+        for (step, frame) in frames.iter().enumerate().skip(1).take(300) {
             let before: Vec<u32> = sim.vehicles().iter().map(|v| v.id).collect();
             // The agent drives its recorded actions, so that nobody runs into it.
-            let Some(own) = frames[step].iter().find(|v| v.id == agent) else { break };
+            let Some(own) = frame.iter().find(|v| v.id == agent) else { break };
             let action = Action { acceleration: own.motion.acceleration, yaw_rate: own.motion.yaw_rate };
             let index = sim.vehicles().iter().position(|v| v.id == agent).expect("the agent drives on");
-            sim.step_replayed(&[(index, action)], without_agent(&frames[step]));
+            sim.step_replayed(&[(index, action)], without_agent(frame));
             assert!(sim.drain_departures().all(|d| d.vehicle.controlled), "recorded vehicles only come and go");
             let others: Vec<(u32, Motion)> =
                 sim.vehicles().iter().filter(|v| !v.controlled).map(|v| (v.id, v.motion)).collect();
-            let want: Vec<(u32, Motion)> = without_agent(&frames[step]).iter().map(|v| (v.id, v.motion)).collect();
+            let want: Vec<(u32, Motion)> = without_agent(frame).iter().map(|v| (v.id, v.motion)).collect();
             assert_eq!(others, want, "step {step}: every other vehicle as recorded, no arrival of its own");
             let controlled: Vec<u32> = sim.vehicles().iter().filter(|v| v.controlled).map(|v| v.id).collect();
             assert_eq!(controlled, [agent]);

@@ -446,9 +446,9 @@ pub struct Agent {
     index: Option<usize>,
     pub end: Option<AgentEnd>,
     history: History,
-    /// Its last moment's style frames and the distance of its latest
-    /// moment from its style's centre (with [`EnvConfig::style_distance`]).
+    /// Its last moment's style frames (with [`EnvConfig::style_distance`]).
     style_window: VecDeque<StyleFrame>,
+    /// Its latest moment's distance from its style's centre.
     style_distance: f32,
     /// Its latest moment's calibration, where the classifier uses one: the
     /// next moment's starts from it.

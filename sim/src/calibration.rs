@@ -59,11 +59,10 @@ pub const BOUNDS: [(f64, f64); 5] = [(0.2, 4.0), (0.2, 5.0), (0.5, 1.8), (0.3, 8
 /// A calibrated driver.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Calibration {
-    pub time_gap: f64,
-    pub max_accel: f64,
-    pub speed_factor: f64,
-    pub min_gap: f64,
-    pub comfort_decel: f64,
+    /// The calibrated IDM driver: time gap, maximum acceleration, speed
+    /// factor, jam gap and comfortable deceleration as fitted (its MOBIL
+    /// parameters, which a calibration does not see, the normal style's).
+    pub driver: DriverParams,
     /// Frames used that followed a leader within 4 s: what the time gap rests on.
     pub following_frames: usize,
     /// Frames used with no leader that close: what the desired speed rests on.
@@ -76,18 +75,18 @@ impl Calibration {
     /// The time gap, where the frames determine it: at least [`MIN_FRAMES`]
     /// of following, and the fit not held at a bound.
     pub fn determined_time_gap(&self) -> Option<f64> {
-        (self.following_frames >= MIN_FRAMES).then_some(self.time_gap).filter(|&x| within_bounds(0, x))
+        (self.following_frames >= MIN_FRAMES).then_some(self.driver.time_gap).filter(|&x| within_bounds(0, x))
     }
 
     /// The maximum acceleration, where the fit is not held at a bound.
     pub fn determined_max_accel(&self) -> Option<f64> {
-        Some(self.max_accel).filter(|&x| within_bounds(1, x))
+        Some(self.driver.max_accel).filter(|&x| within_bounds(1, x))
     }
 
     /// The desired speed's share of the limit, where the frames determine
     /// it: at least [`MIN_FRAMES`] of free driving, the fit not at a bound.
     pub fn determined_speed_factor(&self) -> Option<f64> {
-        (self.free_frames >= MIN_FRAMES).then_some(self.speed_factor).filter(|&x| within_bounds(2, x))
+        (self.free_frames >= MIN_FRAMES).then_some(self.driver.speed_factor).filter(|&x| within_bounds(2, x))
     }
 }
 
@@ -108,6 +107,11 @@ fn usable(frame: &StyleFrame) -> bool {
 fn huber(error: f64) -> f64 {
     let e = error.abs();
     if e <= HUBER_M_S2 { 0.5 * e * e } else { HUBER_M_S2 * (e - 0.5 * HUBER_M_S2) }
+}
+
+/// The five calibrated parameters of `p` in [`BOUNDS`] order.
+fn calibrated_parameters(p: &DriverParams) -> [f64; 5] {
+    [p.time_gap, p.max_accel, p.speed_factor, p.min_gap, p.comfort_decel]
 }
 
 /// The IDM driver of a parameter vector (logarithms, clamped to [`BOUNDS`]).
@@ -155,14 +159,11 @@ pub fn calibrate(window: &[StyleFrame], previous: Option<&Calibration>) -> Optio
     if frames.len() < MIN_FRAMES {
         return None;
     }
-    let (start, step) = match previous {
-        Some(c) => ([c.time_gap, c.max_accel, c.speed_factor, c.min_gap, c.comfort_decel], WARM_SIMPLEX_STEP),
-        None => {
-            let p = DriverParams::of_style(Style::Normal);
-            ([p.time_gap, p.max_accel, p.speed_factor, p.min_gap, p.comfort_decel], SIMPLEX_STEP)
-        }
+    let (from, step) = match previous {
+        Some(c) => (c.driver, WARM_SIMPLEX_STEP),
+        None => (DriverParams::of_style(Style::Normal), SIMPLEX_STEP),
     };
-    let start = start.map(f64::ln).to_vec();
+    let start = calibrated_parameters(&from).map(f64::ln).to_vec();
     let simplex = std::iter::once(start.clone())
         .chain((0..start.len()).map(|k| {
             let mut vertex = start.clone();
@@ -181,11 +182,7 @@ pub fn calibrate(window: &[StyleFrame], previous: Option<&Calibration>) -> Optio
     let following_frames =
         frames.iter().filter(|f| f.leader.is_some_and(|(gap, _)| gap <= CLOSE_LEADER_HEADWAY_S * f.speed)).count();
     Some(Calibration {
-        time_gap: p.time_gap,
-        max_accel: p.max_accel,
-        speed_factor: p.speed_factor,
-        min_gap: p.min_gap,
-        comfort_decel: p.comfort_decel,
+        driver: p,
         following_frames,
         free_frames: frames.len() - following_frames,
         rms_error: (squared / frames.len() as f64).sqrt(),
@@ -238,15 +235,17 @@ mod tests {
         };
         let mut frames = drive(&truth, 30.0);
         let c = calibrate(&frames, None).expect("enough frames");
-        for (found, true_value) in [(c.time_gap, 1.1), (c.max_accel, 1.9), (c.speed_factor, 1.08)] {
+        for (found, true_value) in [(c.driver.time_gap, 1.1), (c.driver.max_accel, 1.9), (c.driver.speed_factor, 1.08)]
+        {
             assert!((found / true_value - 1.0).abs() < 0.02, "{c:?}");
         }
         assert!(c.rms_error < 0.01 && c.following_frames == 225 && c.free_frames == 225, "{c:?}");
-        assert_eq!(c.determined_time_gap(), Some(c.time_gap));
+        assert_eq!(c.determined_time_gap(), Some(c.driver.time_gap));
         // Held at a bound, or without following: not determined.
-        assert_eq!(Calibration { time_gap: BOUNDS[0].1, ..c }.determined_time_gap(), None);
+        let with_driver = |driver: DriverParams| Calibration { driver, ..c };
+        assert_eq!(with_driver(DriverParams { time_gap: BOUNDS[0].1, ..c.driver }).determined_time_gap(), None);
         assert_eq!(Calibration { following_frames: MIN_FRAMES - 1, ..c }.determined_time_gap(), None);
-        assert_eq!(Calibration { max_accel: BOUNDS[1].0, ..c }.determined_max_accel(), None);
+        assert_eq!(with_driver(DriverParams { max_accel: BOUNDS[1].0, ..c.driver }).determined_max_accel(), None);
         assert_eq!(Calibration { free_frames: 0, ..c }.determined_speed_factor(), None);
         // A red signal's hard stop in a few frames moves the fit little (Huber).
         for f in &mut frames[100..110] {
@@ -254,7 +253,7 @@ mod tests {
         }
         let robust = calibrate(&frames, None).unwrap();
         assert!(
-            (robust.time_gap / 1.1 - 1.0).abs() < 0.05 && (robust.max_accel / 1.9 - 1.0).abs() < 0.05,
+            (robust.driver.time_gap / 1.1 - 1.0).abs() < 0.05 && (robust.driver.max_accel / 1.9 - 1.0).abs() < 0.05,
             "{robust:?}"
         );
         // Standing, changing lanes or off the lanes: no frame to calibrate on.
@@ -270,10 +269,10 @@ mod tests {
         assert!(calibrate(&unusable, None).is_none());
         // Started from a nearby calibration (an agent's previous moment), the
         // same optimum.
-        let near = Calibration { time_gap: 1.2, max_accel: 1.8, ..c };
+        let near = with_driver(DriverParams { time_gap: 1.2, max_accel: 1.8, ..c.driver });
         let warm = calibrate(&frames[..400], Some(&near)).unwrap();
         let cold = calibrate(&frames[..400], None).unwrap();
-        assert!((warm.time_gap / cold.time_gap - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
-        assert!((warm.max_accel / cold.max_accel - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
+        assert!((warm.driver.time_gap / cold.driver.time_gap - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
+        assert!((warm.driver.max_accel / cold.driver.max_accel - 1.0).abs() < 0.01, "{warm:?} vs {cold:?}");
     }
 }

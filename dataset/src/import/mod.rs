@@ -135,7 +135,6 @@ pub(super) fn write_entry(toml: &mut String, lane: &str, count: usize, seconds: 
     let _ = writeln!(toml, "\n[[entries]]\nlane = \"{lane}\"\nflow = {:.1}", count as f64 * 3600.0 / seconds);
 }
 
-/// Seconds from the first sample of `tracks` to the last (at least 1).
 /// What the exports (NGSIM CSV, SUMO FCD) need of every vehicle-frame of a
 /// data set: its label, its size (5 × 1.8 m without a label) and the
 /// middle of its front bumper, where both formats place a vehicle.
@@ -165,6 +164,7 @@ impl<'a> ExportedVehicles<'a> {
     }
 }
 
+/// Seconds from the first sample of `tracks` to the last (at least 1).
 pub(super) fn time_span(tracks: &[Track]) -> f64 {
     let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
     let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));

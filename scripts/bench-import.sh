@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Import throughput: rows per second of `cusgail data import` (parse, resample,
-# derive, map onto the road, write the data set) beside pandas' read_csv of the
-# same NGSIM CSV (parsing alone, timed inside Python), and of the SUMO FCD import. The files are
+# derive, map onto the road, write the data set) and of its parsing stage alone,
+# beside pandas' read_csv of the same NGSIM CSV (parsing alone, timed inside
+# Python), and of the SUMO FCD import. The files are
 # local mode's default training data (10 minutes of the merge segment)
 # exported by `cusgail data export`. Usage: scripts/bench-import.sh
 set -euo pipefail
@@ -16,20 +17,26 @@ source=out/local/data/merge-expert.mcap
 "$cli" data export --format ngsim "$source" --out "$out/merge.csv" > /dev/null
 "$cli" data export --format sumo-fcd "$source" --out "$out/merge.fcd.xml" > /dev/null
 rows=$(( $(wc -l < "$out/merge.csv") - 1 ))
-# Median of three wall-clock runs of "$@", in seconds.
+# Three runs of the import "$@": the medians of the whole run's wall-clock
+# time and of its parsing stage (the import's own log line), in seconds.
 median_s() {
-    local runs=()
+    local runs=() parses=()
     for _ in 1 2 3; do
         local start=$(date +%s.%N)
-        "$@" > /dev/null
+        local log=$("$@" 2>&1 > /dev/null)
         runs+=("$(echo "$(date +%s.%N) - $start" | bc)")
+        parses+=("$(sed -n 's/.*parsed in \([0-9.]*\) s.*/\1/p' <<<"$log")")
     done
-    printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p
+    echo "$(printf '%s\n' "${runs[@]}" | sort -n | sed -n 2p) $(printf '%s\n' "${parses[@]}" | sort -n | sed -n 2p)"
 }
-report() { printf '%-44s %8.2f s  %10.0f rows/s\n' "$1" "$2" "$(echo "$rows / $2" | bc -l)"; }
-echo "$rows rows ($(du -h "$out/merge.csv" | cut -f1) CSV, $(du -h "$out/merge.fcd.xml" | cut -f1) FCD)"
-report "cusgail data import --format ngsim" "$(median_s "$cli" data import --format ngsim "$out/merge.csv" --road merge --no-scene --out "$out/ngsim.mcap")"
-report "cusgail data import --format sumo-fcd" "$(median_s "$cli" data import --format sumo-fcd "$out/merge.fcd.xml" --road merge --no-scene --out "$out/fcd.mcap")"
+report() { printf '%-52s %8.2f s  %10.0f rows/s\n' "$1" "$2" "$(echo "$rows / $2" | bc -l)"; }
+echo "$rows rows ($(du -h "$out/merge.csv" | cut -f1) CSV, $(du -h "$out/merge.fcd.xml" | cut -f1) FCD), $(nproc) cores"
+read -r ngsim ngsim_parse <<<"$(median_s "$cli" data import --format ngsim "$out/merge.csv" --road merge --no-scene --out "$out/ngsim.mcap")"
+read -r fcd fcd_parse <<<"$(median_s "$cli" data import --format sumo-fcd "$out/merge.fcd.xml" --road merge --no-scene --out "$out/fcd.mcap")"
+report "cusgail data import --format ngsim" "$ngsim"
+report "  of which parsing the CSV into tracks" "$ngsim_parse"
+report "cusgail data import --format sumo-fcd" "$fcd"
+report "  of which parsing the XML into tracks (streamed)" "$fcd_parse"
 # pandas timed inside Python (its import and the interpreter's start left out), median of three.
 pandas_s=$(.venv/bin/python -c '
 import statistics, sys, time, pandas

@@ -314,6 +314,7 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     let options =
         ImportOptions { smoothing_passes: smoothing, standing_speed, class_styles: class_styles_of(class_styles)? };
     let paths: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    let started = std::time::Instant::now();
     // The parsed tracks, the format's name and the road it fitted (if any).
     let (parsed, format_name, fitted) = match format {
         ImportFormat::SumoFcd => {
@@ -360,7 +361,9 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
         source_dt: parsed.source_dt,
         smoothing_passes: smoothing as u32,
     };
+    let parsed_in = started.elapsed();
     let (data, report) = cusgail_dataset::import::build(&scenario, parsed, meta, &options);
+    let built_in = started.elapsed() - parsed_in;
     if data.vehicles.is_empty() {
         bail!("no track of {} could be imported on the road {}:\n{report}", inputs[0].display(), scenario.name);
     }
@@ -369,6 +372,14 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     } else {
         cusgail_dataset::write_dataset_with_scene(out, &data, &scenario.road)?;
     }
+    let written_in = started.elapsed() - parsed_in - built_in;
+    tracing::info!(
+        "import of {} rows: parsed in {:.2} s, built in {:.2} s, written in {:.2} s",
+        report.rows,
+        parsed_in.as_secs_f64(),
+        built_in.as_secs_f64(),
+        written_in.as_secs_f64()
+    );
     Ok(report)
 }
 

@@ -46,6 +46,7 @@ use cusgail_sim::road::{LaneKind, Road, SignalState};
 use cusgail_sim::scenario::Scenario;
 use cusgail_sim::traffic::{DT, Simulation};
 use cusgail_sim::vehicle::{MAX_ACCELERATION, MAX_DECELERATION, MAX_YAW_RATE, Motion};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -331,9 +332,11 @@ pub fn build(
     let road = &scenario.road;
     let mut report = ImportReport { rows: parsed.rows, ..Default::default() };
     let mut vehicles = Vec::new();
-    for track in parsed.tracks.into_iter().flat_map(split_at_gaps) {
-        report.tracks += 1;
-        match vehicle_of(road, track, options) {
+    let pieces: Vec<Track> = parsed.tracks.into_iter().flat_map(split_at_gaps).collect();
+    report.tracks = pieces.len();
+    let built: Vec<_> = pieces.into_par_iter().map(|track| vehicle_of(road, track, options)).collect();
+    for result in built {
+        match result {
             Ok((vehicle, clipped)) => {
                 report.clipped_samples += clipped;
                 vehicles.push(vehicle);
@@ -534,6 +537,9 @@ fn vehicle_info(
     }
 }
 
+/// Frames one parallel job builds at least (each job makes a simulation).
+const FRAMES_PER_JOB: usize = 200;
+
 /// Every frame from the first sample of any vehicle to the last, with the
 /// leaders and gaps the simulation finds on its scene.
 fn frames_of(scenario: &Scenario, vehicles: &[Vehicle], infos: &[pb::VehicleInfo]) -> Vec<pb::Frame> {
@@ -546,9 +552,9 @@ fn frames_of(scenario: &Scenario, vehicles: &[Vehicle], infos: &[pb::VehicleInfo
         }
     }
     let lanes = scenario.road.lanes.len();
-    let mut sim = Simulation::new(scenario, 0);
-    let mut frames = Vec::with_capacity(present.len());
-    for (f, here) in present.iter().enumerate() {
+    // A frame's scene depends on that frame alone: frames are built in
+    // parallel, a simulation per thread's run of frames.
+    let frame = |sim: &mut Simulation, (f, here): (usize, &Vec<(usize, usize)>)| {
         let time = (start + f as i64) as f64 * DT;
         let rows: Vec<FrameVehicle<'_>> = (here.iter())
             .map(|&(v, r)| {
@@ -572,9 +578,11 @@ fn frames_of(scenario: &Scenario, vehicles: &[Vehicle], infos: &[pb::VehicleInfo
                 }
             })
             .collect();
-        frames.push(frame_on_scene(&mut sim, f as u64, time, &rows, lanes));
-    }
-    frames
+        frame_on_scene(sim, f as u64, time, &rows, lanes)
+    };
+    (present.par_iter().enumerate().with_min_len(FRAMES_PER_JOB))
+        .map_init(|| Simulation::new(scenario, 0), frame)
+        .collect()
 }
 
 #[cfg(test)]

@@ -70,109 +70,99 @@ struct Sample {
     x: f64,
     y: f64,
     lane: i32,
-    line: u64,
+    /// Where its row is: the file's index in the paths, the byte offset.
+    file: usize,
+    offset: u64,
+}
+
+/// One vehicle's rows as read, in file order.
+struct VehicleRows {
+    id: String,
+    class: String,
+    length: f64,
+    width: f64,
+    samples: Vec<Sample>,
+}
+
+/// What a part of a file held.
+#[derive(Default)]
+struct PartRows {
+    /// In order of their first row.
+    vehicles: Vec<VehicleRows>,
+    rows: usize,
+    /// The first location it named, at which byte (files with a Location
+    /// column read without `location`).
+    location: Option<(String, u64)>,
+    /// A quote character was read: the part may have been cut in a field.
+    saw_quotes: bool,
 }
 
 /// Reads the NGSIM files `paths`, keeping only `location` where the file
-/// names its locations.
+/// names its locations. Each file is read in parts on all cores.
 pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, ImportError> {
-    let mut vehicles: BTreeMap<String, (String, f64, f64, Vec<Sample>)> = BTreeMap::new();
+    use rayon::prelude::*;
+    let mut vehicles: BTreeMap<String, VehicleRows> = BTreeMap::new();
     let (mut rows, mut seen_location) = (0, None::<String>);
-    for path in paths {
-        let mut table = CsvTable::open(path)?;
-        let columns = Columns::of(&table)?;
-        let mut record = ByteRecord::new();
-        while table.next(&mut record)? {
-            rows += 1;
-            if let Some(column) = columns.location {
-                let here = table.text(&record, column)?;
-                match location {
-                    Some(wanted) if !here.eq_ignore_ascii_case(wanted) => continue,
-                    Some(_) => {}
-                    None => match &seen_location {
-                        Some(first) if !first.eq_ignore_ascii_case(here) => {
-                            return Err(table.bad(
-                                &record,
-                                format!(
-                                    "the file holds more than one location ({first}, {}): pick one with --location",
-                                    here.to_ascii_lowercase()
-                                ),
-                            ));
-                        }
-                        Some(_) => {}
-                        None => seen_location = Some(here.to_ascii_lowercase()),
-                    },
-                }
-            }
-            let number = |column: usize| table.number(&record, column);
-            let id = table.text(&record, columns.vehicle)?.to_string();
-            let frame = number(columns.frame)?;
-            if frame < 0.0 || frame.fract() != 0.0 {
-                return Err(table.bad(&record, format!("Frame_ID {frame} is not a frame number")));
-            }
-            let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
-            if !(length > 0.0 && width > 0.0) {
-                return Err(
-                    table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0"))
-                );
-            }
-            let class = match table.text(&record, columns.class)? {
-                "1" => "motorcycle".to_string(),
-                "2" => "auto".to_string(),
-                "3" => "truck".to_string(),
-                other => other.to_string(),
-            };
-            let lane = match columns.lane {
-                Some(column) => number(column)? as i32,
-                None => 0,
-            };
-            let sample = Sample {
-                frame: frame as u64,
-                x: number(columns.local_y)? * FOOT,
-                y: -number(columns.local_x)? * FOOT,
-                lane,
-                line: record.position().map_or(0, csv::Position::line),
-            };
-            vehicles.entry(id).or_insert_with(|| (class, length, width, Vec::new())).3.push(sample);
-        }
+    for (file, path) in paths.iter().enumerate() {
+        let read_in = |parts: Vec<CsvTable>| -> Result<Vec<PartRows>, ImportError> {
+            let read: Vec<_> = parts.into_par_iter().map(|mut table| read_part(&mut table, file, location)).collect();
+            // The first error in the file, whichever thread met it first.
+            read.into_iter().collect()
+        };
+        let tables = CsvTable::parts(path, rayon::current_num_threads())?;
         if let Some(wanted) = location
-            && columns.location.is_none()
+            && Columns::of(&tables[0])?.location.is_none()
         {
             return Err(ImportError::io(path, format!("--location {wanted}: the file has no Location column")));
         }
-    }
-    let mut duplicate_rows = 0;
-    let mut tracks = Vec::with_capacity(vehicles.len());
-    let mut lanes: BTreeMap<i32, Vec<(f64, f64)>> = BTreeMap::new();
-    for (id, (class, length, width, mut samples)) in vehicles {
-        samples.sort_by_key(|s| s.frame);
-        let mut kept: Vec<Sample> = Vec::with_capacity(samples.len());
-        for sample in samples {
-            match kept.last() {
-                Some(last) if last.frame == sample.frame => {
-                    if (last.x, last.y) != (sample.x, sample.y) {
-                        return Err(ImportError::At {
-                            file: paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
-                            line: sample.line,
-                            message: format!(
-                                "vehicle {id} twice in frame {} at different places (also at line {}): a duplicate id in a frame",
-                                sample.frame, last.line
+        let cut = tables.len() > 1;
+        let mut parts = read_in(tables)?;
+        if cut && parts.iter().any(|p| p.saw_quotes) {
+            // A quoted field may hold a line end: the cuts may be wrong.
+            parts = read_in(vec![CsvTable::open(path)?])?;
+        }
+        for part in parts {
+            rows += part.rows;
+            if let Some((here, offset)) = part.location {
+                match &seen_location {
+                    Some(first) if !first.eq_ignore_ascii_case(&here) => {
+                        return Err(ImportError::at(
+                            path,
+                            offset,
+                            format!(
+                                "the file holds more than one location ({first}, {}): pick one with --location",
+                                here.to_ascii_lowercase()
                             ),
-                        });
+                        ));
                     }
-                    duplicate_rows += 1;
+                    Some(_) => {}
+                    None => seen_location = Some(here.to_ascii_lowercase()),
                 }
-                _ => kept.push(sample),
+            }
+            for vehicle in part.vehicles {
+                match vehicles.get_mut(&vehicle.id) {
+                    Some(known) => known.samples.extend(vehicle.samples),
+                    None => {
+                        vehicles.insert(vehicle.id.clone(), vehicle);
+                    }
+                }
             }
         }
-        let centres = centres_behind_bumper(&kept, length);
-        for (sample, centre) in kept.iter().zip(&centres) {
-            if sample.lane > 0 {
-                lanes.entry(sample.lane).or_default().push((centre.x, centre.y));
-            }
-        }
-        tracks.push(Track { source_id: id, class, length, width, points: centres });
     }
+    // Each vehicle's track, its samples' Lane_IDs and its repeated rows.
+    let read: Vec<_> =
+        vehicles.into_values().collect::<Vec<_>>().into_par_iter().map(|vehicle| track_of(paths, vehicle)).collect();
+    let read: Vec<(Track, Vec<i32>, usize)> = read.into_iter().collect::<Result<_, _>>()?;
+    let duplicate_rows = read.iter().map(|(.., duplicates)| duplicates).sum();
+    let mut lanes: BTreeMap<i32, Vec<(f64, f64)>> = BTreeMap::new();
+    for (track, lane_ids, _) in &read {
+        for (centre, &lane) in track.points.iter().zip(lane_ids) {
+            if lane > 0 {
+                lanes.entry(lane).or_default().push((centre.x, centre.y));
+            }
+        }
+    }
+    let tracks: Vec<Track> = read.into_iter().map(|(track, ..)| track).collect();
     let limit = match seen_location.as_deref().or(location) {
         Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => {
             ARTERIAL_LIMIT
@@ -181,6 +171,119 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
     };
     let road_toml = fitted_road(paths, &lanes, &tracks, limit);
     Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, road_toml })
+}
+
+/// The rows of one part of file number `file` (`table`), keeping only
+/// `location` where the file names its locations.
+fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Result<PartRows, ImportError> {
+    let columns = Columns::of(table)?;
+    let mut part = PartRows::default();
+    let mut index: HashMap<String, usize> = HashMap::new();
+    // Rows of one vehicle mostly come together: the last one's slot.
+    let mut last: Option<(String, usize)> = None;
+    let mut record = ByteRecord::new();
+    while table.next(&mut record)? {
+        part.rows += 1;
+        if let Some(column) = columns.location {
+            let here = table.text(&record, column)?;
+            match (location, &part.location) {
+                (Some(wanted), _) if !here.eq_ignore_ascii_case(wanted) => continue,
+                (Some(_), _) => {}
+                (None, Some((first, _))) if !first.eq_ignore_ascii_case(here) => {
+                    return Err(table.bad(
+                        &record,
+                        format!(
+                            "the file holds more than one location ({first}, {}): pick one with --location",
+                            here.to_ascii_lowercase()
+                        ),
+                    ));
+                }
+                (None, Some(_)) => {}
+                (None, None) => part.location = Some((here.to_ascii_lowercase(), table.offset(&record))),
+            }
+        }
+        let number = |column: usize| table.number(&record, column);
+        let frame = number(columns.frame)?;
+        if frame < 0.0 || frame.fract() != 0.0 {
+            return Err(table.bad(&record, format!("Frame_ID {frame} is not a frame number")));
+        }
+        let id = table.text(&record, columns.vehicle)?;
+        let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
+        if !(length > 0.0 && width > 0.0) {
+            return Err(table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0")));
+        }
+        let slot = match &last {
+            Some((last_id, slot)) if last_id == id => *slot,
+            _ => {
+                let slot = match index.get(id) {
+                    Some(&slot) => slot,
+                    None => {
+                        let class = match table.text(&record, columns.class)? {
+                            "1" => "motorcycle".to_string(),
+                            "2" => "auto".to_string(),
+                            "3" => "truck".to_string(),
+                            other => other.to_string(),
+                        };
+                        let vehicle = VehicleRows { id: id.to_string(), class, length, width, samples: Vec::new() };
+                        part.vehicles.push(vehicle);
+                        index.insert(id.to_string(), part.vehicles.len() - 1);
+                        part.vehicles.len() - 1
+                    }
+                };
+                last = Some((id.to_string(), slot));
+                slot
+            }
+        };
+        let lane = match columns.lane {
+            Some(column) => number(column)? as i32,
+            None => 0,
+        };
+        let sample = Sample {
+            frame: frame as u64,
+            x: number(columns.local_y)? * FOOT,
+            y: -number(columns.local_x)? * FOOT,
+            lane,
+            file,
+            offset: table.offset(&record),
+        };
+        part.vehicles[slot].samples.push(sample);
+    }
+    part.saw_quotes = table.saw_quotes();
+    Ok(part)
+}
+
+/// One vehicle's track (box centres in frame order, exactly repeated rows
+/// dropped), the Lane_ID of each of its points and how many rows were
+/// dropped; an error where it is in one frame twice at different places.
+fn track_of(paths: &[&Path], vehicle: VehicleRows) -> Result<(Track, Vec<i32>, usize), ImportError> {
+    let VehicleRows { id, class, length, width, mut samples } = vehicle;
+    samples.sort_by_key(|s| s.frame);
+    let mut kept: Vec<Sample> = Vec::with_capacity(samples.len());
+    let mut duplicates = 0;
+    for sample in samples {
+        match kept.last() {
+            Some(last) if last.frame == sample.frame => {
+                if (last.x, last.y) != (sample.x, sample.y) {
+                    let other = paths[last.file];
+                    return Err(ImportError::at(
+                        paths[sample.file],
+                        sample.offset,
+                        format!(
+                            "vehicle {id} twice in frame {} at different places (also at line {} of {}): a duplicate id in a frame",
+                            sample.frame,
+                            super::line_of(other, last.offset),
+                            other.display()
+                        ),
+                    ));
+                }
+                duplicates += 1;
+            }
+            _ => kept.push(sample),
+        }
+    }
+    let points = centres_behind_bumper(&kept, length);
+    let lanes = kept.iter().map(|s| s.lane).collect();
+    Ok((Track { source_id: id, class, length, width, points }, lanes, duplicates))
 }
 
 struct Columns {

@@ -19,7 +19,8 @@ use crate::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1 as pb;
 use quick_xml::Reader;
 use quick_xml::events::{BytesStart, Event};
-use std::collections::{HashMap, HashSet};
+use std::borrow::Cow;
+use std::collections::HashMap;
 use std::io::{BufReader, BufWriter, Write};
 use std::path::Path;
 
@@ -55,6 +56,10 @@ pub fn parse(paths: &[&Path], options: &FcdOptions) -> Result<Parsed, ImportErro
 struct State {
     tracks: Vec<Track>,
     by_id: HashMap<String, usize>,
+    /// Per track, the number of the timestep it was last seen in.
+    last_step: Vec<u64>,
+    /// Timesteps read (the current one's number).
+    steps: u64,
     rows: usize,
     /// Times of the first two timesteps (the source's sample period).
     first_times: Vec<f64>,
@@ -66,7 +71,8 @@ impl State {
         let file = std::fs::File::open(path).map_err(|e| ImportError::io(path, e))?;
         let mut reader = Reader::from_reader(BufReader::with_capacity(1 << 20, file));
         let mut buf = Vec::new();
-        let (mut root, mut step): (bool, Option<(f64, HashSet<String>)>) = (false, None);
+        // Inside the root element; the time of the open timestep, if any.
+        let (mut root, mut step): (bool, Option<f64>) = (false, None);
         loop {
             let at = reader.buffer_position();
             let event = match reader.read_event_into(&mut buf) {
@@ -84,7 +90,7 @@ impl State {
                         "fcd-export" => root = true,
                         "timestep" => {
                             let attributes = Attributes::of(element).map_err(here)?;
-                            let time = attributes.number("time", "timestep").map_err(here)?;
+                            let time = attributes.number("time").map_err(here)?;
                             if let Some(previous) = self.last_time
                                 && time <= previous
                             {
@@ -96,13 +102,14 @@ impl State {
                             if self.first_times.len() < 2 {
                                 self.first_times.push(time);
                             }
-                            step = (!empty).then(|| (time, HashSet::new()));
+                            self.steps += 1;
+                            step = (!empty).then_some(time);
                         }
                         "vehicle" => {
-                            let Some((time, seen)) = step.as_mut() else {
+                            let Some(time) = step else {
                                 return Err(here("<vehicle> outside a <timestep>".into()));
                             };
-                            self.vehicle(element, *time, seen, options).map_err(here)?;
+                            self.vehicle(element, time, options).map_err(here)?;
                         }
                         _ => {}
                     }
@@ -118,62 +125,65 @@ impl State {
         Ok(())
     }
 
-    fn vehicle(
-        &mut self,
-        element: &BytesStart<'_>,
-        time: f64,
-        seen: &mut HashSet<String>,
-        options: &FcdOptions,
-    ) -> Result<(), String> {
+    fn vehicle(&mut self, element: &BytesStart<'_>, time: f64, options: &FcdOptions) -> Result<(), String> {
         let attributes = Attributes::of(element)?;
         let id = attributes.text("id").ok_or("<vehicle> without an id")?;
-        if !seen.insert(id.to_string()) {
-            return Err(format!("vehicle {id:?} appears twice in the timestep at time {time}"));
-        }
-        let (x, y) = (attributes.number("x", "vehicle")?, attributes.number("y", "vehicle")?);
-        let angle = attributes.number("angle", "vehicle")?;
+        let (x, y) = (attributes.number("x")?, attributes.number("y")?);
+        let angle = attributes.number("angle")?;
         let length = attributes.optional_number("length")?.unwrap_or(options.default_length);
         let width = attributes.optional_number("width")?.unwrap_or(options.default_width);
         if !(length > 0.0 && width > 0.0) {
             return Err(format!("vehicle {id:?}: length {length} and width {width} must be above 0 m"));
         }
+        let track = match self.by_id.get(id) {
+            Some(&track) => track,
+            None => {
+                self.tracks.push(Track {
+                    source_id: id.to_string(),
+                    class: attributes.text("type").unwrap_or_default().to_string(),
+                    length,
+                    width,
+                    points: Vec::new(),
+                });
+                self.last_step.push(0);
+                self.by_id.insert(id.to_string(), self.tracks.len() - 1);
+                self.tracks.len() - 1
+            }
+        };
+        if self.last_step[track] == self.steps {
+            return Err(format!("vehicle {id:?} appears twice in the timestep at time {time}"));
+        }
+        self.last_step[track] = self.steps;
         let heading = (90.0 - angle).to_radians();
         let point = Point { time, x: x - length / 2.0 * heading.cos(), y: y - length / 2.0 * heading.sin() };
-        let track = *self.by_id.entry(id.to_string()).or_insert_with(|| {
-            self.tracks.push(Track {
-                source_id: id.to_string(),
-                class: attributes.text("type").unwrap_or_default().to_string(),
-                length,
-                width,
-                points: Vec::new(),
-            });
-            self.tracks.len() - 1
-        });
         self.tracks[track].points.push(point);
         self.rows += 1;
         Ok(())
     }
 }
 
-/// An element's attributes, unescaped.
-struct Attributes(Vec<(String, String)>);
+/// An element's attributes, unescaped (borrowed where nothing needs it).
+struct Attributes<'a> {
+    element: &'a str,
+    all: Vec<(&'a str, Cow<'a, str>)>,
+}
 
-impl Attributes {
-    fn of(element: &BytesStart<'_>) -> Result<Self, String> {
-        let name = element.name().as_ref().to_string();
-        let mut all = Vec::new();
+impl<'a> Attributes<'a> {
+    fn of(element: &'a BytesStart<'a>) -> Result<Self, String> {
+        let name = element.name().into_inner();
+        let mut all = Vec::with_capacity(12);
         for attribute in element.attributes() {
             let attribute = attribute.map_err(|e| format!("<{name}>: bad attribute: {e}"))?;
-            let key = attribute.key.as_ref().to_string();
+            let key = attribute.key.into_inner();
             let value = (attribute.normalized_value(quick_xml::XmlVersion::Implicit1_0))
                 .map_err(|e| format!("<{name}> attribute {key}: {e}"))?;
-            all.push((key, value.into_owned()));
+            all.push((key, value));
         }
-        Ok(Self(all))
+        Ok(Self { element: name, all })
     }
 
     fn text(&self, key: &str) -> Option<&str> {
-        self.0.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
+        self.all.iter().find(|(k, _)| *k == key).map(|(_, v)| v.as_ref())
     }
 
     fn optional_number(&self, key: &str) -> Result<Option<f64>, String> {
@@ -185,8 +195,8 @@ impl Attributes {
             .transpose()
     }
 
-    fn number(&self, key: &str, element: &str) -> Result<f64, String> {
-        self.optional_number(key)?.ok_or_else(|| format!("<{element}> without its {key} attribute"))
+    fn number(&self, key: &str) -> Result<f64, String> {
+        self.optional_number(key)?.ok_or_else(|| format!("<{}> without its {key} attribute", self.element))
     }
 }
 

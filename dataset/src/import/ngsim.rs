@@ -93,8 +93,6 @@ struct PartRows {
     /// The first location it named, at which byte (files with a Location
     /// column read without `location`).
     location: Option<(String, u64)>,
-    /// A quote character was read: the part may have been cut in a field.
-    saw_quotes: bool,
 }
 
 /// Reads the NGSIM files `paths`, keeping only `location` where the file
@@ -104,10 +102,14 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
     let mut vehicles: BTreeMap<String, VehicleRows> = BTreeMap::new();
     let (mut rows, mut seen_location) = (0, None::<String>);
     for (file, path) in paths.iter().enumerate() {
-        let read_in = |parts: Vec<CsvTable>| -> Result<Vec<PartRows>, ImportError> {
-            let read: Vec<_> = parts.into_par_iter().map(|mut table| read_part(&mut table, file, location)).collect();
-            // The first error in the file, whichever thread met it first.
-            read.into_iter().collect()
+        // Each part's rows (or its error) and whether it saw a quote.
+        let read_in = |parts: Vec<CsvTable>| -> Vec<(Result<PartRows, ImportError>, bool)> {
+            (parts.into_par_iter())
+                .map(|mut table| {
+                    let rows = read_part(&mut table, file, location);
+                    (rows, table.saw_quotes())
+                })
+                .collect()
         };
         let tables = CsvTable::parts(path, rayon::current_num_threads())?;
         if let Some(wanted) = location
@@ -116,11 +118,14 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
             return Err(ImportError::io(path, format!("--location {wanted}: the file has no Location column")));
         }
         let cut = tables.len() > 1;
-        let mut parts = read_in(tables)?;
-        if cut && parts.iter().any(|p| p.saw_quotes) {
-            // A quoted field may hold a line end: the cuts may be wrong.
-            parts = read_in(vec![CsvTable::open(path)?])?;
+        let mut read = read_in(tables);
+        if cut && read.iter().any(|(_, quotes)| *quotes) {
+            // A quoted field may hold a line end: the cuts may be wrong,
+            // and so may any error a part met.
+            read = read_in(vec![CsvTable::open(path)?]);
         }
+        // The first error in the file, whichever thread met it first.
+        let parts: Vec<PartRows> = read.into_iter().map(|(rows, _)| rows).collect::<Result<_, _>>()?;
         for part in parts {
             rows += part.rows;
             if let Some((here, offset)) = part.location {
@@ -248,7 +253,6 @@ fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Resul
         };
         part.vehicles[slot].samples.push(sample);
     }
-    part.saw_quotes = table.saw_quotes();
     Ok(part)
 }
 
@@ -663,6 +667,32 @@ mod tests {
         // ±0.5 s, a few cm off in lane changes.
         let (p99, max) = (offs[offs.len() * 99 / 100], offs[offs.len() - 1]);
         assert!(p99 < 0.03 && max < 0.08, "positions off by {p99} m (99th percentile), {max} m at most");
+    }
+
+    /// A cut between parts that falls inside a quoted field holding a line
+    /// end makes the file be read whole, not refused.
+    #[test]
+    fn a_quoted_line_end_where_the_file_is_cut_is_read_as_part_of_its_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("quoted.csv");
+        // Rows of one length; an odd count puts the two-part cut's search
+        // in the middle row, whose class is quoted and holds a line end in
+        // its second half.
+        let row = |id: usize, class: &str| {
+            format!("{id:06},{},0,0,5,{:08.1},0,0,15,6,{class},0,0,1,0,0,0,0\n", id % 7 + 1, id as f64)
+        };
+        let rows = 150_001;
+        let mut text = format!("{HEADER}\n");
+        for i in 0..rows {
+            text.push_str(&row(i, if i == rows / 2 { "\"2\n22222222222222\"" } else { "222222222222222222" }));
+        }
+        assert!(text.len() > 9 << 20, "two parts");
+        std::fs::write(&path, &text).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let data = pool.install(|| parse(&[path.as_path()], None)).unwrap();
+        assert_eq!(data.parsed.rows, rows);
+        let quoted = data.parsed.tracks.iter().find(|t| t.source_id == format!("{:06}", rows / 2)).unwrap();
+        assert_eq!(quoted.class, "2\n22222222222222");
     }
 
     #[test]

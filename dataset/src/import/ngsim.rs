@@ -131,14 +131,7 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
             if let Some((here, offset)) = part.location {
                 match &seen_location {
                     Some(first) if !first.eq_ignore_ascii_case(&here) => {
-                        return Err(ImportError::at(
-                            path,
-                            offset,
-                            format!(
-                                "the file holds more than one location ({first}, {}): pick one with --location",
-                                here.to_ascii_lowercase()
-                            ),
-                        ));
+                        return Err(ImportError::at(path, offset, two_locations(first, &here)));
                     }
                     Some(_) => {}
                     None => seen_location = Some(here.to_ascii_lowercase()),
@@ -178,6 +171,11 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
     Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, road_toml })
 }
 
+/// The error of a file holding locations `first` and then `here`.
+fn two_locations(first: &str, here: &str) -> String {
+    format!("the file holds more than one location ({first}, {}): pick one with --location", here.to_ascii_lowercase())
+}
+
 /// The rows of one part of file number `file` (`table`), keeping only
 /// `location` where the file names its locations.
 fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Result<PartRows, ImportError> {
@@ -195,13 +193,7 @@ fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Resul
                 (Some(wanted), _) if !here.eq_ignore_ascii_case(wanted) => continue,
                 (Some(_), _) => {}
                 (None, Some((first, _))) if !first.eq_ignore_ascii_case(here) => {
-                    return Err(table.bad(
-                        &record,
-                        format!(
-                            "the file holds more than one location ({first}, {}): pick one with --location",
-                            here.to_ascii_lowercase()
-                        ),
-                    ));
+                    return Err(table.bad(&record, two_locations(first, here)));
                 }
                 (None, Some(_)) => {}
                 (None, None) => part.location = Some((here.to_ascii_lowercase(), table.offset(&record))),

@@ -8,7 +8,8 @@ and their closing evaluations, and prints one Markdown row per run:
   iterations): issue 13's goal is no rise;
 - the discriminator's accuracy over the second half (median / max), the
   share of its updates skipped (`discriminator.max_accuracy`), the policy's
-  entropy at the end (σ's collapse shows as falling entropy);
+  entropy and σ per action (acceleration m/s², yaw rate rad/s) at the end
+  (σ's collapse shows as falling entropy; `network.min_std` floors σ);
 - whether the best policy drives too fast on the test road: its AFS above
   the expert's (the oracle row, the expert data on the same episodes) by
   more than 1 m/s at any agent count.
@@ -73,9 +74,9 @@ def main():
     print(
         f"| run | iterations | best (iteration) | loss {half + 1}–{three_quarters} | "
         f"{three_quarters + 1}–{length} | slope / 100 it | D accuracy median / max | "
-        "D skipped | entropy at end | too fast on test |"
+        "D skipped | entropy at end | σ at end (acceleration / yaw rate) | too fast on test |"
     )
-    print("|---|---:|---|---:|---:|---:|---|---:|---:|---|")
+    print("|---|---:|---|---:|---:|---:|---|---:|---:|---|---|")
     for run_dir in sorted(out.iterdir()):
         if not RUN.match(run_dir.name) or not (run_dir / "logs/learner.log").exists():
             continue
@@ -92,6 +93,8 @@ def main():
         skipped = [v["discriminator/skipped"] for v in log.values() if "discriminator/skipped" in v]
         entropy = [log[i]["ppo/entropy"] for i in sorted(log) if "ppo/entropy" in log[i]]
         gradient = slope(second)
+        std = [[log[i][f"ppo/std_{action}"] for i in sorted(log) if f"ppo/std_{action}" in log[i]]
+               for action in ("acceleration", "yaw_rate")]
         print(
             f"| {run_dir.name} | {last} | "
             + (f"{best[1]:.3f} ({best[0]})" if best else "–")
@@ -100,6 +103,7 @@ def main():
             + (f" | {statistics.median(accuracy):.3f} / {max(accuracy):.3f}" if accuracy else " | –")
             + f" | {fmt(statistics.fmean(skipped) if skipped else None, 2)}"
             + f" | {fmt(statistics.fmean(entropy[-20:]) if entropy else None, 2)}"
+            + (f" | {statistics.fmean(std[0][-20:]):.3f} / {statistics.fmean(std[1][-20:]):.4f}" if all(std) else " | –")
             + f" | {too_fast(run_dir)} |"
         )
 

@@ -12,7 +12,7 @@ use tch::{Kind, Tensor};
 
 use crate::epoch::{Diagnostics, run_epoch};
 use crate::losses::{SurrogateDiagnostics, entropy_bonus, ppo_clipped_surrogate, value_loss};
-use crate::nets::{ActorCritic, PolicyInput};
+use crate::nets::{ActionDistribution, ActorCritic, PolicyInput};
 use crate::optim::AdamConfig;
 use crate::parallel::Replicated;
 use crate::shuffle::Shuffler;
@@ -107,6 +107,9 @@ pub struct PpoStats {
     pub policy_loss: f64,
     pub value_loss: f64,
     pub entropy: f64,
+    /// The policy's mean σ per action (acceleration m/s², yaw rate rad/s):
+    /// what `network.min_std` floors.
+    pub std: [f64; 2],
     pub approx_kl: f64,
     pub clip_fraction: f64,
     pub grad_norm: f64,
@@ -120,6 +123,7 @@ struct ShardStats {
     policy_loss: f64,
     value_loss: f64,
     entropy: f64,
+    std: [f64; 2],
     surrogate: SurrogateDiagnostics,
 }
 
@@ -128,6 +132,9 @@ impl Diagnostics for ShardStats {
         self.policy_loss += weight * other.policy_loss;
         self.value_loss += weight * other.value_loss;
         self.entropy += weight * other.entropy;
+        for (sum, std) in self.std.iter_mut().zip(other.std) {
+            *sum += weight * std;
+        }
         self.surrogate.approx_kl += weight * other.surrogate.approx_kl;
         self.surrogate.clip_fraction += weight * other.surrogate.clip_fraction;
     }
@@ -169,6 +176,7 @@ pub fn ppo_epoch(
             policy_loss: policy_loss.double_value(&[]),
             value_loss: value_loss.double_value(&[]),
             entropy: entropy.double_value(&[]),
+            std: mean_std(&distribution),
             surrogate,
         };
         (loss, stats)
@@ -178,12 +186,19 @@ pub fn ppo_epoch(
         policy_loss: shards.policy_loss,
         value_loss: shards.value_loss,
         entropy: shards.entropy,
+        std: shards.std,
         approx_kl: shards.surrogate.approx_kl,
         clip_fraction: shards.surrogate.clip_fraction,
         grad_norm: means.grad_norm,
         minibatches: means.minibatches,
         samples: means.rows,
     }
+}
+
+/// σ per action, averaged over the rows (each row's CIL branch has its own).
+fn mean_std(distribution: &ActionDistribution) -> [f64; 2] {
+    let std = distribution.log_std.detach().exp().reshape([-1, 2]).mean_dim(0i64, false, Kind::Float);
+    [std.double_value(&[0]), std.double_value(&[1])]
 }
 
 /// GAE over a batch of rollout samples as replay serves them: rows of many
@@ -247,5 +262,14 @@ mod tests {
         // Agent 2: bootstrap V = 1: Â_1 = 2 + 0.5 − 1 = 1.5; Â_0 = 2 + 0.5 − 1 + 0.5·1.5 = 2.25.
         assert_eq!((a[1], a[3]), (2.25, 1.5));
         assert_eq!(r[1], 3.25);
+    }
+
+    #[test]
+    fn mean_std_averages_each_action_over_the_rows() {
+        // Two rows on different CIL branches: σ (0.2, 0.01) and (0.4, 0.03).
+        let log_std = Tensor::from_slice(&[0.2f32, 0.01, 0.4, 0.03]).reshape([2, 2]).log();
+        let distribution = ActionDistribution { mean: Tensor::zeros([2, 2], tch::kind::FLOAT_CPU), log_std };
+        let [acceleration, yaw_rate] = mean_std(&distribution);
+        assert!((acceleration - 0.3).abs() < 1e-6 && (yaw_rate - 0.02).abs() < 1e-6, "{acceleration} {yaw_rate}");
     }
 }

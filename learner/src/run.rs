@@ -570,6 +570,8 @@ impl<'a> Loop<'a> {
                 ("ppo/policy_loss".into(), ppo.policy_loss),
                 ("ppo/value_loss".into(), ppo.value_loss),
                 ("ppo/entropy".into(), ppo.entropy),
+                ("ppo/std_acceleration".into(), ppo.std[0]),
+                ("ppo/std_yaw_rate".into(), ppo.std[1]),
                 ("ppo/approx_kl".into(), ppo.approx_kl),
                 ("ppo/epochs".into(), epochs as f64),
                 ("ppo/clip_fraction".into(), ppo.clip_fraction),

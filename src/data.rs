@@ -53,9 +53,9 @@ pub struct ImportArgs {
     #[arg(long)]
     out: PathBuf,
     /// The road the tracks drive on, in their coordinates: a built-in
-    /// scenario name or a scenario TOML file. Needed for sumo-fcd; ngsim
-    /// and highd fit one to the data where it is not given (written beside
-    /// OUT as OUT's stem + `.road.toml`).
+    /// scenario name or a scenario TOML file. Where it is not given, one
+    /// is fitted to the data (written beside OUT as OUT's stem +
+    /// `.road.toml`; sumo-fcd needs the `lane` attribute for it).
     #[arg(long)]
     road: Option<String>,
     /// Passes of the [1 2 1]/4 position filter before actions are derived
@@ -319,12 +319,14 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     let (parsed, format_name, fitted) = match format {
         ImportFormat::SumoFcd => {
             let sizes = sumo_fcd::FcdOptions { default_length: length, default_width: width };
-            (sumo_fcd::parse(&paths, &sizes)?, "sumo-fcd", None)
+            let data = sumo_fcd::parse(&paths, &sizes)?;
+            let fitted = if args.road.is_none() { Some(data.fitted_road(&paths)?) } else { None };
+            (data.parsed, "sumo-fcd", fitted)
         }
         ImportFormat::Ngsim => {
             let data = ngsim::parse(&paths, args.location.as_deref())?;
             if data.duplicate_rows > 0 {
-                println!("dropped {} rows repeated exactly", data.duplicate_rows);
+                eprintln!("dropped {} rows repeated exactly", data.duplicate_rows);
             }
             (data.parsed, "ngsim", Some(data.road_toml))
         }
@@ -341,19 +343,18 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
             (recording.parsed, "highd", Some(recording.road_toml))
         }
     };
-    let scenario = match (&args.road, fitted) {
-        (Some(road), _) => Scenario::load(road)?,
-        (None, Some(toml)) => {
+    let scenario = match &args.road {
+        Some(road) => Scenario::load(road)?,
+        None => {
+            let toml = fitted.expect("every format fits a road where --road is not given");
             let road_file = out.with_extension("road.toml");
             cusgail_dataset::atomic::write_file(&road_file, toml.as_bytes())
                 .with_context(|| format!("writing the fitted road {}", road_file.display()))?;
-            println!("fitted road written to {} (pass it back with --road after fixing it)", road_file.display());
+            // On stderr: stdout holds the report alone (`--json`).
+            eprintln!("fitted road written to {} (pass it back with --road after fixing it)", road_file.display());
             Scenario::from_toml(&toml, &road_file.display().to_string())
                 .with_context(|| format!("the road fitted to {}", inputs[0].display()))?
         }
-        (None, None) => bail!(
-            "--format {format_name} needs --road: the file holds no road (a built-in scenario name or a scenario TOML in the tracks' coordinates)"
-        ),
     };
     let meta = cusgail_proto::cusgail::v1::Import {
         format: format_name.into(),

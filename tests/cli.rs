@@ -335,7 +335,8 @@ fn exported_fcd_imports_into_a_data_set_the_other_commands_read() {
         import(&[&path(&fcd), "--road", "merge", "--class-styles", classes, "--json", "--out", &path(&imported)]);
     assert!(output.status.success(), "import failed: {}", stderr(&output));
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).expect("--json prints the report");
-    assert!(report["vehicles"].as_u64().unwrap() > 100, "{report}");
+    let kept_on_merge = report["vehicles"].as_u64().unwrap();
+    assert!(kept_on_merge > 100, "{report}");
 
     let (original, again) = (info_json(&recorded), info_json(&imported));
     assert_eq!(again["scenario"], "merge");
@@ -359,9 +360,28 @@ fn exported_fcd_imports_into_a_data_set_the_other_commands_read() {
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(report["rows"][0]["agents"], 3, "{report}");
 
-    // Bad input: a file without its road, a broken file, the input as output.
-    let refused = import(&[&path(&fcd), "--out", &path(&dir.path().join("no-road.mcap"))]);
-    assert!(!refused.status.success() && stderr(&refused).contains("needs --road"), "{}", stderr(&refused));
+    // Without --road, a road fitted to the lanes (written beside the
+    // output, said on stderr) holds the traffic as the scenario's does.
+    let fitted = dir.path().join("fitted.mcap");
+    let output = import(&[&path(&fcd), "--json", "--out", &path(&fitted)]);
+    assert!(output.status.success(), "import on a fitted road failed: {}", stderr(&output));
+    assert!(stderr(&output).contains("fitted road written to"), "{}", stderr(&output));
+    let on_fitted: serde_json::Value = serde_json::from_slice(&output.stdout).expect("stdout holds the report alone");
+    let kept_on_fitted = on_fitted["vehicles"].as_u64().unwrap();
+    assert!(kept_on_fitted as f64 >= 0.95 * kept_on_merge as f64, "{on_fitted}: {kept_on_merge} on merge");
+    let road = std::fs::read_to_string(dir.path().join("fitted.road.toml")).unwrap();
+    assert!(road.contains("[start]") && road.contains("road_2"), "{road}");
+
+    // Bad input: a file without lanes and without its road, a broken file,
+    // the input as output.
+    let laneless = dir.path().join("laneless.xml");
+    std::fs::write(&laneless, std::fs::read_to_string(&fcd).unwrap().replace(" lane=\"", " edge=\"")).unwrap();
+    let refused = import(&[&path(&laneless), "--out", &path(&dir.path().join("no-road.mcap"))]);
+    assert!(
+        !refused.status.success() && stderr(&refused).contains("no <vehicle> has a lane attribute; give --road"),
+        "{}",
+        stderr(&refused)
+    );
     let broken = dir.path().join("broken.xml");
     std::fs::write(
         &broken,

@@ -9,12 +9,12 @@ use std::path::Path;
 const FCD: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
 <fcd-export>
     <timestep time="0.00">
-        <vehicle id="a" x="10.5" y="1.9" angle="90.0" type="car" speed="20.0"/>
-        <vehicle id="b" x="30.0" y="5.6" angle="89.5" type="truck" speed="18.0" length="12" width="2.5"/>
+        <vehicle id="a" x="10.5" y="1.9" angle="90.0" type="car" speed="20.0" lane="e_0"/>
+        <vehicle id="b" x="30.0" y="5.6" angle="89.5" type="truck" speed="18.0" length="12" width="2.5" lane="e_1"/>
     </timestep>
-    <timestep time="0.10">
-        <vehicle id="a" x="12.5" y="1.9" angle="90.0" type="car" speed="20.0"/>
-        <vehicle id="b" x="31.8" y="5.6" angle="89.5" type="truck" speed="18.0" length="12" width="2.5"/>
+    <timestep time="1.50">
+        <vehicle id="a" x="40.5" y="1.9" angle="90.0" type="car" speed="20.0" lane="f_0"/>
+        <vehicle id="b" x="57.0" y="5.6" angle="89.5" type="truck" speed="18.0" length="12" width="2.5" lane=":j_1"/>
     </timestep>
 </fcd-export>
 "#;
@@ -61,7 +61,9 @@ proptest! {
                              insert in proptest::collection::vec(any::<u8>(), 0..8)) {
         let dir = tempfile::tempdir().unwrap();
         let path = write(dir.path(), "fcd.xml", &mangled(FCD, at, byte, cut, insert));
-        let _ = sumo_fcd::parse(&[&path], &sumo_fcd::FcdOptions::default());
+        if let Ok(data) = sumo_fcd::parse(&[&path], &sumo_fcd::FcdOptions::default()) {
+            let _ = data.fitted_road(&[&path]);
+        }
     }
 
     #[test]

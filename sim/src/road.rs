@@ -46,8 +46,15 @@ pub struct Pose {
 }
 
 impl ReferenceLine {
+    /// The pieces laid from the origin, heading along +x.
     pub fn new(pieces: &[Piece]) -> Self {
-        let (mut s0, mut x0, mut y0, mut heading0) = (0.0, 0.0, 0.0, 0.0);
+        Self::starting_at(Pose { x: 0.0, y: 0.0, heading: 0.0 }, pieces)
+    }
+
+    /// The pieces laid from `start` (a road in another map's coordinates,
+    /// e.g. one fitted to recorded tracks).
+    pub fn starting_at(start: Pose, pieces: &[Piece]) -> Self {
+        let (mut s0, mut x0, mut y0, mut heading0) = (0.0, start.x, start.y, start.heading);
         let mut placed = Vec::with_capacity(pieces.len());
         for piece in pieces {
             let p = PlacedPiece { s0, length: piece.length, curvature: piece.curvature, x0, y0, heading0 };

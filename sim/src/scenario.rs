@@ -8,11 +8,13 @@
 //! segments: an on-ramp merge; an off-ramp diverge and a signal), `offramp`
 //! (the test segment) and `arterial` (the validation segment, which shares
 //! the test segment's kinds of hazard but not its layout); see
-//! `sim/scenarios/`.
+//! `sim/scenarios/`. A road's reference line is laid from the origin along
+//! +x unless a `[start]` table (x, y, heading in degrees from +x) puts it
+//! elsewhere in its map, as the roads fitted to SUMO FCD do.
 
 use crate::road::{
-    Lane, LaneKind, LineColour, LineSpan, LineStyle, MAX_LANES, Piece, ReferenceLine, Road, Sign, SignClass, Signal,
-    Zone, ZoneKind,
+    Lane, LaneKind, LineColour, LineSpan, LineStyle, MAX_LANES, Piece, Pose, ReferenceLine, Road, Sign, SignClass,
+    Signal, Zone, ZoneKind,
 };
 use serde::Deserialize;
 use std::path::Path;
@@ -40,6 +42,9 @@ struct ScenarioFile {
     #[serde(default)]
     description: String,
     speed_limit: f64,
+    /// Where the reference line begins; the origin, heading along +x, if absent.
+    #[serde(default)]
+    start: Option<StartSpec>,
     reference: Vec<PieceSpec>,
     lanes: Vec<LaneSpec>,
     #[serde(default)]
@@ -57,6 +62,15 @@ struct ScenarioFile {
     behaviours: BehaviourRates,
     #[serde(default)]
     vehicles: VehicleSizes,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StartSpec {
+    x: f64,
+    y: f64,
+    /// Degrees, counterclockwise from +x.
+    heading: f64,
 }
 
 #[derive(Deserialize)]
@@ -308,7 +322,7 @@ fn on_road(s: f64, length: f64) -> bool {
 /// The road: reference line, lanes, speed limits, signs, signals and zones.
 fn build_road(file: &ScenarioFile) -> Result<Road, String> {
     finite_positive(file.speed_limit, "speed_limit")?;
-    let reference = build_reference(&file.reference)?;
+    let reference = build_reference(file.start.as_ref(), &file.reference)?;
     let length = reference.length();
     let lanes = build_lanes(&file.lanes, length)?;
     let speed_limits = build_speed_limits(&file.speed_limits, length)?;
@@ -318,8 +332,22 @@ fn build_road(file: &ScenarioFile) -> Result<Road, String> {
     Ok(Road { reference, lanes, default_speed_limit: file.speed_limit, speed_limits, signs, signals, zones })
 }
 
-fn build_reference(specs: &[PieceSpec]) -> Result<ReferenceLine, String> {
+fn build_reference(start: Option<&StartSpec>, specs: &[PieceSpec]) -> Result<ReferenceLine, String> {
     check(!specs.is_empty(), || "reference".into(), || "needs at least one piece".into())?;
+    let start = match start {
+        None => Pose { x: 0.0, y: 0.0, heading: 0.0 },
+        Some(&StartSpec { x, y, heading }) => {
+            for (value, key) in [(x, "start.x"), (y, "start.y")] {
+                check(value.is_finite(), || key.into(), || format!("must be a finite number, got {value}"))?;
+            }
+            check(
+                heading.is_finite() && heading.abs() <= 360.0,
+                || "start.heading".into(),
+                || format!("must be in -360..=360 degrees (counterclockwise from +x), got {heading}"),
+            )?;
+            Pose { x, y, heading: heading.to_radians() }
+        }
+    };
     let mut pieces = Vec::with_capacity(specs.len());
     for (i, p) in specs.iter().enumerate() {
         finite_positive(p.length, &format!("reference[{i}].length"))?;
@@ -336,7 +364,7 @@ fn build_reference(specs: &[PieceSpec]) -> Result<ReferenceLine, String> {
         };
         pieces.push(Piece { length: p.length, curvature });
     }
-    Ok(ReferenceLine::new(&pieces))
+    Ok(ReferenceLine::starting_at(start, &pieces))
 }
 
 /// The lanes of a road of `length`, sorted by centre (right to left); no
@@ -670,6 +698,22 @@ flow = 1000.0
         assert!(e.contains("unknown variant `bus`"), "{e}");
         let e = error_of("name = ");
         assert!(e.contains("t.toml"), "{e}");
+    }
+
+    #[test]
+    fn a_road_may_start_anywhere_in_its_map() {
+        let moved = Scenario::from_toml(
+            &MINIMAL.replace("[[reference]]", "[start]\nx = 100.0\ny = -50.0\nheading = 90.0\n[[reference]]"),
+            "t",
+        )
+        .unwrap();
+        let (x, y) = moved.road.reference.to_world(10.0, 1.0);
+        assert!((x - 99.0).abs() < 1e-9 && (y + 40.0).abs() < 1e-9, "({x}, {y})");
+        let (s, d) = moved.road.reference.to_road(x, y);
+        assert!((s - 10.0).abs() < 1e-9 && (d - 1.0).abs() < 1e-9, "({s}, {d})");
+        let e =
+            error_of(&MINIMAL.replace("[[reference]]", "[start]\nx = 0.0\ny = 0.0\nheading = 400.0\n[[reference]]"));
+        assert!(e.contains("start.heading: must be in -360..=360 degrees"), "{e}");
     }
 
     #[test]

@@ -20,7 +20,8 @@
 //!   recorded vehicle sizes: a scenario TOML a person can read and fix.
 
 use super::csv_table::CsvTable;
-use super::{FittedLane, ImportError, Parsed, Point, Track, road_length, time_span, write_entry, write_lanes};
+use super::fit::{FittedLane, road_length, write_entry, write_lanes, write_vehicle_sizes};
+use super::{ImportError, Parsed, Point, Track, time_span};
 use csv::ByteRecord;
 use std::collections::HashMap;
 use std::fmt::Write;
@@ -253,13 +254,6 @@ fn road_toml(
             entering[lane] += 1;
         }
     }
-    let range = |values: Vec<f64>, fallback: [f64; 2]| -> [f64; 2] {
-        let (low, high) = values.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
-        if low.is_finite() && high > low { [low, high] } else { fallback }
-    };
-    let lengths = range(found.iter().map(|t| t.length).collect(), [4.0, 5.2]);
-    let widths = range(found.iter().map(|t| t.width).collect(), [1.7, 2.0]);
-
     let mut toml = String::new();
     let name =
         format!("highd-{}-{}", if recording.id.is_empty() { "recording" } else { &recording.id }, direction.name());
@@ -288,11 +282,7 @@ fn road_toml(
     for (i, &count) in entering.iter().enumerate().filter(|(_, c)| **c > 0) {
         write_entry(&mut toml, &format!("lane_{i}"), count, duration);
     }
-    let _ = writeln!(
-        toml,
-        "\n[vehicles]\nlength = [{:.2}, {:.2}]\nwidth = [{:.2}, {:.2}]",
-        lengths[0], lengths[1], widths[0], widths[1]
-    );
+    write_vehicle_sizes(&mut toml, found);
     toml
 }
 

@@ -34,6 +34,7 @@
 //! kinematics, as it does for generated data).
 
 mod csv_table;
+mod fit;
 pub mod highd;
 pub mod ngsim;
 pub mod sumo_fcd;
@@ -99,43 +100,6 @@ fn line_of(path: &Path, offset: u64) -> u64 {
     1 + prefix.iter().filter(|&&b| b == b'\n').count() as u64
 }
 
-/// A lane of a road written from data (NGSIM's fitted, highD's built).
-pub(super) struct FittedLane {
-    pub id: String,
-    pub kind: &'static str,
-    pub centre: f64,
-    pub width: f64,
-    /// Where it starts and ends, if not with the road.
-    pub from: Option<f64>,
-    pub to: Option<f64>,
-}
-
-/// The `[[lanes]]` tables of `lanes`, given right to left: the outer lines
-/// (the right of the first, the left of the last) solid, the others dashed.
-pub(super) fn write_lanes(toml: &mut String, lanes: &[FittedLane]) {
-    use std::fmt::Write as _;
-    let style = |solid: bool| if solid { "solid" } else { "dashed" };
-    for (i, lane) in lanes.iter().enumerate() {
-        let FittedLane { id, kind, centre, width, .. } = lane;
-        let _ =
-            writeln!(toml, "\n[[lanes]]\nid = \"{id}\"\nkind = \"{kind}\"\ncenter = {centre:.3}\nwidth = {width:.3}");
-        if let Some(from) = lane.from {
-            let _ = writeln!(toml, "from = {from:.1}");
-        }
-        if let Some(to) = lane.to {
-            let _ = writeln!(toml, "to = {to:.1}");
-        }
-        let _ = writeln!(toml, "left_line = [{{ style = \"{}\" }}]", style(i + 1 == lanes.len()));
-        let _ = writeln!(toml, "right_line = [{{ style = \"{}\" }}]", style(i == 0));
-    }
-}
-
-/// An `[[entries]]` table: `count` vehicles entering `lane` over `seconds`.
-pub(super) fn write_entry(toml: &mut String, lane: &str, count: usize, seconds: f64) {
-    use std::fmt::Write as _;
-    let _ = writeln!(toml, "\n[[entries]]\nlane = \"{lane}\"\nflow = {:.1}", count as f64 * 3600.0 / seconds);
-}
-
 /// What the exports (NGSIM CSV, SUMO FCD) need of every vehicle-frame of a
 /// data set: its label, its size (5 × 1.8 m without a label) and the
 /// middle of its front bumper, where both formats place a vehicle.
@@ -170,11 +134,6 @@ pub(super) fn time_span(tracks: &[Track]) -> f64 {
     let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
     let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));
     (high - low).max(1.0)
-}
-
-/// A road's length reaching past `far_end`: rounded up to 10 m, plus 10 m.
-pub(super) fn road_length(far_end: f64) -> f64 {
-    (far_end / 10.0).ceil() * 10.0 + 10.0
 }
 
 /// One vehicle's recorded positions, as a parser hands them over.

@@ -26,7 +26,8 @@
 //!   and give the data set's positions.
 
 use super::csv_table::CsvTable;
-use super::{FittedLane, ImportError, Parsed, Point, Track, road_length, time_span, write_entry, write_lanes};
+use super::fit::{RecordedLane, fit_lanes, road_length, road_tracks, write_entry, write_lanes};
+use super::{ImportError, Parsed, Point, Track, time_span};
 use csv::ByteRecord;
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
@@ -341,30 +342,17 @@ fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
         .collect()
 }
 
-/// A straight road fitted to the recorded lanes: each Lane_ID a lane at the
-/// median lateral position of its samples, as wide as the gap to its
-/// neighbours (3.66 m, 12 ft, alone), existing over the 1st–99th
-/// percentile of its samples along the road. A lane that ends before the
-/// stretch does is an exit where most vehicles in its last 10 % leave the
-/// recording there, an on-ramp (acceleration lane) where most change lanes
-/// before its end; the rest are through lanes.
+/// A straight road fitted to the recorded lanes (`super::fit::fit_lanes`:
+/// each Lane_ID a lane, 12 ft wide alone), the reference line on the left
+/// edge (Local_X = 0), so the local frame is the road frame.
 fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
     let stretch = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).fold(0.0f64, f64::max);
     let length = road_length(stretch);
-    let mut fitted: Vec<(i32, f64, f64, f64)> = lanes
-        .iter()
-        .filter(|(_, points)| points.len() >= 10)
-        .map(|(&id, points)| {
-            let mut lateral: Vec<f64> = points.iter().map(|p| p.1).collect();
-            let mut longitudinal: Vec<f64> = points.iter().map(|p| p.0).collect();
-            lateral.sort_by(f64::total_cmp);
-            longitudinal.sort_by(f64::total_cmp);
-            let at = |v: &[f64], q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-            (id, at(&lateral, 0.5), at(&longitudinal, 0.01), at(&longitudinal, 0.99))
-        })
+    let recorded = (lanes.iter())
+        .map(|(id, points)| RecordedLane { name: format!("lane_{id}"), points: points.clone() })
         .collect();
-    fitted.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let ends_by_lane = track_ends(tracks, &fitted);
+    let on_road = tracks.iter().map(|t| t.points.iter().map(|p| (p.x, p.y)).collect()).collect();
+    let (fitted, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, 12.0 * FOOT);
     let mut toml = String::new();
     let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
     let _ = writeln!(
@@ -379,66 +367,12 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
         fitted.len()
     );
     let _ = writeln!(toml, "\n[[reference]]\nlength = {length:.1}");
-    // Right to left: the most negative d first.
-    let lanes: Vec<FittedLane> = (fitted.iter().enumerate())
-        .map(|(i, &(id, centre, from, to))| {
-            let gap = |j: Option<usize>| j.and_then(|j| fitted.get(j)).map(|n| (n.1 - centre).abs());
-            let width = match (gap(i.checked_sub(1)), gap(Some(i + 1))) {
-                (Some(a), Some(b)) => a.min(b),
-                (Some(a), None) | (None, Some(a)) => a,
-                (None, None) => 12.0 * FOOT,
-            }
-            .clamp(2.5, 4.5);
-            let ends = to < length - 0.05 * length;
-            let kind = match ends_by_lane.get(&id) {
-                Some(&(left, changed)) if ends && left > changed => "exit",
-                Some(&(left, changed)) if ends && changed >= left => "acceleration",
-                _ => "driving",
-            };
-            FittedLane {
-                id: format!("lane_{id}"),
-                kind,
-                centre,
-                width,
-                from: (from > 0.05 * length).then_some(from),
-                to: ends.then_some(to),
-            }
-        })
-        .collect();
-    write_lanes(&mut toml, &lanes);
+    write_lanes(&mut toml, &fitted);
     let duration = time_span(tracks);
-    for &(id, centre, from, _) in &fitted {
-        let entering = tracks
-            .iter()
-            .filter_map(|t| t.points.first())
-            .filter(|p| p.x < from + 50.0 && (p.y - centre).abs() < 12.0 * FOOT / 2.0)
-            .count();
-        if entering > 0 {
-            write_entry(&mut toml, &format!("lane_{id}"), entering, duration);
-        }
+    for (lane, &count) in fitted.iter().zip(&entering).filter(|(_, count)| **count > 0) {
+        write_entry(&mut toml, &lane.id, count, duration);
     }
     toml
-}
-
-/// Per lane: how many tracks ended in its last 10 % (left the recording
-/// there) and how many were in it there but ended in another lane.
-fn track_ends(tracks: &[Track], fitted: &[(i32, f64, f64, f64)]) -> HashMap<i32, (usize, usize)> {
-    let lane_of =
-        |p: &Point| fitted.iter().min_by(|a, b| (a.1 - p.y).abs().total_cmp(&(b.1 - p.y).abs())).map(|&(id, ..)| id);
-    let mut counts: HashMap<i32, (usize, usize)> = HashMap::new();
-    for track in tracks {
-        let Some(last) = track.points.last() else { continue };
-        let final_lane = lane_of(last);
-        for &(id, _, _, end) in fitted {
-            let near_end = track.points.iter().any(|p| p.x > 0.9 * end && p.x <= end && lane_of(p) == Some(id));
-            if !near_end {
-                continue;
-            }
-            let entry = counts.entry(id).or_default();
-            if final_lane == Some(id) && last.x <= end + 5.0 { entry.0 += 1 } else { entry.1 += 1 }
-        }
-    }
-    counts
 }
 
 /// Writes `data`'s frames as an NGSIM trajectory CSV (the 18-column

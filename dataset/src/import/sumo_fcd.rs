@@ -12,15 +12,31 @@
 //! Several files are read as consecutive parts of one output: time must go
 //! on increasing from one to the next. `person` and `container` elements
 //! are skipped.
+//!
+//! Without `--road`, [`FcdData::fitted_road`] fits one in the file's own
+//! coordinates: a reference line along the longest track, from its first
+//! position, turning as the traffic around it turns (the median recorded
+//! angle near each of its points, `super::fit::traffic_headings`: the
+//! vehicle's own path and angle follow its lane changes), and the lanes from
+//! the `lane` attributes (`super::fit::fit_lanes`; SUMO's lanes of
+//! consecutive edges at the same lateral place become one lane). One
+//! carriageway: vehicles of an opposite one would fit as lanes driven the
+//! wrong way, so split such a file by direction first.
 
-use super::{ImportError, Parsed, Point, Track};
+use super::fit::{
+    RecordedLane, fit_lanes, median_d, quantile, reference_along, road_length, road_tracks, traffic_headings,
+    write_entry, write_lanes, write_reference, write_vehicle_sizes,
+};
+use super::{ImportError, Parsed, Point, Track, time_span};
 use crate::Dataset;
 use crate::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1 as pb;
+use cusgail_sim::road::{Piece, ReferenceLine};
 use quick_xml::Reader;
 use quick_xml::events::{BytesStart, Event};
 use std::borrow::Cow;
 use std::collections::HashMap;
+use std::fmt::Write as _;
 use std::io::{BufReader, BufWriter, Write};
 use std::path::Path;
 
@@ -38,23 +54,191 @@ impl Default for FcdOptions {
     }
 }
 
+/// What FCD files hold beyond the tracks: per track point, the heading
+/// SUMO recorded and the lane it named, which fit a road to the tracks.
+#[derive(Debug)]
+pub struct FcdData {
+    pub parsed: Parsed,
+    /// Per track, per point: the recorded heading, rad (counterclockwise from +x).
+    headings: Vec<Vec<f64>>,
+    /// Per track, per point: the index of its lane in `lane_names` ([`NO_LANE`] without one).
+    lanes: Vec<Vec<u32>>,
+    lane_names: Vec<String>,
+}
+
+/// A point whose `<vehicle>` has no `lane` attribute.
+const NO_LANE: u32 = u32::MAX;
+/// Lanes alone are as wide as SUMO's default lane (m).
+const SUMO_LANE_WIDTH: f64 = 3.2;
+/// Recorded lanes one after another whose median lateral positions are
+/// closer than this (m) are one lane of the road.
+const SAME_LANE_M: f64 = 1.0;
+
 /// The tracks of the FCD files `paths`, in that order.
-pub fn parse(paths: &[&Path], options: &FcdOptions) -> Result<Parsed, ImportError> {
+pub fn parse(paths: &[&Path], options: &FcdOptions) -> Result<FcdData, ImportError> {
     let mut state = State::default();
     for path in paths {
         state.file(path, options)?;
     }
-    let State { tracks, rows, first_times, .. } = state;
+    let State { tracks, rows, first_times, headings, lanes, lane_names, .. } = state;
     let source_dt = match first_times.as_slice() {
         [a, b] => b - a,
         _ => 0.0,
     };
-    Ok(Parsed { tracks, rows, source_dt })
+    Ok(FcdData { parsed: Parsed { tracks, rows, source_dt }, headings, lanes, lane_names })
+}
+
+impl FcdData {
+    /// A road fitted to the tracks of `paths` (the module's documentation
+    /// says how), as a scenario TOML in the file's coordinates.
+    pub fn fitted_road(&self, paths: &[&Path]) -> Result<String, ImportError> {
+        use rayon::prelude::*;
+        let tracks = &self.parsed.tracks;
+        let no_road = |why: &str| ImportError::io(paths[0], format!("cannot fit a road: {why}; give --road"));
+        if self.lanes.iter().flatten().all(|&lane| lane == NO_LANE) {
+            return Err(no_road("no <vehicle> has a lane attribute"));
+        }
+        let travelled = |t: &Track| t.points.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum::<f64>();
+        let longest = (0..tracks.len())
+            .max_by(|&a, &b| travelled(&tracks[a]).total_cmp(&travelled(&tracks[b])))
+            .ok_or_else(|| no_road("the file holds no vehicle"))?;
+        let points_of = |track: usize| {
+            tracks[track].points.iter().zip(&self.headings[track]).map(|(p, &heading)| (p.x, p.y, heading))
+        };
+        let mut path: Vec<(f64, f64, f64)> = points_of(longest).collect();
+        let road_headings = traffic_headings(&path, (0..tracks.len()).flat_map(points_of));
+        path.iter_mut().zip(road_headings).for_each(|(point, heading)| point.2 = heading);
+        let mut reference = reference_along(&path).ok_or_else(|| no_road("no vehicle travels 25 m"))?;
+        let line = ReferenceLine::starting_at(reference.start, &reference.pieces);
+        let mut on_road: Vec<Vec<(f64, f64)>> =
+            tracks.par_iter().map(|t| t.points.iter().map(|p| line.to_road(p.x, p.y)).collect()).collect();
+        // Vehicles seen before the longest track's start: the line begins
+        // straight behind it, where the first of them was.
+        let before = on_road.iter().flatten().map(|p| p.0).fold(0.0f64, f64::min);
+        if before < -1.0 {
+            reference.start = line.pose_at(before);
+            reference.pieces.insert(0, Piece { length: -before, curvature: 0.0 });
+            on_road.iter_mut().flatten().for_each(|p| p.0 -= before);
+        }
+        let length = road_length(on_road.iter().flatten().map(|p| p.0).fold(0.0f64, f64::max));
+        // On to the road's end, past the farthest vehicle, straight.
+        let laid: f64 = reference.pieces.iter().map(|piece| piece.length).sum();
+        if length > laid {
+            reference.pieces.push(Piece { length: length - laid, curvature: 0.0 });
+        }
+        let mut recorded: Vec<RecordedLane> =
+            self.lane_names.iter().map(|name| RecordedLane { name: name.clone(), points: Vec::new() }).collect();
+        for (points, lanes) in on_road.iter().zip(&self.lanes) {
+            for (&point, &lane) in points.iter().zip(lanes).filter(|(_, lane)| **lane != NO_LANE) {
+                recorded[lane as usize].points.push(point);
+            }
+        }
+        let recorded = self.join_continuing(recorded);
+        let (lanes, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, SUMO_LANE_WIDTH);
+        let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+        let mut toml = String::new();
+        let _ = writeln!(
+            toml,
+            "# Road fitted to the SUMO FCD {} by `cusgail data import --format sumo-fcd`:",
+            files.join(", ")
+        );
+        let _ = writeln!(
+            toml,
+            "# the reference line along vehicle {:?} (its longest track) in the file's coordinates, lanes from",
+            tracks[longest].source_id
+        );
+        let _ = writeln!(toml, "# its lane attributes (named after SUMO's lane, the first of those joined into one).");
+        let _ = writeln!(toml, "# The speed limit is the 99th percentile of the recorded speeds: FCD holds no limits.");
+        let _ = writeln!(
+            toml,
+            "name = \"sumo-fcd\"\ndescription = \"SUMO FCD, {} lanes, {length:.0} m\"\nspeed_limit = {:.2}",
+            lanes.len(),
+            speed_quantile(tracks, 0.99).max(1.0)
+        );
+        write_reference(&mut toml, &reference);
+        write_lanes(&mut toml, &lanes);
+        let duration = time_span(tracks);
+        for (lane, &count) in lanes.iter().zip(&entering).filter(|(_, count)| **count > 0) {
+            write_entry(&mut toml, &lane.id, count, duration);
+        }
+        write_vehicle_sizes(&mut toml, tracks);
+        Ok(toml)
+    }
+}
+
+impl FcdData {
+    /// `recorded` (one per name in `lane_names`) with SUMO's lanes joined
+    /// into the road's: SUMO names a lane anew on every edge, so a recorded
+    /// lane that most vehicles leaving another enter next (past any
+    /// junction-internal lane) at the same lateral place (within
+    /// [`SAME_LANE_M`]) is the same lane, named after the first seen.
+    /// Internal lanes (inside junctions, ':'-named) are no lanes of the road.
+    fn join_continuing(&self, recorded: Vec<RecordedLane>) -> Vec<RecordedLane> {
+        let internal: Vec<bool> = self.lane_names.iter().map(|name| name.starts_with(':')).collect();
+        let mut leaving = vec![0usize; recorded.len()];
+        let mut next: HashMap<(u32, u32), usize> = HashMap::new();
+        for lanes in &self.lanes {
+            let mut on = lanes.iter().copied().filter(|&lane| lane != NO_LANE && !internal[lane as usize]);
+            let Some(mut previous) = on.next() else { continue };
+            for lane in on {
+                if lane != previous {
+                    leaving[previous as usize] += 1;
+                    *next.entry((previous, lane)).or_default() += 1;
+                    previous = lane;
+                }
+            }
+        }
+        let centres: Vec<f64> = recorded.iter().map(|lane| median_d(&lane.points)).collect();
+        // Each lane's representative: the first-seen lane of its group.
+        let mut root: Vec<usize> = (0..recorded.len()).collect();
+        let find = |root: &[usize], mut lane: usize| {
+            while root[lane] != lane {
+                lane = root[lane];
+            }
+            lane
+        };
+        let mut continuing: Vec<(&(u32, u32), &usize)> = next.iter().collect();
+        continuing.sort();
+        for (&(from, to), &count) in continuing {
+            let (from, to) = (from as usize, to as usize);
+            if 2 * count > leaving[from] && (centres[from] - centres[to]).abs() < SAME_LANE_M {
+                let (a, b) = (find(&root, from), find(&root, to));
+                root[a.max(b)] = a.min(b);
+            }
+        }
+        let mut joined: Vec<Option<RecordedLane>> = Vec::with_capacity(recorded.len());
+        for (lane, lane_samples) in recorded.into_iter().enumerate() {
+            let into = find(&root, lane);
+            if into == lane {
+                joined.push(Some(lane_samples));
+            } else {
+                joined.push(None);
+                if let Some(first) = joined[into].as_mut() {
+                    first.points.extend(lane_samples.points);
+                }
+            }
+        }
+        joined.into_iter().zip(internal).filter_map(|(lane, internal)| lane.filter(|_| !internal)).collect()
+    }
+}
+
+/// The `q`-quantile of the speeds between consecutive points of `tracks`, m/s.
+fn speed_quantile(tracks: &[Track], q: f64) -> f64 {
+    let speeds: Vec<f64> = (tracks.iter())
+        .flat_map(|t| t.points.windows(2))
+        .filter(|w| w[1].time > w[0].time)
+        .map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y) / (w[1].time - w[0].time))
+        .collect();
+    quantile(speeds, q)
 }
 
 #[derive(Default)]
 struct State {
     tracks: Vec<Track>,
+    headings: Vec<Vec<f64>>,
+    lanes: Vec<Vec<u32>>,
+    lane_names: Vec<String>,
+    lane_index: HashMap<String, u32>,
     by_id: HashMap<String, usize>,
     /// Per track, the number of the timestep it was last seen in.
     last_step: Vec<u64>,
@@ -146,6 +330,8 @@ impl State {
                     points: Vec::new(),
                 });
                 self.last_step.push(0);
+                self.headings.push(Vec::new());
+                self.lanes.push(Vec::new());
                 self.by_id.insert(id.to_string(), self.tracks.len() - 1);
                 self.tracks.len() - 1
             }
@@ -157,6 +343,19 @@ impl State {
         let heading = (90.0 - angle).to_radians();
         let point = Point { time, x: x - length / 2.0 * heading.cos(), y: y - length / 2.0 * heading.sin() };
         self.tracks[track].points.push(point);
+        self.headings[track].push(heading);
+        let lane = match attributes.text("lane") {
+            None => NO_LANE,
+            Some(name) => match self.lane_index.get(name) {
+                Some(&lane) => lane,
+                None => {
+                    self.lane_names.push(name.to_string());
+                    self.lane_index.insert(name.to_string(), self.lane_names.len() as u32 - 1);
+                    self.lane_names.len() as u32 - 1
+                }
+            },
+        };
+        self.lanes[track].push(lane);
         self.rows += 1;
         Ok(())
     }
@@ -201,8 +400,11 @@ impl<'a> Attributes<'a> {
 }
 
 /// Writes `data`'s frames as SUMO FCD XML at `out` (atomically): every
-/// vehicle's front bumper, navigation angle, speed, size and class (its
-/// source class, else its recorded style's name), positions to 1 µm (actions derived again at low speed are that sensitive).
+/// vehicle's front bumper, navigation angle, speed, size, class (its
+/// source class, else its recorded style's name) and lane (SUMO's
+/// `edge_index` form: `road_` and the lane's index, right to left; none
+/// off every lane), positions to 1 µm (actions derived again at low speed
+/// are that sensitive).
 pub fn export(data: &Dataset, out: &Path) -> std::io::Result<()> {
     let vehicles = super::ExportedVehicles::new(data);
     let mut xml = BufWriter::new(AtomicFile::create(out)?);
@@ -217,9 +419,14 @@ pub fn export(data: &Dataset, out: &Path) -> std::io::Result<()> {
             let class = quick_xml::escape::escape(class.as_str());
             let (x, y) = vehicles.front_bumper(frame, k);
             let angle = (90.0 - (frame.heading[k] as f64).to_degrees()).rem_euclid(360.0);
+            let lane = frame
+                .lane
+                .get(k)
+                .filter(|&&lane| lane >= 0)
+                .map_or(String::new(), |lane| format!(r#" lane="road_{lane}""#));
             writeln!(
                 xml,
-                r#"        <vehicle id="{id}" x="{x:.6}" y="{y:.6}" angle="{angle:.6}" type="{class}" speed="{:.4}" length="{length:.3}" width="{width:.3}"/>"#,
+                r#"        <vehicle id="{id}" x="{x:.6}" y="{y:.6}" angle="{angle:.6}" type="{class}" speed="{:.4}" length="{length:.3}" width="{width:.3}"{lane}/>"#,
                 frame.speed[k]
             )?;
         }
@@ -243,6 +450,7 @@ mod tests {
     use crate::import::{DEFAULT_SMOOTHING_PASSES, ImportOptions, build};
     use crate::{GenerateOptions, generate, read};
     use cusgail_sim::kinematics;
+    use cusgail_sim::road::LaneKind;
     use cusgail_sim::scenario::Scenario;
 
     fn fcd(text: &str) -> (tempfile::TempDir, std::path::PathBuf) {
@@ -261,7 +469,7 @@ mod tests {
   <person id="p" x="0" y="0" angle="0"/>
 </timestep>
 </fcd-export>"#);
-        let parsed = parse(&[&path], &FcdOptions::default()).unwrap();
+        let parsed = parse(&[&path], &FcdOptions::default()).unwrap().parsed;
         assert_eq!(parsed.rows, 2);
         let [east, north] = &parsed.tracks[..] else { panic!("{:?}", parsed.tracks) };
         assert!((east.points[0].x - 7.5).abs() < 1e-12 && east.points[0].y.abs() < 1e-12);
@@ -306,6 +514,105 @@ mod tests {
         assert!(missing.contains("/nonexistent/fcd.xml"), "{missing}");
     }
 
+    /// Two lanes on two edges joined by a junction, as SUMO writes them:
+    /// each vehicle goes from `e1_k` through `:j_k` to `e2_k`, the vehicles
+    /// of lane 0 change to lane 1 for a while on `e2`.
+    fn two_edges() -> String {
+        let mut xml = String::from("<fcd-export>\n");
+        for step in 0..120 {
+            let time = step as f64;
+            let _ = writeln!(xml, r#"<timestep time="{time:.1}">"#);
+            for vehicle in 0..12 {
+                let x = 20.0 * (time - 5.0 * vehicle as f64);
+                if !(0.0..=1000.0).contains(&x) {
+                    continue;
+                }
+                let mut index = vehicle % 2;
+                if index == 0 && (700.0..800.0).contains(&x) {
+                    index = 1;
+                }
+                let lane = match x {
+                    x if x < 500.0 => format!("e1_{index}"),
+                    x if x < 510.0 => format!(":j_{index}"),
+                    _ => format!("e2_{index}"),
+                };
+                let y = 3.2 * index as f64;
+                let _ = writeln!(
+                    xml,
+                    r#"<vehicle id="v{vehicle}" x="{:.2}" y="{y:.2}" angle="90.00" type="car" speed="20" lane="{lane}"/>"#,
+                    x + 2.5
+                );
+            }
+            xml.push_str("</timestep>\n");
+        }
+        xml.push_str("</fcd-export>\n");
+        xml
+    }
+
+    #[test]
+    fn a_road_is_fitted_to_the_lanes_sumo_names_on_every_edge() {
+        let (_dir, path) = fcd(&two_edges());
+        let data = parse(&[&path], &FcdOptions::default()).unwrap();
+        let toml = data.fitted_road(&[&path]).unwrap();
+        let road = Scenario::from_toml(&toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{toml}")).road;
+        let lanes: Vec<(&str, f64)> = road.lanes.iter().map(|l| (l.id.as_str(), l.center)).collect();
+        let [(right, d0), (left, d1)] = lanes[..] else { panic!("{lanes:?}\n{toml}") };
+        assert_eq!((right, left), ("e1_0", "e1_1"), "{toml}");
+        assert!(((d1 - d0) - 3.2).abs() < 0.05, "{lanes:?}");
+        assert!(road.lanes.iter().all(|l| l.from == 0.0 && l.to == road.length()), "{toml}");
+        // The reference line runs along the road: a point of the right lane
+        // 900 m along is 900 m along (the longest track started at x = 2.5,
+        // its centre at 0).
+        let (s, d) = road.reference.to_road(900.0, 0.0);
+        assert!((s - 900.0).abs() < 0.1 && (d - d0).abs() < 0.05, "({s}, {d})");
+        assert!(toml.contains("[start]") && (20.0..20.5).contains(&road.default_speed_limit), "{toml}");
+    }
+
+    #[test]
+    fn a_road_is_not_fitted_without_lanes() {
+        let (_dir, path) = fcd(&two_edges().replace(r#" lane=""#, r#" edge=""#));
+        let data = parse(&[&path], &FcdOptions::default()).unwrap();
+        let error = data.fitted_road(&[&path]).unwrap_err().to_string();
+        assert!(error.contains("fcd.xml") && error.contains("no <vehicle> has a lane attribute"), "{error}");
+    }
+
+    /// Our own traffic on the curved `merge` road, exported as FCD: the
+    /// road fitted to it has the three through lanes 3.75 m apart and the
+    /// on-ramp as an acceleration lane where it is, and holds the traffic
+    /// as the scenario's own road does.
+    #[test]
+    fn the_road_fitted_to_exported_traffic_is_the_road_it_drove_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let (recorded, xml) = (dir.path().join("merge.mcap"), dir.path().join("merge.fcd.xml"));
+        let scenario = Scenario::load("merge").unwrap();
+        let options = GenerateOptions { minutes: 2.0, seed: 3, warmup_s: 60.0, scene: false };
+        generate(&scenario, &options, &recorded, &mut |_| {}).unwrap();
+        export(&read(&recorded).unwrap(), &xml).unwrap();
+        let data = parse(&[&xml], &FcdOptions::default()).unwrap();
+        let toml = data.fitted_road(&[&xml]).unwrap();
+        let fitted = Scenario::from_toml(&toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{toml}"));
+        // The through lanes: those from the road's start (the shoulder,
+        // from 900 m, is restricted, which the traffic does not show).
+        let driving: Vec<f64> = (fitted.road.lanes.iter())
+            .filter(|l| l.kind == LaneKind::Driving && l.from == 0.0)
+            .map(|l| l.center)
+            .collect();
+        assert_eq!(driving.len(), 3, "{toml}");
+        assert!(driving.windows(2).all(|w| (w[1] - w[0] - 3.75).abs() < 0.1), "{driving:?}");
+        let ramp = fitted.road.lanes.iter().find(|l| l.kind == LaneKind::Acceleration).expect("the on-ramp");
+        assert!((driving[0] - ramp.center - 3.75).abs() < 0.1, "{toml}");
+        // The ramp ends 600 m after it starts (its vehicles thin out before
+        // its end: they have merged).
+        assert!(((ramp.to - ramp.from) - 600.0).abs() < 60.0, "{toml}");
+        let kept = |scenario: &Scenario| {
+            let parsed = parse(&[&xml], &FcdOptions::default()).unwrap().parsed;
+            build(scenario, parsed, pb::Import::default(), &ImportOptions::default()).1
+        };
+        let (on_fitted, on_own) = (kept(&fitted), kept(&scenario));
+        assert!(on_fitted.off_road.is_empty(), "{on_fitted}");
+        assert!(on_fitted.vehicles as f64 >= 0.98 * on_own.vehicles as f64, "{on_fitted}\n{on_own}");
+    }
+
     /// Our own traffic written as FCD and read back is the same traffic:
     /// positions within 1 cm, the same lanes and leaders, and the actions
     /// its positions give (the importer, by default, does not smooth exact
@@ -320,7 +627,7 @@ mod tests {
         generate(&scenario, &options, &recorded, &mut |_| {}).unwrap();
         let original = read(&recorded).unwrap();
         export(&original, &xml).unwrap();
-        let parsed = parse(&[&xml], &FcdOptions::default()).unwrap();
+        let parsed = parse(&[&xml], &FcdOptions::default()).unwrap().parsed;
         assert!((parsed.source_dt - 0.1).abs() < 1e-9);
         let (imported, report) = build(&scenario, parsed, pb::Import::default(), &ImportOptions::default());
         // Only vehicles seen for under a second (entering or leaving as the

@@ -17,12 +17,27 @@ started=$(date +%s)
 step() { printf '\033[1mcluster test [%3ds]:\033[0m %s\n' $(( $(date +%s) - started )) "$*"; }
 # The bad-input step's one-off containers and their secrets directory.
 bad_input=$(mktemp -d)
+# The cluster trains deploy/ps-gail.toml with a quarter of its batch, a
+# 10-iteration BC warm start and checkpoints every 10 iterations: the same
+# algorithm, networks and penalties, in iterations that take a second or
+# two on two cores (what the steps below wait for).
+test_experiment=$(mktemp -d)
 cleanup() {
     docker ps -aq --filter "label=cusgail-test=$project" | xargs -r docker rm -f >/dev/null 2>&1 || true
     [ -n "${CUSGAIL_KEEP_CLUSTER:-}" ] || "${compose[@]}" down -v --remove-orphans >/dev/null 2>&1 || true
-    rm -rf "$bad_input"
+    rm -rf "$bad_input" "$test_experiment"
 }
 trap cleanup EXIT
+export CUSGAIL_EXPERIMENT=$test_experiment/ps-gail.toml
+sed -e 's/^bc_warm_start_iterations = .*/bc_warm_start_iterations = 10/' \
+    -e 's/^checkpoint_every_iterations = .*/checkpoint_every_iterations = 10/' deploy/ps-gail.toml > "$CUSGAIL_EXPERIMENT"
+if grep -q '^\[rollout\]' "$CUSGAIL_EXPERIMENT"; then
+    echo "deploy/ps-gail.toml now has a [rollout] table: set its batch in the test's copy instead of appending one" >&2; exit 1
+fi
+printf '\n[rollout]\nbatch = 1024\n' >> "$CUSGAIL_EXPERIMENT"
+chmod 755 "$test_experiment" && chmod 644 "$CUSGAIL_EXPERIMENT"
+# The experiment's own settings, read back so the steps follow any change.
+setting() { sed -n "s/^$1 *= *\([0-9]*\).*/\1/p" "$CUSGAIL_EXPERIMENT"; }
 
 iteration() {
     "$cli" exp --learner http://127.0.0.1:50052 --token-file deploy/token status ps-gail 2>/dev/null |
@@ -72,7 +87,7 @@ up 1 1
 now=$(advances_past 4 300); step "training: iteration $now"
 # The BC warm start's iterations need no rollouts: what follows is about
 # adversarial iterations, which wait for the actors' samples.
-warm_start=$(sed -n 's/^bc_warm_start_iterations *= *\([0-9]*\).*/\1/p' deploy/ps-gail.toml)
+warm_start=$(setting bc_warm_start_iterations)
 now=$(advances_past $(( warm_start + 1 )) 600); step "past the BC warm start: iteration $now"
 
 # Each transport alone drives training.
@@ -124,10 +139,9 @@ resumed_at() {
     done
     echo "the learner did not resume within 240 s" >&2; return 1
 }
-# The checkpoint period of deploy/ps-gail.toml.
-period=25
+period=$(setting checkpoint_every_iterations)
 # A learner killed before its first checkpoint would start afresh: wait for
-# one (on a loaded machine the steps above can end before iteration 25).
+# one (on a loaded machine the steps above can end before it).
 advances_past "$period" 600 >/dev/null
 learner=$(container learner); count=$(restarts "$learner")
 before=$(iteration); since=$(date -u +%Y-%m-%dT%H:%M:%S); crash "$learner"

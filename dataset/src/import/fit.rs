@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 
 /// A lane needs this many samples to be fitted.
 const MIN_LANE_SAMPLES: usize = 10;
-/// A track that starts this far past a lane's start (m) entered there.
+/// A track that starts within this far (m) of a lane's start entered there.
 const ENTRY_ZONE_M: f64 = 50.0;
 /// A recorded path is cut into pieces about this long (m) before
 /// neighbours are joined.

@@ -168,7 +168,7 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         }
         _ => FREEWAY_LIMIT,
     };
-    let road_toml = fitted_road(paths, &lanes, &tracks, limit);
+    let road_toml = fitted_road(paths, lanes, &tracks, limit);
     Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, road_toml })
 }
 
@@ -345,12 +345,11 @@ fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
 /// A straight road fitted to the recorded lanes (`super::fit::fit_lanes`:
 /// each Lane_ID a lane, 12 ft wide alone), the reference line on the left
 /// edge (Local_X = 0), so the local frame is the road frame.
-fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
+fn fitted_road(paths: &[&Path], lanes: BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
     let stretch = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).fold(0.0f64, f64::max);
     let length = road_length(stretch);
-    let recorded = (lanes.iter())
-        .map(|(id, points)| RecordedLane { name: format!("lane_{id}"), points: points.clone() })
-        .collect();
+    let recorded =
+        (lanes.into_iter()).map(|(id, points)| RecordedLane { name: format!("lane_{id}"), points }).collect();
     let on_road = tracks.iter().map(|t| t.points.iter().map(|p| (p.x, p.y)).collect()).collect();
     let (fitted, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, 12.0 * FOOT);
     let mut toml = String::new();
@@ -460,7 +459,7 @@ mod tests {
             let id = [(1, through), (2, merging), (3, leaving)].iter().find(|l| l.1 == p.y).unwrap().0;
             lanes.entry(id).or_default().push((p.x, p.y));
         }
-        let toml = fitted_road(&[Path::new("t.csv")], &lanes, &tracks, 25.0);
+        let toml = fitted_road(&[Path::new("t.csv")], lanes, &tracks, 25.0);
         let road = Scenario::from_toml(&toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{toml}")).road;
         let kind = |centre: f64| road.lanes.iter().find(|l| (l.center - centre).abs() < 0.1).unwrap().kind;
         use cusgail_sim::road::LaneKind;

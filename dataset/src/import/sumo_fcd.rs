@@ -99,8 +99,8 @@ impl FcdData {
             return Err(no_road("no <vehicle> has a lane attribute"));
         }
         let travelled = |t: &Track| t.points.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum::<f64>();
-        let longest = (0..tracks.len())
-            .max_by(|&a, &b| travelled(&tracks[a]).total_cmp(&travelled(&tracks[b])))
+        let (longest, _) = (tracks.iter().map(travelled).enumerate())
+            .max_by(|a, b| a.1.total_cmp(&b.1))
             .ok_or_else(|| no_road("the file holds no vehicle"))?;
         let points_of = |track: usize| {
             tracks[track].points.iter().zip(&self.headings[track]).map(|(p, &heading)| (p.x, p.y, heading))
@@ -164,9 +164,7 @@ impl FcdData {
         write_vehicle_sizes(&mut toml, tracks);
         Ok(toml)
     }
-}
 
-impl FcdData {
     /// `recorded` (one per name in `lane_names`) with SUMO's lanes joined
     /// into the road's: SUMO names a lane anew on every edge, so a recorded
     /// lane that most vehicles leaving another enter next (past any
@@ -349,9 +347,10 @@ impl State {
             Some(name) => match self.lane_index.get(name) {
                 Some(&lane) => lane,
                 None => {
+                    let lane = self.lane_names.len() as u32;
                     self.lane_names.push(name.to_string());
-                    self.lane_index.insert(name.to_string(), self.lane_names.len() as u32 - 1);
-                    self.lane_names.len() as u32 - 1
+                    self.lane_index.insert(name.to_string(), lane);
+                    lane
                 }
             },
         };
@@ -605,8 +604,7 @@ mod tests {
         // its end: they have merged).
         assert!(((ramp.to - ramp.from) - 600.0).abs() < 60.0, "{toml}");
         let kept = |scenario: &Scenario| {
-            let parsed = parse(&[&xml], &FcdOptions::default()).unwrap().parsed;
-            build(scenario, parsed, pb::Import::default(), &ImportOptions::default()).1
+            build(scenario, data.parsed.clone(), pb::Import::default(), &ImportOptions::default()).1
         };
         let (on_fitted, on_own) = (kept(&fitted), kept(&scenario));
         assert!(on_fitted.off_road.is_empty(), "{on_fitted}");

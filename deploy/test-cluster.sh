@@ -189,6 +189,7 @@ step "the edge actors have their own network and data volume only; the learner r
 # restart in a tight loop without saying so each time.
 mkdir -p "$bad_input/tls" && cp deploy/tls/ca.pem "$bad_input/tls/"
 echo "not-the-cluster-token" > "$bad_input/token"
+chmod 644 "$bad_input/token" # readable by the containers' user; writable by its owner only
 chmod -R a+rX "$bad_input"
 bad() {
     local name="$project-$1"; shift

@@ -256,6 +256,7 @@ pub fn run(command: DataCommand) -> Result<()> {
             Ok(())
         }
         DataCommand::Export { file, format, out } => {
+            check_out(&out)?;
             let data = cusgail_dataset::read(&file)?;
             match format {
                 ExportFormat::Ngsim => ngsim::export(&data, &out),
@@ -284,6 +285,11 @@ pub fn run(command: DataCommand) -> Result<()> {
     }
 }
 
+/// Refuses an `--out` that cannot be written before any work is done.
+fn check_out(out: &Path) -> Result<()> {
+    cusgail_dataset::atomic::check_destination(out).map_err(|e| anyhow::anyhow!("--out {}: {e}", out.display()))
+}
+
 /// `cusgail data import`: parses, builds and writes (nothing is written
 /// when any input is bad).
 fn import(args: &ImportArgs) -> Result<ImportReport> {
@@ -291,6 +297,7 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
     if inputs.iter().any(|input| input == out) {
         bail!("--out {} is one of the inputs: write the data set elsewhere", out.display());
     }
+    check_out(out)?;
     // NGSIM's positions are noisy; the other formats' are exact.
     let (default_smoothing, standing_speed) = match format {
         ImportFormat::Ngsim => (ngsim::DEFAULT_SMOOTHING_PASSES, ngsim::STANDING_SPEED),
@@ -460,6 +467,7 @@ pub fn synthesize(file: &Path, out: &Path, config: &SynthesisConfig) -> Result<S
     if out.exists() && std::fs::canonicalize(out).ok() == std::fs::canonicalize(file).ok() {
         bail!("--out {} is the input data set; write the synthesized samples to a file of their own", out.display());
     }
+    check_out(out)?;
     synthesize_data(&cusgail_dataset::read(file)?, &file.display().to_string(), out, config)
 }
 

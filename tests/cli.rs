@@ -195,8 +195,24 @@ fn bad_arguments_and_scenarios_give_clear_errors() {
     let missing_dir = dir.path().join("no/such/dir/x.mcap");
     assert_clean_failure(
         &cusgail(&["data", "generate", "--minutes", "0.1", "--out", missing_dir.to_str().unwrap()]),
-        "cannot create",
+        "no/such/dir does not exist",
     );
+    // A directory as --out is refused before an hour's data is generated
+    // for it, and leaves nothing behind.
+    let started = std::time::Instant::now();
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--minutes", "60", "--out", dir.path().to_str().unwrap()]),
+        "is a directory; name a file",
+    );
+    assert!(started.elapsed().as_secs() < 20, "refused only after generating");
+    // A road too long to build is refused naming the key, not an abort.
+    std::fs::write(&bad, cusgail_sim::scenario::BUILTIN[0].1.replacen("length = ", "length = 1e12 #", 1)).unwrap();
+    assert_clean_failure(
+        &cusgail(&["data", "generate", "--scenario", bad.to_str().unwrap(), "--out", out]),
+        "reference: the pieces add up to",
+    );
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(leftovers, ["bad.toml"], "no temporary files left");
     assert_clean_failure(&cusgail(&["data", "frobnicate"]), "unrecognized subcommand");
 }
 

@@ -141,6 +141,68 @@ async fn bad_schema_and_bad_tensors_are_refused_and_nothing_is_stored() {
     assert_eq!(rollout_size(&mut c).await, 3, "only the first, valid chunk is stored");
 }
 
+/// What replay holds on the wire is bounded before anything is allocated:
+/// a header claiming billions of frames, too many features or a layout
+/// beyond `memory_limit_mb` is refused (it once aborted replay allocating
+/// exabytes), and so are a message over `max_message_bytes` and one that
+/// does not decode — each answered as `replay.proto` says and counted, with
+/// replay serving on and its layout still free for a real stream.
+#[tokio::test]
+async fn hostile_layouts_and_messages_are_refused_counted_and_replay_serves_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("replay.toml");
+    std::fs::write(
+        &config,
+        "max_message_bytes = 65536\nmemory_limit_mb = 64\n[rollout]\ncapacity = 10000\n[generated]\ncapacity = 10000\n",
+    )
+    .unwrap();
+    let server = common::start(common::binary("cusgail-replay"), &["--config", config.to_str().unwrap()], TOKEN);
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    let with_schema = |features: usize, frames: u32| {
+        let mut h = header("rollout", 42);
+        let schema = h.schema.as_mut().unwrap();
+        schema.features = (0..features).map(|i| schema.features[i % FEATURES].clone()).collect();
+        schema.history_frames = frames;
+        h
+    };
+    let refusals = [
+        (with_schema(FEATURES, 4_000_000_000), Code::InvalidArgument, "history_frames is 4000000000, more than the 64"),
+        (with_schema(5000, 1), Code::InvalidArgument, "the number of features is 5000, more than the 4096"),
+        (with_schema(4096, 64), Code::ResourceExhausted, "more than memory_limit_mb = 64"),
+    ];
+    for (hostile, code, message) in refusals {
+        let err = insert(&mut c, hostile, vec![]).await.unwrap_err();
+        assert_eq!(err.code(), code, "{err}");
+        assert!(err.message().contains(message), "{err}");
+    }
+    insert(&mut c, header("rollout", 42), vec![chunk(0, 3, 1)]).await.expect("the layout was never taken");
+    let oversized = chunk(3, 5000, 1); // above 100 KB encoded
+    let err = insert(&mut c, header("rollout", 42), vec![oversized]).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err}");
+    assert!(err.message().contains("message 1 of the stream") && err.message().contains("nothing of it was stored"));
+
+    // `InsertRequest` field 1 is the header (a message); a varint there
+    // does not decode.
+    #[derive(Clone, PartialEq, prost::Message)]
+    struct NotAnInsert {
+        #[prost(uint64, tag = "1")]
+        header: u64,
+    }
+    let channel = Channel::from_shared(format!("http://{}", server.address)).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.unwrap();
+    let mut request = tonic::Request::new(tokio_stream_iter(vec![NotAnInsert { header: 7 }]));
+    request.metadata_mut().insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+    let codec = tonic_prost::ProstCodec::<NotAnInsert, cusgail_proto::cusgail::v1::InsertResponse>::default();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/cusgail.v1.Replay/Insert");
+    let err = grpc.client_streaming(request, path, codec).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "{err}");
+
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.refused, 5, "three layouts, one oversized and one undecodable message");
+    assert_eq!(rollout_size(&mut c).await, 3, "only the valid chunk is stored");
+}
+
 #[tokio::test]
 async fn a_missing_or_wrong_token_is_refused_on_every_service() {
     let server = replay();
@@ -305,7 +367,8 @@ fn cusgail_health_reports_serving_only_with_the_token() {
 }
 
 /// Stock clients that speak only `grpc.reflection.v1alpha` (PyPI's
-/// `grpcio-reflection`) list the services too, with the token.
+/// `grpcio-reflection`) list the services too, with the token: the ones
+/// replay serves, not the learner's `Weights` and `Control`.
 #[test]
 fn a_stock_v1alpha_reflection_client_lists_the_services() {
     let replay = replay();
@@ -321,4 +384,5 @@ fn a_stock_v1alpha_reflection_client_lists_the_services() {
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let services: Vec<String> = serde_json::from_slice(&output.stdout).unwrap();
     assert!(services.iter().any(|s| s == "cusgail.v1.Replay"), "{services:?}");
+    assert!(services.iter().all(|s| s == "cusgail.v1.Replay" || s.starts_with("grpc.reflection.")), "{services:?}");
 }

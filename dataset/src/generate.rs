@@ -130,6 +130,7 @@ pub fn generate(
     out: &Path,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<Generated, DatasetError> {
+    crate::atomic::check_destination(out).map_err(|e| DatasetError::io(out, e))?;
     let steps = (options.minutes * 60.0 / DT).round() as u64;
     let mut sim = Simulation::new(scenario, options.seed);
     for _ in 0..(options.warmup_s / DT).round() as u64 {

@@ -34,6 +34,11 @@ pub fn write(
         move |source| CheckpointError::Io { path, source }
     };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
+    // Checkpoints are named by iteration, so one cut short by a crash is
+    // never written over: its temporary goes here.
+    for (path, bytes) in cusgail_dataset::atomic::remove_abandoned_temporaries(dir) {
+        tracing::warn!(path = %path.display(), bytes, "removed a checkpoint that a crash cut short");
+    }
     let target = dir.join(format!("{PREFIX}{iteration:010}"));
     let written = AtomicDir::create(&target).map_err(io(dir))?;
     let tensors_path = written.path().join("tensors.ot");

@@ -27,6 +27,7 @@ use clap::{Parser, Subcommand};
 use cusgail_learner::experiment::ExperimentConfig;
 use cusgail_learner::service::{Closing, ControlService, LearnerContext, WeightsService};
 use cusgail_proto::auth::{BearerToken, load_token};
+use cusgail_proto::connections::Connections;
 use cusgail_proto::cusgail::v1::{control_server::ControlServer, weights_server::WeightsServer};
 use cusgail_proto::signal::{StopSignals, exit_after, stop_requested};
 use tonic::service::interceptor::InterceptedService;
@@ -153,14 +154,19 @@ async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ControlServer<ControlService>>().await;
     health.set_serving::<WeightsServer<WeightsService>>().await;
-    let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
+    let served = [
+        <ControlServer<ControlService> as tonic::server::NamedService>::NAME,
+        <WeightsServer<WeightsService> as tonic::server::NamedService>::NAME,
+    ];
+    let reflection = cusgail_proto::reflection_service(&served).context("building the reflection service")?;
     let reflection_v1alpha =
-        cusgail_proto::reflection_service_v1alpha().context("building the v1alpha reflection service")?;
-    let guard = BearerToken::new(&token);
+        cusgail_proto::reflection_service_v1alpha(&served).context("building the v1alpha reflection service")?;
+    let connections = Connections::default();
+    let guard = BearerToken::guarding(&token, &connections);
     let check = move |r| guard.check(r);
     let weights =
         WeightsServer::new(WeightsService::new(hub, closing.clone())).max_encoding_message_size(args.max_message_bytes);
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let incoming = connections.incoming(listener);
     if let Some(config) = experiment {
         let control = control.clone();
         tokio::task::spawn_blocking(move || control.start(config))

@@ -36,6 +36,7 @@ pub mod tensorboard {
 }
 
 pub mod auth;
+pub mod connections;
 pub mod shm;
 #[cfg(feature = "iceoryx2")]
 pub mod shm_service;
@@ -50,23 +51,38 @@ pub use prost_types;
 /// (including the well-known types they import).
 pub const DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/descriptors.bin"));
 
-/// gRPC server reflection over [`DESCRIPTORS`], so stock clients (grpcurl,
-/// Python grpcio) can list and call every service of the contract.
-pub fn reflection_service() -> Result<
+/// A reflection builder over [`DESCRIPTORS`] that advertises only
+/// `services` (fully qualified names, e.g. `cusgail.v1.Replay`) and the
+/// reflection service itself: a server lists what it serves, not the whole
+/// contract.
+fn reflection_of(services: &[&str]) -> tonic_reflection::server::Builder<'static> {
+    services.iter().fold(
+        tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS),
+        |builder, name| builder.with_service_name(*name),
+    )
+}
+
+/// gRPC server reflection over [`DESCRIPTORS`] for the `services` a server
+/// serves, so stock clients (grpcurl, Python grpcio) can list and call them.
+pub fn reflection_service(
+    services: &[&str],
+) -> Result<
     tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection>,
     tonic_reflection::server::Error,
 > {
-    tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS).build_v1()
+    reflection_of(services).build_v1()
 }
 
 /// The same reflection as `grpc.reflection.v1alpha`, which many stock
 /// clients still speak (PyPI's `grpcio-reflection`, older grpcurl and
 /// grpcui builds); every server serves both.
-pub fn reflection_service_v1alpha() -> Result<
+pub fn reflection_service_v1alpha(
+    services: &[&str],
+) -> Result<
     tonic_reflection::server::v1alpha::ServerReflectionServer<impl tonic_reflection::server::v1alpha::ServerReflection>,
     tonic_reflection::server::Error,
 > {
-    tonic_reflection::server::Builder::configure().register_encoded_file_descriptor_set(DESCRIPTORS).build_v1alpha()
+    reflection_of(services).build_v1alpha()
 }
 
 #[cfg(test)]

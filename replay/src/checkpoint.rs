@@ -10,7 +10,6 @@
 //! previous good checkpoint.
 
 use crate::state::{State, Table, layout_of};
-use crate::store::ChunkError;
 use crate::store::Store;
 use cusgail_dataset::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1::{CheckpointResponse, StreamHeader, TrajectoryChunk};
@@ -63,9 +62,19 @@ impl Snapshot {
     }
 }
 
+/// Removes (and reports) what checkpoints cut short by a crash left in
+/// `dir`: a kill -9 mid-write leaves the temporary, never a file under a
+/// checkpoint's name.
+pub fn remove_abandoned(dir: &Path) {
+    for (path, bytes) in cusgail_dataset::atomic::remove_abandoned_temporaries(dir) {
+        tracing::warn!(path = %path.display(), bytes, "removed a checkpoint that a crash cut short");
+    }
+}
+
 /// Writes a snapshot of the tables to a new checkpoint in `dir`.
 pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(|e| fail(dir, format!("cannot create the directory: {e}")))?;
+    remove_abandoned(dir);
     let millis = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis());
     let path = dir.join(format!("replay-{millis:016}.mcap"));
     let samples = write_file(state, &path)?;
@@ -155,8 +164,8 @@ pub struct Restored {
 
 impl Restored {
     /// Rebuilds `state`'s tables from this checkpoint.
-    pub fn restore_into(&self, state: &mut State) -> Result<(), ChunkError> {
-        state.adopt(&self.header);
+    pub fn restore_into(&self, state: &mut State) -> anyhow::Result<()> {
+        state.adopt(&self.header)?;
         let none = Vec::new();
         let chunks = |table: Table| self.tables.get(&table).unwrap_or(&none);
         if !chunks(Table::Expert).is_empty() {

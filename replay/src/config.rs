@@ -17,6 +17,10 @@ pub struct Config {
     pub token_file: Option<PathBuf>,
     /// Largest gRPC message accepted or sent, bytes.
     pub max_message_bytes: usize,
+    /// Most memory the rollout and generated tables may take together, MiB:
+    /// a stream whose layout would need more at the configured capacities
+    /// is refused (RESOURCE_EXHAUSTED) before anything is allocated.
+    pub memory_limit_mb: u64,
     pub seed: u64,
     /// Where checkpoints go; none: no checkpoints. On start the newest good
     /// one found there is restored.
@@ -82,6 +86,7 @@ impl Default for Config {
             listen: "127.0.0.1:50051".parse().expect("a valid address"),
             token_file: None,
             max_message_bytes: 64 << 20,
+            memory_limit_mb: 8192,
             seed: 1,
             checkpoint_dir: None,
             checkpoint_every_s: 60.0,
@@ -134,6 +139,7 @@ impl Config {
         anyhow::ensure!(r.capacity > 0, "rollout.capacity: must be at least 1");
         anyhow::ensure!(self.generated.capacity > 0, "generated.capacity: must be at least 1");
         anyhow::ensure!(self.max_message_bytes >= 1 << 16, "max_message_bytes: must be at least 65536");
+        anyhow::ensure!((1..=1 << 24).contains(&self.memory_limit_mb), "memory_limit_mb: must be 1..=16777216 (MiB)");
         anyhow::ensure!((1..=64).contains(&self.expert.history_frames), "expert.history_frames: must be 1..=64");
         anyhow::ensure!(
             self.checkpoint_every_s.is_finite() && self.checkpoint_every_s >= 0.0,
@@ -163,6 +169,7 @@ impl Config {
                 SamplingName::Stratified => ExpertSampling::Stratified,
             },
             seed: self.seed,
+            memory_limit_bytes: self.memory_limit_mb << 20,
         })
     }
 }

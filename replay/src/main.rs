@@ -15,6 +15,7 @@
 use anyhow::{Context, Result};
 use clap::Parser;
 use cusgail_proto::auth::{BearerToken, load_token};
+use cusgail_proto::connections::Connections;
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
@@ -22,7 +23,6 @@ use cusgail_replay::service::ReplayService;
 use cusgail_replay::shm::ShmIngest;
 use cusgail_replay::state::State;
 use std::path::PathBuf;
-use tonic::transport::server::TcpIncoming;
 
 #[derive(Parser)]
 #[command(name = "cusgail-replay", version, about = "Cusgail's replay service")]
@@ -111,6 +111,7 @@ async fn serve(args: Args) -> Result<()> {
         cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref()).map_err(anyhow::Error::msg)?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
+        checkpoint::remove_abandoned(dir);
         let (restored, bad) = checkpoint::latest(dir);
         for error in bad {
             tracing::warn!(%error, "skipping a bad checkpoint; trying an older one");
@@ -144,10 +145,12 @@ async fn serve(args: Args) -> Result<()> {
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<ReplayServer<ReplayService>>().await;
-    let reflection = cusgail_proto::reflection_service().context("building the reflection service")?;
+    let served = [<ReplayServer<ReplayService> as tonic::server::NamedService>::NAME];
+    let reflection = cusgail_proto::reflection_service(&served).context("building the reflection service")?;
     let reflection_v1alpha =
-        cusgail_proto::reflection_service_v1alpha().context("building the v1alpha reflection service")?;
-    let guard = BearerToken::new(&token);
+        cusgail_proto::reflection_service_v1alpha(&served).context("building the v1alpha reflection service")?;
+    let connections = Connections::default();
+    let guard = BearerToken::guarding(&token, &connections);
     let check = move |r| guard.check(r);
 
     let shm = if config.shm.enabled {
@@ -163,10 +166,7 @@ async fn serve(args: Args) -> Result<()> {
     let replay = ReplayServer::new(service)
         .max_decoding_message_size(config.max_message_bytes)
         .max_encoding_message_size(config.max_message_bytes);
-    // Nagle's algorithm off on every connection: left on, it held back
-    // HTTP/2 window updates and the last segment of each message, and gRPC
-    // inserts ran several times slower on loopback.
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let incoming = connections.incoming(listener);
     let signals = cusgail_proto::signal::StopSignals::install().context("installing the signal handlers")?;
     println!("listening on {address}");
     tracing::info!(%address, "replay serving");

@@ -6,7 +6,7 @@
 //! `Insert` and the shared-memory subscriber ([`crate::shm`]) both call
 //! them, so both transports check, refuse, count and wait identically.
 
-use crate::state::{State, Table};
+use crate::state::{LayoutError, State, Table};
 use crate::store::ChunkError;
 use crate::tables::Lag;
 use cusgail_proto::cusgail::v1::{
@@ -129,13 +129,13 @@ impl ReplayService {
 
     /// The chunks of one insert stream, after its header.
     async fn insert_stream(&self, mut stream: Streaming<InsertRequest>) -> Result<InsertResponse, Status> {
-        let header = match stream.message().await? {
+        let header = match self.received(stream.message().await, 0)? {
             Some(InsertRequest { item: Some(Item::Header(h)) }) => h,
             _ => return Err(self.refuse(Status::invalid_argument("an insert stream must open with a StreamHeader"))),
         };
         let table = self.open_stream(&header)?;
         let mut response = InsertResponse::default();
-        while let Some(message) = stream.message().await? {
+        while let Some(message) = self.received(stream.message().await, response.chunks + 1)? {
             let chunk = match message.item {
                 Some(Item::Chunk(c)) => c,
                 _ => {
@@ -150,6 +150,24 @@ impl ReplayService {
             response.samples += chunk.samples as u64;
         }
         Ok(response)
+    }
+
+    /// Message `index` of an insert stream as tonic delivered it. One larger
+    /// than `max_message_bytes` (tonic: OUT_OF_RANGE) or one that does not
+    /// decode (tonic: INTERNAL without an HTTP/2 cause) is a refusal, counted
+    /// and answered RESOURCE_EXHAUSTED / INVALID_ARGUMENT as `replay.proto`
+    /// says; a stream the client broke off passes on as it came.
+    fn received<T>(&self, message: Result<Option<T>, Status>, index: u64) -> Result<Option<T>, Status> {
+        message.map_err(|status| {
+            let what = format!("message {index} of the stream: {}; nothing of it was stored", status.message());
+            match status.code() {
+                tonic::Code::OutOfRange => self.refuse(Status::resource_exhausted(what)),
+                tonic::Code::Internal if std::error::Error::source(&status).is_none() => {
+                    self.refuse(Status::invalid_argument(what))
+                }
+                _ => status,
+            }
+        })
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
@@ -180,15 +198,10 @@ impl ReplayService {
         let mut state = self.lock();
         match &state.header {
             Some(expected) => check_header(expected, header),
-            None => {
-                if header.schema.as_ref().is_none_or(|s| s.features.is_empty()) || header.action_width == 0 {
-                    return Err(Status::invalid_argument(
-                        "the stream header needs an observation schema and an action width",
-                    ));
-                }
-                state.adopt(header);
-                Ok(())
-            }
+            None => state.adopt(header).map_err(|e| match e {
+                LayoutError::TooLarge { .. } => Status::resource_exhausted(e.to_string()),
+                _ => Status::invalid_argument(e.to_string()),
+            }),
         }
     }
 

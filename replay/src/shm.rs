@@ -345,6 +345,7 @@ mod tests {
                 generated_capacity: 100,
                 expert_sampling: ExpertSampling::Uniform,
                 seed: 1,
+                memory_limit_bytes: 1 << 30,
             };
             let replay = ReplayService::new(Tables::new(config), None);
             let (stop, stopped) = watch::channel(false);

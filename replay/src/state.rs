@@ -2,7 +2,7 @@
 //! stream must match, behind the service's one lock ([`State`]).
 
 use crate::rate_limiter::RateLimiter;
-use crate::store::{ChunkError, Layout};
+use crate::store::Layout;
 use crate::tables::{ExpertSampling, ExpertTable, GeneratedTable, IndexRng, Lag, RolloutTable};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 
@@ -54,6 +54,23 @@ pub struct TablesConfig {
     pub generated_capacity: usize,
     pub expert_sampling: ExpertSampling,
     pub seed: u64,
+    /// Most bytes the rollout and generated tables may take together; a
+    /// layout that would need more is refused before anything is allocated.
+    pub memory_limit_bytes: u64,
+}
+
+/// Why a stream's layout cannot be adopted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LayoutError {
+    #[error("the stream header needs an observation schema and an action width")]
+    Missing,
+    #[error("{what} is {got}, more than the {limit} replay accepts")]
+    OutOfBounds { what: &'static str, got: u64, limit: usize },
+    #[error(
+        "the layout ({observation_len} floats of observation, {action_width} of action) needs {needed_mib} MiB for \
+         {samples} samples (rollout.capacity + generated.capacity), more than memory_limit_mb = {limit_mib}"
+    )]
+    TooLarge { observation_len: usize, action_width: usize, samples: usize, needed_mib: u64, limit_mib: u64 },
 }
 
 /// Everything the service holds, behind one lock (operations are short:
@@ -87,20 +104,34 @@ impl State {
         }
     }
 
-    /// Fixes the layout and creates the rollout and generated tables for it.
-    pub fn adopt(&mut self, header: &StreamHeader) {
-        let layout = layout_of(header);
+    /// Fixes the layout and creates the rollout and generated tables for
+    /// it, once the layout is within bounds and the tables within
+    /// `memory_limit_bytes`.
+    pub fn adopt(&mut self, header: &StreamHeader) -> Result<(), LayoutError> {
+        let layout = bounded_layout_of(header)?;
         let c = &self.config;
+        let samples = c.rollout_capacity.saturating_add(c.generated_capacity);
+        let needed = (samples as u64).saturating_mul(layout.sample_bytes() as u64);
+        if needed > c.memory_limit_bytes {
+            return Err(LayoutError::TooLarge {
+                observation_len: layout.observation_len,
+                action_width: layout.action_width,
+                samples,
+                needed_mib: needed.div_ceil(1 << 20),
+                limit_mib: c.memory_limit_bytes >> 20,
+            });
+        }
         self.rollout = Some(RolloutTable::new(layout, c.rollout_capacity, c.max_policy_lag, c.rollout_limiter));
         self.generated = Some(GeneratedTable::new(layout, c.generated_capacity));
         self.header = Some(StreamHeader { sender: 0, table: String::new(), ..header.clone() });
+        Ok(())
     }
 
-    pub fn set_expert(&mut self, header: &StreamHeader, chunks: &[TrajectoryChunk]) -> Result<usize, ChunkError> {
-        let table = ExpertTable::new(layout_of(header), chunks, self.config.expert_sampling)?;
+    pub fn set_expert(&mut self, header: &StreamHeader, chunks: &[TrajectoryChunk]) -> anyhow::Result<usize> {
+        let table = ExpertTable::new(bounded_layout_of(header)?, chunks, self.config.expert_sampling)?;
         let n = table.len();
         if self.header.is_none() {
-            self.adopt(header);
+            self.adopt(header)?;
         }
         self.expert = Some(table);
         Ok(n)
@@ -114,6 +145,27 @@ impl State {
             Table::Generated => self.generated.as_ref().map_or((0, 0), |g| (g.inserts, g.samples)),
         })
     }
+}
+
+/// The layout a header describes, if every size in it is within the
+/// bounds of [`crate::store`].
+pub fn bounded_layout_of(header: &StreamHeader) -> Result<Layout, LayoutError> {
+    use crate::store::{MAX_ACTION_WIDTH, MAX_FEATURES, MAX_HISTORY_FRAMES};
+    let schema = header.schema.as_ref().filter(|s| !s.features.is_empty()).ok_or(LayoutError::Missing)?;
+    if header.action_width == 0 {
+        return Err(LayoutError::Missing);
+    }
+    let bounds = [
+        ("the number of features", schema.features.len() as u64, MAX_FEATURES),
+        ("history_frames", schema.history_frames as u64, MAX_HISTORY_FRAMES),
+        ("action_width", header.action_width as u64, MAX_ACTION_WIDTH),
+    ];
+    for (what, got, limit) in bounds {
+        if got > limit as u64 {
+            return Err(LayoutError::OutOfBounds { what, got, limit });
+        }
+    }
+    Ok(layout_of(header))
 }
 
 pub fn layout_of(header: &StreamHeader) -> Layout {

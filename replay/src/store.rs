@@ -25,6 +25,24 @@ pub struct Layout {
 /// Largest chunk accepted in one message.
 pub const MAX_CHUNK_SAMPLES: u32 = 65_536;
 
+/// Bounds of a layout taken from the wire or a checkpoint, checked before
+/// anything is allocated for it (the default observation has 72 features,
+/// 1–4 frames, 2 actions).
+pub const MAX_FEATURES: usize = 4096;
+pub const MAX_HISTORY_FRAMES: usize = 64;
+pub const MAX_ACTION_WIDTH: usize = 64;
+
+/// Bytes of the per-sample columns besides observation and action (see
+/// [`Store`]'s fields).
+const SCALAR_COLUMN_BYTES: usize = 4 + 4 + 1 + 1 + 4 + 8 + 4 + 4 + 8 + 4 + 4 + 4 + 1 + 1 + 1 + 1;
+
+impl Layout {
+    /// Bytes one sample takes in a [`Store`] of this layout.
+    pub fn sample_bytes(self) -> usize {
+        4 * (self.observation_len + self.action_width) + SCALAR_COLUMN_BYTES
+    }
+}
+
 /// Checks shapes and values: observation and action blocks are required;
 /// every per-sample column is either absent (empty) or one value per sample.
 pub fn validate(chunk: &TrajectoryChunk, layout: Layout) -> Result<(), ChunkError> {

@@ -282,6 +282,10 @@ fn check(ok: bool, key: impl FnOnce() -> String, problem: impl FnOnce() -> Strin
     if ok { Ok(()) } else { Err(format!("{}: {}", key(), problem())) }
 }
 
+/// Longest road a scenario may describe (a recorded motorway section is a
+/// few km): what is built and drawn along it grows with its length.
+pub const MAX_ROAD_LENGTH_M: f64 = 100_000.0;
+
 fn finite_positive(value: f64, key: &str) -> Result<(), String> {
     check(value.is_finite() && value > 0.0, || key.to_string(), || format!("must be a positive number, got {value}"))
 }
@@ -364,6 +368,12 @@ fn build_reference(start: Option<&StartSpec>, specs: &[PieceSpec]) -> Result<Ref
         };
         pieces.push(Piece { length: p.length, curvature });
     }
+    let length: f64 = pieces.iter().map(|p| p.length).sum();
+    check(
+        length <= MAX_ROAD_LENGTH_M,
+        || "reference".into(),
+        || format!("the pieces add up to {length} m; a road is at most {MAX_ROAD_LENGTH_M} m long"),
+    )?;
     Ok(ReferenceLine::starting_at(start, &pieces))
 }
 
@@ -690,6 +700,8 @@ flow = 1000.0
         assert!(e.contains("lanes[0] (\"a\").to: must be greater than from"), "{e}");
         let e = error_of(&MINIMAL.replace("length = 500.0", "length = -5.0"));
         assert!(e.contains("reference[0].length: must be a positive number, got -5"), "{e}");
+        let e = error_of(&MINIMAL.replace("length = 500.0", "length = 1e12"));
+        assert!(e.contains("reference: the pieces add up to 1000000000000 m; a road is at most 100000 m long"), "{e}");
         let e = error_of(&format!("{MINIMAL}\n[styles]\nconservative = 0.9\n"));
         assert!(e.contains("styles: conservative + normal + aggressive must be 1"), "{e}");
         let e = error_of(&format!("{MINIMAL}\n[behaviours]\nwrong_way = 0.01\n"));

@@ -562,4 +562,33 @@ mod tests {
         assert_eq!(c.at(10), (1, 5));
         assert_eq!(c.at(999), (2, 10));
     }
+
+    proptest::proptest! {
+        /// Every shipped experiment, mangled (a byte replaced, a span cut, a
+        /// few bytes inserted): parsed and validated, or refused, never a
+        /// panic (the fuzz target of experiment files; tests/fuzz.rs has the
+        /// others).
+        #[test]
+        fn mangled_experiment_files_parse_or_are_refused(
+            which in 0usize..9,
+            at in proptest::prelude::any::<usize>(),
+            byte in proptest::prelude::any::<u8>(),
+            cut in (proptest::prelude::any::<usize>(), 0usize..16),
+            insert in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..8),
+        ) {
+            let mut files: Vec<_> = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../experiments"))
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .collect();
+            files.sort();
+            let mut bytes = std::fs::read(&files[which % files.len()]).unwrap();
+            let n = bytes.len();
+            bytes[at % n] = byte;
+            let from = cut.0 % n;
+            bytes.drain(from..(from + cut.1).min(n));
+            let place = at.wrapping_mul(31) % (bytes.len() + 1);
+            bytes.splice(place..place, insert);
+            let _ = ExperimentConfig::from_toml(&String::from_utf8_lossy(&bytes), "fuzzed.toml");
+        }
+    }
 }

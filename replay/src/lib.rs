@@ -4,8 +4,8 @@
 //! column by column and serve batches; a samples-per-insert [`rate_limiter`] keeps actors and
 //! learner in step; [`service`] is the gRPC face (schema handshake, guard
 //! rails, blocking sampling), [`shm`] the same ingest over iceoryx2 shared
-//! memory for actors on this host, [`checkpoint`] writes and restores the
-//! tables atomically, and [`auth`] is the bearer-token guard. Replay
+//! memory for actors on this host, and [`checkpoint`] writes and restores
+//! the tables atomically (the bearer-token guard is `cusgail_proto::auth`). Replay
 //! stores and serves samples: it checks their schema, shapes and values, and
 //! never interprets observations beyond that.
 

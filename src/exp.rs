@@ -143,7 +143,7 @@ pub fn state_name(status: &ExperimentStatus) -> &'static str {
 
 fn print_status(s: &ExperimentStatus) {
     println!(
-        "{} ({}): {} — iteration {}, policy v{}, {} agents/sim, {} env steps ({:.0}/s){}{}",
+        "{} ({}): {} — iteration {}, policy v{}, {} agents/sim, {} env steps ({:.0}/s){}{}{}",
         s.id,
         s.algorithm,
         state_name(s),
@@ -156,6 +156,11 @@ fn print_status(s: &ExperimentStatus) {
             String::new()
         } else {
             format!(", best on validation v{} (loss {:.3})", s.best_policy_version, s.best_validation_loss)
+        },
+        if s.write_failures == 0 {
+            String::new()
+        } else {
+            format!("; {} files not written, the last: {}", s.write_failures, s.last_write_error)
         },
         if s.error.is_empty() { String::new() } else { format!("; error: {}", s.error) }
     );

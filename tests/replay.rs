@@ -270,6 +270,45 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
     assert_eq!(err.code(), Code::FailedPrecondition, "the restored layout still guards the tables");
 }
 
+/// A checkpoint that does not fit (a file-size limit here, as a full disk)
+/// fails with the reason, is counted and named in `Info`, leaves the
+/// previous checkpoint as it was and no temporary, and replay serves on.
+#[tokio::test]
+async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let checkpoints = dir.path().join("checkpoints");
+    let args = ["--checkpoint-dir", checkpoints.to_str().unwrap()];
+    let first = {
+        let server = common::start(common::binary("cusgail-replay"), &args, TOKEN);
+        let mut c = client(&server.address, Some(TOKEN)).await;
+        insert(&mut c, header("rollout", 42), vec![chunk(0, 6, 1)]).await.unwrap();
+        c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap().into_inner()
+    };
+    let first_bytes = std::fs::read(&first.path).unwrap();
+    // bash's `ulimit -f` counts KiB: room for the first checkpoint and a
+    // little more, not for 20 000 samples more.
+    let limit_kib = (first_bytes.len() / 1024 + 16).to_string();
+    let replay = common::binary("cusgail-replay");
+    let script = format!("ulimit -f {limit_kib} && exec \"$0\" \"$@\"");
+    let limited_args = ["-c", &script, replay.to_str().unwrap(), args[0], args[1]];
+    let server = common::start("bash".into(), &limited_args, TOKEN);
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    assert_eq!(rollout_size(&mut c).await, 6, "restored from the first checkpoint");
+    insert(&mut c, header("rollout", 42), vec![chunk(6, 20_000, 1)]).await.unwrap();
+    let err = c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), Code::Internal, "{err}");
+    assert!(err.message().contains("too large"), "the reason is given: {err}");
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.checkpoint_failures, 1);
+    assert!(info.last_checkpoint_error.contains("too large"), "{}", info.last_checkpoint_error);
+    let files: Vec<_> = std::fs::read_dir(&checkpoints).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files, [std::path::PathBuf::from(&first.path)], "the first checkpoint alone, no temporary");
+    assert_eq!(std::fs::read(&first.path).unwrap(), first_bytes, "the first checkpoint is as it was");
+    // Serving on: inserts and samples.
+    insert(&mut c, header("rollout", 42), vec![chunk(20_006, 2, 1)]).await.unwrap();
+    assert_eq!(rollout_size(&mut c).await, 20_008);
+}
+
 fn expert_header(table: &str) -> StreamHeader {
     cusgail_dataset::stream_header(1, table)
 }

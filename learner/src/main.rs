@@ -127,6 +127,7 @@ const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
 
 async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let token = load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+    cusgail_proto::signal::survive_file_size_limit().context("installing the SIGXFSZ handler")?;
     if let Some(devices) = &args.devices {
         cusgail_learner::parallel::parse_devices(devices).map_err(|e| anyhow::anyhow!("--devices {devices:?}: {e}"))?;
     }

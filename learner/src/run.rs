@@ -267,8 +267,12 @@ impl<'a> Loop<'a> {
             }
             self.report(scalars, started.elapsed().as_secs_f64())?;
             let every = self.config.checkpoint_every_iterations;
-            if every > 0 && self.trainer.counters.iteration.is_multiple_of(every) {
-                self.checkpoint()?;
+            if every > 0
+                && self.trainer.counters.iteration.is_multiple_of(every)
+                && let Err(error) = self.checkpoint()
+            {
+                // The previous checkpoint is intact; the next period tries again.
+                self.note_write_failure("checkpoint", &error);
             }
         }
         self.checkpoint()?;
@@ -635,7 +639,13 @@ impl<'a> Loop<'a> {
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
         weights.collision_avoidance = self.avoidance.clone().map(Box::new);
-        cusgail_dataset::atomic::write_file(&self.experiment.weights_path(), &weights.encode_to_vec())?;
+        // The actors get the weights from the hub; the file is for people
+        // and tools, so a disk that is full does not stop training.
+        if let Err(error) =
+            cusgail_dataset::atomic::write_file(&self.experiment.weights_path(), &weights.encode_to_vec())
+        {
+            self.note_write_failure("weights file", &error.into());
+        }
         let weights = Arc::new(weights);
         self.hub.send_replace(Some(weights.clone()));
         let mut status = self.experiment.status.lock().unwrap();
@@ -655,7 +665,9 @@ impl<'a> Loop<'a> {
         let steps_per_s = (counters.env_steps - self.env_steps_at_start) as f64 / elapsed.max(1e-9);
         scalars.push(("perf/env_steps_per_s".into(), steps_per_s));
         scalars.push(("perf/iteration_s".into(), iteration_s));
-        scalars.push(("curriculum/controlled_agents".into(), self.experiment.status().controlled_agents as f64));
+        let status = self.experiment.status();
+        scalars.push(("curriculum/controlled_agents".into(), status.controlled_agents as f64));
+        scalars.push(("io/write_failures".into(), status.write_failures as f64));
         // CIL: what each branch has been trained on so far.
         for (branch, &samples) in counters.branch_samples.iter().enumerate() {
             let name = cusgail_sim::road::Command::name_of(branch as u32);
@@ -681,6 +693,15 @@ impl<'a> Loop<'a> {
             scalars: scalars.into_iter().map(|(tag, value)| Scalar { tag, value }).collect(),
         });
         Ok(())
+    }
+
+    /// Logs a file that could not be written and counts it in the status
+    /// (`write_failures`, `last_write_error`) and the metrics.
+    fn note_write_failure(&self, what: &str, error: &anyhow::Error) {
+        tracing::error!(experiment = %self.experiment.id, "{what} not written: {error:#}");
+        let mut status = self.experiment.status.lock().unwrap();
+        status.write_failures += 1;
+        status.last_write_error = format!("{what}: {error:#}");
     }
 
     fn checkpoint(&mut self) -> anyhow::Result<PathBuf> {

@@ -6,6 +6,17 @@
 
 use tokio::signal::unix::{Signal, SignalKind, signal};
 
+/// Makes a write past the process's file-size limit (RLIMIT_FSIZE) fail
+/// with EFBIG, as a write to a full disk fails with ENOSPC, instead of
+/// killing the process with SIGXFSZ: a checkpoint that does not fit is then
+/// an error the service reports while it serves on. Tokio's driver keeps
+/// the handler for the life of the process. Needs a running tokio runtime.
+pub fn survive_file_size_limit() -> std::io::Result<()> {
+    /// SIGXFSZ on Linux (x86-64 and aarch64 alike).
+    const SIGXFSZ: i32 = 25;
+    signal(SignalKind::from_raw(SIGXFSZ)).map(drop)
+}
+
 /// Which stop signal arrived.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StopSignal {

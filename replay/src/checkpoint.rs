@@ -35,6 +35,12 @@ fn fail(path: &Path, message: impl std::fmt::Display) -> CheckpointError {
     CheckpointError { path: path.display().to_string(), message: message.to_string() }
 }
 
+/// [`fail`] with the error's causes: an MCAP write error hides the I/O
+/// error (a full disk, a file too large) in its source.
+fn failed(path: &Path, error: &dyn std::error::Error) -> CheckpointError {
+    fail(path, cusgail_proto::tls::chain(error))
+}
+
 /// Chunks of at most [`CHUNK_SAMPLES`] covering a store, oldest first.
 fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
     (0..store.len()).step_by(CHUNK_SAMPLES).map(move |start| {
@@ -83,15 +89,16 @@ pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, Checkpo
 }
 
 fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
-    let file = AtomicFile::create(path).map_err(|e| fail(path, e))?;
+    let file = AtomicFile::create(path).map_err(|e| failed(path, &e))?;
     let mut writer = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Lz4))
         .create(BufWriter::new(file))
-        .map_err(|e| fail(path, e))?;
+        .map_err(|e| failed(path, &e))?;
     let no_metadata = BTreeMap::new();
     let mut channel = |topic: &str, message: &str| -> Result<u16, CheckpointError> {
-        let schema = writer.add_schema(message, "protobuf", cusgail_proto::DESCRIPTORS).map_err(|e| fail(path, e))?;
-        writer.add_channel(schema, topic, "protobuf", &no_metadata).map_err(|e| fail(path, e))
+        let schema =
+            writer.add_schema(message, "protobuf", cusgail_proto::DESCRIPTORS).map_err(|e| failed(path, &e))?;
+        writer.add_channel(schema, topic, "protobuf", &no_metadata).map_err(|e| failed(path, &e))
     };
     let layout = channel(LAYOUT_TOPIC, "cusgail.v1.StreamHeader")?;
     let end = channel(END_TOPIC, "cusgail.v1.CheckpointResponse")?;
@@ -109,7 +116,7 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
             publish_time: sequence as u64,
         };
         sequence += 1;
-        writer.write_to_known_channel(&header, &message()).map_err(|e| fail(path, e))
+        writer.write_to_known_channel(&header, &message()).map_err(|e| failed(path, &e))
     };
     let Some(header) = &state.header else { return Err(fail(path, "replay holds no data yet")) };
     put(layout, &|| header.encode_to_vec())?;
@@ -123,9 +130,9 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
         }
     }
     put(end, &|| CheckpointResponse { path: String::new(), samples }.encode_to_vec())?;
-    writer.finish().map_err(|e| fail(path, e))?;
+    writer.finish().map_err(|e| failed(path, &e))?;
     let file = writer.into_inner().into_inner().map_err(|e| fail(path, e.error()))?;
-    file.commit().map_err(|e| fail(path, e))?;
+    file.commit().map_err(|e| failed(path, &e))?;
     Ok(samples)
 }
 

@@ -109,6 +109,7 @@ async fn serve(args: Args) -> Result<()> {
     let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref())).map_err(anyhow::Error::msg)?;
     let mut server =
         cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref()).map_err(anyhow::Error::msg)?;
+    cusgail_proto::signal::survive_file_size_limit().context("installing the SIGXFSZ handler")?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
         checkpoint::remove_abandoned(dir);
@@ -134,10 +135,9 @@ async fn serve(args: Args) -> Result<()> {
             ticks.tick().await;
             loop {
                 ticks.tick().await;
-                if periodic.holds_data()
-                    && let Err(error) = periodic.checkpoint_now().await
-                {
-                    tracing::error!(%error, "periodic checkpoint failed");
+                if periodic.holds_data() {
+                    // A failure is logged and counted by checkpoint_now.
+                    let _ = periodic.checkpoint_now().await;
                 }
             }
         });

@@ -73,6 +73,8 @@ pub struct ReplayService {
     snapshot: Arc<Mutex<Snapshot>>,
     /// Messages refused since start, any transport (`InfoResponse.refused`).
     refused: Arc<AtomicU64>,
+    /// Failed checkpoints since start, and the last one's error.
+    checkpoint_failures: Arc<Mutex<(u64, String)>>,
     /// Set when the process stops: open insert and sample streams end, so
     /// that the server's graceful shutdown does not wait on its clients.
     closing: tokio::sync::watch::Sender<bool>,
@@ -87,6 +89,7 @@ impl ReplayService {
             sampled: Arc::new(Notify::new()),
             snapshot: Arc::new(Mutex::new(Snapshot { at: Instant::now(), counts: [(0, 0); 3] })),
             refused: Arc::new(AtomicU64::new(0)),
+            checkpoint_failures: Arc::default(),
             closing: tokio::sync::watch::Sender::new(false),
         }
     }
@@ -114,7 +117,8 @@ impl ReplayService {
     }
 
     /// Writes a checkpoint now (the tables are copied under the lock and
-    /// written without it).
+    /// written without it). A failure is logged and counted for `Info`;
+    /// the previous checkpoints stay as they were.
     pub async fn checkpoint_now(&self) -> Result<pb::CheckpointResponse, Status> {
         let dir = self
             .checkpoint_dir
@@ -124,7 +128,12 @@ impl ReplayService {
         let written = tokio::task::spawn_blocking(move || crate::checkpoint::write(&snapshot, &dir))
             .await
             .map_err(|e| Status::internal(format!("checkpoint task failed: {e}")))?;
-        written.map_err(|e| Status::internal(e.to_string()))
+        written.map_err(|error| {
+            tracing::error!(%error, "checkpoint failed; the previous ones are kept");
+            let mut failures = self.checkpoint_failures.lock().unwrap_or_else(|p| p.into_inner());
+            *failures = (failures.0 + 1, error.to_string());
+            Status::internal(error.to_string())
+        })
     }
 
     /// The chunks of one insert stream, after its header.
@@ -410,7 +419,15 @@ impl Replay for ReplayService {
         }
         *snapshot = Snapshot { at: Instant::now(), counts };
         let refused = self.refused.load(Ordering::Relaxed);
-        Ok(Response::new(pb::InfoResponse { layout: state.header.clone(), tables, refused }))
+        let (checkpoint_failures, last_checkpoint_error) =
+            self.checkpoint_failures.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        Ok(Response::new(pb::InfoResponse {
+            layout: state.header.clone(),
+            tables,
+            refused,
+            checkpoint_failures,
+            last_checkpoint_error,
+        }))
     }
 
     async fn checkpoint(&self, _: Request<pb::CheckpointRequest>) -> Result<Response<pb::CheckpointResponse>, Status> {

@@ -309,6 +309,43 @@ async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() 
     assert_eq!(rollout_size(&mut c).await, 20_008);
 }
 
+/// Resident memory of process `pid`, bytes (Linux).
+fn rss_bytes(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kib = status.lines().find_map(|l| l.strip_prefix("VmRSS:")).unwrap().trim().trim_end_matches(" kB");
+    kib.trim().parse::<u64>().unwrap() * 1024
+}
+
+/// A learner that stalls while actors stream: replay's memory stays within
+/// its rollout table's capacity (a full table drops its oldest samples),
+/// measured as the process's resident memory after ten capacities of
+/// inserts.
+#[tokio::test]
+async fn a_stalled_consumer_leaves_replays_memory_within_its_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("replay.toml");
+    let capacity = 100_000u32;
+    std::fs::write(&config, format!("[rollout]\ncapacity = {capacity}\n[generated]\ncapacity = 1\n")).unwrap();
+    let server = common::start(common::binary("cusgail-replay"), &["--config", config.to_str().unwrap()], TOKEN);
+    let mut c = client(&server.address, Some(TOKEN)).await;
+    let chunks = |round: u32| (0..10).map(move |k| chunk((round * 10 + k) * 10_000, 10_000, 1)).collect::<Vec<_>>();
+    insert(&mut c, header("rollout", 42), chunks(0)).await.unwrap(); // one capacity: the table is full
+    let full = rss_bytes(server.child.id());
+    for round in 1..10 {
+        insert(&mut c, header("rollout", 42), chunks(round)).await.unwrap();
+    }
+    let after = rss_bytes(server.child.id());
+    assert_eq!(rollout_size(&mut c).await, capacity as u64);
+    // Growth past the full table must stay below one more table's worth
+    // (nine more capacities went in).
+    let layout = cusgail_replay::store::Layout { observation_len: FEATURES, action_width: 2 };
+    let stored_once = capacity as u64 * layout.sample_bytes() as u64;
+    assert!(
+        after <= full + stored_once,
+        "RSS {full} B with a full table, {after} B after nine more capacities (one is {stored_once} B)"
+    );
+}
+
 fn expert_header(table: &str) -> StreamHeader {
     cusgail_dataset::stream_header(1, table)
 }

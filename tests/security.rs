@@ -114,6 +114,7 @@ fn connections_that_never_authenticate_are_capped_and_closed() {
     use cusgail_proto::connections::{AUTH_TIMEOUT, MAX_CONNECTIONS};
     use std::io::Read;
     use std::time::{Duration, Instant};
+    raise_open_file_limit(2 * MAX_CONNECTIONS as u64);
     let replay = common::start(common::binary("cusgail-replay"), &[], TOKEN);
     let extra = 40;
     let mut idle: Vec<std::net::TcpStream> =
@@ -147,4 +148,20 @@ fn connections_that_never_authenticate_are_capped_and_closed() {
         .output()
         .unwrap();
     assert!(health.status.success(), "{}", String::from_utf8_lossy(&health.stderr));
+}
+
+/// Raises this process's soft limit on open files to at least `wanted`
+/// (within the hard limit), for it and the servers it starts: a machine
+/// whose default is low must not fail the test on the client's side.
+fn raise_open_file_limit(wanted: u64) {
+    let mut limit = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit and setrlimit only read and write the struct given.
+    unsafe {
+        assert_eq!(libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit), 0);
+        if limit.rlim_cur < wanted {
+            limit.rlim_cur = wanted.min(limit.rlim_max);
+            assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &limit), 0);
+        }
+    }
+    assert!(limit.rlim_cur >= wanted, "the hard limit on open files ({}) is below {wanted}", limit.rlim_max);
 }

@@ -141,7 +141,11 @@ async fn cus_gail_trains_end_to_end_with_driver_classes_and_cil_branches() {
         let share = latest[&format!("dc/expert_share_{style}")];
         assert!(share > 0.0, "the DC discriminator sees {style} experts: {latest:?}");
     }
-    assert!(latest["dc/style_distance_std"] > 0.0, "distances from the style centres vary: {latest:?}");
+    // One batch may hold only agents whose moments show none of the style
+    // features (all placed on the fill values, so at one distance); over
+    // the run the distances must vary.
+    let spread = training.updates.iter().filter_map(|u| u.get("dc/style_distance_std")).copied();
+    assert!(spread.fold(0.0, f64::max) > 0.0, "distances from the style centres vary: {:?}", training.updates);
     // Merge zones come from `merge` only, diverge zones and signals from
     // `interchange` only: both roads train their branches.
     for branch in ["merge_zone", "diverge_zone", "signal_approach", "main_road"] {

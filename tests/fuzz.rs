@@ -276,12 +276,10 @@ proptest! {
         assert_allocations_bounded("highd::parse");
     }
 
-    // Found by this target: a data set whose chunk record claims a huge
-    // uncompressed size aborts reading (mcap's MessageStream sets no record
-    // length limit and allocates the claimed size). Ignored until the reader
-    // bounds it (RELIABILITY.md, "Not yet proved").
+    // Found by this target: a data set whose chunk record claimed a huge
+    // uncompressed size aborted reading (mcap's MessageStream allocated it);
+    // the reader now bounds every record (`cusgail_dataset::RECORD_LENGTH_LIMIT`).
     #[test]
-    #[ignore = "a mangled chunk size aborts cusgail_dataset::read: mcap's MessageStream allocates it unchecked"]
     fn data_sets_read_or_are_refused(m in mutation()) {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("fuzzed.mcap");

@@ -58,9 +58,9 @@ fn tokio_stream_iter<T: Send + 'static>(
     tonic::codegen::tokio_stream::iter(items)
 }
 
-async fn rollout_size(client: &mut Client) -> u64 {
+async fn table_size(client: &mut Client, table: &str) -> u64 {
     let info = client.info(InfoRequest {}).await.unwrap().into_inner();
-    info.tables.iter().find(|t| t.name == "rollout").map_or(0, |t| t.size)
+    info.tables.iter().find(|t| t.name == table).map_or(0, |t| t.size)
 }
 
 fn replay() -> common::Service {
@@ -73,7 +73,7 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
     let mut c = client(&server.address, Some(TOKEN)).await;
     let inserted = insert(&mut c, header("rollout", 42), vec![chunk(0, 5, 3), chunk(5, 5, 3)]).await.unwrap();
     assert_eq!(inserted, 10);
-    assert_eq!(rollout_size(&mut c).await, 10);
+    assert_eq!(table_size(&mut c, "rollout").await, 10);
     let request = SampleRequest {
         header: Some(header("rollout", 42)),
         batch_size: 4,
@@ -92,7 +92,7 @@ async fn grpc_insert_then_sample_returns_the_same_samples() {
     assert_eq!(samples.action[6..], [3.0, 3.0]);
     assert_eq!((first.policy_lag_min, first.policy_lag_max), (1, 1));
     assert_eq!(second.samples.unwrap().agent_id, vec![4, 5, 6, 7]);
-    assert_eq!(rollout_size(&mut c).await, 2, "each rollout sample is served once");
+    assert_eq!(table_size(&mut c, "rollout").await, 2, "each rollout sample is served once");
     // Two left: a batch of four waits and times out.
     let request = SampleRequest {
         header: Some(header("rollout", 42)),
@@ -138,7 +138,7 @@ async fn bad_schema_and_bad_tensors_are_refused_and_nothing_is_stored() {
     let err = insert(&mut c, header("nonsense", 42), vec![chunk(0, 1, 1)]).await.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument);
 
-    assert_eq!(rollout_size(&mut c).await, 3, "only the first, valid chunk is stored");
+    assert_eq!(table_size(&mut c, "rollout").await, 3, "only the first, valid chunk is stored");
 }
 
 /// What replay holds on the wire is bounded before anything is allocated:
@@ -200,7 +200,7 @@ async fn hostile_layouts_and_messages_are_refused_counted_and_replay_serves_on()
 
     let info = c.info(InfoRequest {}).await.unwrap().into_inner();
     assert_eq!(info.refused, 5, "three layouts, one oversized and one undecodable message");
-    assert_eq!(rollout_size(&mut c).await, 3, "only the valid chunk is stored");
+    assert_eq!(table_size(&mut c, "rollout").await, 3, "only the valid chunk is stored");
 }
 
 #[tokio::test]
@@ -233,8 +233,8 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
     insert(&mut c, header("rollout", 42), vec![chunk(0, 6, 1)]).await.unwrap();
     insert(&mut c, header("generated", 42), vec![chunk(100, 3, 1)]).await.unwrap();
     let written = c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap().into_inner();
-    assert_eq!(written.samples, 9);
-    insert(&mut c, header("rollout", 42), vec![chunk(6, 2, 1)]).await.unwrap(); // after the checkpoint: lost
+    assert_eq!(written.samples, 3, "the generated samples; rollouts are served once and not kept");
+    insert(&mut c, header("generated", 42), vec![chunk(103, 2, 1)]).await.unwrap(); // after the checkpoint: lost
     server.child.kill().unwrap(); // SIGKILL: no chance to write anything more
     server.child.wait().unwrap();
 
@@ -245,17 +245,9 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
 
     let restarted = common::start(common::binary("cusgail-replay"), &args, TOKEN);
     let mut c = client(&restarted.address, Some(TOKEN)).await;
-    assert_eq!(rollout_size(&mut c).await, 6);
-    let request = SampleRequest {
-        header: Some(header("rollout", 42)),
-        batch_size: 6,
-        batches: 1,
-        timeout_ms: 2000,
-        policy_version: 1,
-        synthesized_share: None,
-    };
-    let batch = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap();
-    assert_eq!(batch.samples.unwrap().agent_id, vec![0, 1, 2, 3, 4, 5], "restored in FIFO order");
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    let size = |name: &str| info.tables.iter().find(|t| t.name == name).map_or(0, |t| t.size);
+    assert_eq!((size("rollout"), size("generated")), (0, 3), "{info:?}");
     let request = SampleRequest {
         header: Some(header("generated", 42)),
         batch_size: 5,
@@ -274,7 +266,6 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
 /// fails with the reason, is counted and named in `Info`, leaves the
 /// previous checkpoint as it was and no temporary, and replay serves on.
 #[tokio::test]
-#[ignore = "flaky: once replay died (no error logged, the call reset) instead of answering EFBIG; under investigation"]
 async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() {
     let dir = tempfile::tempdir().unwrap();
     let checkpoints = dir.path().join("checkpoints");
@@ -282,20 +273,24 @@ async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() 
     let first = {
         let server = common::start(common::binary("cusgail-replay"), &args, TOKEN);
         let mut c = client(&server.address, Some(TOKEN)).await;
-        insert(&mut c, header("rollout", 42), vec![chunk(0, 6, 1)]).await.unwrap();
+        insert(&mut c, header("generated", 42), vec![chunk(0, 6, 1)]).await.unwrap();
         c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap().into_inner()
     };
     let first_bytes = std::fs::read(&first.path).unwrap();
     // bash's `ulimit -f` counts KiB: room for the first checkpoint and a
-    // little more, not for 20 000 samples more.
-    let limit_kib = (first_bytes.len() / 1024 + 16).to_string();
+    // little more, not for 20 000 samples more. Replay's log is a file
+    // already past the limit, so that it cannot log either (a log that
+    // could not be written once made the checkpoint call panic).
+    let limit_kib = first_bytes.len() / 1024 + 16;
+    let log = dir.path().join("replay.log");
+    std::fs::write(&log, vec![b'.'; (limit_kib + 1) * 1024]).unwrap();
     let replay = common::binary("cusgail-replay");
-    let script = format!("ulimit -f {limit_kib} && exec \"$0\" \"$@\"");
+    let script = format!("exec 2>>{log:?}; ulimit -f {limit_kib} && exec \"$0\" \"$@\"");
     let limited_args = ["-c", &script, replay.to_str().unwrap(), args[0], args[1]];
     let server = common::start("bash".into(), &limited_args, TOKEN);
     let mut c = client(&server.address, Some(TOKEN)).await;
-    assert_eq!(rollout_size(&mut c).await, 6, "restored from the first checkpoint");
-    insert(&mut c, header("rollout", 42), vec![chunk(6, 20_000, 1)]).await.unwrap();
+    assert_eq!(table_size(&mut c, "generated").await, 6, "restored from the first checkpoint");
+    insert(&mut c, header("generated", 42), vec![chunk(6, 20_000, 1)]).await.unwrap();
     let err = c.checkpoint(cusgail_proto::cusgail::v1::CheckpointRequest {}).await.unwrap_err();
     assert_eq!(err.code(), Code::Internal, "{err}");
     assert!(err.message().contains("too large"), "the reason is given: {err}");
@@ -306,8 +301,9 @@ async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() 
     assert_eq!(files, [std::path::PathBuf::from(&first.path)], "the first checkpoint alone, no temporary");
     assert_eq!(std::fs::read(&first.path).unwrap(), first_bytes, "the first checkpoint is as it was");
     // Serving on: inserts and samples.
-    insert(&mut c, header("rollout", 42), vec![chunk(20_006, 2, 1)]).await.unwrap();
-    assert_eq!(rollout_size(&mut c).await, 20_008);
+    insert(&mut c, header("generated", 42), vec![chunk(20_006, 2, 1)]).await.unwrap();
+    assert_eq!(table_size(&mut c, "generated").await, 20_008);
+    assert_eq!(std::fs::metadata(&log).unwrap().len() as usize, (limit_kib + 1) * 1024, "nothing could be logged");
 }
 
 /// Resident memory of process `pid`, bytes (Linux).
@@ -336,7 +332,7 @@ async fn a_stalled_consumer_leaves_replays_memory_within_its_tables() {
         insert(&mut c, header("rollout", 42), chunks(round)).await.unwrap();
     }
     let after = rss_bytes(server.child.id());
-    assert_eq!(rollout_size(&mut c).await, capacity as u64);
+    assert_eq!(table_size(&mut c, "rollout").await, capacity as u64);
     // Growth past the full table must stay below one more table's worth
     // (nine more capacities went in).
     let layout = cusgail_replay::store::Layout { observation_len: FEATURES, action_width: 2 };
@@ -349,11 +345,6 @@ async fn a_stalled_consumer_leaves_replays_memory_within_its_tables() {
 
 fn expert_header(table: &str) -> StreamHeader {
     cusgail_dataset::stream_header(1, table)
-}
-
-async fn expert_size(client: &mut Client) -> u64 {
-    let info = client.info(InfoRequest {}).await.unwrap().into_inner();
-    info.tables.iter().find(|t| t.name == "expert").map_or(0, |t| t.size)
 }
 
 #[tokio::test]
@@ -386,7 +377,7 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
         TOKEN,
     );
     let mut c = client(&server.address, Some(TOKEN)).await;
-    let size = expert_size(&mut c).await;
+    let size = table_size(&mut c, "expert").await;
     assert!(size > 1000, "a few thousand vehicle-frames, got {size}");
     let request = SampleRequest {
         header: Some(expert_header("expert")),
@@ -416,7 +407,7 @@ async fn the_expert_table_loads_from_a_data_set_and_survives_kill_9() {
     let restarted =
         common::start(common::binary("cusgail-replay"), &["--checkpoint-dir", checkpoints.to_str().unwrap()], TOKEN);
     let mut c = client(&restarted.address, Some(TOKEN)).await;
-    assert_eq!(expert_size(&mut c).await, size);
+    assert_eq!(table_size(&mut c, "expert").await, size);
     let again = c.sample(request).await.unwrap().into_inner().message().await.unwrap().unwrap().samples.unwrap();
     assert_eq!(again.samples, 512);
 }

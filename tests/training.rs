@@ -50,18 +50,7 @@ fn experiment_toml() -> String {
 }
 
 fn actor(learner: &str, replay: &str, data: &Path, id: u32) -> Child {
-    Command::new(common::binary("cusgail-actor"))
-        .args(["run", "--learner", learner, "--replay", replay, "--transport", "grpc"])
-        .arg("--data")
-        .arg(data)
-        .args(["--actor-id", &id.to_string(), "--sims", "2", "--history-frames", "2", "--seed", &id.to_string()])
-        .args(["--chunk-steps", "20"])
-        .env("CUSGAIL_TOKEN", TOKEN)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("starting an actor")
+    common::grpc_actor(learner, replay, data, id, TOKEN)
 }
 
 async fn control(address: &str, token: &str) -> Control {
@@ -184,20 +173,6 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
     path
 }
 
-/// Sends SIGTERM to `child` and waits up to `within` for its exit status.
-fn terminate(child: &mut Child, within: Duration) -> std::process::ExitStatus {
-    // SAFETY: kill(2) on our own child, not yet reaped.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let deadline = Instant::now() + within;
-    loop {
-        if let Some(status) = child.try_wait().unwrap() {
-            return status;
-        }
-        assert!(Instant::now() < deadline, "no exit within {within:?} of SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 /// SIGTERM to each service while an actor holds its long-lived streams
 /// (the learner's weights watch, replay's insert stream): each checkpoints,
 /// ends the streams and exits 0 promptly; then the actor exits 0 too.
@@ -226,7 +201,7 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
     let running = wait_for(&mut control, "5 iterations", Duration::from_secs(240), |s| s.iteration >= 5).await;
     drop(control);
 
-    let status = terminate(&mut learner.child, Duration::from_secs(60));
+    let status = common::terminate(&mut learner.child, Duration::from_secs(60));
     assert_eq!(status.code(), Some(0), "the learner's exit on SIGTERM");
     let newest = std::fs::read_dir(out.join("e2e/checkpoints"))
         .unwrap()
@@ -239,12 +214,12 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
         running.iteration
     );
 
-    let status = terminate(&mut replay.child, Duration::from_secs(60));
+    let status = common::terminate(&mut replay.child, Duration::from_secs(60));
     assert_eq!(status.code(), Some(0), "replay's exit on SIGTERM");
     let written = std::fs::read_dir(&replay_checkpoints).unwrap().filter_map(|e| e.ok()).count();
     assert!(written >= 1, "replay's final checkpoint");
 
-    let status = terminate(&mut actor, Duration::from_secs(30));
+    let status = common::terminate(&mut actor, Duration::from_secs(30));
     assert_eq!(status.code(), Some(0), "the actor's exit on SIGTERM");
 }
 
@@ -286,4 +261,56 @@ async fn the_learner_rides_out_a_replay_crash_in_the_middle_of_a_sample_call() {
         .await;
     second_actor.kill().unwrap();
     second_actor.wait().unwrap();
+}
+
+/// A learner whose every file write fails (a file-size limit of 1 KiB, as a
+/// full disk): its periodic checkpoints, weights file and TensorBoard events
+/// fail, it counts and names them in its status and trains on, and leaves
+/// no temporary; only the checkpoint of its stop, which cannot be written
+/// either, fails the experiment, with the reason.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_on_a_full_disk_trains_on_and_reports_what_it_could_not_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = generate(dir.path(), "train.mcap", "merge", "1");
+    let replay_config = write(dir.path(), "replay.toml", REPLAY_CONFIG);
+    let replay_args = ["--expert", train.to_str().unwrap(), "--config", replay_config.to_str().unwrap()];
+    let replay = common::start(common::binary("cusgail-replay"), &replay_args, TOKEN);
+    let experiment = write(dir.path(), "e2e.toml", &experiment_toml());
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    // Its log is a file past the limit too: the errors it logs are lost.
+    let log = dir.path().join("learner.log");
+    std::fs::write(&log, vec![b'.'; 2048]).unwrap();
+    let learner = common::binary("cusgail-learner");
+    let script = format!("exec 2>>{log:?}; ulimit -f 1 && exec \"$0\" \"$@\"");
+    let replay_url = format!("http://{}", replay.address);
+    let args = [
+        "-c",
+        &script,
+        learner.to_str().unwrap(),
+        "serve",
+        "--replay",
+        &replay_url,
+        "--out",
+        out.to_str().unwrap(),
+        "--experiment",
+        experiment.to_str().unwrap(),
+    ];
+    let learner = common::start("bash".into(), &args, TOKEN);
+    let mut control = control(&learner.address, TOKEN).await;
+    let mut actor = actor(&format!("http://{}", learner.address), &replay_url, &train, 1);
+    let running = wait_for(&mut control, "6 iterations", Duration::from_secs(240), |s| s.iteration >= 6).await;
+    assert!(running.write_failures >= 3, "checkpoints at 2, 4 and 6, the weights and events: {running:?}");
+    assert!(running.last_write_error.contains("too large"), "the reason is given: {running:?}");
+    let checkpoints = out.join("e2e/checkpoints");
+    let left: Vec<_> =
+        std::fs::read_dir(&checkpoints).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+    assert_eq!(left, Vec::<std::path::PathBuf>::new(), "no checkpoint and no temporary");
+
+    // Stop answers once the experiment has ended.
+    let status = control.stop(ExperimentRef { id: "e2e".into() }).await.unwrap().into_inner();
+    assert_eq!(status.state, ExperimentState::Failed as i32, "the stop's checkpoint cannot be written: {status:?}");
+    assert!(status.error.contains("too large"), "{status:?}");
+    actor.kill().unwrap();
+    actor.wait().unwrap();
 }

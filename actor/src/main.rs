@@ -270,12 +270,7 @@ fn read_weights(path: &Path) -> Result<PolicyWeights> {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: local mode and containers send logs to files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    cusgail_proto::logging::init();
     let result = match Cli::parse().command {
         Command::Run(args) => run_actor(args),
         Command::Evaluate(args) => evaluate_policy(args),

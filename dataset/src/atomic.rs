@@ -69,10 +69,14 @@ fn remove_abandoned(dir: &Path, of: Option<&std::ffi::OsStr>) -> Vec<(PathBuf, u
 }
 
 /// Removes every temporary in `dir` that a writer abandoned by crashing
-/// (a checkpoint cut by kill -9), for a service to report on start: what
-/// was removed, with its size in bytes.
+/// (a checkpoint cut by kill -9), each reported with its size as a warning;
+/// returns what was removed, with its size in bytes.
 pub fn remove_abandoned_temporaries(dir: &Path) -> Vec<(PathBuf, u64)> {
-    remove_abandoned(dir, None)
+    let removed = remove_abandoned(dir, None);
+    for (path, bytes) in &removed {
+        tracing::warn!(path = %path.display(), bytes, "removed what a write cut short by a crash left");
+    }
+    removed
 }
 
 /// Bytes of a file, or of the files under a directory.
@@ -87,8 +91,14 @@ fn size_of(path: &Path) -> u64 {
 /// [`remove_abandoned`] leaves it alone while this process lives.
 fn hold(temporary: &Path) -> std::io::Result<File> {
     let held = File::open(temporary).map_err(|e| at(temporary, "cannot open", e))?;
-    held.try_lock().map_err(|e| at(temporary, "cannot lock", std::io::Error::other(e.to_string())))?;
+    lock(&held, temporary)?;
     Ok(held)
+}
+
+/// Takes the exclusive lock that marks `file` (the temporary at `path`) as
+/// being written.
+fn lock(file: &File, path: &Path) -> std::io::Result<()> {
+    file.try_lock().map_err(|e| at(path, "cannot lock", std::io::Error::other(e.to_string())))
 }
 
 /// The directory `path` is in (`.` for a bare name).
@@ -139,7 +149,7 @@ impl AtomicFile {
         remove_abandoned(parent_of(destination), destination.file_name());
         let temporary = temporary_of(destination)?;
         let file = File::create_new(&temporary).map_err(|e| at(&temporary, "cannot create", e))?;
-        file.try_lock().map_err(|e| at(&temporary, "cannot lock", std::io::Error::other(e.to_string())))?;
+        lock(&file, &temporary)?;
         Ok(Self { file: Some(file), temporary, destination: destination.to_path_buf() })
     }
 

@@ -36,7 +36,7 @@ pub mod synthesis;
 mod write;
 
 pub use generate::{GenerateOptions, generate};
-pub use read::{Dataset, read};
+pub use read::{Dataset, RECORD_LENGTH_LIMIT, mcap_messages, read};
 pub use samples::{ACTION_WIDTH, expert_samples, recorded_vehicle, stream_header};
 pub use scene::{SceneRecorder, VehicleBox};
 pub use summary::{Distribution, Summary};

@@ -13,7 +13,7 @@ use tch::Tensor;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
-    #[error("checkpoint directory {path}: {source}")]
+    #[error("checkpoint {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error("cannot write tensors to {path}: {source}")]
     Save { path: PathBuf, source: tch::TchError },
@@ -36,20 +36,45 @@ pub fn write(
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     // Checkpoints are named by iteration, so one cut short by a crash is
     // never written over: its temporary goes here.
-    for (path, bytes) in cusgail_dataset::atomic::remove_abandoned_temporaries(dir) {
-        tracing::warn!(path = %path.display(), bytes, "removed a checkpoint that a crash cut short");
-    }
+    cusgail_dataset::atomic::remove_abandoned_temporaries(dir);
     let target = dir.join(format!("{PREFIX}{iteration:010}"));
     let written = AtomicDir::create(&target).map_err(io(dir))?;
     let tensors_path = written.path().join("tensors.ot");
     let cpu: Vec<(String, Tensor)> =
         tensors.iter().map(|(n, t)| (n.clone(), t.to_device(tch::Device::Cpu).contiguous())).collect();
-    Tensor::save_multi(&cpu, &tensors_path)
+    // Serialised in memory, then written by Rust: libtorch writing a file
+    // itself aborts the process when a write fails (its zip writer throws
+    // from a destructor on a full disk), where this is an error to report.
+    let buffer = SharedBuffer::default();
+    Tensor::save_multi_to_stream(&cpu, buffer.clone())
         .map_err(|source| CheckpointError::Save { path: tensors_path.clone(), source })?;
+    std::fs::write(&tensors_path, buffer.take()).map_err(io(&tensors_path))?;
     let state_path = written.path().join("state.json");
     std::fs::write(&state_path, state).map_err(io(&state_path))?;
     written.commit().map_err(io(&target))?;
     Ok(target)
+}
+
+/// Bytes written through clones of one buffer (libtorch takes its stream
+/// by value and keeps it until it is done).
+#[derive(Clone, Default)]
+struct SharedBuffer(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl SharedBuffer {
+    fn take(&self) -> Vec<u8> {
+        std::mem::take(&mut self.0.lock().unwrap())
+    }
+}
+
+impl std::io::Write for SharedBuffer {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(bytes);
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
 }
 
 pub struct Loaded {

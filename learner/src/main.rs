@@ -89,15 +89,7 @@ struct ServeArgs {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: local mode and containers send logs to files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    cusgail_proto::logging::init();
     let result = match Cli::parse().command {
         Command::Bench(args) => cusgail_learner::bench::run(&args),
         Command::Check { experiment } => load_experiment(&experiment, None).map(|config| {

@@ -100,6 +100,24 @@ fn require_per_sample(rollout: &TrajectoryChunk, len: usize, what: &str) -> anyh
     Ok(())
 }
 
+/// The version of the weights file at `path`; 0 when none was published.
+/// It is written atomically, so a file that does not read is another
+/// program's (reported, and numbering goes on from the checkpoint).
+fn published_version(path: &std::path::Path) -> u64 {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => return 0,
+        Err(error) => {
+            tracing::warn!(path = %path.display(), "cannot read the published weights: {error}");
+            return 0;
+        }
+    };
+    PolicyWeights::decode(&*bytes).map(|weights| weights.version).unwrap_or_else(|error| {
+        tracing::warn!(path = %path.display(), "the published weights do not decode: {error}");
+        0
+    })
+}
+
 /// π_exp's weights in the experiment's directory, exported once.
 const EXPERT_POLICY_FILE: &str = "expert-policy.pb";
 
@@ -117,13 +135,25 @@ impl<'a> Loop<'a> {
         let devices = crate::parallel::parse_devices(&config.devices).map_err(anyhow::Error::msg)?;
         let checkpoints = experiment.out_dir.join("checkpoints");
         let trainer = match Trainer::resume(&checkpoints, &devices)? {
-            Some((trainer, path)) => {
+            Some((mut trainer, path)) => {
                 tracing::info!(path = %path.display(), iteration = trainer.counters.iteration, "resumed");
                 anyhow::ensure!(
                     trainer.schema() == &schema,
                     "{} was trained on another observation layout than replay holds",
                     path.display()
                 );
+                // The actors and replay know versions published after that
+                // checkpoint (a kill -9 between checkpoints): they name other
+                // weights than this trainer's, so numbering goes on above them.
+                let published = published_version(&experiment.weights_path());
+                if published > trainer.counters.policy_version {
+                    tracing::info!(
+                        checkpoint = trainer.counters.policy_version,
+                        published,
+                        "policy versions continue above the newest published one"
+                    );
+                    trainer.counters.policy_version = published;
+                }
                 trainer
             }
             None => Trainer::new(config.trainer(), schema, &devices),
@@ -276,7 +306,9 @@ impl<'a> Loop<'a> {
             }
         }
         self.checkpoint()?;
-        self.events.flush()?;
+        if let Err(error) = self.events.flush() {
+            self.note_write_failure("TensorBoard events", &error.into());
+        }
         Ok(())
     }
 
@@ -675,7 +707,11 @@ impl<'a> Loop<'a> {
         }
         let step = counters.iteration as i64;
         let pairs: Vec<(&str, f64)> = scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
-        self.events.scalars(step, &pairs)?;
+        // Like the weights file, the event file is for people: a full disk
+        // does not stop training (the metrics stream carries on).
+        if let Err(error) = self.events.scalars(step, &pairs) {
+            self.note_write_failure("TensorBoard events", &error.into());
+        }
         // Iteration and env steps went into the status with the weights (publish).
         self.experiment.status.lock().unwrap().env_steps_per_second = steps_per_s;
         let line: Vec<String> = scalars.iter().map(|(t, v)| format!("{t}={v:.4}")).collect();

@@ -37,6 +37,7 @@ pub mod tensorboard {
 
 pub mod auth;
 pub mod connections;
+pub mod logging;
 pub mod shm;
 #[cfg(feature = "iceoryx2")]
 pub mod shm_service;

@@ -2,10 +2,15 @@
 //! newest good one on start.
 //!
 //! A checkpoint is `replay-<millis>.mcap` in the checkpoint directory: the
-//! layout (`/replay/layout`, a `StreamHeader`) and each table's samples in
-//! order (`/replay/<table>`, `TrajectoryChunk`s of up to 4096 samples), then
-//! `/replay/end` with the sample counts, so a file cut short anywhere is
-//! recognised as incomplete. Files are written atomically
+//! layout (`/replay/layout`, a `StreamHeader`) and the expert and generated
+//! tables' samples in order (`/replay/<table>`, `TrajectoryChunk`s of up to
+//! 4096 samples), then `/replay/end` with the sample counts, so a file cut
+//! short anywhere is recognised as incomplete.
+//!
+//! The rollout table is not kept: the learner takes its samples once, and
+//! those it took after the checkpoint would come back from it and be
+//! trained on twice. On-policy rollouts are at most `max_policy_lag`
+//! versions from being dropped anyway; the actors refill the table. Files are written atomically
 //! (`cusgail_dataset::atomic`), so a crash mid-write never hides the
 //! previous good checkpoint.
 
@@ -41,10 +46,12 @@ fn failed(path: &Path, error: &dyn std::error::Error) -> CheckpointError {
     fail(path, cusgail_proto::tls::chain(error))
 }
 
-/// Chunks of at most [`CHUNK_SAMPLES`] covering a store, oldest first.
+/// Chunks covering a store, oldest first: at most [`CHUNK_SAMPLES`], and
+/// short enough for a reader's record length limit at any layout.
 fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
-    (0..store.len()).step_by(CHUNK_SAMPLES).map(move |start| {
-        let indices: Vec<usize> = (start..(start + CHUNK_SAMPLES).min(store.len())).collect();
+    let per_chunk = CHUNK_SAMPLES.min(cusgail_dataset::RECORD_LENGTH_LIMIT / 2 / store.layout().sample_bytes()).max(1);
+    (0..store.len()).step_by(per_chunk).map(move |start| {
+        let indices: Vec<usize> = (start..(start + per_chunk).min(store.len())).collect();
         store.gather(&indices)
     })
 }
@@ -52,7 +59,7 @@ fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
 /// A copy of the tables taken under the lock, so writing does not hold it.
 pub struct Snapshot {
     header: Option<StreamHeader>,
-    tables: [(Table, Option<Store>); 3],
+    tables: [(Table, Option<Store>); 2],
 }
 
 impl Snapshot {
@@ -61,26 +68,17 @@ impl Snapshot {
             header: state.header.clone(),
             tables: [
                 (Table::Expert, state.expert.as_ref().map(|t| t.store().clone())),
-                (Table::Rollout, state.rollout.as_ref().map(|t| t.store().clone())),
                 (Table::Generated, state.generated.as_ref().map(|t| t.store().clone())),
             ],
         }
     }
 }
 
-/// Removes (and reports) what checkpoints cut short by a crash left in
-/// `dir`: a kill -9 mid-write leaves the temporary, never a file under a
-/// checkpoint's name.
-pub fn remove_abandoned(dir: &Path) {
-    for (path, bytes) in cusgail_dataset::atomic::remove_abandoned_temporaries(dir) {
-        tracing::warn!(path = %path.display(), bytes, "removed a checkpoint that a crash cut short");
-    }
-}
-
 /// Writes a snapshot of the tables to a new checkpoint in `dir`.
 pub fn write(state: &Snapshot, dir: &Path) -> Result<CheckpointResponse, CheckpointError> {
     std::fs::create_dir_all(dir).map_err(|e| fail(dir, format!("cannot create the directory: {e}")))?;
-    remove_abandoned(dir);
+    // A kill -9 mid-write leaves the temporary, never a file under a checkpoint's name.
+    cusgail_dataset::atomic::remove_abandoned_temporaries(dir);
     let millis = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis());
     let path = dir.join(format!("replay-{millis:016}.mcap"));
     let samples = write_file(state, &path)?;
@@ -170,16 +168,15 @@ pub struct Restored {
 }
 
 impl Restored {
-    /// Rebuilds `state`'s tables from this checkpoint.
+    /// Rebuilds `state`'s tables from this checkpoint. Rollout samples
+    /// (which checkpoints of earlier versions hold) are left out: some of
+    /// them were served after the checkpoint was written.
     pub fn restore_into(&self, state: &mut State) -> anyhow::Result<()> {
         state.adopt(&self.header)?;
         let none = Vec::new();
         let chunks = |table: Table| self.tables.get(&table).unwrap_or(&none);
         if !chunks(Table::Expert).is_empty() {
             state.set_expert(&self.header, chunks(Table::Expert))?;
-        }
-        for chunk in chunks(Table::Rollout) {
-            state.rollout.as_mut().expect("adopted above").insert(chunk)?;
         }
         for chunk in chunks(Table::Generated) {
             state.generated.as_mut().expect("adopted above").insert(chunk)?;
@@ -190,12 +187,13 @@ impl Restored {
 
 /// Reads one checkpoint completely, or says what is wrong with it.
 pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| fail(path, format!("not a readable MCAP file: {e}")))?;
+    let file = std::fs::File::open(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
+    let stream = cusgail_dataset::mcap_messages(std::io::BufReader::with_capacity(1 << 20, file));
     let (mut header, mut end) = (None, None);
     let mut tables: BTreeMap<Table, Vec<TrajectoryChunk>> = BTreeMap::new();
     for message in stream {
-        let message = message.map_err(|e| fail(path, format!("truncated or corrupt: {e}")))?;
+        let message =
+            message.map_err(|e| fail(path, format!("not a readable MCAP file, truncated or corrupt: {e}")))?;
         let data = &*message.data;
         let corrupt = |e: cusgail_proto::prost::DecodeError| {
             fail(path, format!("corrupt message on {}: {e}", message.channel.topic))

@@ -53,12 +53,7 @@ struct Args {
 
 #[tokio::main]
 async fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        // Colours only on a terminal: local mode and containers send logs to files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
+    cusgail_proto::logging::init();
     match serve(Args::parse()).await {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -112,7 +107,7 @@ async fn serve(args: Args) -> Result<()> {
     cusgail_proto::signal::survive_file_size_limit().context("installing the SIGXFSZ handler")?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {
-        checkpoint::remove_abandoned(dir);
+        cusgail_dataset::atomic::remove_abandoned_temporaries(dir);
         let (restored, bad) = checkpoint::latest(dir);
         for error in bad {
             tracing::warn!(%error, "skipping a bad checkpoint; trying an older one");

@@ -198,8 +198,33 @@ enum State {
     Refused { reason: String },
 }
 
+/// At most one warning per [`Throttle::PERIOD`] for a stream of refusals,
+/// saying how many went unlogged since the last: a producer that sends bad
+/// chunks by the thousand a second must not turn replay into a log writer.
+#[derive(Default)]
+struct Throttle {
+    last: Option<std::time::Instant>,
+    unlogged: u64,
+}
+
+impl Throttle {
+    const PERIOD: std::time::Duration = std::time::Duration::from_secs(10);
+
+    /// Some(refusals not logged since the last warning) if this one is to be
+    /// logged; None (and counted) if not.
+    fn warn_now(&mut self) -> Option<u64> {
+        if self.last.is_some_and(|last| last.elapsed() < Self::PERIOD) {
+            self.unlogged += 1;
+            return None;
+        }
+        self.last = Some(std::time::Instant::now());
+        Some(std::mem::take(&mut self.unlogged))
+    }
+}
+
 struct Stream {
     state: State,
+    warnings: Throttle,
     /// Chunks received on the stream so far, stored or not (the index of
     /// the next, as in gRPC's refusal messages).
     chunks: u64,
@@ -212,18 +237,22 @@ struct Stream {
 struct Streams<P> {
     replay: ReplayService,
     streams: HashMap<P, Stream>,
+    /// Refusals of messages that belong to no open stream.
+    warnings: Throttle,
 }
 
 impl<P: Copy + Eq + Hash + Display> Streams<P> {
     fn new(replay: ReplayService) -> Self {
-        Self { replay, streams: HashMap::new() }
+        Self { replay, streams: HashMap::new(), warnings: Throttle::default() }
     }
 
     fn handle(&mut self, publisher: P, message: Result<Message, shm::ShmError>, waiter: &Waiter) {
         match message {
             Err(error) => {
                 self.replay.count_refusal();
-                tracing::warn!(%publisher, %error, "refused an undecodable shared-memory message; nothing was stored");
+                if let Some(unlogged) = self.warnings.warn_now() {
+                    tracing::warn!(%publisher, %error, unlogged, "refused an undecodable shared-memory message; nothing was stored");
+                }
             }
             Ok(Message::StreamHeader(header)) => {
                 let state = match self.replay.open_stream(&header) {
@@ -237,7 +266,8 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
                     }
                 };
                 // A new header opens a new stream, as a new gRPC call would.
-                self.streams.insert(publisher, Stream { state, chunks: 0, refused: 0, departed: false });
+                let stream = Stream { state, warnings: Throttle::default(), chunks: 0, refused: 0, departed: false };
+                self.streams.insert(publisher, stream);
             }
             Ok(Message::Chunk(chunk)) => self.chunk(publisher, &chunk, waiter),
         }
@@ -246,7 +276,9 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
     fn chunk(&mut self, publisher: P, chunk: &TrajectoryChunk, waiter: &Waiter) {
         let Some(stream) = self.streams.get_mut(&publisher) else {
             self.replay.count_refusal();
-            tracing::warn!(%publisher, "refused a shared-memory chunk sent before any stream header; nothing was stored");
+            if let Some(unlogged) = self.warnings.warn_now() {
+                tracing::warn!(%publisher, unlogged, "refused a shared-memory chunk sent before any stream header; nothing was stored");
+            }
             return;
         };
         let index = stream.chunks;
@@ -262,7 +294,9 @@ impl<P: Copy + Eq + Hash + Display> Streams<P> {
                 Some(Ok(())) => {}
                 Some(Err(status)) => {
                     stream.refused += 1;
-                    tracing::warn!(%publisher, %table, code = ?status.code(), error = status.message(), "refused a shared-memory chunk");
+                    if let Some(unlogged) = stream.warnings.warn_now() {
+                        tracing::warn!(%publisher, %table, code = ?status.code(), error = status.message(), unlogged, "refused a shared-memory chunk");
+                    }
                 }
                 None => {
                     tracing::info!(%publisher, index, "replay is stopping: a held-back shared-memory chunk was not stored")
@@ -300,6 +334,16 @@ mod tests {
     use cusgail_proto::cusgail::v1::{
         InfoRequest, ObservationFeature, ObservationSchema, StreamHeader, replay_server::Replay,
     };
+
+    #[test]
+    fn refusals_are_logged_once_a_period_with_the_count_left_unlogged() {
+        let mut throttle = Throttle::default();
+        assert_eq!(throttle.warn_now(), Some(0), "the first is logged");
+        assert_eq!((0..999).filter_map(|_| throttle.warn_now()).count(), 0, "the rest of the period is not");
+        throttle.last = Some(std::time::Instant::now() - Throttle::PERIOD);
+        assert_eq!(throttle.warn_now(), Some(999), "the next warning counts them");
+        assert_eq!(throttle.warn_now(), None);
+    }
 
     fn header(hash: u64) -> StreamHeader {
         let features = (0..3).map(|i| ObservationFeature { name: format!("f{i}"), ..Default::default() }).collect();

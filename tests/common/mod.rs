@@ -35,6 +35,38 @@ impl Drop for Service {
     }
 }
 
+/// `cusgail-actor run` streaming over gRPC to replay at the URL `replay`
+/// with weights from the learner at `learner`: 2 simulations on `data`, 2
+/// history frames, 20-step chunks, seeded by its id.
+pub fn grpc_actor(learner: &str, replay: &str, data: &std::path::Path, id: u32, token: &str) -> Child {
+    Command::new(binary("cusgail-actor"))
+        .args(["run", "--learner", learner, "--replay", replay, "--transport", "grpc"])
+        .arg("--data")
+        .arg(data)
+        .args(["--actor-id", &id.to_string(), "--sims", "2", "--history-frames", "2", "--seed", &id.to_string()])
+        .args(["--chunk-steps", "20"])
+        .env("CUSGAIL_TOKEN", token)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("starting an actor")
+}
+
+/// Sends SIGTERM to `child` and waits up to `within` for its exit status.
+pub fn terminate(child: &mut Child, within: std::time::Duration) -> std::process::ExitStatus {
+    // SAFETY: kill(2) on our own child, not yet reaped.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let deadline = std::time::Instant::now() + within;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(std::time::Instant::now() < deadline, "no exit within {within:?} of SIGTERM");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
 /// Starts `binary` with `args` on 127.0.0.1 port 0 and waits for its
 /// `listening on ADDR` line.
 pub fn start(binary: PathBuf, args: &[&str], token: &str) -> Service {

@@ -197,13 +197,17 @@ fn learner_checkpoints(dir: &Path) -> Vec<u64> {
     found
 }
 
-/// Nothing half-written under a final name: the weights file decodes, and
-/// every replay checkpoint reads back whole.
-fn check_files(weights: &Path, replay_checkpoints: &Path) {
+/// Nothing half-written under a final name: the weights file decodes.
+fn check_weights(weights: &Path) {
     if let Ok(bytes) = std::fs::read(weights) {
         PolicyWeights::decode(&*bytes).unwrap_or_else(|e| panic!("{}: {e}", weights.display()));
     }
-    for entry in std::fs::read_dir(replay_checkpoints).into_iter().flatten().flatten() {
+}
+
+/// Nothing half-written under a final name: every replay checkpoint reads
+/// back whole. Only while replay is down: a running one removes old ones.
+fn check_replay_checkpoints(dir: &Path) {
+    for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let name = entry.file_name().to_string_lossy().into_owned();
         if name.starts_with("replay-") && name.ends_with(".mcap") {
             cusgail_replay::checkpoint::read(&entry.path()).unwrap_or_else(|e| panic!("{e}"));
@@ -298,7 +302,7 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
                     tokio::time::sleep(uniform_ms(&mut rng, 0, 30)).await;
                 }
                 replay.kill();
-                check_files(&weights, &replay_checkpoints);
+                check_replay_checkpoints(&replay_checkpoints);
                 replay.restart(&replay_address);
             }
             Fault::Learner | Fault::LearnerMidCheckpoint => {
@@ -308,7 +312,7 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
                     tokio::time::sleep(uniform_ms(&mut rng, 0, 50)).await;
                 }
                 learner.kill();
-                check_files(&weights, &replay_checkpoints);
+                check_weights(&weights);
                 // It resumes from its newest complete checkpoint, at most a
                 // period behind; the iterations it reports follow it.
                 let resumed = learner_checkpoints(&learner_checkpoint_dir).last().copied().unwrap_or(0);
@@ -352,6 +356,7 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
         Some(0),
         "replay's exit on SIGTERM"
     );
-    check_files(&weights, &replay_checkpoints);
+    check_weights(&weights);
+    check_replay_checkpoints(&replay_checkpoints);
     assert_eq!(temporaries(dir.path()), Vec::<PathBuf>::new(), "temporaries left");
 }

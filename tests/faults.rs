@@ -25,7 +25,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -115,9 +115,11 @@ impl Restartable {
     }
 }
 
-/// An actor for the learner and replay at these addresses (host:port).
-fn actor(learner: &str, replay: &str, data: &Path, id: u32) -> Child {
-    common::grpc_actor(&format!("http://{learner}"), &format!("http://{replay}"), data, id, TOKEN)
+/// An actor for the learner and replay at these addresses (host:port),
+/// killed when dropped (a failing test leaves no process behind).
+fn actor(learner: &str, replay: &str, data: &Path, id: u32) -> common::Service {
+    let child = common::grpc_actor(&format!("http://{learner}"), &format!("http://{replay}"), data, id, TOKEN);
+    common::Service { child, address: String::new() }
 }
 
 async fn connect(address: &str) -> Option<Channel> {
@@ -272,7 +274,8 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
         .collect();
     let mut learner = Restartable::start(common::binary("cusgail-learner"), learner_args);
     let (replay_address, learner_address) = (replay.address(), learner.address());
-    let mut actors: Vec<Child> = (1..=2).map(|id| actor(&learner_address, &replay_address, &train, id)).collect();
+    let mut actors: Vec<common::Service> =
+        (1..=2).map(|id| actor(&learner_address, &replay_address, &train, id)).collect();
     let (versions, watcher) = watch_versions(learner_address.clone());
     let experiment_dir = dir.path().join("out").join(EXPERIMENT);
     let (weights, learner_checkpoint_dir) =
@@ -285,8 +288,8 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
         match fault {
             Fault::Actor => {
                 let which = (rng.next_u64() % actors.len() as u64) as usize;
-                actors[which].kill().unwrap();
-                actors[which].wait().unwrap();
+                actors[which].child.kill().unwrap();
+                actors[which].child.wait().unwrap();
                 actors[which] = actor(&learner_address, &replay_address, &train, which as u32 + 1);
             }
             Fault::Replay | Fault::ReplayMidCheckpoint => {
@@ -339,7 +342,7 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
     // A clean stop leaves no temporary behind, and every file reads.
     for mut actor in actors {
         assert_eq!(
-            common::terminate(&mut actor, Duration::from_secs(60)).code(),
+            common::terminate(&mut actor.child, Duration::from_secs(60)).code(),
             Some(0),
             "an actor's exit on SIGTERM"
         );

@@ -214,7 +214,7 @@ impl AvoidanceArgs {
 
     /// The mechanism of --avoidance-expert (None without it), its library
     /// from `library`, for a policy of `history_frames` frames.
-    fn from_flags(&self, library: &[PathBuf], history_frames: usize) -> Result<Option<CollisionAvoidance>> {
+    fn mechanism(&self, library: &[PathBuf], history_frames: usize) -> Result<Option<CollisionAvoidance>> {
         let Some(path) = &self.avoidance_expert else {
             if let Some(flag) = self.setting_given() {
                 bail!("{flag} sets the mechanism of --avoidance-expert, which is not given");
@@ -245,7 +245,7 @@ impl AvoidanceArgs {
             return Ok(None);
         }
         let Some(settings) = weights.collision_avoidance.as_deref().filter(|_| self.avoidance_expert.is_none()) else {
-            return self.from_flags(&self.avoidance_library, frames);
+            return self.mechanism(&self.avoidance_library, frames);
         };
         if self.avoidance_library.is_empty() {
             bail!(
@@ -308,7 +308,7 @@ fn run_actor(args: RunArgs) -> Result<()> {
     if args.avoidance.no_avoidance {
         bail!("--no-avoidance is for `evaluate`: an actor drives with the mechanism its experiment publishes");
     }
-    let avoidance = args.avoidance.from_flags(library, args.history_frames)?;
+    let avoidance = args.avoidance.mechanism(library, args.history_frames)?;
     let config = RunConfig {
         learner: endpoint(&args.learner),
         transport,

@@ -257,7 +257,9 @@ pub(super) fn traffic_headings(path: &[(f64, f64, f64)], traffic: impl Iterator<
     let cell = |x: f64, y: f64| ((x / HEADING_CELL_M).floor() as i64, (y / HEADING_CELL_M).floor() as i64);
     let around = |(i, j): (i64, i64)| (-1..=1).flat_map(move |di| (-1..=1).map(move |dj| (i + di, j + dj)));
     let wanted: std::collections::HashSet<(i64, i64)> = path.iter().flat_map(|&(x, y, _)| around(cell(x, y))).collect();
-    let mut cells: std::collections::HashMap<(i64, i64), Vec<(f64, f64, f64)>> = std::collections::HashMap::new();
+    // Traffic points (x, y, heading) by cell.
+    type Cells = std::collections::HashMap<(i64, i64), Vec<(f64, f64, f64)>>;
+    let mut cells = Cells::new();
     for point in traffic {
         let at = cell(point.0, point.1);
         if wanted.contains(&at) {

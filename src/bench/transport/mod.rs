@@ -87,12 +87,6 @@ pub struct TransportArgs {
     /// gRPC sample streams the consumer reads in parallel, each on its own connection.
     #[arg(long, default_value_t = 1)]
     streams: usize,
-    /// Processes that flood replay with chunks it must refuse (NaN
-    /// observations, columns cut short) beside the producers: each transport
-    /// then runs twice, without and with them, to show what refusing costs
-    /// the valid producers.
-    #[arg(long, default_value_t = 0)]
-    flood: usize,
     /// Seconds each transport's run may take before the bench gives up.
     #[arg(long, default_value_t = 60)]
     timeout_s: u64,
@@ -118,10 +112,6 @@ struct Report {
 #[derive(Serialize)]
 struct Run {
     transport: Transport,
-    /// Flooding processes beside the producers (`--flood`).
-    flooders: usize,
-    /// Messages replay refused (the flooders' chunks).
-    refused: u64,
     samples: u64,
     seconds: f64,
     samples_per_s: f64,
@@ -145,15 +135,11 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the consumer's tokio runtime")?;
     let mut runs = Vec::new();
     let mut sample_bytes = 0.0;
-    let floods = if args.flood > 0 { vec![0, args.flood] } else { vec![0] };
     for (transport, per_producer) in [(Transport::Shm, args.shm_samples), (Transport::Grpc, args.grpc_samples)] {
-        for &flooders in &floods {
-            let chunks = per_producer.div_ceil(args.chunk.into());
-            let (run, bytes) = measure(&runtime, &binaries, args, transport, chunks, flooders)
-                .with_context(|| format!("{} run with {flooders} flooders", name(transport)))?;
-            runs.push(run);
-            sample_bytes = bytes;
-        }
+        let (run, bytes) = measure(&runtime, &binaries, args, transport, per_producer.div_ceil(args.chunk.into()))
+            .with_context(|| format!("{} run", name(transport)))?;
+        runs.push(run);
+        sample_bytes = bytes;
     }
     let report = Report {
         date: utc_date(SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs())),
@@ -190,33 +176,19 @@ fn print_table(r: &Report) {
         r.observation_len, r.sample_bytes, r.chunk_samples, r.batch_samples
     );
     println!(
-        "{:<10}{:>10}{:>10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}{:>14}",
-        "transport",
-        "producers",
-        "flooders",
-        "refused",
-        "samples",
-        "samples/s",
-        "MB/s",
-        "producers' send/s",
-        "consumer tail",
-        "of unflooded"
+        "{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}",
+        "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail"
     );
     for run in &r.runs {
-        let unflooded = r.runs.iter().find(|u| u.transport == run.transport && u.flooders == 0);
-        let share = unflooded.map_or(1.0, |u| run.samples_per_s / u.samples_per_s);
         println!(
-            "{:<10}{:>10}{:>10}{:>10}{:>12}{:>14.0}{:>10.1}{:>18.0}{:>13.2}s{:>14.2}",
+            "{:<10}{:>10}{:>12}{:>14.0}{:>10.1}{:>18.0}{:>13.2}s",
             name(run.transport),
             r.producers,
-            run.flooders,
-            run.refused,
             run.samples,
             run.samples_per_s,
             run.mb_per_s,
             run.producer_samples_per_s,
-            run.consumer_tail_s,
-            share
+            run.consumer_tail_s
         );
     }
 }
@@ -247,23 +219,15 @@ fn measure(
     args: &TransportArgs,
     transport: Transport,
     chunks: u64,
-    flooders: usize,
 ) -> Result<(Run, f64)> {
     let total = args.producers as u64 * chunks * u64::from(args.chunk);
-    let per_producer = chunks * u64::from(args.chunk);
-    eprintln!("{}: {} producers × {per_producer} samples, {flooders} flooders", name(transport), args.producers);
+    eprintln!("{}: {} producers × {} samples", name(transport), args.producers, chunks * u64::from(args.chunk));
     let replay = ReplayProcess::start(&binaries.replay, total)?;
     let mut producers = Vec::with_capacity(args.producers);
     for k in 0..args.producers {
-        let id = k as u32 + 1;
-        producers.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, id, false)?);
+        producers.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, k as u32 + 1)?);
     }
-    let mut flooding = Vec::with_capacity(flooders);
-    for k in 0..flooders {
-        let id = (args.producers + k) as u32 + 1;
-        flooding.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, id, true)?);
-    }
-    for producer in producers.iter_mut().chain(&mut flooding) {
+    for producer in &mut producers {
         producer.ready()?;
     }
     let timeout = Duration::from_secs(args.timeout_s);
@@ -271,7 +235,7 @@ fn measure(
         wait_for_layout(client(&replay).await?).await?;
         let streams = open_streams(&replay, total, args.batch, args.streams, timeout).await?;
         let started = Instant::now();
-        for producer in flooding.iter_mut().chain(&mut producers) {
+        for producer in &mut producers {
             producer.go()?;
         }
         let received = tokio::select! {
@@ -291,24 +255,15 @@ fn measure(
         sent.seconds = sent.seconds.max(report.seconds);
     }
     ensure!(sent.samples == total, "the producers sent {} samples, {total} were planned", sent.samples);
-    let mut bad_chunks = 0;
-    for flooder in flooding {
-        bad_chunks += flooder.finish()?.samples;
-    }
     let info =
         runtime.block_on(async { client(&replay).await?.info(InfoRequest {}).await.context("Info") })?.into_inner();
-    check_info(&info, total, flooders > 0)?;
-    if flooders > 0 {
-        eprintln!("{}: the flooders sent {bad_chunks} chunks, replay refused {}", name(transport), info.refused);
-    }
+    check_info(&info, total)?;
     replay.stop()?;
     let seconds = last_batch.duration_since(started).as_secs_f64();
     let sample_bytes = sent.bytes as f64 / sent.samples as f64;
     let samples_per_s = total as f64 / seconds;
     let run = Run {
         transport,
-        flooders,
-        refused: info.refused,
         samples: total,
         seconds,
         samples_per_s,
@@ -320,14 +275,9 @@ fn measure(
     Ok((run, sample_bytes))
 }
 
-/// Replay stored and served every valid sample and refused nothing else
-/// (when flooded: something, and stored none of it).
-fn check_info(info: &InfoResponse, total: u64, flooded: bool) -> Result<()> {
-    if flooded {
-        ensure!(info.refused > 0, "replay refused none of the flooders' chunks");
-    } else {
-        ensure!(info.refused == 0, "replay refused {} messages", info.refused);
-    }
+/// Replay stored and served every sample and refused nothing.
+fn check_info(info: &InfoResponse, total: u64) -> Result<()> {
+    ensure!(info.refused == 0, "replay refused {} messages", info.refused);
     let rollout = info.tables.iter().find(|t| t.name == "rollout").context("replay has no rollout table")?;
     ensure!(
         rollout.inserted == total && rollout.sampled == total && rollout.size == 0,

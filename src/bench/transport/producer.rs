@@ -36,11 +36,6 @@ pub struct ProducerArgs {
     /// This producer's actor id (the stream's sender and the samples' `actor_id`).
     #[arg(long)]
     actor_id: u32,
-    /// Send chunks replay must refuse instead (NaN observations, observation
-    /// columns cut short, in turn) from the start signal until standard input
-    /// closes, opening the stream again whenever replay ends it.
-    #[arg(long)]
-    malformed: bool,
     #[arg(long, env = "CUSGAIL_TOKEN", hide_env_values = true)]
     token: String,
 }
@@ -69,7 +64,6 @@ impl Producer {
         chunks: u64,
         chunk: u32,
         actor_id: u32,
-        malformed: bool,
     ) -> Result<Self> {
         let mut command = Command::new(binary);
         command
@@ -85,12 +79,7 @@ impl Producer {
             .env("RUST_LOG", "warn")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped());
-        if malformed {
-            // Its refusals are the point, not news.
-            command.arg("--malformed").env("RUST_LOG", "error");
-        }
-        let role = if malformed { "flooder" } else { "producer" };
-        let mut process = ChildProcess::spawn(format!("{role} {actor_id}"), &mut command, None)?;
+        let mut process = ChildProcess::spawn(format!("producer {actor_id}"), &mut command, None)?;
         let stdin = process.take_stdin();
         Ok(Self { process, stdin })
     }
@@ -117,13 +106,9 @@ impl Producer {
     }
 
     /// Reads the producer's report, then lets it exit (closes its input)
-    /// and waits for it. A flooder sends until its input closes, then reports.
+    /// and waits for it.
     pub(super) fn finish(mut self) -> Result<ProducerReport> {
         let what = self.process.name().to_string();
-        let flooder = what.starts_with("flooder");
-        if flooder {
-            drop(self.stdin.take());
-        }
         let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("reading {what}'s report"))?;
         drop(self.stdin.take());
         let (status, killed) = self.process.wait_or_kill(START_TIMEOUT);
@@ -171,11 +156,6 @@ pub fn produce(args: &ProducerArgs) -> Result<()> {
     let mut line = String::new();
     std::io::stdin().read_line(&mut line)?;
     ensure!(line.trim() == "go", "the bench went away before the start");
-    if args.malformed {
-        let report = flood(sink.as_mut(), &header, &chunk)?;
-        writeln!(stdout, "{}", serde_json::to_string(&report)?)?;
-        return Ok(stdout.flush()?);
-    }
     let started = Instant::now();
     for _ in 0..args.chunks {
         sink.send(&chunk)?;
@@ -190,33 +170,6 @@ pub fn produce(args: &ProducerArgs) -> Result<()> {
     // mapped it: stay until the bench has received everything and hangs up.
     std::io::stdin().read_line(&mut line)?;
     Ok(())
-}
-
-/// Sends refused chunks — `valid` with a NaN observation, then with its
-/// observations cut short, in turn — until standard input closes (the bench
-/// has every valid sample), opening the stream again whenever replay ends
-/// it (over gRPC a refusal ends the call). Reports the chunks sent as samples.
-fn flood(sink: &mut dyn SampleSink, header: &StreamHeader, valid: &TrajectoryChunk) -> Result<ProducerReport> {
-    let mut not_a_number = valid.clone();
-    not_a_number.observation[0] = f32::NAN;
-    let mut cut_short = valid.clone();
-    cut_short.observation.truncate(valid.observation.len() - 1);
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let stopped = stop.clone();
-    std::thread::spawn(move || {
-        let _ = std::io::stdin().read_line(&mut String::new()); // returns at EOF
-        stopped.store(true, std::sync::atomic::Ordering::Relaxed);
-    });
-    let started = Instant::now();
-    let mut sent = 0u64;
-    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-        let bad = if sent % 2 == 0 { &not_a_number } else { &cut_short };
-        if sink.send(bad).is_err() {
-            sink.open(header)?;
-        }
-        sent += 1;
-    }
-    Ok(ProducerReport { samples: sent, bytes: sent * payload_bytes(valid), seconds: started.elapsed().as_secs_f64() })
 }
 
 /// `n` samples as an actor would send them: the training segment's vehicles

@@ -83,10 +83,12 @@ fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name).ok().map_or(default, |v| v.parse().unwrap_or_else(|_| panic!("{name}={v}: not a number")))
 }
 
-/// A process the schedule may kill, and how to start it again.
+/// A process the schedule may kill, and how to start it again on the
+/// address it first listened on.
 struct Restartable {
     binary: PathBuf,
     args: Vec<String>,
+    address: String,
     service: Option<common::Service>,
 }
 
@@ -94,24 +96,18 @@ impl Restartable {
     fn start(binary: PathBuf, args: Vec<String>) -> Self {
         let argv: Vec<&str> = args.iter().map(String::as_str).collect();
         let service = common::start(binary.clone(), &argv, TOKEN);
-        Self { binary, args, service: Some(service) }
+        Self { binary, args, address: service.address.clone(), service: Some(service) }
     }
 
-    fn address(&self) -> String {
-        self.service.as_ref().expect("running").address.clone()
-    }
-
-    fn kill(&mut self) -> String {
+    fn kill(&mut self) {
         let mut service = self.service.take().expect("running");
         service.child.kill().unwrap();
         service.child.wait().unwrap();
-        service.address.clone()
     }
 
-    /// Started again on the address it had.
-    fn restart(&mut self, address: &str) {
+    fn restart(&mut self) {
         let argv: Vec<&str> = self.args.iter().map(String::as_str).collect();
-        self.service = Some(common::start_at(self.binary.clone(), &argv, TOKEN, address));
+        self.service = Some(common::start_at(self.binary.clone(), &argv, TOKEN, &self.address));
     }
 }
 
@@ -188,17 +184,6 @@ async fn metrics_after(address: &str, after: u64) -> u64 {
     }
 }
 
-/// Iterations of the learner's complete checkpoints, newest last.
-fn learner_checkpoints(dir: &Path) -> Vec<u64> {
-    let mut found: Vec<u64> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("checkpoint-")?.parse().ok())
-        .collect();
-    found.sort();
-    found
-}
-
 /// Nothing half-written under a final name: the weights file decodes.
 fn check_weights(weights: &Path) {
     if let Ok(bytes) = std::fs::read(weights) {
@@ -267,13 +252,13 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
         .chain([replay_checkpoints.to_str().unwrap().to_string()])
         .collect();
     let mut replay = Restartable::start(common::binary("cusgail-replay"), replay_args);
-    let learner_args = ["serve", "--replay", &format!("http://{}", replay.address())]
+    let learner_args = ["serve", "--replay", &format!("http://{}", replay.address)]
         .into_iter()
         .chain(["--out", &path("out"), "--experiment", &path("chaos.toml")])
         .map(String::from)
         .collect();
     let mut learner = Restartable::start(common::binary("cusgail-learner"), learner_args);
-    let (replay_address, learner_address) = (replay.address(), learner.address());
+    let (replay_address, learner_address) = (replay.address.clone(), learner.address.clone());
     let mut actors: Vec<common::Service> =
         (1..=2).map(|id| actor(&learner_address, &replay_address, &train, id)).collect();
     let (versions, watcher) = watch_versions(learner_address.clone());
@@ -306,7 +291,7 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
                 }
                 replay.kill();
                 check_replay_checkpoints(&replay_checkpoints);
-                replay.restart(&replay_address);
+                replay.restart();
             }
             Fault::Learner | Fault::LearnerMidCheckpoint => {
                 if fault == Fault::LearnerMidCheckpoint {
@@ -318,12 +303,12 @@ async fn random_kill_9_of_any_process_is_recovered_and_the_invariants_hold() {
                 check_weights(&weights);
                 // It resumes from its newest complete checkpoint, at most a
                 // period behind; the iterations it reports follow it.
-                let resumed = learner_checkpoints(&learner_checkpoint_dir).last().copied().unwrap_or(0);
+                let resumed = common::newest_learner_checkpoint(&learner_checkpoint_dir).unwrap_or(0);
                 assert!(
                     resumed + CHECKPOINT_EVERY >= at,
                     "fault {k} ({fault:?}): newest checkpoint {resumed}, had reached {at}"
                 );
-                learner.restart(&learner_address);
+                learner.restart();
                 let first = metrics_after(&learner_address, 0).await;
                 assert!(first > resumed, "fault {k} ({fault:?}): reports iteration {first}, resumed at {resumed}");
             }

@@ -245,9 +245,8 @@ async fn kill_9_and_restart_resumes_from_the_newest_good_checkpoint() {
 
     let restarted = common::start(common::binary("cusgail-replay"), &args, TOKEN);
     let mut c = client(&restarted.address, Some(TOKEN)).await;
-    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
-    let size = |name: &str| info.tables.iter().find(|t| t.name == name).map_or(0, |t| t.size);
-    assert_eq!((size("rollout"), size("generated")), (0, 3), "{info:?}");
+    assert_eq!(table_size(&mut c, "rollout").await, 0, "rollouts are not restored");
+    assert_eq!(table_size(&mut c, "generated").await, 3);
     let request = SampleRequest {
         header: Some(header("generated", 42)),
         batch_size: 5,
@@ -284,10 +283,10 @@ async fn a_checkpoint_that_does_not_fit_is_reported_and_the_previous_one_kept() 
     let limit_kib = first_bytes.len() / 1024 + 16;
     let log = dir.path().join("replay.log");
     std::fs::write(&log, vec![b'.'; (limit_kib + 1) * 1024]).unwrap();
-    let replay = common::binary("cusgail-replay");
-    let script = format!("exec 2>>{log:?}; ulimit -f {limit_kib} && exec \"$0\" \"$@\"");
-    let limited_args = ["-c", &script, replay.to_str().unwrap(), args[0], args[1]];
-    let server = common::start("bash".into(), &limited_args, TOKEN);
+    let mut limited = common::file_size_limited(&common::binary("cusgail-replay"), limit_kib, &log);
+    limited.extend(args.map(String::from));
+    let limited: Vec<&str> = limited.iter().map(String::as_str).collect();
+    let server = common::start("bash".into(), &limited, TOKEN);
     let mut c = client(&server.address, Some(TOKEN)).await;
     assert_eq!(table_size(&mut c, "generated").await, 6, "restored from the first checkpoint");
     insert(&mut c, header("generated", 42), vec![chunk(6, 20_000, 1)]).await.unwrap();

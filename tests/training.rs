@@ -203,11 +203,7 @@ async fn services_stop_on_sigterm_with_a_checkpoint_while_actors_hold_streams() 
 
     let status = common::terminate(&mut learner.child, Duration::from_secs(60));
     assert_eq!(status.code(), Some(0), "the learner's exit on SIGTERM");
-    let newest = std::fs::read_dir(out.join("e2e/checkpoints"))
-        .unwrap()
-        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("checkpoint-")?.parse::<u64>().ok())
-        .max()
-        .expect("a checkpoint");
+    let newest = common::newest_learner_checkpoint(&out.join("e2e/checkpoints")).expect("a checkpoint");
     assert!(
         newest >= running.iteration,
         "the stop's checkpoint ({newest}) is at or after iteration {}",
@@ -281,21 +277,11 @@ async fn a_learner_on_a_full_disk_trains_on_and_reports_what_it_could_not_write(
     // Its log is a file past the limit too: the errors it logs are lost.
     let log = dir.path().join("learner.log");
     std::fs::write(&log, vec![b'.'; 2048]).unwrap();
-    let learner = common::binary("cusgail-learner");
-    let script = format!("exec 2>>{log:?}; ulimit -f 1 && exec \"$0\" \"$@\"");
     let replay_url = format!("http://{}", replay.address);
-    let args = [
-        "-c",
-        &script,
-        learner.to_str().unwrap(),
-        "serve",
-        "--replay",
-        &replay_url,
-        "--out",
-        out.to_str().unwrap(),
-        "--experiment",
-        experiment.to_str().unwrap(),
-    ];
+    let mut args = common::file_size_limited(&common::binary("cusgail-learner"), 1, &log);
+    let serve = ["serve", "--replay", &replay_url, "--out", out.to_str().unwrap(), "--experiment"];
+    args.extend(serve.into_iter().chain([experiment.to_str().unwrap()]).map(String::from));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let learner = common::start("bash".into(), &args, TOKEN);
     let mut control = control(&learner.address, TOKEN).await;
     let mut actor = actor(&format!("http://{}", learner.address), &replay_url, &train, 1);

@@ -29,24 +29,20 @@ impl Dataset {
 /// for it. Cusgail's data sets and checkpoints hold records of a few MB.
 pub const RECORD_LENGTH_LIMIT: usize = 64 << 20;
 
-/// The messages of an MCAP stream, read as they come (a file is not held in
-/// memory whole), each record at most [`RECORD_LENGTH_LIMIT`] long.
-pub fn mcap_messages<R: std::io::Read>(source: R) -> mcap::io::MessageReader<R> {
+/// The messages of the MCAP file at `path`, read as they come (the file is
+/// not held in memory whole), each record at most [`RECORD_LENGTH_LIMIT`]
+/// long. The error is opening's.
+pub fn mcap_messages(path: &Path) -> std::io::Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>> {
+    let file = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
     let options = mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(RECORD_LENGTH_LIMIT);
-    mcap::io::MessageReader::new_with_options(source, options)
-}
-
-/// `path` opened for [`mcap_messages`].
-pub(crate) fn open(path: &Path) -> Result<std::io::BufReader<std::fs::File>, DatasetError> {
-    let file = std::fs::File::open(path).map_err(|e| DatasetError::io(path, format!("cannot read: {e}")))?;
-    Ok(std::io::BufReader::with_capacity(1 << 20, file))
+    Ok(mcap::io::MessageReader::new_with_options(file, options))
 }
 
 /// Reads and validates a data set. Errors name the file and what is wrong:
 /// unreadable, not MCAP, truncated, a channel with an unexpected schema, an
 /// unsupported format version, or a frame whose columns disagree in length.
 pub fn read(path: &Path) -> Result<Dataset, DatasetError> {
-    let stream = mcap_messages(open(path)?);
+    let stream = mcap_messages(path).map_err(|e| DatasetError::io(path, format!("cannot read: {e}")))?;
     let mut info = None;
     let mut frames = Vec::new();
     let mut vehicles = Vec::new();

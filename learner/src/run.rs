@@ -295,7 +295,7 @@ impl<'a> Loop<'a> {
             if self.validation_due() {
                 scalars.extend(self.validate(&weights)?);
             }
-            self.report(scalars, started.elapsed().as_secs_f64())?;
+            self.report(scalars, started.elapsed().as_secs_f64());
             let every = self.config.checkpoint_every_iterations;
             if every > 0
                 && self.trainer.counters.iteration.is_multiple_of(every)
@@ -690,7 +690,7 @@ impl<'a> Loop<'a> {
         Ok(weights)
     }
 
-    fn report(&mut self, mut scalars: Vec<(String, f64)>, iteration_s: f64) -> anyhow::Result<()> {
+    fn report(&mut self, mut scalars: Vec<(String, f64)>, iteration_s: f64) {
         let counters = self.trainer.counters.clone();
         let elapsed = self.started.elapsed().as_secs_f64();
         // This run's rate: a resumed experiment's earlier steps do not count.
@@ -728,7 +728,6 @@ impl<'a> Loop<'a> {
             wall_time_unix_s: unix_now(),
             scalars: scalars.into_iter().map(|(tag, value)| Scalar { tag, value }).collect(),
         });
-        Ok(())
     }
 
     /// Logs a file that could not be written and counts it in the status

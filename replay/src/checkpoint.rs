@@ -5,14 +5,14 @@
 //! layout (`/replay/layout`, a `StreamHeader`) and the expert and generated
 //! tables' samples in order (`/replay/<table>`, `TrajectoryChunk`s of up to
 //! 4096 samples), then `/replay/end` with the sample counts, so a file cut
-//! short anywhere is recognised as incomplete.
+//! short anywhere is recognised as incomplete. Files are written atomically
+//! (`cusgail_dataset::atomic`), so a crash mid-write never hides the
+//! previous good checkpoint.
 //!
 //! The rollout table is not kept: the learner takes its samples once, and
 //! those it took after the checkpoint would come back from it and be
 //! trained on twice. On-policy rollouts are at most `max_policy_lag`
-//! versions from being dropped anyway; the actors refill the table. Files are written atomically
-//! (`cusgail_dataset::atomic`), so a crash mid-write never hides the
-//! previous good checkpoint.
+//! versions from being dropped anyway; the actors refill the table.
 
 use crate::state::{State, Table, layout_of};
 use crate::store::Store;
@@ -187,8 +187,7 @@ impl Restored {
 
 /// Reads one checkpoint completely, or says what is wrong with it.
 pub fn read(path: &Path) -> Result<Restored, CheckpointError> {
-    let file = std::fs::File::open(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
-    let stream = cusgail_dataset::mcap_messages(std::io::BufReader::with_capacity(1 << 20, file));
+    let stream = cusgail_dataset::mcap_messages(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
     let (mut header, mut end) = (None, None);
     let mut tables: BTreeMap<Table, Vec<TrajectoryChunk>> = BTreeMap::new();
     for message in stream {

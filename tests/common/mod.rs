@@ -53,6 +53,25 @@ pub fn grpc_actor(learner: &str, replay: &str, data: &std::path::Path, id: u32, 
         .expect("starting an actor")
 }
 
+/// The iteration of the newest checkpoint the learner wrote under `dir`
+/// (its `checkpoint-<iteration>` directories), if any.
+pub fn newest_learner_checkpoint(dir: &std::path::Path) -> Option<u64> {
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.strip_prefix("checkpoint-")?.parse().ok())
+        .max()
+}
+
+/// Arguments for `bash` that run `binary` with every file it writes limited
+/// to `limit_kib` KiB (as a full disk would refuse more) and its standard
+/// error appended to `log`, which the caller makes larger than the limit so
+/// that nothing can be logged either; the binary's own arguments follow.
+pub fn file_size_limited(binary: &std::path::Path, limit_kib: usize, log: &std::path::Path) -> Vec<String> {
+    let script = format!("exec 2>>{log:?}; ulimit -f {limit_kib} && exec \"$0\" \"$@\"");
+    vec!["-c".into(), script, binary.to_str().expect("a UTF-8 path").into()]
+}
+
 /// Sends SIGTERM to `child` and waits up to `within` for its exit status.
 pub fn terminate(child: &mut Child, within: std::time::Duration) -> std::process::ExitStatus {
     // SAFETY: kill(2) on our own child, not yet reaped.

@@ -32,6 +32,9 @@ pub enum BenchCommand {
     /// One producer process of `bench transport` (started by it).
     #[command(hide = true)]
     TransportProducer(transport::ProducerArgs),
+    /// One flooder process of `bench transport --flooders` (started by it).
+    #[command(hide = true)]
+    TransportFlooder(transport::FlooderArgs),
 }
 
 #[derive(Args)]
@@ -63,6 +66,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
         BenchCommand::Sim(args) => bench_sim(&args),
         BenchCommand::Transport(args) => transport::run(&args),
         BenchCommand::TransportProducer(args) => transport::produce(&args),
+        BenchCommand::TransportFlooder(args) => transport::flood(&args),
     }
 }
 

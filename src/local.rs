@@ -714,10 +714,19 @@ fn replay_toml(train: &[PathBuf], history_frames: u32, checkpoints: &Path, shm_s
          checkpoint_every_s = 300.0\n\
          [expert]\nfiles = {train:?}\nhistory_frames = {history_frames}\n\
          [rollout]\nmax_policy_lag = 1\nsamples_per_insert = 1.0\nmin_size = {batch}\nerror_buffer = {batch}.0\n\
+         capacity = {capacity}\n\
          [shm]\nenabled = true\nservice = {shm_service:?}\n",
         checkpoints = checkpoints.display().to_string(),
+        // The rate limiter lets at most min_size + error_buffer = 2 batches
+        // in; the default capacity (2²⁰) would only make the ring touch a
+        // gigabyte of memory over the first minutes.
+        capacity = ROLLOUT_BATCHES_HELD * batch,
     )
 }
+
+/// Rollout batches replay's table holds in local mode: more than the 2 the
+/// rate limiter lets in, so none is ever dropped for room.
+const ROLLOUT_BATCHES_HELD: u64 = 8;
 
 /// `dsd.weight` of the experiment (0 without `[dsd]`).
 fn dsd_weight(experiment: &str) -> Result<f64> {
@@ -778,6 +787,17 @@ fn local_experiment(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn local_replay_holds_more_rollouts_than_its_rate_limiter_lets_in() {
+        let toml = replay_toml(&[PathBuf::from("train.mcap")], 4, Path::new("ckpt"), "svc", 4096);
+        let table: toml::Table = toml.parse().unwrap();
+        let rollout = table["rollout"].as_table().unwrap();
+        let held = rollout["min_size"].as_integer().unwrap() as f64 + rollout["error_buffer"].as_float().unwrap();
+        let capacity = rollout["capacity"].as_integer().unwrap() as f64;
+        assert!(capacity > held, "capacity {capacity}, the limiter lets {held} in: samples would be dropped");
+        assert!(capacity < f64::from(1 << 20), "not the default capacity, a gigabyte of ring for two batches");
+    }
 
     #[test]
     fn local_experiment_sets_the_data_and_only_the_overrides_given() {

@@ -32,7 +32,7 @@ pub mod run;
 mod shm;
 
 pub use grpc::GrpcSink;
-pub use shm::ShmSink;
+pub use shm::{ShmPublisher, ShmSink};
 
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 

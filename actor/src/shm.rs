@@ -39,19 +39,20 @@ struct Open {
     sent: Sent,
 }
 
-/// Publishes chunks to replay over iceoryx2 shared memory, from the replay
-/// host. Each message is written straight into memory loaned from iceoryx2
-/// in the layout of [`cusgail_proto::shm`]; replay reads it from there.
+/// One iceoryx2 publisher (with its event notifier) on replay's ingest
+/// service: it publishes whatever bytes it is given, so the messages'
+/// layout is its caller's business ([`ShmSink`] writes valid ones; the
+/// transport bench's flooders write invalid ones on purpose).
 ///
 /// Not `Send` (iceoryx2 ports are not): create it on the thread that uses it.
-/// A full queue at replay (replay waiting on its rate limiter) makes `send`
-/// wait, up to a deadline ([`DELIVERY_DEADLINE`] by default) after which it
-/// fails; a message that reaches no subscriber is an error, never a silent loss.
-pub struct ShmSink {
+/// A full queue at replay (replay waiting on its rate limiter) makes
+/// `publish` wait, up to a deadline ([`DELIVERY_DEADLINE`] by default)
+/// after which it fails; a message that reaches no subscriber is an error,
+/// never a silent loss.
+pub struct ShmPublisher {
     service: String,
     publisher: Publisher<ipc::Service, [u8], ()>,
     notifier: Notifier<ipc::Service>,
-    open: Option<Open>,
     // Declared last so that it is dropped after the ports it made.
     _node: Node<ipc::Service>,
 }
@@ -60,21 +61,13 @@ fn failed(what: &str, service: &str, e: impl std::fmt::Display) -> SinkError {
     SinkError::Shm(format!("{what} on {service:?}: {e}"))
 }
 
-impl ShmSink {
+impl ShmPublisher {
     /// Opens (or creates) replay's ingest services named `service` (replay's
-    /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher.
-    pub fn new(service: &str) -> Result<Self, SinkError> {
-        Self::with_delivery_deadline(service, DELIVERY_DEADLINE, || false)
-    }
-
-    /// Like [`Self::new`], failing a `send` that replay has not made room
-    /// for within `deadline`, or as soon as `give_up` says so (a stopping
-    /// actor does not wait for a replay that no longer makes room).
-    pub fn with_delivery_deadline(
-        service: &str,
-        deadline: Duration,
-        give_up: impl Fn() -> bool + Send + 'static,
-    ) -> Result<Self, SinkError> {
+    /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher
+    /// that fails a message replay has not made room for within `deadline`,
+    /// or as soon as `give_up` says so (a stopping actor does not wait for a
+    /// replay that no longer makes room).
+    pub fn new(service: &str, deadline: Duration, give_up: impl Fn() -> bool + Send + 'static) -> Result<Self, SinkError> {
         if let Ok(space) = rustix::fs::statvfs(SHARED_MEMORY)
             && let Some(warning) = shortage(space.f_bavail * space.f_frsize)
         {
@@ -103,12 +96,12 @@ impl ShmSink {
             .map_err(|e| failed("cannot create a publisher", service, e))?;
         let notifier =
             events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
-        Ok(Self { service: service.to_string(), publisher, notifier, open: None, _node: node })
+        Ok(Self { service: service.to_string(), publisher, notifier, _node: node })
     }
 
     /// Publishes one message of `len` bytes that `write` lays out in the
     /// loaned memory, then wakes replay.
-    fn publish(&self, len: usize, write: impl FnOnce(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
+    pub fn publish(&self, len: usize, write: impl FnOnce(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
         let mut sample =
             self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
         write(sample.payload_mut())?;
@@ -121,19 +114,45 @@ impl ShmSink {
     }
 }
 
+/// Publishes chunks to replay over iceoryx2 shared memory, from the replay
+/// host. Each message is written straight into memory loaned from iceoryx2
+/// in the layout of [`cusgail_proto::shm`]; replay reads it from there.
+/// Delivery waits as [`ShmPublisher`] says.
+pub struct ShmSink {
+    port: ShmPublisher,
+    open: Option<Open>,
+}
+
+impl ShmSink {
+    /// A sink on replay's ingest services named `service`, with the
+    /// default [`DELIVERY_DEADLINE`].
+    pub fn new(service: &str) -> Result<Self, SinkError> {
+        Self::with_delivery_deadline(service, DELIVERY_DEADLINE, || false)
+    }
+
+    /// Like [`Self::new`], with the deadline and the `give_up` of [`ShmPublisher::new`].
+    pub fn with_delivery_deadline(
+        service: &str,
+        deadline: Duration,
+        give_up: impl Fn() -> bool + Send + 'static,
+    ) -> Result<Self, SinkError> {
+        Ok(Self { port: ShmPublisher::new(service, deadline, give_up)?, open: None })
+    }
+}
+
 impl SampleSink for ShmSink {
     fn open(&mut self, header: &StreamHeader) -> Result<(), SinkError> {
         if self.open.is_some() {
             return Err(SinkError::AlreadyOpen);
         }
-        self.publish(shm::stream_header_len(header), |out| shm::encode_stream_header_into(header, out))?;
+        self.port.publish(shm::stream_header_len(header), |out| shm::encode_stream_header_into(header, out))?;
         self.open = Some(Open { sender: header.sender, sent: Sent::default() });
         Ok(())
     }
 
     fn send(&mut self, chunk: &TrajectoryChunk) -> Result<(), SinkError> {
         let sender = self.open.as_ref().ok_or(SinkError::NotOpen)?.sender;
-        self.publish(shm::chunk_len(chunk)?, |out| shm::encode_chunk_into(chunk, sender, out))?;
+        self.port.publish(shm::chunk_len(chunk)?, |out| shm::encode_chunk_into(chunk, sender, out))?;
         let sent = &mut self.open.as_mut().expect("checked above").sent;
         sent.chunks += 1;
         sent.samples += chunk.samples as u64;

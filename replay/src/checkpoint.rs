@@ -16,12 +16,14 @@
 
 use crate::state::{State, Table, layout_of};
 use crate::store::Store;
+use crate::tables::ExpertTable;
 use cusgail_dataset::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1::{CheckpointResponse, StreamHeader, TrajectoryChunk};
 use cusgail_proto::prost::Message;
 use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 const LAYOUT_TOPIC: &str = "/replay/layout";
 const END_TOPIC: &str = "/replay/end";
@@ -56,21 +58,25 @@ fn chunks_of(store: &Store) -> impl Iterator<Item = TrajectoryChunk> + '_ {
     })
 }
 
-/// A copy of the tables taken under the lock, so writing does not hold it.
+/// The tables as they were under the lock, so writing does not hold it:
+/// the expert table is shared (it never changes), the generated one copied.
 pub struct Snapshot {
     header: Option<StreamHeader>,
-    tables: [(Table, Option<Store>); 2],
+    expert: Option<Arc<ExpertTable>>,
+    generated: Option<Store>,
 }
 
 impl Snapshot {
     pub fn of(state: &State) -> Self {
         Self {
             header: state.header.clone(),
-            tables: [
-                (Table::Expert, state.expert.as_ref().map(|t| t.store().clone())),
-                (Table::Generated, state.generated.as_ref().map(|t| t.store().clone())),
-            ],
+            expert: state.expert.clone(),
+            generated: state.generated.as_ref().map(|t| t.store().clone()),
         }
+    }
+
+    fn tables(&self) -> [(Table, Option<&Store>); 2] {
+        [(Table::Expert, self.expert.as_deref().map(ExpertTable::store)), (Table::Generated, self.generated.as_ref())]
     }
 }
 
@@ -100,9 +106,9 @@ fn write_file(state: &Snapshot, path: &Path) -> Result<u64, CheckpointError> {
     };
     let layout = channel(LAYOUT_TOPIC, "cusgail.v1.StreamHeader")?;
     let end = channel(END_TOPIC, "cusgail.v1.CheckpointResponse")?;
-    let tables = &state.tables;
+    let tables = state.tables();
     let mut ids = Vec::new();
-    for (table, _) in tables {
+    for (table, _) in &tables {
         ids.push(channel(&table_topic(*table), "cusgail.v1.TrajectoryChunk")?);
     }
     let mut sequence = 0u32;

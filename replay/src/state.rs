@@ -5,6 +5,7 @@ use crate::rate_limiter::RateLimiter;
 use crate::store::Layout;
 use crate::tables::{ExpertSampling, ExpertTable, GeneratedTable, IndexRng, Lag, RolloutTable};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
+use std::sync::Arc;
 
 impl std::fmt::Display for Table {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -79,7 +80,9 @@ pub struct State {
     /// The layout every stream must match; fixed by the expert data or the
     /// first stream.
     pub header: Option<StreamHeader>,
-    pub expert: Option<ExpertTable>,
+    /// Shared, so that a checkpoint's snapshot takes it without a copy
+    /// (it never changes once loaded).
+    pub expert: Option<Arc<ExpertTable>>,
     pub rollout: Option<RolloutTable>,
     pub generated: Option<GeneratedTable>,
     pub(crate) rng: IndexRng,
@@ -133,7 +136,7 @@ impl State {
         if self.header.is_none() {
             self.adopt(header)?;
         }
-        self.expert = Some(table);
+        self.expert = Some(Arc::new(table));
         Ok(n)
     }
 

@@ -22,6 +22,8 @@ pub(super) struct ReplayProcess {
     pub(super) address: String,
     pub(super) service: String,
     pub(super) token: String,
+    /// Replay's `max_message_bytes`.
+    pub(super) max_message_bytes: usize,
 }
 
 impl ReplayProcess {
@@ -30,15 +32,19 @@ impl ReplayProcess {
     /// full of unserved samples — a samples-per-insert ratio of 1 with the
     /// whole table as slack, which never binds while the consumer keeps up,
     /// and keeps replay's memory bounded however long the run.
-    pub(super) fn start(binary: &std::path::Path, samples: u64) -> Result<Self> {
+    /// Its `max_message_bytes` is 4 MiB, or 1 KiB per sample of a chunk
+    /// where that is more (a sample takes less), so the flooders' oversized
+    /// message is a few MB.
+    pub(super) fn start(binary: &std::path::Path, samples: u64, chunk: u32) -> Result<Self> {
         let token = random_token()?;
         let service = format!("cusgail/bench/transport/{}-{token}", std::process::id());
         let dir = tempfile::tempdir().context("cannot create a temporary directory for replay's configuration")?;
         let config = dir.path().join("replay.toml");
         // At least 2: with the ratio, 1 sample could never be served.
         let capacity = samples.clamp(2, TABLE_SAMPLES);
+        let max_message_bytes = (4 << 20).max(chunk as usize * 1024);
         let toml = format!(
-            "[rollout]\ncapacity = {capacity}\nsamples_per_insert = 1.0\nmin_size = 1\nerror_buffer = {}\n\n[shm]\nenabled = true\nservice = \"{service}\"\n",
+            "max_message_bytes = {max_message_bytes}\n\n[rollout]\ncapacity = {capacity}\nsamples_per_insert = 1.0\nmin_size = 1\nerror_buffer = {}\n\n[shm]\nenabled = true\nservice = \"{service}\"\n",
             capacity - 1
         );
         std::fs::write(&config, toml).with_context(|| format!("cannot write {}", config.display()))?;
@@ -58,7 +64,12 @@ impl ReplayProcess {
             .strip_prefix("listening on ")
             .with_context(|| format!("replay printed {line:?} instead of `listening on ADDR`"))?
             .to_string();
-        Ok(Self { process, address, service, token })
+        Ok(Self { process, address, service, token, max_message_bytes })
+    }
+
+    /// CPU seconds replay has used so far (0 where unreadable).
+    pub(super) fn cpu_seconds(&self) -> f64 {
+        self.process.cpu_seconds().unwrap_or(0.0)
     }
 
     pub(super) fn stop(mut self) -> Result<()> {

@@ -30,6 +30,15 @@
 //! send returns once the message is queued for replay, over gRPC `finish`
 //! returns once replay stored it) and how long the consumer took after the
 //! last producer was done; a long tail means the way out is the limit.
+//!
+//! With `--flooders K`, each transport runs a second time on a fresh replay
+//! with K flooder processes beside the producers, sending replay only
+//! messages it must refuse (a wrong layout, corrupt bytes, oversized; see
+//! [`flooder`]) at `--flood-rate` messages/s each, from the start signal
+//! until the consumer has every valid sample. The table then shows both
+//! runs and what the flood took from the valid producers; the bench fails
+//! unless replay refused and counted every flood message and stored only
+//! the valid samples.
 
 use anyhow::{Context, Result, anyhow, ensure};
 use clap::{Args, ValueEnum};
@@ -40,9 +49,12 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 mod consumer;
+mod flooder;
 mod producer;
 
 use consumer::{ReplayProcess, client, drain, open_streams, wait_for_layout};
+use flooder::Flooder;
+pub use flooder::{FlooderArgs, flood};
 use producer::{Producer, ProducerReport, first_exit};
 pub use producer::{ProducerArgs, produce};
 
@@ -90,6 +102,13 @@ pub struct TransportArgs {
     /// Seconds each transport's run may take before the bench gives up.
     #[arg(long, default_value_t = 60)]
     timeout_s: u64,
+    /// Also run each transport with this many flooder processes sending
+    /// only messages replay must refuse.
+    #[arg(long, default_value_t = 0)]
+    flooders: usize,
+    /// Flood messages per second of each flooder (0: as fast as it can).
+    #[arg(long, default_value_t = 1000.0)]
+    flood_rate: f64,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -103,6 +122,7 @@ struct Report {
     chunk_samples: u32,
     batch_samples: u32,
     consumer_streams: usize,
+    flood_rate: f64,
     observation_len: usize,
     /// Bytes of one sample's columns as an actor sends them.
     sample_bytes: f64,
@@ -119,6 +139,14 @@ struct Run {
     producer_samples_per_s: f64,
     /// Seconds from the slowest producer's finish to the last batch.
     consumer_tail_s: f64,
+    flooders: usize,
+    /// Flood messages sent, each refused and counted by replay.
+    flood_messages: u64,
+    flood_messages_per_s: f64,
+    /// CPU seconds replay used from the start signal to the last batch.
+    replay_cpu_s: f64,
+    /// CPU seconds the flooders used, all together.
+    flooders_cpu_s: f64,
 }
 
 pub fn run(args: &TransportArgs) -> Result<()> {
@@ -131,15 +159,20 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     );
     ensure!(args.shm_samples >= 1 && args.grpc_samples >= 1, "--shm-samples and --grpc-samples must be at least 1");
     ensure!(args.timeout_s >= 1, "--timeout-s must be at least 1");
+    ensure!(args.flood_rate >= 0.0 && args.flood_rate.is_finite(), "--flood-rate must be 0 or more");
     let binaries = Binaries::find()?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the consumer's tokio runtime")?;
     let mut runs = Vec::new();
     let mut sample_bytes = 0.0;
+    let floods = if args.flooders > 0 { vec![0, args.flooders] } else { vec![0] };
     for (transport, per_producer) in [(Transport::Shm, args.shm_samples), (Transport::Grpc, args.grpc_samples)] {
-        let (run, bytes) = measure(&runtime, &binaries, args, transport, per_producer.div_ceil(args.chunk.into()))
-            .with_context(|| format!("{} run", name(transport)))?;
-        runs.push(run);
-        sample_bytes = bytes;
+        for &flooders in &floods {
+            let chunks = per_producer.div_ceil(args.chunk.into());
+            let (run, bytes) = measure(&runtime, &binaries, args, transport, chunks, flooders)
+                .with_context(|| format!("{} run with {flooders} flooders", name(transport)))?;
+            runs.push(run);
+            sample_bytes = bytes;
+        }
     }
     let report = Report {
         date: utc_date(SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs())),
@@ -147,6 +180,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         chunk_samples: args.chunk,
         batch_samples: args.batch,
         consumer_streams: args.streams,
+        flood_rate: args.flood_rate,
         observation_len: OBSERVATION_LEN,
         sample_bytes,
         runs,
@@ -176,19 +210,38 @@ fn print_table(r: &Report) {
         r.observation_len, r.sample_bytes, r.chunk_samples, r.batch_samples
     );
     println!(
-        "{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}",
-        "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail"
+        "{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}{:>10}{:>16}",
+        "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail", "flooders", "refused/s"
     );
     for run in &r.runs {
         println!(
-            "{:<10}{:>10}{:>12}{:>14.0}{:>10.1}{:>18.0}{:>13.2}s",
+            "{:<10}{:>10}{:>12}{:>14.0}{:>10.1}{:>18.0}{:>13.2}s{:>10}{:>16.0}",
             name(run.transport),
             r.producers,
             run.samples,
             run.samples_per_s,
             run.mb_per_s,
             run.producer_samples_per_s,
-            run.consumer_tail_s
+            run.consumer_tail_s,
+            run.flooders,
+            run.flood_messages_per_s
+        );
+    }
+    for flooded in r.runs.iter().filter(|run| run.flooders > 0) {
+        let Some(alone) = r.runs.iter().find(|run| run.transport == flooded.transport && run.flooders == 0) else {
+            continue;
+        };
+        println!(
+            "{} under a flood of {} × {} messages/s (all refused and counted): valid samples/s {:+.1} %, producers' send/s {:+.1} %; \
+             CPU per second of the run: replay {:.2} (alone {:.2}), the flooders {:.2}",
+            name(flooded.transport),
+            flooded.flooders,
+            r.flood_rate,
+            100.0 * (flooded.samples_per_s / alone.samples_per_s - 1.0),
+            100.0 * (flooded.producer_samples_per_s / alone.producer_samples_per_s - 1.0),
+            flooded.replay_cpu_s / flooded.seconds,
+            alone.replay_cpu_s / alone.seconds,
+            flooded.flooders_cpu_s / flooded.seconds
         );
     }
 }
@@ -219,10 +272,16 @@ fn measure(
     args: &TransportArgs,
     transport: Transport,
     chunks: u64,
+    flooders: usize,
 ) -> Result<(Run, f64)> {
     let total = args.producers as u64 * chunks * u64::from(args.chunk);
-    eprintln!("{}: {} producers × {} samples", name(transport), args.producers, chunks * u64::from(args.chunk));
-    let replay = ReplayProcess::start(&binaries.replay, total)?;
+    eprintln!(
+        "{}: {} producers × {} samples, {flooders} flooders",
+        name(transport),
+        args.producers,
+        chunks * u64::from(args.chunk)
+    );
+    let replay = ReplayProcess::start(&binaries.replay, total, args.chunk)?;
     let mut producers = Vec::with_capacity(args.producers);
     for k in 0..args.producers {
         producers.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, k as u32 + 1)?);
@@ -230,22 +289,35 @@ fn measure(
     for producer in &mut producers {
         producer.ready()?;
     }
+    let mut flood = Vec::with_capacity(flooders);
+    for k in 0..flooders {
+        let id = (args.producers + k) as u32 + 1;
+        flood.push(Flooder::start(&binaries.cusgail, &replay, transport, args.flood_rate, id)?);
+    }
+    for flooder in &mut flood {
+        flooder.ready()?;
+    }
     let timeout = Duration::from_secs(args.timeout_s);
     let consumed = runtime.block_on(async {
         wait_for_layout(client(&replay).await?).await?;
         let streams = open_streams(&replay, total, args.batch, args.streams, timeout).await?;
-        let started = Instant::now();
+        let started = (Instant::now(), replay.cpu_seconds());
         for producer in &mut producers {
             producer.go()?;
+        }
+        for flooder in &mut flood {
+            flooder.tell("go")?;
         }
         let received = tokio::select! {
             received = tokio::time::timeout(timeout, drain(streams)) => received
                 .map_err(|_| anyhow!("the consumer had not received every sample within {} s (--timeout-s)", args.timeout_s))??,
-            failed = first_exit(&mut producers) => return Err(failed),
+            failed = first_exit(&mut producers, &mut flood) => return Err(failed),
         };
         Ok::<_, anyhow::Error>((started, received))
     });
-    let (started, (received, last_batch)) = consumed?;
+    let replay_cpu_s = replay.cpu_seconds() - consumed.as_ref().map_or(0.0, |((_, cpu), _)| *cpu);
+    let flooders_cpu_s: f64 = flood.iter().map(Flooder::cpu_seconds).sum();
+    let ((started, _), (received, last_batch)) = consumed?;
     ensure!(received == total, "the consumer received {received} samples, the producers were to send {total}");
     let mut sent = ProducerReport { samples: 0, bytes: 0, seconds: 0.0 };
     for producer in producers {
@@ -255,9 +327,16 @@ fn measure(
         sent.seconds = sent.seconds.max(report.seconds);
     }
     ensure!(sent.samples == total, "the producers sent {} samples, {total} were planned", sent.samples);
-    let info =
-        runtime.block_on(async { client(&replay).await?.info(InfoRequest {}).await.context("Info") })?.into_inner();
-    check_info(&info, total)?;
+    let (mut flood_messages, mut flood_seconds) = (0u64, 0f64);
+    for flooder in flood {
+        let name = flooder.name().to_string();
+        let report = flooder.finish()?;
+        ensure!(report.accepted == 0, "replay accepted {} of {name}'s flood messages", report.accepted);
+        flood_messages += report.messages;
+        flood_seconds = flood_seconds.max(report.seconds);
+    }
+    let info = runtime.block_on(refusals_counted(&replay, flood_messages))?;
+    check_info(&info, total, flood_messages)?;
     replay.stop()?;
     let seconds = last_batch.duration_since(started).as_secs_f64();
     let sample_bytes = sent.bytes as f64 / sent.samples as f64;
@@ -270,14 +349,35 @@ fn measure(
         mb_per_s: samples_per_s * sample_bytes / 1e6,
         producer_samples_per_s: total as f64 / sent.seconds,
         consumer_tail_s: (seconds - sent.seconds).max(0.0),
+        flooders,
+        flood_messages,
+        flood_messages_per_s: if flood_seconds > 0.0 { flood_messages as f64 / flood_seconds } else { 0.0 },
+        replay_cpu_s,
+        flooders_cpu_s,
     };
     eprintln!("{}: {total} samples in {seconds:.2} s", name(transport));
     Ok((run, sample_bytes))
 }
 
-/// Replay stored and served every sample and refused nothing.
-fn check_info(info: &InfoResponse, total: u64) -> Result<()> {
-    ensure!(info.refused == 0, "replay refused {} messages", info.refused);
+/// Replay's Info once it has counted `flood` refusals (shared memory has no
+/// acknowledgement: the last flood messages may still be queued when the
+/// flooders stop), or after [`START_TIMEOUT`] whatever it counted.
+async fn refusals_counted(replay: &ReplayProcess, flood: u64) -> Result<InfoResponse> {
+    let mut client = client(replay).await?;
+    let deadline = Instant::now() + START_TIMEOUT;
+    loop {
+        let info = client.info(InfoRequest {}).await.context("Info")?.into_inner();
+        if info.refused >= flood || Instant::now() > deadline {
+            return Ok(info);
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Replay stored and served every valid sample and refused exactly the
+/// `flood` messages.
+fn check_info(info: &InfoResponse, total: u64, flood: u64) -> Result<()> {
+    ensure!(info.refused == flood, "replay refused {} messages; {flood} flood messages were sent", info.refused);
     let rollout = info.tables.iter().find(|t| t.name == "rollout").context("replay has no rollout table")?;
     ensure!(
         rollout.inserted == total && rollout.sampled == total && rollout.size == 0,

@@ -2,6 +2,7 @@
 //! actor sends, again and again) and their handles in the bench.
 
 use super::consumer::ReplayProcess;
+use super::flooder::Flooder;
 use super::{POLICY_VERSION, START_TIMEOUT, Transport, WARMUP_S};
 use crate::process::ChildProcess;
 use anyhow::{Context, Result, anyhow, ensure};
@@ -117,14 +118,19 @@ impl Producer {
     }
 }
 
-/// Resolves when the first producer exits: before the consumer has every
-/// sample that is a failure (a producer stays until [`Producer::finish`]).
-pub(super) async fn first_exit(producers: &mut [Producer]) -> anyhow::Error {
+/// Resolves when the first producer or flooder exits: before the consumer
+/// has every sample that is a failure (both stay until told to finish).
+pub(super) async fn first_exit(producers: &mut [Producer], flooders: &mut [Flooder]) -> anyhow::Error {
     loop {
         for producer in producers.iter_mut() {
             if let Some(status) = producer.exited() {
                 let name = producer.process.name();
                 return anyhow!("{name} exited ({status}) before the consumer had every sample");
+            }
+        }
+        for flooder in flooders.iter_mut() {
+            if let Some(status) = flooder.exited() {
+                return anyhow!("{} exited ({status}) before the consumer had every sample", flooder.name());
             }
         }
         tokio::time::sleep(Duration::from_millis(50)).await;

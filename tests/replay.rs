@@ -453,3 +453,26 @@ fn a_stock_v1alpha_reflection_client_lists_the_services() {
     assert!(services.iter().any(|s| s == "cusgail.v1.Replay"), "{services:?}");
     assert!(services.iter().all(|s| s == "cusgail.v1.Replay" || s.starts_with("grpc.reflection.")), "{services:?}");
 }
+
+/// `bench transport --flooders`: flooder processes send replay only
+/// messages it must refuse (a wrong layout, corrupt bytes, oversized) over
+/// iceoryx2 and over gRPC beside valid producers; the bench itself fails
+/// unless replay refused and counted every flood message and stored and
+/// served exactly the valid samples. Only that is checked here: the
+/// throughput figures are RELIABILITY.md's, from an idle machine.
+#[test]
+fn a_flood_of_bad_messages_on_both_transports_is_refused_counted_and_the_valid_samples_get_through() {
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_cusgail"))
+        .args(["bench", "transport", "--json", "--flooders", "2", "--flood-rate", "200"])
+        .args(["--shm-samples", "200000", "--grpc-samples", "100000", "--timeout-s", "120"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "the flooded bench failed: {stderr}");
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 4, "each transport alone and flooded: {report}");
+    for run in runs.iter().filter(|r| r["flooders"] == 2) {
+        assert!(run["flood_messages"].as_u64().unwrap() >= 3, "every kind of flood message went out at least once: {run}");
+    }
+}

@@ -92,6 +92,13 @@ pub struct LocalArgs {
     /// synthesized samples of an experiment with `[dsd] weight` above 0.
     #[arg(long)]
     dsd_config: Option<PathBuf>,
+    /// Lock-step mode: the actors, replay and the learner take turns, so
+    /// that the seed alone decides the run (the same weights, metrics and
+    /// evaluation on every run on this machine); slower. Sets the
+    /// experiment's `[lockstep] actors` to --actors and drops its
+    /// `max_duration_s` (a wall-clock limit ends each run elsewhere).
+    #[arg(long)]
+    lockstep: bool,
 }
 
 /// Starts a service that prints `listening on ADDR` first; returns it and
@@ -200,7 +207,12 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
     };
     let test = args.test_data.clone().unwrap_or_else(|| default_path(&TEST_DATA));
     let validation = args.validation_data.clone().unwrap_or_else(|| default_path(&VALIDATION_DATA));
-    let experiment = local_experiment(&experiment, &test, &validation, args.devices.as_deref(), args.seed)?;
+    let overrides = Overrides {
+        devices: args.devices.as_deref(),
+        seed: args.seed,
+        lockstep_actors: args.lockstep.then_some(args.actors),
+    };
+    let experiment = local_experiment(&experiment, &test, &validation, &overrides)?;
     let experiment_path = out.join("experiment.toml");
     std::fs::write(&experiment_path, &experiment).with_context(|| format!("writing {}", experiment_path.display()))?;
     check_experiment(learner_binary, &experiment_path)?;
@@ -762,24 +774,35 @@ fn rollout_batch(experiment: &str) -> Result<u64> {
 
 /// The experiment TOML with local mode's test and validation data (and
 /// devices and seed, if given).
-fn local_experiment(
-    text: &str,
-    test: &Path,
-    validation: &Path,
-    devices: Option<&str>,
+/// What `cusgail local`'s flags change in the experiment.
+#[derive(Default)]
+struct Overrides<'a> {
+    devices: Option<&'a str>,
     seed: Option<u64>,
-) -> Result<String> {
+    /// `--lockstep` with this many actors.
+    lockstep_actors: Option<u32>,
+}
+
+fn local_experiment(text: &str, test: &Path, validation: &Path, overrides: &Overrides) -> Result<String> {
     let mut table: toml::Table = text.parse().context("the experiment config is not valid TOML")?;
     let evaluation = table.entry("evaluation").or_insert_with(|| toml::Value::Table(Default::default()));
     let toml::Value::Table(evaluation) = evaluation else { bail!("experiment: `evaluation` must be a table") };
     evaluation.insert("data".into(), toml::Value::String(test.display().to_string()));
     evaluation.insert("validation_data".into(), toml::Value::String(validation.display().to_string()));
-    if let Some(devices) = devices {
+    if let Some(devices) = overrides.devices {
         table.insert("devices".into(), toml::Value::String(devices.into()));
     }
-    if let Some(seed) = seed {
+    if let Some(seed) = overrides.seed {
         let seed = i64::try_from(seed).context("--seed must fit TOML's 64-bit signed integers")?;
         table.insert("seed".into(), toml::Value::Integer(seed));
+    }
+    if let Some(actors) = overrides.lockstep_actors {
+        let mut lockstep = toml::Table::new();
+        lockstep.insert("actors".into(), toml::Value::Integer(actors.into()));
+        table.insert("lockstep".into(), toml::Value::Table(lockstep));
+        if let Some(limit) = table.insert("max_duration_s".into(), toml::Value::Float(0.0)) {
+            eprintln!("local mode: --lockstep drops the experiment's max_duration_s = {limit}; it runs its iterations");
+        }
     }
     Ok(toml::to_string(&table)?)
 }
@@ -803,20 +826,29 @@ mod tests {
     fn local_experiment_sets_the_data_and_only_the_overrides_given() {
         let config = "name = \"x\"\nseed = 1\n[evaluation]\nseed = 1\nepisodes = 3\n";
         let (test, validation) = (Path::new("t.mcap"), Path::new("v.mcap"));
-        let same: toml::Table = local_experiment(config, test, validation, None, None).unwrap().parse().unwrap();
+        let same: toml::Table =
+            local_experiment(config, test, validation, &Overrides::default()).unwrap().parse().unwrap();
         assert_eq!(same["seed"].as_integer(), Some(1));
         assert!(same.get("devices").is_none());
         let evaluation = same["evaluation"].as_table().unwrap();
         assert_eq!(evaluation["data"].as_str(), Some("t.mcap"));
         assert_eq!(evaluation["validation_data"].as_str(), Some("v.mcap"));
         assert_eq!(evaluation["episodes"].as_integer(), Some(3));
+        assert!(same.get("lockstep").is_none() && same.get("max_duration_s").is_none());
 
-        let changed: toml::Table =
-            local_experiment(config, test, validation, Some("cuda:0"), Some(4)).unwrap().parse().unwrap();
+        let overrides = Overrides { devices: Some("cuda:0"), seed: Some(4), lockstep_actors: None };
+        let changed: toml::Table = local_experiment(config, test, validation, &overrides).unwrap().parse().unwrap();
         assert_eq!(changed["seed"].as_integer(), Some(4));
         assert_eq!(changed["devices"].as_str(), Some("cuda:0"));
         assert_eq!(changed["evaluation"]["seed"].as_integer(), Some(1), "the evaluated episodes stay");
-        assert!(local_experiment(config, test, validation, None, Some(u64::MAX)).is_err());
+        let too_large = Overrides { seed: Some(u64::MAX), ..Default::default() };
+        assert!(local_experiment(config, test, validation, &too_large).is_err());
+
+        let timed = format!("max_duration_s = 1500.0\n{config}");
+        let lockstep = Overrides { lockstep_actors: Some(3), ..Default::default() };
+        let locked: toml::Table = local_experiment(&timed, test, validation, &lockstep).unwrap().parse().unwrap();
+        assert_eq!(locked["lockstep"]["actors"].as_integer(), Some(3));
+        assert_eq!(locked["max_duration_s"].as_float(), Some(0.0));
     }
 
     #[test]

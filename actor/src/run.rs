@@ -25,7 +25,8 @@ use cusgail_policy::rollout::{RolloutConfig, Rollouts};
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::weights_client::WeightsClient;
 use cusgail_proto::cusgail::v1::{
-    CollisionAvoidance as CollisionAvoidanceSettings, PolicyWeights, StreamHeader, TrajectoryChunk, WeightsRequest,
+    CollisionAvoidance as CollisionAvoidanceSettings, Lockstep, PolicyWeights, StreamHeader, TrajectoryChunk,
+    WeightsRequest,
 };
 use cusgail_proto::weights_stream::ExpertKept;
 use std::path::{Path, PathBuf};
@@ -185,11 +186,14 @@ pub fn run(
     let mut chunk = TrajectoryChunk::default();
     let (mut steps, mut samples) = (0u64, 0u64);
     let (mut report_at, mut reported) = (Instant::now(), (0u64, 0u64));
+    // Lock-step: the version whose share this actor has sent, and whether
+    // waiting for the next one saw it arrive (which marks it seen).
+    let (mut lockstep_done, mut arrived) = (None, false);
     while !*stop.borrow() {
         let Ok(changed) = weights.has_changed() else {
             return Err(refusal(runtime, watcher));
         };
-        if changed && let Some(next) = weights.borrow_and_update().clone() {
+        if (changed || std::mem::take(&mut arrived)) && let Some(next) = weights.borrow_and_update().clone() {
             let version = next.policy.version();
             match check_policy(&next.policy, config.history_frames) {
                 Err(error) => tracing::error!(version, "refusing weights: {error}"),
@@ -209,10 +213,29 @@ pub fn run(
             }
         }
         let policy = &current.policy;
-        samples += rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
-        steps += 1;
-        if steps.is_multiple_of(config.chunk_steps as u64) && rollouts.take_chunk(&mut chunk) {
-            replay.send(&chunk)?;
+        if let Some(lockstep) = &current.lockstep {
+            let version = policy.version();
+            if lockstep_done != Some(version) {
+                let share = cusgail_proto::lockstep::share(lockstep, config.actor_id).with_context(|| {
+                    format!("lock-step with {} actors (ids 0..{0}): this actor's id is {}", lockstep.actors, config.actor_id)
+                })?;
+                let (produced, stepped) =
+                    produce_share(&mut rollouts, policy, current.controlled_agents, share, &mut chunk)?;
+                if produced > 0 {
+                    replay.send(&chunk)?;
+                }
+                (samples, steps, lockstep_done) = (samples + produced, steps + stepped, Some(version));
+            } else if wait_for_newer_weights(runtime, &mut weights, &stop) {
+                arrived = true;
+            } else {
+                break;
+            }
+        } else {
+            samples += rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
+            steps += 1;
+            if steps.is_multiple_of(config.chunk_steps as u64) && rollouts.take_chunk(&mut chunk) {
+                replay.send(&chunk)?;
+            }
         }
         if report_at.elapsed() >= REPORT_EVERY {
             let seconds = report_at.elapsed().as_secs_f64();
@@ -234,6 +257,69 @@ pub fn run(
     replay.finish();
     watcher.abort();
     Ok(())
+}
+
+/// Lock-step: steps until `share` samples of `policy` are gathered and
+/// puts exactly those into `chunk` (the rest of the last step's samples are
+/// left out: an iteration's batch cuts trajectories in free-running mode
+/// too). Returns the samples and the steps it took.
+fn produce_share(
+    rollouts: &mut Rollouts,
+    policy: &Policy,
+    controlled_agents: usize,
+    share: u32,
+    chunk: &mut TrajectoryChunk,
+) -> Result<(u64, u64)> {
+    let (mut produced, mut steps) = (0u64, 0u64);
+    while produced < u64::from(share) {
+        produced += rollouts.step(policy, controlled_agents).context("stepping the simulations")? as u64;
+        steps += 1;
+    }
+    if share > 0 {
+        rollouts.take_chunk(chunk);
+        keep_first(chunk, share as usize);
+    }
+    Ok((u64::from(share), steps))
+}
+
+/// Cuts `chunk` to its first `n` samples, every column.
+fn keep_first(chunk: &mut TrajectoryChunk, n: usize) {
+    let total = chunk.samples as usize;
+    if n >= total {
+        return;
+    }
+    let width = chunk.observation.len() / total.max(1);
+    chunk.samples = n as u32;
+    chunk.observation.truncate(n * width);
+    chunk.action.truncate(2 * n);
+    for column in [&mut chunk.behaviour_log_prob, &mut chunk.reward, &mut chunk.style_distance] {
+        column.truncate(n);
+    }
+    for column in [&mut chunk.done, &mut chunk.truncated, &mut chunk.avoided, &mut chunk.synthesized] {
+        column.truncate(n);
+    }
+    for column in [&mut chunk.agent_id, &mut chunk.style, &mut chunk.command, &mut chunk.actor_id, &mut chunk.latent] {
+        column.truncate(n);
+    }
+    chunk.episode_id.truncate(n);
+    chunk.policy_version.truncate(n);
+}
+
+/// Lock-step: waits until the learner publishes weights newer than the
+/// ones taken (and marks them seen); false when the actor stops (or the
+/// watcher ended) first.
+fn wait_for_newer_weights(
+    runtime: &Runtime,
+    weights: &mut watch::Receiver<Option<Arc<Published>>>,
+    stop: &watch::Receiver<bool>,
+) -> bool {
+    let mut stop = stop.clone();
+    runtime.block_on(async {
+        tokio::select! {
+            changed = weights.changed() => changed.is_ok(),
+            _ = stop.wait_for(|stopping| *stopping) => false,
+        }
+    })
 }
 
 /// The sink to replay, reopened when it fails.
@@ -343,6 +429,8 @@ struct Published {
     controlled_agents: usize,
     /// The experiment's collision-avoidance mechanism, π_exp included.
     avoidance: Option<CollisionAvoidanceSettings>,
+    /// Lock-step mode's announcement; None: free-running.
+    lockstep: Option<Lockstep>,
 }
 
 /// The collision-avoidance mechanism `settings` publish, its library built
@@ -399,7 +487,9 @@ async fn watch_weights(
                     Ok(policy) => {
                         let controlled_agents = (next.controlled_agents as usize).max(1);
                         let avoidance = next.collision_avoidance.map(|settings| *settings);
-                        weights.send_replace(Some(Arc::new(Published { policy, controlled_agents, avoidance })));
+                        let lockstep = next.lockstep;
+                        let published = Published { policy, controlled_agents, avoidance, lockstep };
+                        weights.send_replace(Some(Arc::new(published)));
                     }
                     Err(error) => tracing::error!(version = next.version, "refusing weights: {error}"),
                 }

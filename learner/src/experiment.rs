@@ -151,6 +151,20 @@ pub struct DsdConfig {
     pub weight: f64,
 }
 
+/// `[lockstep]`: actors, replay and the learner take turns, so that a seed
+/// gives the same weights, metrics and evaluations on every run on the same
+/// machine (with the same thread counts). Each version's weights tell the
+/// actors (ids 0 .. `actors`−1) how many rollout samples the next iteration
+/// trains on; each produces exactly its share with that version, sends it
+/// and waits for the next; the learner trains on them in actor order. The
+/// cost is throughput: no actor steps while the learner trains.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LockstepConfig {
+    /// Actors taking part (ids 0 .. actors−1), 1..=1024.
+    pub actors: u32,
+}
+
 /// `[collision_avoidance]`: Cus-GAIL's collision-avoidance mechanism (seed
 /// 000 §3.2.2) in the actors' rollouts, the validation and the evaluations.
 /// Before the generator's first iteration (and outside `iterations` and
@@ -266,6 +280,7 @@ pub struct ExperimentConfig {
     pub infogail: Option<InfoGailConfig>,
     pub dsd: Option<DsdConfig>,
     pub collision_avoidance: Option<CollisionAvoidanceConfig>,
+    pub lockstep: Option<LockstepConfig>,
     pub network: NetworkConfig,
     pub ppo: PpoConfig,
     pub discriminator: DiscriminatorConfig,
@@ -292,6 +307,7 @@ impl Default for ExperimentConfig {
             infogail: None,
             dsd: None,
             collision_avoidance: None,
+            lockstep: None,
             network: NetworkConfig::default(),
             ppo: PpoConfig::default(),
             discriminator: DiscriminatorConfig::default(),
@@ -422,7 +438,40 @@ impl ExperimentConfig {
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
         }
+        if let Some(lockstep) = &self.lockstep {
+            self.validate_lockstep(lockstep)?;
+        }
         self.trainer().validate()
+    }
+
+    /// What a run must be for its seed to decide it.
+    fn validate_lockstep(&self, lockstep: &LockstepConfig) -> Result<(), String> {
+        if !(1..=1024).contains(&lockstep.actors) {
+            return Err(format!("lockstep.actors = {}: must be in 1..=1024", lockstep.actors));
+        }
+        if self.rollout.batch < lockstep.actors {
+            return Err(format!(
+                "lockstep.actors = {}: more actors than rollout.batch = {} samples to share",
+                lockstep.actors, self.rollout.batch
+            ));
+        }
+        if self.iterations == 0 {
+            return Err("[lockstep] needs iterations > 0: a run that ends when stopped ends at another place each time".into());
+        }
+        if self.max_duration_s > 0.0 {
+            return Err(format!(
+                "[lockstep] needs max_duration_s = 0 (it is {}): a wall-clock limit ends each run at another iteration",
+                self.max_duration_s
+            ));
+        }
+        let devices = crate::parallel::parse_devices(&self.devices).map_err(|e| format!("devices: {e}"))?;
+        if devices.iter().any(|d| *d != tch::Device::Cpu) {
+            return Err(format!(
+                "[lockstep] with devices = {:?}: only CPU training repeats bit for bit (CUDA kernels need not)",
+                self.devices
+            ));
+        }
+        Ok(())
     }
 
     pub fn trainer(&self) -> TrainerConfig {
@@ -496,6 +545,12 @@ mod tests {
             ("[collision_avoidance]\nlibrary_size = 1", "collision_avoidance.library_size"),
             ("[collision_avoidance]\nfeatures = [\"speed\"]", "collision_avoidance.features"),
             ("[collision_avoidance]\nexpert_iterations = 0", "collision_avoidance.expert_iterations"),
+            ("[lockstep]\nactors = 0", "lockstep.actors"),
+            ("[rollout]\nbatch = 2\n[lockstep]\nactors = 3", "rollout.batch"),
+            ("iterations = 0\n[lockstep]\nactors = 2", "iterations > 0"),
+            ("max_duration_s = 60.0\n[lockstep]\nactors = 2", "max_duration_s = 0"),
+            ("devices = \"cuda:0\"\n[lockstep]\nactors = 2", "only CPU"),
+            ("[lockstep]\nactors = 2\nthreads = 1", "threads"),
             ("[collision_avoidance]\nradius = 3.0", "radius"),
             ("[collision_avoidance]\ntime_to_collision = 99.0", "collision_avoidance.time_to_collision"),
             ("algorithm = \"bc\"\n[collision_avoidance]", "collision_avoidance"),

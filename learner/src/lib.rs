@@ -32,6 +32,7 @@ pub mod epoch;
 pub mod experiment;
 pub mod export;
 pub mod handle;
+pub mod lockstep;
 pub mod losses;
 pub mod nets;
 pub mod normalizer;

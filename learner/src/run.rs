@@ -419,7 +419,10 @@ impl<'a> Loop<'a> {
     fn adversarial_iteration(&mut self) -> anyhow::Result<Option<Vec<(String, f64)>>> {
         let Some(batch) = self.try_sample("rollout", self.config.rollout.batch, None)? else { return Ok(None) };
         // Replay measured the batch's lag against the version asked with.
-        let (rollout, lag) = (batch.samples, batch.policy_lag_mean);
+        let (mut rollout, lag) = (batch.samples, batch.policy_lag_mean);
+        if let Some(lockstep) = crate::lockstep::announcement(self.config, self.trainer.counters.iteration) {
+            rollout = crate::lockstep::in_actor_order(rollout, self.trainer.counters.policy_version, &lockstep)?;
+        }
         let expert = self.sample("expert", rollout.samples)?;
         self.trainer.update_normalizer(&rollout.observation);
         let n = rollout.samples as i64;
@@ -671,6 +674,7 @@ impl<'a> Loop<'a> {
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
         weights.collision_avoidance = self.avoidance.clone().map(Box::new);
+        weights.lockstep = crate::lockstep::announcement(self.config, self.trainer.counters.iteration);
         // The actors get the weights from the hub; the file is for people
         // and tools, so a disk that is full does not stop training.
         if let Err(error) =

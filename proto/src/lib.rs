@@ -37,6 +37,7 @@ pub mod tensorboard {
 
 pub mod auth;
 pub mod connections;
+pub mod lockstep;
 pub mod logging;
 pub mod shm;
 #[cfg(feature = "iceoryx2")]

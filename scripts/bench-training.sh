@@ -6,7 +6,9 @@
 #
 #   scripts/bench-training.sh [RUN...]
 #
-# RUN is local:N (local mode, N actors on shared memory), compose:N (the
+# RUN is local:N (local mode, N actors on shared memory), lockstep:N (the
+# same in lock-step mode, `cusgail local --lockstep`, over 200 iterations:
+# lock-step needs an iteration count instead of a duration), compose:N (the
 # compose cluster, deploy/docker-compose.yml, with N shared-memory actor
 # containers) or compose-grpc:N (N gRPC actor containers). Default: local:1
 # local:2, then compose:1 compose:2 where docker-compose works. Both train on
@@ -50,12 +52,18 @@ if len(points) < 5:
 print(f"{(s1 - s0) / (t1 - t0):.0f} env agent-steps/s over {len(points) - 3} iterations ({t1 - t0:.0f} s)")'
 }
 
+# local_run N [lockstep]
 local_run() {
-    local n=$1 dir="$out/local-$1"
+    local n=$1 lockstep=${2:-} dir="$out/local-$1${2:+-lockstep}" flags=()
     rm -rf "$dir"
     experiment "throughput" "" > "$out/throughput.toml"
-    target/release/cusgail local --config "$out/throughput.toml" --actors "$n" --out "$dir" --data-dir out/local/data > /dev/null
-    echo "local mode, $n actor(s): $(steady_rate < "$dir/logs/learner.log")"
+    if [ -n "$lockstep" ]; then
+        sed -i 's/^iterations = 0$/iterations = 200/' "$out/throughput.toml"
+        flags=(--lockstep)
+    fi
+    target/release/cusgail local --config "$out/throughput.toml" --actors "$n" "${flags[@]}" --out "$dir" \
+        --data-dir out/local/data > /dev/null
+    echo "local mode${lockstep:+ in lock-step}, $n actor(s): $(steady_rate < "$dir/logs/learner.log")"
 }
 
 project=cusgail-bench
@@ -90,9 +98,10 @@ for run in "${runs[@]}"; do
     esac
     case "$run" in
         local:*) local_run "${run#local:}" ;;
+        lockstep:*) local_run "${run#lockstep:}" lockstep ;;
         compose:*) compose_run shm "${run#compose:}" ;;
         compose-grpc:*) compose_run grpc "${run#compose-grpc:}" ;;
-        *) echo "unknown run '$run': local:N, compose:N or compose-grpc:N" >&2; exit 2 ;;
+        *) echo "unknown run '$run': local:N, lockstep:N, compose:N or compose-grpc:N" >&2; exit 2 ;;
     esac
 done
 [ -z "${built:-}" ] || "${compose[@]}" down -v > /dev/null 2>&1

@@ -13,7 +13,7 @@ mod common;
 
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, Command, ExitStatus};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -41,18 +41,7 @@ fn inputs() -> &'static Inputs {
         let dir = tempfile::tempdir().unwrap();
         let experiment = dir.path().join("lifecycle.toml");
         std::fs::write(&experiment, experiment_toml()).unwrap();
-        let data = ["merge", "offramp", "arterial"].map(|scenario| {
-            let out = dir.path().join(format!("{scenario}.mcap"));
-            let status = Command::new(common::binary("cusgail"))
-                .args(["data", "generate", "--scenario", scenario, "--minutes", "1", "--seed", "3"])
-                .args(["--warmup-s", "60", "--no-scene", "--out"])
-                .arg(&out)
-                .stderr(Stdio::null())
-                .status()
-                .unwrap();
-            assert!(status.success(), "generating {scenario}");
-            out
-        });
+        let data = common::one_minute_data_sets(dir.path());
         Inputs { _dir: dir, experiment, data }
     })
 }

@@ -8,7 +8,7 @@ mod common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 /// A small PS-GAIL: two BC warm-start iterations, then adversarial ones
 /// over a two-stage curriculum, validated every other iteration.
@@ -16,22 +16,6 @@ fn experiment_toml() -> String {
     let keys = "name = \"lockstep\"\nalgorithm = \"ps-gail\"\niterations = 6\nbc_warm_start_iterations = 2\n";
     let evaluation = "[evaluation]\nagent_counts = [1]\nepisodes = 1\nevery_iterations = 2\n";
     format!("{keys}checkpoint_every_iterations = 3\n{}{evaluation}", common::SMALL_PS_GAIL_TABLES)
-}
-
-/// One-minute data sets of the training, test and validation roads.
-fn data_sets(dir: &Path) -> [PathBuf; 3] {
-    ["merge", "offramp", "arterial"].map(|scenario| {
-        let out = dir.join(format!("{scenario}.mcap"));
-        let status = Command::new(common::binary("cusgail"))
-            .args(["data", "generate", "--scenario", scenario, "--minutes", "1", "--seed", "3"])
-            .args(["--warmup-s", "60", "--no-scene", "--out"])
-            .arg(&out)
-            .stderr(Stdio::null())
-            .status()
-            .unwrap();
-        assert!(status.success(), "generating {scenario}");
-        out
-    })
 }
 
 /// Runs local mode in lock-step to its end in `out` (on its own copies of
@@ -92,7 +76,7 @@ fn decided_by_the_seed(experiment: &Path) -> BTreeMap<String, Vec<u8>> {
 #[test]
 fn one_seed_gives_the_same_weights_and_evaluations_on_every_run() {
     let dir = tempfile::tempdir().unwrap();
-    let data = data_sets(dir.path());
+    let data = common::one_minute_data_sets(dir.path());
     let first = decided_by_the_seed(&run(&data, &dir.path().join("a"), 1));
     let second = decided_by_the_seed(&run(&data, &dir.path().join("b"), 1));
     assert!(first.contains_key("weights-latest.pb"), "the run published weights: {:?}", first.keys());

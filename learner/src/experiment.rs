@@ -375,6 +375,10 @@ impl ExperimentConfig {
         {
             return Err(format!("name = {:?}: use 1 to 64 letters, digits, '-', '_' or '.'", self.name));
         }
+        // Before the devices are looked for: lock-step refuses CUDA by name.
+        if let Some(lockstep) = &self.lockstep {
+            self.validate_lockstep(lockstep)?;
+        }
         crate::parallel::parse_devices(&self.devices).map_err(|e| format!("devices: {e}"))?;
         if let Some(dsd) = &self.dsd
             && !(0.0..=1.0).contains(&dsd.weight)
@@ -438,9 +442,6 @@ impl ExperimentConfig {
         if self.max_duration_s.is_nan() || self.max_duration_s < 0.0 {
             return Err(format!("max_duration_s = {}: must be >= 0", self.max_duration_s));
         }
-        if let Some(lockstep) = &self.lockstep {
-            self.validate_lockstep(lockstep)?;
-        }
         self.trainer().validate()
     }
 
@@ -464,8 +465,7 @@ impl ExperimentConfig {
                 self.max_duration_s
             ));
         }
-        let devices = crate::parallel::parse_devices(&self.devices).map_err(|e| format!("devices: {e}"))?;
-        if devices.iter().any(|d| *d != tch::Device::Cpu) {
+        if self.devices.split(',').any(|device| device.trim() != "cpu") {
             return Err(format!(
                 "[lockstep] with devices = {:?}: only CPU training repeats bit for bit (CUDA kernels need not)",
                 self.devices

@@ -35,6 +35,23 @@ impl Drop for Service {
     }
 }
 
+/// One-minute data sets (seed 3, no scene) of the training, test and
+/// validation roads (`merge`, `offramp`, `arterial`) in `dir`.
+pub fn one_minute_data_sets(dir: &std::path::Path) -> [PathBuf; 3] {
+    ["merge", "offramp", "arterial"].map(|scenario| {
+        let out = dir.join(format!("{scenario}.mcap"));
+        let status = Command::new(binary("cusgail"))
+            .args(["data", "generate", "--scenario", scenario, "--minutes", "1", "--seed", "3"])
+            .args(["--warmup-s", "60", "--no-scene", "--out"])
+            .arg(&out)
+            .stderr(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(status.success(), "generating {scenario}");
+        out
+    })
+}
+
 /// `cusgail-actor run` streaming over gRPC to replay at the URL `replay`
 /// with weights from the learner at `learner`: 2 simulations on `data`, 2
 /// history frames, 20-step chunks, seeded by its id.

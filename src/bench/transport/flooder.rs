@@ -16,8 +16,8 @@
 //! over shared memory the stream stays open and the refusals follow one
 //! another on it.
 
-use super::{START_TIMEOUT, Transport};
-use crate::process::ChildProcess;
+use super::Transport;
+use super::worker::Worker;
 use anyhow::{Context, Result, bail, ensure};
 use clap::{Args, ValueEnum};
 use cusgail_actor::ShmPublisher;
@@ -29,7 +29,7 @@ use prost::Message as _;
 use prost::bytes::{Buf as _, BufMut as _, Bytes};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
-use std::process::{ChildStdin, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -73,72 +73,22 @@ pub(super) struct FlooderReport {
     pub(super) seconds: f64,
 }
 
-/// A flooder process, started and waiting for its start signal.
-pub(super) struct Flooder {
-    process: ChildProcess,
-    stdin: Option<ChildStdin>,
-}
-
-impl Flooder {
-    pub(super) fn start(
-        binary: &std::path::Path,
-        replay: &super::consumer::ReplayProcess,
-        transport: Transport,
-        rate: f64,
-        actor_id: u32,
-    ) -> Result<Self> {
-        let mut command = Command::new(binary);
-        command
-            .args(["bench", "transport-flooder", "--transport"])
-            .arg(transport.to_possible_value().expect("no skipped variants").get_name())
-            .args(["--address", &replay.address, "--service", &replay.service])
-            .args(["--max-message-bytes", &replay.max_message_bytes.to_string()])
-            .args(["--rate", &rate.to_string(), "--actor-id", &actor_id.to_string()])
-            .env("CUSGAIL_TOKEN", &replay.token)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped());
-        let mut process = ChildProcess::spawn(format!("flooder {actor_id}"), &mut command, None)?;
-        let stdin = process.take_stdin();
-        Ok(Self { process, stdin })
-    }
-
-    pub(super) fn ready(&mut self) -> Result<()> {
-        let name = self.process.name().to_string();
-        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("waiting for {name} to be ready"))?;
-        ensure!(line.trim() == "ready", "{name} printed {line:?} instead of `ready`");
-        Ok(())
-    }
-
-    /// Sends the flooder a line: `go` to start, `stop` to stop.
-    pub(super) fn tell(&mut self, word: &str) -> Result<()> {
-        let stdin = self.stdin.as_mut().expect("piped stdin");
-        writeln!(stdin, "{word}").and_then(|()| stdin.flush()).with_context(|| format!("cannot tell {} to {word}", self.process.name()))
-    }
-
-    /// Stops the flooder and reads its report, then lets it exit.
-    pub(super) fn finish(mut self) -> Result<FlooderReport> {
-        self.tell("stop")?;
-        let what = self.process.name().to_string();
-        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("reading {what}'s report"))?;
-        drop(self.stdin.take());
-        let (status, killed) = self.process.wait_or_kill(START_TIMEOUT);
-        ensure!(!killed && status.success(), "{what} exited with {status}");
-        serde_json::from_str(&line).with_context(|| format!("{what} printed {line:?} instead of its report"))
-    }
-
-    pub(super) fn exited(&mut self) -> Option<std::process::ExitStatus> {
-        self.process.try_exited()
-    }
-
-    /// CPU seconds the flooder has used so far (0 where unreadable).
-    pub(super) fn cpu_seconds(&self) -> f64 {
-        self.process.cpu_seconds().unwrap_or(0.0)
-    }
-
-    pub(super) fn name(&self) -> &str {
-        self.process.name()
-    }
+/// Starts a flooder process; it waits for its start signal.
+pub(super) fn start_flooder(
+    binary: &std::path::Path,
+    replay: &super::consumer::ReplayProcess,
+    transport: Transport,
+    rate: f64,
+    actor_id: u32,
+) -> Result<Worker> {
+    let mut command = Command::new(binary);
+    command
+        .args(["bench", "transport-flooder", "--transport"])
+        .arg(transport.to_possible_value().expect("no skipped variants").get_name())
+        .args(["--address", &replay.address, "--service", &replay.service])
+        .args(["--max-message-bytes", &replay.max_message_bytes.to_string()])
+        .args(["--rate", &rate.to_string(), "--actor-id", &actor_id.to_string()]);
+    Worker::spawn(format!("flooder {actor_id}"), command, &replay.token)
 }
 
 /// A chunk of the valid producers' layout, zeros throughout, with

@@ -51,11 +51,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 mod consumer;
 mod flooder;
 mod producer;
+mod worker;
 
 use consumer::{ReplayProcess, client, drain, open_streams, wait_for_layout};
-use flooder::Flooder;
+use flooder::{FlooderReport, start_flooder};
 pub use flooder::{FlooderArgs, flood};
-use producer::{Producer, ProducerReport, first_exit};
+use producer::{ProducerReport, first_exit, start_producer};
+use worker::Worker;
 pub use producer::{ProducerArgs, produce};
 
 /// Largest chunk or batch replay takes or serves (its `MAX_CHUNK_SAMPLES`).
@@ -284,7 +286,7 @@ fn measure(
     let replay = ReplayProcess::start(&binaries.replay, total, args.chunk)?;
     let mut producers = Vec::with_capacity(args.producers);
     for k in 0..args.producers {
-        producers.push(Producer::start(&binaries.cusgail, &replay, transport, chunks, args.chunk, k as u32 + 1)?);
+        producers.push(start_producer(&binaries.cusgail, &replay, transport, chunks, args.chunk, k as u32 + 1)?);
     }
     for producer in &mut producers {
         producer.ready()?;
@@ -292,7 +294,7 @@ fn measure(
     let mut flood = Vec::with_capacity(flooders);
     for k in 0..flooders {
         let id = (args.producers + k) as u32 + 1;
-        flood.push(Flooder::start(&binaries.cusgail, &replay, transport, args.flood_rate, id)?);
+        flood.push(start_flooder(&binaries.cusgail, &replay, transport, args.flood_rate, id)?);
     }
     for flooder in &mut flood {
         flooder.ready()?;
@@ -303,34 +305,36 @@ fn measure(
         let streams = open_streams(&replay, total, args.batch, args.streams, timeout).await?;
         let started = (Instant::now(), replay.cpu_seconds());
         for producer in &mut producers {
-            producer.go()?;
+            producer.tell("go")?;
         }
         for flooder in &mut flood {
             flooder.tell("go")?;
         }
+        let mut workers = [&mut producers, &mut flood];
         let received = tokio::select! {
             received = tokio::time::timeout(timeout, drain(streams)) => received
                 .map_err(|_| anyhow!("the consumer had not received every sample within {} s (--timeout-s)", args.timeout_s))??,
-            failed = first_exit(&mut producers, &mut flood) => return Err(failed),
+            failed = first_exit(&mut workers) => return Err(failed),
         };
         Ok::<_, anyhow::Error>((started, received))
     });
     let replay_cpu_s = replay.cpu_seconds() - consumed.as_ref().map_or(0.0, |((_, cpu), _)| *cpu);
-    let flooders_cpu_s: f64 = flood.iter().map(Flooder::cpu_seconds).sum();
+    let flooders_cpu_s: f64 = flood.iter().map(Worker::cpu_seconds).sum();
     let ((started, _), (received, last_batch)) = consumed?;
     ensure!(received == total, "the consumer received {received} samples, the producers were to send {total}");
     let mut sent = ProducerReport { samples: 0, bytes: 0, seconds: 0.0 };
     for producer in producers {
-        let report = producer.finish()?;
+        let report: ProducerReport = producer.report()?;
         sent.samples += report.samples;
         sent.bytes += report.bytes;
         sent.seconds = sent.seconds.max(report.seconds);
     }
     ensure!(sent.samples == total, "the producers sent {} samples, {total} were planned", sent.samples);
     let (mut flood_messages, mut flood_seconds) = (0u64, 0f64);
-    for flooder in flood {
+    for mut flooder in flood {
         let name = flooder.name().to_string();
-        let report = flooder.finish()?;
+        flooder.tell("stop")?;
+        let report: FlooderReport = flooder.report()?;
         ensure!(report.accepted == 0, "replay accepted {} of {name}'s flood messages", report.accepted);
         flood_messages += report.messages;
         flood_seconds = flood_seconds.max(report.seconds);

@@ -2,10 +2,9 @@
 //! actor sends, again and again) and their handles in the bench.
 
 use super::consumer::ReplayProcess;
-use super::flooder::Flooder;
-use super::{POLICY_VERSION, START_TIMEOUT, Transport, WARMUP_S};
-use crate::process::ChildProcess;
-use anyhow::{Context, Result, anyhow, ensure};
+use super::worker::Worker;
+use super::{POLICY_VERSION, Transport, WARMUP_S};
+use anyhow::{Result, anyhow, ensure};
 use clap::{Args, ValueEnum};
 use cusgail_actor::{GrpcSink, SampleSink, ShmSink};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
@@ -14,7 +13,7 @@ use cusgail_sim::scenario::Scenario;
 use cusgail_sim::traffic::{DT, Simulation};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
-use std::process::{ChildStdin, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// The hidden subcommand a producer process runs.
@@ -51,86 +50,32 @@ pub(super) struct ProducerReport {
     pub(super) seconds: f64,
 }
 
-/// A producer process, started and waiting for its start signal.
-pub(super) struct Producer {
-    process: ChildProcess,
-    stdin: Option<ChildStdin>,
+/// Starts a producer process; it waits for its start signal.
+pub(super) fn start_producer(
+    binary: &std::path::Path,
+    replay: &ReplayProcess,
+    transport: Transport,
+    chunks: u64,
+    chunk: u32,
+    actor_id: u32,
+) -> Result<Worker> {
+    let mut command = Command::new(binary);
+    command
+        .args(["bench", "transport-producer", "--transport"])
+        .arg(transport.to_possible_value().expect("no skipped variants").get_name())
+        .args(["--address", &replay.address, "--service", &replay.service])
+        .args(["--chunks", &chunks.to_string(), "--chunk", &chunk.to_string(), "--actor-id", &actor_id.to_string()]);
+    Worker::spawn(format!("producer {actor_id}"), command, &replay.token)
 }
 
-impl Producer {
-    pub(super) fn start(
-        binary: &std::path::Path,
-        replay: &ReplayProcess,
-        transport: Transport,
-        chunks: u64,
-        chunk: u32,
-        actor_id: u32,
-    ) -> Result<Self> {
-        let mut command = Command::new(binary);
-        command
-            .args([
-                "bench",
-                "transport-producer",
-                "--transport",
-                transport.to_possible_value().expect("no skipped variants").get_name(),
-            ])
-            .args(["--address", &replay.address, "--service", &replay.service])
-            .args(["--chunks", &chunks.to_string(), "--chunk", &chunk.to_string(), "--actor-id", &actor_id.to_string()])
-            .env("CUSGAIL_TOKEN", &replay.token)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped());
-        let mut process = ChildProcess::spawn(format!("producer {actor_id}"), &mut command, None)?;
-        let stdin = process.take_stdin();
-        Ok(Self { process, stdin })
-    }
-
-    /// Waits until the producer has opened its stream.
-    pub(super) fn ready(&mut self) -> Result<()> {
-        let name = self.process.name().to_string();
-        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("waiting for {name} to be ready"))?;
-        ensure!(line.trim() == "ready", "{name} printed {line:?} instead of `ready`");
-        Ok(())
-    }
-
-    /// Tells the ready producer to start sending.
-    pub(super) fn go(&mut self) -> Result<()> {
-        let stdin = self.stdin.as_mut().expect("piped stdin");
-        writeln!(stdin, "go")
-            .and_then(|()| stdin.flush())
-            .with_context(|| format!("cannot start {}", self.process.name()))
-    }
-
-    /// The producer's exit status, if it has exited.
-    fn exited(&mut self) -> Option<std::process::ExitStatus> {
-        self.process.try_exited()
-    }
-
-    /// Reads the producer's report, then lets it exit (closes its input)
-    /// and waits for it.
-    pub(super) fn finish(mut self) -> Result<ProducerReport> {
-        let what = self.process.name().to_string();
-        let line = self.process.read_line(START_TIMEOUT).with_context(|| format!("reading {what}'s report"))?;
-        drop(self.stdin.take());
-        let (status, killed) = self.process.wait_or_kill(START_TIMEOUT);
-        ensure!(!killed && status.success(), "{what} exited with {status}");
-        serde_json::from_str(&line).with_context(|| format!("{what} printed {line:?} instead of its report"))
-    }
-}
-
-/// Resolves when the first producer or flooder exits: before the consumer
-/// has every sample that is a failure (both stay until told to finish).
-pub(super) async fn first_exit(producers: &mut [Producer], flooders: &mut [Flooder]) -> anyhow::Error {
+/// Resolves when the first worker of `groups` exits: before the consumer
+/// has every sample that is a failure (every worker stays until its report
+/// is read).
+pub(super) async fn first_exit(groups: &mut [&mut Vec<Worker>]) -> anyhow::Error {
     loop {
-        for producer in producers.iter_mut() {
-            if let Some(status) = producer.exited() {
-                let name = producer.process.name();
-                return anyhow!("{name} exited ({status}) before the consumer had every sample");
-            }
-        }
-        for flooder in flooders.iter_mut() {
-            if let Some(status) = flooder.exited() {
-                return anyhow!("{} exited ({status}) before the consumer had every sample", flooder.name());
+        for worker in groups.iter_mut().flat_map(|group| group.iter_mut()) {
+            if let Some(status) = worker.exited() {
+                return anyhow!("{} exited ({status}) before the consumer had every sample", worker.name());
             }
         }
         tokio::time::sleep(Duration::from_millis(50)).await;

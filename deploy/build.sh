@@ -21,7 +21,11 @@ cudnn=$(.venv/bin/python -c 'import nvidia.cudnn, os; print(os.path.join(list(nv
 cp -L "$cudnn"/libcudnn*.so.* "$stage/libtorch/"
 echo "learner libraries: $(du -sh "$stage/libtorch" | cut -f1)"
 deploy/base-image.sh
-docker build -q -f deploy/Dockerfile --target runtime -t cusgail:local . >/dev/null
+# The runtime image needs the three binaries alone: its build context is
+# just those (a tar on stdin), not the staged libtorch's gigabytes, which
+# the legacy builder would send again for each image.
+tar -c deploy/Dockerfile target/deploy/bin/cusgail target/deploy/bin/cusgail-replay target/deploy/bin/cusgail-actor |
+    docker build -q -f deploy/Dockerfile --target runtime -t cusgail:local - >/dev/null
 docker build -q -f deploy/Dockerfile --target learner -t cusgail-learner:local . >/dev/null
 # Readable by the unprivileged service user in the containers: the token
 # guards the network, the host's users are trusted.

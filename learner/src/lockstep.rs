@@ -50,7 +50,7 @@ fn reordered(chunk: &TrajectoryChunk, order: &[usize]) -> TrajectoryChunk {
         order.iter().flat_map(|&k| column[k * width..(k + 1) * width].iter().copied()).collect()
     }
     let n = chunk.samples as usize;
-    let observation_width = if n == 0 { 0 } else { chunk.observation.len() / n };
+    let observation_width = chunk.observation.len().checked_div(n).unwrap_or(0);
     TrajectoryChunk {
         samples: chunk.samples,
         observation: rows(&chunk.observation, observation_width, order),

@@ -169,6 +169,8 @@ impl Decoder for RawInsertCodec {
 }
 
 /// Where a flooder sends.
+// One per flooder process: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 enum Port {
     Shm(ShmPublisher),
     Grpc {

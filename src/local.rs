@@ -772,8 +772,6 @@ fn rollout_batch(experiment: &str) -> Result<u64> {
     Ok(table.get("rollout").and_then(|r| r.get("batch")).and_then(|b| b.as_integer()).unwrap_or(4096).max(1) as u64)
 }
 
-/// The experiment TOML with local mode's test and validation data (and
-/// devices and seed, if given).
 /// What `cusgail local`'s flags change in the experiment.
 #[derive(Default)]
 struct Overrides<'a> {
@@ -783,6 +781,8 @@ struct Overrides<'a> {
     lockstep_actors: Option<u32>,
 }
 
+/// The experiment TOML with local mode's test and validation data (and
+/// what its flags override).
 fn local_experiment(text: &str, test: &Path, validation: &Path, overrides: &Overrides) -> Result<String> {
     let mut table: toml::Table = text.parse().context("the experiment config is not valid TOML")?;
     let evaluation = table.entry("evaluation").or_insert_with(|| toml::Value::Table(Default::default()));

@@ -277,32 +277,10 @@ fn produce_share(
     }
     if share > 0 {
         rollouts.take_chunk(chunk);
-        keep_first(chunk, share as usize);
+        let first: Vec<usize> = (0..share as usize).collect();
+        *chunk = cusgail_proto::chunk::select(chunk, &first);
     }
     Ok((u64::from(share), steps))
-}
-
-/// Cuts `chunk` to its first `n` samples, every column.
-fn keep_first(chunk: &mut TrajectoryChunk, n: usize) {
-    let total = chunk.samples as usize;
-    if n >= total {
-        return;
-    }
-    let width = chunk.observation.len() / total.max(1);
-    chunk.samples = n as u32;
-    chunk.observation.truncate(n * width);
-    chunk.action.truncate(2 * n);
-    for column in [&mut chunk.behaviour_log_prob, &mut chunk.reward, &mut chunk.style_distance] {
-        column.truncate(n);
-    }
-    for column in [&mut chunk.done, &mut chunk.truncated, &mut chunk.avoided, &mut chunk.synthesized] {
-        column.truncate(n);
-    }
-    for column in [&mut chunk.agent_id, &mut chunk.style, &mut chunk.command, &mut chunk.actor_id, &mut chunk.latent] {
-        column.truncate(n);
-    }
-    chunk.episode_id.truncate(n);
-    chunk.policy_version.truncate(n);
 }
 
 /// Lock-step: waits until the learner publishes weights newer than the

@@ -38,38 +38,7 @@ pub fn in_actor_order(batch: TrajectoryChunk, version: u64, lockstep: &Lockstep)
     }
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by_key(|&k| batch.actor_id[k]); // stable: each actor's own order stays
-    Ok(reordered(&batch, &order))
-}
-
-/// `chunk`'s samples in `order`, every column (absent ones stay absent).
-fn reordered(chunk: &TrajectoryChunk, order: &[usize]) -> TrajectoryChunk {
-    fn rows<T: Copy>(column: &[T], width: usize, order: &[usize]) -> Vec<T> {
-        if column.is_empty() {
-            return Vec::new();
-        }
-        order.iter().flat_map(|&k| column[k * width..(k + 1) * width].iter().copied()).collect()
-    }
-    let n = chunk.samples as usize;
-    let observation_width = chunk.observation.len().checked_div(n).unwrap_or(0);
-    TrajectoryChunk {
-        samples: chunk.samples,
-        observation: rows(&chunk.observation, observation_width, order),
-        action: rows(&chunk.action, 2, order),
-        behaviour_log_prob: rows(&chunk.behaviour_log_prob, 1, order),
-        reward: rows(&chunk.reward, 1, order),
-        done: rows(&chunk.done, 1, order),
-        truncated: rows(&chunk.truncated, 1, order),
-        agent_id: rows(&chunk.agent_id, 1, order),
-        episode_id: rows(&chunk.episode_id, 1, order),
-        style: rows(&chunk.style, 1, order),
-        command: rows(&chunk.command, 1, order),
-        policy_version: rows(&chunk.policy_version, 1, order),
-        actor_id: rows(&chunk.actor_id, 1, order),
-        style_distance: rows(&chunk.style_distance, 1, order),
-        latent: rows(&chunk.latent, 1, order),
-        avoided: rows(&chunk.avoided, 1, order),
-        synthesized: rows(&chunk.synthesized, 1, order),
-    }
+    Ok(cusgail_proto::chunk::select(&batch, &order))
 }
 
 #[cfg(test)]

@@ -36,6 +36,7 @@ pub mod tensorboard {
 }
 
 pub mod auth;
+pub mod chunk;
 pub mod connections;
 pub mod lockstep;
 pub mod logging;

@@ -17,9 +17,9 @@
 //! another on it.
 
 use super::Transport;
-use super::worker::Worker;
+use super::worker::{self, Worker};
 use anyhow::{Context, Result, bail, ensure};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use cusgail_actor::ShmPublisher;
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{InsertRequest, InsertResponse, StreamHeader, TrajectoryChunk, insert_request::Item};
@@ -29,7 +29,6 @@ use prost::Message as _;
 use prost::bytes::{Buf as _, BufMut as _, Bytes};
 use serde::{Deserialize, Serialize};
 use std::io::{BufRead, Write};
-use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -81,14 +80,11 @@ pub(super) fn start_flooder(
     rate: f64,
     actor_id: u32,
 ) -> Result<Worker> {
-    let mut command = Command::new(binary);
+    let mut command = worker::command(binary, "transport-flooder", transport, replay);
     command
-        .args(["bench", "transport-flooder", "--transport"])
-        .arg(transport.to_possible_value().expect("no skipped variants").get_name())
-        .args(["--address", &replay.address, "--service", &replay.service])
         .args(["--max-message-bytes", &replay.max_message_bytes.to_string()])
         .args(["--rate", &rate.to_string(), "--actor-id", &actor_id.to_string()]);
-    Worker::spawn(format!("flooder {actor_id}"), command, &replay.token)
+    Worker::spawn(format!("flooder {actor_id}"), command, replay)
 }
 
 /// A chunk of the valid producers' layout, zeros throughout, with
@@ -104,9 +100,9 @@ fn chunk_of_width(observation_len: usize) -> TrajectoryChunk {
 }
 
 /// The flood messages of one transport, in the order they are sent.
-fn flood_messages(transport: Transport, sender: u32, max_message_bytes: usize) -> Result<Vec<Vec<u8>>> {
+fn flood_messages(transport: Transport, sender: u32, max_message_bytes: usize) -> Result<Vec<Bytes>> {
     let wrong_layout = chunk_of_width(OBSERVATION_LEN + 1);
-    Ok(match transport {
+    let messages: Vec<Vec<u8>> = match transport {
         Transport::Grpc => vec![
             InsertRequest { item: Some(Item::Chunk(wrong_layout)) }.encode_to_vec(),
             // Field 31 with wire type 7, which does not exist.
@@ -125,7 +121,8 @@ fn flood_messages(transport: Transport, sender: u32, max_message_bytes: usize) -
             claims_too_many[12..16].copy_from_slice(&u32::MAX.to_le_bytes());
             vec![encoded(&wrong_layout)?, corrupt, claims_too_many]
         }
-    })
+    };
+    Ok(messages.into_iter().map(Bytes::from).collect())
 }
 
 /// `Replay/Insert` with messages sent as the bytes given: the flood is
@@ -202,7 +199,7 @@ impl Port {
     }
 
     /// Sends one flood message; returns whether replay accepted it.
-    fn send(&mut self, message: &[u8], bytes: &Bytes) -> Result<bool> {
+    fn send(&mut self, message: &Bytes) -> Result<bool> {
         match self {
             Self::Shm(publisher) => {
                 publisher.publish(message.len(), |out| {
@@ -213,7 +210,7 @@ impl Port {
             }
             Self::Grpc { runtime, grpc, header } => runtime.block_on(async {
                 grpc.ready().await.context("replay's connection")?;
-                let stream = tokio_stream::iter([header.clone(), bytes.clone()]);
+                let stream = tokio_stream::iter([header.clone(), message.clone()]);
                 let path = PathAndQuery::from_static("/cusgail.v1.Replay/Insert");
                 Ok(grpc.client_streaming(tonic::Request::new(stream), path, RawInsertCodec).await.is_ok())
             }),
@@ -227,7 +224,6 @@ pub fn flood(args: &FlooderArgs) -> Result<()> {
     ensure!(args.rate >= 0.0 && args.rate.is_finite(), "--rate must be 0 or more");
     let header = StreamHeader { sender: args.actor_id, ..cusgail_dataset::stream_header(1, "rollout") };
     let messages = flood_messages(args.transport, args.actor_id, args.max_message_bytes)?;
-    let as_bytes: Vec<Bytes> = messages.iter().map(|m| Bytes::copy_from_slice(m)).collect();
     let mut port = Port::open(args, &header)?;
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "ready")?;
@@ -253,8 +249,7 @@ pub fn flood(args: &FlooderArgs) -> Result<()> {
     let interval = (args.rate > 0.0).then(|| Duration::from_secs_f64(1.0 / args.rate));
     let (mut sent, mut accepted) = (0u64, 0u64);
     while !stop.load(Ordering::Relaxed) {
-        let k = sent as usize % messages.len();
-        accepted += u64::from(port.send(&messages[k], &as_bytes[k])?);
+        accepted += u64::from(port.send(&messages[sent as usize % messages.len()])?);
         sent += 1;
         if let Some(interval) = interval {
             let due = started + interval.mul_f64(sent as f64);

@@ -318,9 +318,9 @@ fn measure(
         };
         Ok::<_, anyhow::Error>((started, received))
     });
-    let replay_cpu_s = replay.cpu_seconds() - consumed.as_ref().map_or(0.0, |((_, cpu), _)| *cpu);
+    let ((started, replay_cpu_at_start), (received, last_batch)) = consumed?;
+    let replay_cpu_s = replay.cpu_seconds() - replay_cpu_at_start;
     let flooders_cpu_s: f64 = flood.iter().map(Worker::cpu_seconds).sum();
-    let ((started, _), (received, last_batch)) = consumed?;
     ensure!(received == total, "the consumer received {received} samples, the producers were to send {total}");
     let mut sent = ProducerReport { samples: 0, bytes: 0, seconds: 0.0 };
     for producer in producers {

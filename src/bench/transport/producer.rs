@@ -2,10 +2,10 @@
 //! actor sends, again and again) and their handles in the bench.
 
 use super::consumer::ReplayProcess;
-use super::worker::Worker;
+use super::worker::{self, Worker};
 use super::{POLICY_VERSION, Transport, WARMUP_S};
 use anyhow::{Result, anyhow, ensure};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use cusgail_actor::{GrpcSink, SampleSink, ShmSink};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 use cusgail_sim::observation::{OBSERVATION_LEN, Terminal, observe};
@@ -13,7 +13,6 @@ use cusgail_sim::scenario::Scenario;
 use cusgail_sim::traffic::{DT, Simulation};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// The hidden subcommand a producer process runs.
@@ -59,13 +58,9 @@ pub(super) fn start_producer(
     chunk: u32,
     actor_id: u32,
 ) -> Result<Worker> {
-    let mut command = Command::new(binary);
-    command
-        .args(["bench", "transport-producer", "--transport"])
-        .arg(transport.to_possible_value().expect("no skipped variants").get_name())
-        .args(["--address", &replay.address, "--service", &replay.service])
-        .args(["--chunks", &chunks.to_string(), "--chunk", &chunk.to_string(), "--actor-id", &actor_id.to_string()]);
-    Worker::spawn(format!("producer {actor_id}"), command, &replay.token)
+    let mut command = worker::command(binary, "transport-producer", transport, replay);
+    command.args(["--chunks", &chunks.to_string(), "--chunk", &chunk.to_string(), "--actor-id", &actor_id.to_string()]);
+    Worker::spawn(format!("producer {actor_id}"), command, replay)
 }
 
 /// Resolves when the first worker of `groups` exits: before the consumer

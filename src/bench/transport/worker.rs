@@ -2,11 +2,14 @@
 //! flooder): it prints `ready` once its stream is open, starts on `go`,
 //! prints its report as one JSON line, and exits when its input closes.
 
-use super::START_TIMEOUT;
+use super::consumer::ReplayProcess;
+use super::{START_TIMEOUT, Transport};
 use crate::process::ChildProcess;
 use anyhow::{Context, Result, ensure};
+use clap::ValueEnum;
 use serde::de::DeserializeOwned;
 use std::io::Write;
+use std::path::Path;
 use std::process::{ChildStdin, Command, Stdio};
 
 pub(super) struct Worker {
@@ -14,11 +17,26 @@ pub(super) struct Worker {
     stdin: Option<ChildStdin>,
 }
 
+/// `BINARY bench SUBCOMMAND` with what every worker is told: the transport
+/// and where replay is on both (its gRPC address, its iceoryx2 service).
+pub(super) fn command(binary: &Path, subcommand: &str, transport: Transport, replay: &ReplayProcess) -> Command {
+    let mut command = Command::new(binary);
+    command
+        .args(["bench", subcommand, "--transport"])
+        .arg(transport.to_possible_value().expect("no skipped variants").get_name())
+        .args(["--address", &replay.address, "--service", &replay.service]);
+    command
+}
+
 impl Worker {
-    /// Starts `command` (the bench's binary with a hidden subcommand) with
-    /// replay's `token`.
-    pub(super) fn spawn(name: String, mut command: Command, token: &str) -> Result<Self> {
-        command.env("CUSGAIL_TOKEN", token).env("RUST_LOG", "warn").stdin(Stdio::piped()).stdout(Stdio::piped());
+    /// Starts `command` (from [`command`], with the worker's own flags)
+    /// with replay's token.
+    pub(super) fn spawn(name: String, mut command: Command, replay: &ReplayProcess) -> Result<Self> {
+        command
+            .env("CUSGAIL_TOKEN", &replay.token)
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped());
         let mut process = ChildProcess::spawn(name, &mut command, None)?;
         let stdin = process.take_stdin();
         Ok(Self { process, stdin })

@@ -473,6 +473,9 @@ fn a_flood_of_bad_messages_on_both_transports_is_refused_counted_and_the_valid_s
     let runs = report["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 4, "each transport alone and flooded: {report}");
     for run in runs.iter().filter(|r| r["flooders"] == 2) {
-        assert!(run["flood_messages"].as_u64().unwrap() >= 3, "every kind of flood message went out at least once: {run}");
+        assert!(
+            run["flood_messages"].as_u64().unwrap() >= 3,
+            "every kind of flood message went out at least once: {run}"
+        );
     }
 }

@@ -193,7 +193,9 @@ pub fn run(
         let Ok(changed) = weights.has_changed() else {
             return Err(refusal(runtime, watcher));
         };
-        if (changed || std::mem::take(&mut arrived)) && let Some(next) = weights.borrow_and_update().clone() {
+        if (changed || std::mem::take(&mut arrived))
+            && let Some(next) = weights.borrow_and_update().clone()
+        {
             let version = next.policy.version();
             match check_policy(&next.policy, config.history_frames) {
                 Err(error) => tracing::error!(version, "refusing weights: {error}"),
@@ -217,7 +219,10 @@ pub fn run(
             let version = policy.version();
             if lockstep_done != Some(version) {
                 let share = cusgail_proto::lockstep::share(lockstep, config.actor_id).with_context(|| {
-                    format!("lock-step with {} actors (ids 0..{0}): this actor's id is {}", lockstep.actors, config.actor_id)
+                    format!(
+                        "lock-step with {} actors (ids 0..{0}): this actor's id is {}",
+                        lockstep.actors, config.actor_id
+                    )
                 })?;
                 let (produced, stepped) =
                     produce_share(&mut rollouts, policy, current.controlled_agents, share, &mut chunk)?;

@@ -67,7 +67,11 @@ impl ShmPublisher {
     /// that fails a message replay has not made room for within `deadline`,
     /// or as soon as `give_up` says so (a stopping actor does not wait for a
     /// replay that no longer makes room).
-    pub fn new(service: &str, deadline: Duration, give_up: impl Fn() -> bool + Send + 'static) -> Result<Self, SinkError> {
+    pub fn new(
+        service: &str,
+        deadline: Duration,
+        give_up: impl Fn() -> bool + Send + 'static,
+    ) -> Result<Self, SinkError> {
         if let Ok(space) = rustix::fs::statvfs(SHARED_MEMORY)
             && let Some(warning) = shortage(space.f_bavail * space.f_frsize)
         {

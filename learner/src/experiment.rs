@@ -457,7 +457,9 @@ impl ExperimentConfig {
             ));
         }
         if self.iterations == 0 {
-            return Err("[lockstep] needs iterations > 0: a run that ends when stopped ends at another place each time".into());
+            return Err(
+                "[lockstep] needs iterations > 0: a run that ends when stopped ends at another place each time".into(),
+            );
         }
         if self.max_duration_s > 0.0 {
             return Err(format!(

@@ -29,12 +29,19 @@ pub fn in_actor_order(batch: TrajectoryChunk, version: u64, lockstep: &Lockstep)
     }
     let mut counts = vec![0u32; lockstep.actors as usize];
     for &actor in &batch.actor_id {
-        ensure!(actor < lockstep.actors, "lock-step: a sample from actor {actor}, past the {} taking part", lockstep.actors);
+        ensure!(
+            actor < lockstep.actors,
+            "lock-step: a sample from actor {actor}, past the {} taking part",
+            lockstep.actors
+        );
         counts[actor as usize] += 1;
     }
     for (actor, &count) in counts.iter().enumerate() {
         let share = cusgail_proto::lockstep::share(lockstep, actor as u32).expect("an actor taking part");
-        ensure!(count == share, "lock-step: actor {actor} sent {count} samples of version {version}, its share is {share}");
+        ensure!(
+            count == share,
+            "lock-step: actor {actor} sent {count} samples of version {version}, its share is {share}"
+        );
     }
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by_key(|&k| batch.actor_id[k]); // stable: each actor's own order stays
@@ -92,7 +99,10 @@ mod tests {
             ..Default::default()
         };
         let asked = |i| announcement(&config, i).unwrap().rollout_samples;
-        assert_eq!((asked(0), asked(2), asked(3), asked(9), asked(10)), (0, 0, config.rollout.batch, config.rollout.batch, 0));
+        assert_eq!(
+            (asked(0), asked(2), asked(3), asked(9), asked(10)),
+            (0, 0, config.rollout.batch, config.rollout.batch, 0)
+        );
         let bc = ExperimentConfig { algorithm: Algorithm::Bc, ..config.clone() };
         assert_eq!(announcement(&bc, 5).unwrap().rollout_samples, 0);
         assert!(announcement(&ExperimentConfig::default(), 5).is_none(), "free-running: nothing announced");

@@ -81,9 +81,12 @@ pub(super) fn start_flooder(
     actor_id: u32,
 ) -> Result<Worker> {
     let mut command = worker::command(binary, "transport-flooder", transport, replay);
-    command
-        .args(["--max-message-bytes", &replay.max_message_bytes.to_string()])
-        .args(["--rate", &rate.to_string(), "--actor-id", &actor_id.to_string()]);
+    command.args(["--max-message-bytes", &replay.max_message_bytes.to_string()]).args([
+        "--rate",
+        &rate.to_string(),
+        "--actor-id",
+        &actor_id.to_string(),
+    ]);
     Worker::spawn(format!("flooder {actor_id}"), command, replay)
 }
 
@@ -187,11 +190,11 @@ impl Port {
             }
             Transport::Grpc => {
                 let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-                let channel = runtime.block_on(
-                    tonic::transport::Endpoint::from_shared(format!("http://{}", args.address))?.connect(),
-                )?;
+                let channel = runtime
+                    .block_on(tonic::transport::Endpoint::from_shared(format!("http://{}", args.address))?.connect())?;
                 let bearer = Bearer::new(&args.token).map_err(anyhow::Error::msg)?;
-                let grpc = tonic::client::Grpc::new(tonic::service::interceptor::InterceptedService::new(channel, bearer));
+                let grpc =
+                    tonic::client::Grpc::new(tonic::service::interceptor::InterceptedService::new(channel, bearer));
                 let header = InsertRequest { item: Some(Item::Header(header.clone())) }.encode_to_vec().into();
                 Self::Grpc { runtime, grpc, header }
             }

@@ -54,11 +54,11 @@ mod producer;
 mod worker;
 
 use consumer::{ReplayProcess, client, drain, open_streams, wait_for_layout};
-use flooder::{FlooderReport, start_flooder};
 pub use flooder::{FlooderArgs, flood};
+use flooder::{FlooderReport, start_flooder};
+pub use producer::{ProducerArgs, produce};
 use producer::{ProducerReport, first_exit, start_producer};
 use worker::Worker;
-pub use producer::{ProducerArgs, produce};
 
 /// Largest chunk or batch replay takes or serves (its `MAX_CHUNK_SAMPLES`).
 const MAX_SAMPLES_PER_MESSAGE: u32 = 65_536;
@@ -213,7 +213,15 @@ fn print_table(r: &Report) {
     );
     println!(
         "{:<10}{:>10}{:>12}{:>14}{:>10}{:>18}{:>14}{:>10}{:>16}",
-        "transport", "producers", "samples", "samples/s", "MB/s", "producers' send/s", "consumer tail", "flooders", "refused/s"
+        "transport",
+        "producers",
+        "samples",
+        "samples/s",
+        "MB/s",
+        "producers' send/s",
+        "consumer tail",
+        "flooders",
+        "refused/s"
     );
     for run in &r.runs {
         println!(

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what Cusgail needs on a fresh Debian machine that has Rust:
-# a C compiler (zstd and libtch are built from C/C++), Python's venv, and the
+# a C compiler (zstd and libtch are built from C/C++), Python's venv, a
+# font for the study report's figures (fonts-dejavu-core), and the
 # project's Python environment in .venv (python/requirements.txt: PyTorch,
 # whose libtorch the learner links, official MCAP readers, TensorBoard, and
 # SUMO for the benchmarks). Safe to run again: it does only what
@@ -22,6 +23,8 @@ command -v python3 >/dev/null || apt_missing+=(python3)
 if command -v python3 >/dev/null && ! python3 -c 'import ensurepip, venv' 2>/dev/null; then
     apt_missing+=(python3-venv)
 fi
+# The TrueType font `cusgail study` draws its figures' text with.
+[ -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] || apt_missing+=(fonts-dejavu-core)
 if [ ${#apt_missing[@]} -gt 0 ]; then
     say "installing Debian packages: ${apt_missing[*]}"
     as_root apt-get update -qq

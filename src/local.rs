@@ -2,7 +2,8 @@
 //! expert data if it is missing, then starts `cusgail-replay` (expert table,
 //! iceoryx2 ingest), `cusgail-learner` (training the experiment) and N
 //! `cusgail-actor`s as child processes on 127.0.0.1, shows progress, and
-//! ends with the evaluation table on the test segment.
+//! ends with the evaluation table on the test segment (and, asked, on the
+//! training road), also written to `OUT/result.json` for scripts.
 //!
 //! The lifecycle: the experiment file is validated (by the learner's own
 //! `check`) before any data is generated or process started. Children run
@@ -99,6 +100,10 @@ pub struct LocalArgs {
     /// `max_duration_s` (a wall-clock limit ends each run elsewhere).
     #[arg(long)]
     lockstep: bool,
+    /// Also evaluate the run's policy on the first training road (after the
+    /// test segment), for tables that compare the two as seed 000's do.
+    #[arg(long)]
+    evaluate_training: bool,
 }
 
 /// Starts a service that prints `listening on ADDR` first; returns it and
@@ -150,6 +155,18 @@ fn ensure_data(path: &Path, data: &DefaultData) -> Result<()> {
     cusgail_dataset::generate(&scenario, &options, path, &mut |_| {})
         .with_context(|| format!("generating {}", path.display()))?;
     Ok(())
+}
+
+/// Makes local mode's default data sets in `data_dir` (generated where
+/// missing, styles classified) as a run without data flags would, so that
+/// runs started side by side find them made.
+pub(crate) fn prepare_default_data(data_dir: &Path) -> Result<()> {
+    let path = |data: &DefaultData| data_dir.join(data.file);
+    for data in [&TRAINING_DATA, &TRAINING_DATA_2, &TEST_DATA, &VALIDATION_DATA] {
+        ensure_data(&path(data), data)?;
+    }
+    let others = [path(&TRAINING_DATA_2), path(&TEST_DATA), path(&VALIDATION_DATA)];
+    ensure_classified(&path(&TRAINING_DATA), &others.iter().map(PathBuf::as_path).collect::<Vec<_>>())
 }
 
 /// Gives every data set the driver classifier's styles: fitted on the
@@ -311,21 +328,28 @@ pub fn run(args: LocalArgs) -> Result<ExitCode> {
         logs.display()
     );
 
-    let outcome = runtime.block_on(supervise(&learner_address, &token, &mut children, &mut signals));
+    let training_road = args.evaluate_training.then(|| train[0].as_path());
+    let outcome = runtime.block_on(supervise(&learner_address, &token, training_road, &mut children, &mut signals));
     let hurry = signals.into_hurry();
     match outcome {
-        Ok(Finished { status, evaluation }) => {
-            match &evaluation {
-                Ok(evaluation) => crate::exp::print_evaluation(evaluation),
-                Err(skipped) => say(&format!("no evaluation: {skipped}")),
+        Ok(finished) => {
+            for evaluation in std::iter::once(&finished.evaluation).chain(&finished.training_evaluation) {
+                match evaluation {
+                    Ok(evaluation) => crate::exp::print_evaluation(evaluation),
+                    Err(skipped) => say(&format!("no evaluation: {skipped}")),
+                }
             }
+            let status = &finished.status;
+            let written = write_result(out, &finished);
             say("\noutputs:");
             say(&format!("  checkpoints:  {}", status.checkpoint_dir));
             say(&format!("  TensorBoard:  tensorboard --logdir {}", out.join("experiments").display()));
             let weights = out.join("experiments").join(&status.id);
             say(&format!("  weights:      {}", weights.join("weights-latest.pb").display()));
             say(&format!("  logs:         {}", logs.display()));
+            say(&format!("  result:       {}", out.join("result.json").display()));
             children.stop_in_order(&hurry);
+            written?;
             Ok(ExitCode::SUCCESS)
         }
         Err(Ended::Aborted(signal)) => {
@@ -357,7 +381,8 @@ fn signal_number(signal: StopSignal) -> libc::c_int {
 
 /// Runs `cusgail-learner check` on an experiment file: its error, naming
 /// the file and the key, becomes local mode's.
-fn check_experiment(learner: &Path, experiment: &Path) -> Result<()> {
+/// Has the learner check `experiment` (`cusgail-learner check`), with its first error line.
+pub(crate) fn check_experiment(learner: &Path, experiment: &Path) -> Result<()> {
     let checked = Command::new(learner)
         .args(["check", "--experiment"])
         .arg(experiment)
@@ -365,8 +390,12 @@ fn check_experiment(learner: &Path, experiment: &Path) -> Result<()> {
         .output()
         .context("running cusgail-learner check")?;
     if !checked.status.success() {
+        // The learner's error (which may run over several lines, as TOML's
+        // do), without the log lines before it.
         let stderr = String::from_utf8_lossy(&checked.stderr);
-        let message = stderr.lines().rev().find_map(|l| l.strip_prefix("error: ")).unwrap_or(stderr.trim());
+        let line_start = |&(at, _): &(usize, &str)| at == 0 || stderr.as_bytes()[at - 1] == b'\n';
+        let last_error = stderr.match_indices("error: ").filter(line_start).last();
+        let message = last_error.map_or(stderr.trim(), |(at, _)| stderr[at + "error: ".len()..].trim());
         bail!("{message}");
     }
     Ok(())
@@ -502,8 +531,11 @@ impl From<anyhow::Error> for Ended {
 /// A run that ended by itself or by a requested stop.
 struct Finished {
     status: ExperimentStatus,
-    /// The table, or why there is none.
+    /// The test segment's table, or why there is none.
     evaluation: std::result::Result<EvaluateResponse, String>,
+    /// The training road's, where it was asked for and the run was not
+    /// stopped by a signal.
+    training_evaluation: Option<std::result::Result<EvaluateResponse, String>>,
 }
 
 /// What came first while waiting for some work.
@@ -548,6 +580,7 @@ async fn watching<T>(
 async fn supervise(
     learner: &str,
     token: &str,
+    training_data: Option<&Path>,
     children: &mut Children,
     signals: &mut Signals,
 ) -> std::result::Result<Finished, Ended> {
@@ -606,32 +639,74 @@ async fn supervise(
         // Stopped before the first policy (e.g. while π_exp trained): a resume goes on from the checkpoint.
         let evaluation =
             Err("the experiment stopped before it published a policy; the checkpoint holds the run".into());
-        return Ok(Finished { status, evaluation });
+        return Ok(Finished { status, evaluation, training_evaluation: None });
     }
     eprintln_lossy("evaluating the run's policy (its best on validation, if validated) on the test segment…");
-    let request = EvaluateRequest { id: id.id.clone(), best: true, ..Default::default() };
     let deadline = match stop_signal {
         Some(StopSignal::Terminate | StopSignal::Hangup) => EVALUATION_DEADLINE,
         _ => Duration::MAX,
     };
-    let evaluate = async {
-        match tokio::time::timeout(deadline, control.evaluate(request)).await {
-            Ok(answer) => Ok(Ok(answer.context("evaluating")?.into_inner())),
-            Err(_) => Ok(Err(format!(
-                "it did not finish within {} s of {}; the checkpoint holds the run",
-                deadline.as_secs(),
-                stop_signal.map_or("the stop", StopSignal::name)
-            ))),
+    let mut evaluate_on = async |scenario: String, stop_signal: Option<StopSignal>| {
+        let request = EvaluateRequest { id: id.id.clone(), best: true, scenario, ..Default::default() };
+        let evaluate = async {
+            match tokio::time::timeout(deadline, control.evaluate(request)).await {
+                Ok(answer) => Ok(Ok(answer.context("evaluating")?.into_inner())),
+                Err(_) => Ok(Err(format!(
+                    "it did not finish within {} s of {}; the checkpoint holds the run",
+                    deadline.as_secs(),
+                    stop_signal.map_or("the stop", StopSignal::name)
+                ))),
+            }
+        };
+        match watching(children, signals, evaluate).await? {
+            Watched::Done(evaluation) => Ok((evaluation, None)),
+            Watched::Signal(signal) if stop_signal.is_some() => Err(Ended::Aborted(signal)),
+            Watched::Signal(signal) => Ok((
+                Err(format!("{} during the evaluation; the checkpoint holds the run", signal.name())),
+                Some(signal),
+            )),
         }
     };
-    let evaluation = match watching(children, signals, evaluate).await? {
-        Watched::Done(evaluation) => evaluation,
-        Watched::Signal(signal) if stop_signal.is_some() => return Err(Ended::Aborted(signal)),
-        Watched::Signal(signal) => {
-            Err(format!("{} during the evaluation; the checkpoint holds the run", signal.name()))
+    let (evaluation, interrupted) = evaluate_on(String::new(), stop_signal).await?;
+    let stop_signal = stop_signal.or(interrupted);
+    let training_evaluation = match training_data {
+        Some(data) if stop_signal.is_none() => {
+            eprintln_lossy(&format!("evaluating it on the training road ({})…", data.display()));
+            Some(evaluate_on(data.display().to_string(), None).await?.0)
         }
+        _ => None,
     };
-    Ok(Finished { status, evaluation })
+    Ok(Finished { status, evaluation, training_evaluation })
+}
+
+/// `OUT/result.json`: the run's outcome for scripts and `cusgail study` —
+/// the experiment, its last iteration and policy version, and each
+/// evaluation's table (`cusgail_policy::evaluate::json`) or why it is missing.
+fn write_result(out: &Path, finished: &Finished) -> Result<()> {
+    let evaluation = |outcome: &std::result::Result<EvaluateResponse, String>| match outcome {
+        Ok(e) => {
+            let (oracle, rows): (Vec<_>, Vec<_>) = e.rows.iter().cloned().partition(|r| r.agents == 0);
+            let mut table = cusgail_policy::evaluate::json(&rows, oracle.first());
+            table["data"] = e.scenario.clone().into();
+            table["policy_version"] = e.policy_version.into();
+            table["best_on_validation"] = e.best_on_validation.into();
+            table
+        }
+        Err(missing) => serde_json::json!({ "missing": missing }),
+    };
+    let status = &finished.status;
+    let result = serde_json::json!({
+        "experiment": status.id,
+        "algorithm": status.algorithm,
+        "iteration": status.iteration,
+        "policy_version": status.policy_version,
+        "env_steps": status.env_steps,
+        "test": evaluation(&finished.evaluation),
+        "training": finished.training_evaluation.as_ref().map(evaluation),
+    });
+    let path = out.join("result.json");
+    cusgail_dataset::atomic::write_file(&path, &serde_json::to_vec_pretty(&result).expect("serialisable"))
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `work` under [`watching`], to its end. A stop signal meanwhile is noted

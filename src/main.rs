@@ -1,5 +1,5 @@
-//! `cusgail`: the command line of Cusgail — local mode, expert data sets,
-//! benchmarks and the experiment client.
+//! `cusgail`: the command line of Cusgail — local mode, studies, expert data
+//! sets, benchmarks and the experiment client.
 
 mod bench;
 mod data;
@@ -7,6 +7,7 @@ mod exp;
 mod health;
 mod local;
 mod process;
+mod study;
 mod tls;
 
 use anyhow::Result;
@@ -34,6 +35,8 @@ enum Command {
     /// TLS certificates for services reached from other hosts.
     #[command(subcommand)]
     Tls(tls::TlsCommand),
+    /// A grid of local-mode runs and the papers' tables and figures from them (resumable).
+    Study(study::StudyArgs),
     /// Benchmarks, each beside the peer a user would pick instead.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -44,6 +47,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result: Result<ExitCode> = match cli.command {
         Command::Local(args) => local::run(args),
+        Command::Study(args) => study::run(args),
         Command::Exp(args) => exp::run(args).map(|()| ExitCode::SUCCESS),
         Command::Health(args) => health::run(args).map(|()| ExitCode::SUCCESS),
         Command::Data(command) => data::run(command).map(|()| ExitCode::SUCCESS),

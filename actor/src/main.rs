@@ -19,7 +19,9 @@ use cusgail_dataset::SceneRecorder;
 use cusgail_policy::Policy;
 use cusgail_policy::avoidance::{AvoidanceConfig, CollisionAvoidance};
 use cusgail_policy::env::ExpertScenes;
-use cusgail_policy::evaluate::{DEFAULT_AGENT_COUNTS, EvalConfig, evaluate, json, oracle_row, table};
+use cusgail_policy::evaluate::{
+    DEFAULT_AGENT_COUNTS, DEFAULT_REALISM_ROLLOUTS, EvalConfig, evaluate, json, oracle_row, table,
+};
 use cusgail_proto::auth::load_token;
 use cusgail_proto::cusgail::v1::PolicyWeights;
 use cusgail_proto::prost::Message;
@@ -115,6 +117,9 @@ struct EvaluateArgs {
     /// Episode length, s.
     #[arg(long, default_value_t = 20.0)]
     horizon_s: f64,
+    /// Stochastic rollouts per episode for the realism score (0: not measured).
+    #[arg(long, default_value_t = DEFAULT_REALISM_ROLLOUTS)]
+    realism_rollouts: usize,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Print JSON instead of the tables.
@@ -359,6 +364,7 @@ fn evaluate_policy(args: EvaluateArgs) -> Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         horizon_steps: horizon_steps(args.horizon_s)?,
+        realism_rollouts: args.realism_rollouts,
     };
     let mut recorder = match &args.record {
         Some(path) => Some(SceneRecorder::create(path, &scenes.scenario().road, 0.0)?),

@@ -102,6 +102,10 @@ pub struct EvaluationConfig {
     /// begun, keeping the policy with the lowest validation loss as
     /// `weights-best.pb` (0: never).
     pub every_iterations: u64,
+    /// Stochastic rollouts per episode of the realism score in the
+    /// evaluation (`Control/Evaluate`; 0: not measured). Validation never
+    /// measures it.
+    pub realism_rollouts: u32,
 }
 
 impl Default for EvaluationConfig {
@@ -113,6 +117,7 @@ impl Default for EvaluationConfig {
             seed: 1,
             validation_data: String::new(),
             every_iterations: 0,
+            realism_rollouts: cusgail_policy::evaluate::DEFAULT_REALISM_ROLLOUTS as u32,
         }
     }
 }
@@ -396,6 +401,12 @@ impl ExperimentConfig {
         }
         if self.evaluation.agent_counts.iter().any(|&a| !(1..=100).contains(&a)) || self.evaluation.episodes == 0 {
             return Err("evaluation.agent_counts must be in 1..=100 and evaluation.episodes >= 1".into());
+        }
+        if self.evaluation.realism_rollouts > 64 {
+            return Err(format!(
+                "evaluation.realism_rollouts = {}: must be in 0..=64",
+                self.evaluation.realism_rollouts
+            ));
         }
         for (key, penalty) in
             [("collision_penalty", self.reward.collision_penalty), ("off_road_penalty", self.reward.off_road_penalty)]

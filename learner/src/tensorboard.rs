@@ -2,14 +2,16 @@
 //! metrics) written so that `tensorboard --logdir` plots them while training
 //! runs, without TensorFlow or Python on the learner's side.
 //!
-//! A file is a sequence of TFRecords, each an encoded `tensorboard.Event`
-//! (`cusgail_proto::tensorboard`, TensorFlow's field numbers). The first
+//! A file is a sequence of TFRecords (framed by
+//! `cusgail_proto::tensorboard::records`), each an encoded
+//! `tensorboard.Event` (TensorFlow's field numbers). The first
 //! record carries the file version readers check; every later one is one
 //! step's [`Summary`] of simple values. The file name follows TensorFlow's
 //! `events.out.tfevents.<secs>.<host>` pattern, which TensorBoard lists by.
 
 use cusgail_proto::prost::Message;
 use cusgail_proto::tensorboard::event::What;
+use cusgail_proto::tensorboard::records::write_record;
 use cusgail_proto::tensorboard::summary::{Value, value};
 use cusgail_proto::tensorboard::{Event, Summary};
 use std::fs::{self, File, OpenOptions};
@@ -93,61 +95,11 @@ fn hostname() -> String {
         .unwrap_or_else(|| "localhost".to_owned())
 }
 
-/// Writes one TFRecord: the data's length (u64 LE) and its masked CRC, then
-/// the data and its masked CRC, both CRCs u32 LE.
-fn write_record(out: &mut impl Write, data: &[u8]) -> io::Result<()> {
-    let len = (data.len() as u64).to_le_bytes();
-    out.write_all(&len)?;
-    out.write_all(&masked_crc(&len).to_le_bytes())?;
-    out.write_all(data)?;
-    out.write_all(&masked_crc(data).to_le_bytes())
-}
-
-/// TFRecord's masked CRC32C: TensorFlow rotates and offsets the checksum
-/// because a CRC computed over data that itself embeds CRCs is weak.
-fn masked_crc(data: &[u8]) -> u32 {
-    // ((crc >> 15) | (crc << 17)) + 0xa282ead8, in TensorFlow's words.
-    crc32c::crc32c(data).rotate_right(15).wrapping_add(0xa282_ead8)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cusgail_proto::tensorboard::records::read_records;
     use std::process::Command;
-
-    /// Splits a file into its records, checking both CRCs of each.
-    fn read_records(bytes: &[u8]) -> Vec<&[u8]> {
-        let mut records = Vec::new();
-        let mut rest = bytes;
-        while !rest.is_empty() {
-            let (len, tail) = rest.split_at(8);
-            let (len_crc, tail) = tail.split_at(4);
-            assert_eq!(u32::from_le_bytes(len_crc.try_into().unwrap()), masked_crc(len));
-            let n = u64::from_le_bytes(len.try_into().unwrap()) as usize;
-            let (data, tail) = tail.split_at(n);
-            let (data_crc, tail) = tail.split_at(4);
-            assert_eq!(u32::from_le_bytes(data_crc.try_into().unwrap()), masked_crc(data));
-            records.push(data);
-            rest = tail;
-        }
-        records
-    }
-
-    #[test]
-    fn crc32c_is_castagnoli() {
-        assert_eq!(crc32c::crc32c(b"123456789"), 0xE306_9283);
-    }
-
-    #[test]
-    fn record_framing_matches_tensorboard() {
-        // Bytes from TensorBoard's own Python framing (struct.pack with its
-        // masked_crc32c) of the same data.
-        let mut record = Vec::new();
-        write_record(&mut record, b"cusgail").unwrap();
-        let expected: [u8; 23] =
-            [7, 0, 0, 0, 0, 0, 0, 0, 187, 215, 159, 17, 99, 117, 115, 103, 97, 105, 108, 109, 229, 107, 187];
-        assert_eq!(record, expected);
-    }
 
     #[test]
     fn tensorboard_file_starts_with_version_then_summaries() {
@@ -159,7 +111,7 @@ mod tests {
         assert!(name.starts_with("events.out.tfevents.") && name.ends_with(".cusgail"), "{name}");
 
         let bytes = fs::read(writer.path()).unwrap();
-        let events: Vec<Event> = read_records(&bytes).into_iter().map(|r| Event::decode(r).unwrap()).collect();
+        let events: Vec<Event> = read_records(&bytes).unwrap().into_iter().map(|r| Event::decode(r).unwrap()).collect();
         assert_eq!(events.len(), 2);
         assert_eq!(events[0].what, Some(What::FileVersion(FILE_VERSION.to_owned())));
         assert_eq!(events[1].step, 4);

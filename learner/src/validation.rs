@@ -40,17 +40,19 @@ pub fn evaluate_request(
         agent_counts: counts.iter().map(|&a| a as usize).collect(),
         episodes: if request.episodes == 0 { defaults.episodes } else { request.episodes } as usize,
         seed: experiment.config.evaluation.seed,
+        realism_rollouts: defaults.realism_rollouts as usize,
         ..Default::default()
     };
     let mut avoidance = mechanism(weights, experiment.avoidance_library.get())?;
-    let recording = experiment.out_dir.join(format!("evaluation-v{}.mcap", weights.version));
+    let name = evaluation_name(weights.version, data, &defaults.data);
+    let recording = experiment.out_dir.join(format!("{name}.mcap"));
     let mut recorder = SceneRecorder::create(&recording, &scenes.scenario().road, 0.0)?;
     let rows = evaluate_policy(&policy, &scenes, &config, Some(&mut recorder), avoidance.as_mut())?;
     recorder.finish()?;
     let oracle = oracle_row(&scenes, &config);
     let table = json(&rows, Some(&oracle));
     write_file(
-        &experiment.out_dir.join(format!("evaluation-v{}.json", weights.version)),
+        &experiment.out_dir.join(format!("{name}.json")),
         &serde_json::to_vec_pretty(&table).expect("serialisable"),
     )?;
     Ok(EvaluateResponse {
@@ -60,6 +62,17 @@ pub fn evaluate_request(
         recording: recording.display().to_string(),
         best_on_validation,
     })
+}
+
+/// The stem of an evaluation's table and recording: `evaluation-v<N>` on
+/// the experiment's test data, `evaluation-v<N>-<data set stem>` on other
+/// data, so that evaluating one version on several roads keeps each.
+fn evaluation_name(version: u64, data: &str, test_data: &str) -> String {
+    if data == test_data {
+        return format!("evaluation-v{version}");
+    }
+    let stem = Path::new(data).file_stem().map_or_else(|| "data".into(), |s| s.to_string_lossy());
+    format!("evaluation-v{version}-{stem}")
 }
 
 /// The collision-avoidance mechanism `weights` drive with, over `library`;
@@ -135,6 +148,8 @@ impl Validation {
             agent_counts: settings.agent_counts.iter().map(|&a| a as usize).collect(),
             episodes: settings.episodes as usize,
             seed: experiment.config.evaluation.seed,
+            // The pick of the best policy reads the papers' metrics only.
+            realism_rollouts: 0,
             ..Default::default()
         };
         let out_dir = experiment.out_dir.clone();
@@ -183,5 +198,16 @@ impl Validation {
             scalars
         };
         Ok(Validated { loss, improved, scalars })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::evaluation_name;
+
+    #[test]
+    fn an_evaluation_on_other_data_is_named_after_it_and_the_test_datas_keeps_its_name() {
+        assert_eq!(evaluation_name(7, "d/offramp-expert.mcap", "d/offramp-expert.mcap"), "evaluation-v7");
+        assert_eq!(evaluation_name(7, "d/merge-expert.mcap", "d/offramp-expert.mcap"), "evaluation-v7-merge-expert");
     }
 }

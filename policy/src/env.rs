@@ -30,6 +30,7 @@ use cusgail_sim::calibration::{Calibration, calibrate};
 use cusgail_sim::driver::RareBehaviours;
 use cusgail_sim::metrics::FrameSample;
 use cusgail_sim::observation::{Feature, History, OBSERVATION_LEN, Terminal, observe, schema_hash};
+use cusgail_sim::realism::VehicleState;
 use cusgail_sim::rng::Rng;
 use cusgail_sim::road::Command;
 use cusgail_sim::scenario::Scenario;
@@ -191,6 +192,17 @@ impl ExpertScenes {
             };
             recorded_vehicle(frame, k, &self.labels[id], last_action, lanes)
         })
+    }
+
+    /// Frame `f`'s vehicles for the realism score, with their ids.
+    pub fn states(&self, f: usize) -> Vec<(u32, VehicleState)> {
+        let road = &self.scenario.road;
+        self.scene(f).map(|v| (v.id, VehicleState::of(road, &v.motion, v.length, v.width))).collect()
+    }
+
+    /// Frames in the data set.
+    pub fn frame_count(&self) -> usize {
+        self.frames.len()
     }
 
     /// The driver classifier's style (1..=3) of vehicle `id`; 0 where the
@@ -497,6 +509,12 @@ impl<'s> Env<'s> {
 
     pub fn simulation(&self) -> &Simulation {
         &self.sim
+    }
+
+    /// The simulation's vehicles for the realism score, with their ids.
+    pub fn states(&self) -> Vec<(u32, VehicleState)> {
+        let road = &self.scenes.scenario.road;
+        self.sim.vehicles().iter().map(|v| (v.id, VehicleState::of(road, &v.motion, v.length, v.width))).collect()
     }
 
     /// The episode's start frame.

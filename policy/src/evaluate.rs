@@ -14,6 +14,7 @@ use crate::env::{
     AgentEnd, Batch, Env, EnvConfig, ExpertScenes, ExpertWindow, PolicyMismatch, StepResult, check_policy, check_styles,
 };
 use crate::policy::{Policy, PolicyError, PolicyOutput, Scratch, deterministic};
+use crate::realism::realism_row;
 use cusgail_dataset::{DatasetError, SceneRecorder, VehicleBox};
 use cusgail_proto::cusgail::v1::{self as pb, EvaluationRow};
 use cusgail_sim::metrics::{
@@ -36,7 +37,12 @@ pub struct EvalConfig {
     pub episodes: usize,
     pub seed: u64,
     pub horizon_steps: usize,
+    /// Stochastic rollouts per episode for the realism score (0: not measured).
+    pub realism_rollouts: usize,
 }
+
+/// Rollouts per episode of the realism score unless configured.
+pub const DEFAULT_REALISM_ROLLOUTS: usize = 16;
 
 impl Default for EvalConfig {
     fn default() -> Self {
@@ -45,6 +51,7 @@ impl Default for EvalConfig {
             episodes: 10,
             seed: 1,
             horizon_steps: crate::env::DEFAULT_HORIZON_STEPS,
+            realism_rollouts: DEFAULT_REALISM_ROLLOUTS,
         }
     }
 }
@@ -66,7 +73,7 @@ pub enum EvaluateError {
 
 /// The stream of episode `episode` with `agents` agents: the env's seed, then
 /// the generator that picks its start.
-fn episode_stream(seed: u64, agents: usize, episode: usize) -> (u64, Rng) {
+pub(crate) fn episode_stream(seed: u64, agents: usize, episode: usize) -> (u64, Rng) {
     let mut rng = Rng::new(seed).fork(((agents as u64) << 32) | episode as u64);
     (rng.next_u64(), rng)
 }
@@ -112,6 +119,7 @@ pub fn evaluate(
     let mut rows = Vec::with_capacity(config.agent_counts.len());
     for &agents in &config.agent_counts {
         let mut runs = Vec::new();
+        let mut driven = Vec::with_capacity(config.episodes);
         let (mut agent_steps, mut avoided_steps) = (0usize, 0usize);
         // Per CIL command: agent-steps, then collisions and departures from
         // the road under it (an agent's failure goes to its last command).
@@ -151,6 +159,7 @@ pub fn evaluate(
                 record(&env)?;
             }
             clock += env.steps() as f64 * DT + RECORDING_GAP_S;
+            driven.push(env.agents().len());
             for agent in env.agents() {
                 let departed = |reason| agent.end == Some(AgentEnd::Departed(reason));
                 if let Some(outcomes) = last_command.get(&agent.id).and_then(|c| by_command.get_mut(c)) {
@@ -168,8 +177,27 @@ pub fn evaluate(
                 });
             }
         }
-        let mut row = row(agents as u32, &runs, architecture.latent_codes);
+        let mut row = row(agents as u32, &runs, &driven, architecture.latent_codes);
         row.avoidance_trigger_rate = avoidance.is_some().then(|| avoided_steps as f64 / agent_steps.max(1) as f64);
+        if config.realism_rollouts > 0 {
+            let realism = realism_row(
+                policy,
+                avoidance.as_deref_mut(),
+                scenes,
+                env_config,
+                config.seed,
+                agents,
+                config.episodes,
+                config.realism_rollouts,
+            )?;
+            row.realism = realism.policy.as_ref().map(|s| s.meta);
+            row.realism_kinematic = realism.policy.as_ref().map(|s| s.kinematic);
+            row.realism_interactive = realism.policy.as_ref().map(|s| s.interactive);
+            row.realism_map = realism.policy.as_ref().map(|s| s.map);
+            row.realism_ceiling = realism.ceiling.map(|s| s.meta);
+            row.realism_experts = realism.experts.map(|s| s.meta);
+            row.realism_constant_velocity = realism.constant_velocity.map(|s| s.meta);
+        }
         row.by_command = (by_command.into_iter())
             .map(|(command, outcomes)| pb::CommandOutcomes {
                 command: cusgail_sim::road::Command::name_of(command),
@@ -186,10 +214,12 @@ pub fn evaluate(
 /// are 0), macro metrics from the expert frames. Its `agents` is 0.
 pub fn oracle_row(scenes: &ExpertScenes, config: &EvalConfig) -> EvaluationRow {
     let mut runs = Vec::new();
+    let mut driven = Vec::new();
     for &agents in &config.agent_counts {
         for episode in 0..config.episodes {
             let (_, mut rng) = episode_stream(config.seed, agents, episode);
             let start = scenes.pick(agents, config.horizon_steps, &mut rng);
+            driven.push(start.agents.len());
             for id in start.agents {
                 let expert = scenes.expert_window(id, start.frame, config.horizon_steps);
                 runs.push(Run {
@@ -204,7 +234,7 @@ pub fn oracle_row(scenes: &ExpertScenes, config: &EvalConfig) -> EvaluationRow {
             }
         }
     }
-    row(0, &runs, 0)
+    row(0, &runs, &driven, 0)
 }
 
 fn record_frame(recorder: &mut SceneRecorder, env: &Env<'_>, time: f64) -> Result<(), DatasetError> {
@@ -227,7 +257,8 @@ fn record_frame(recorder: &mut SceneRecorder, env: &Env<'_>, time: f64) -> Resul
     recorder.frame(road, time, boxes)
 }
 
-fn row(agents: u32, runs: &[Run], latent_codes: u32) -> EvaluationRow {
+/// The row of `runs`, whose episodes drove `driven` agents each.
+fn row(agents: u32, runs: &[Run], driven: &[usize], latent_codes: u32) -> EvaluationRow {
     let agent_runs: Vec<AgentRun<'_>> = runs
         .iter()
         .map(|r| AgentRun {
@@ -270,28 +301,41 @@ fn row(agents: u32, runs: &[Run], latent_codes: u32) -> EvaluationRow {
         agents_per_latent_code,
         avoidance_trigger_rate: None,
         by_command: Vec::new(),
+        rmse_episode_normalised: value(micro.rmse_episode_normalised),
+        agents_driven_min: driven.iter().copied().min().unwrap_or(0) as u32,
+        agents_driven_mean: driven.iter().sum::<usize>() as f64 / driven.len().max(1) as f64,
+        ..Default::default()
     }
+}
+
+/// Whether `row` drove fewer agents in some episode than its count asks.
+pub fn capped(row: &EvaluationRow) -> bool {
+    row.agents > 0 && row.agents_driven_min < row.agents
 }
 
 /// The rows (and the oracle) as two tables, microscopic then macroscopic,
 /// in the shape of seed 000's Tables 3–6; a missing value prints as `-`.
 pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
     let cell = |v: f64| if v.is_finite() { format!("{v:>8.3}") } else { format!("{:>8}", "-") };
-    let label =
-        |r: &EvaluationRow, is_oracle: bool| if is_oracle { "oracle".to_string() } else { r.agents.to_string() };
+    // A count some scene could not fill is starred; the section below says what was driven.
+    let label = |r: &EvaluationRow, is_oracle: bool| match (is_oracle, capped(r)) {
+        (true, _) => "oracle".to_string(),
+        (false, true) => format!("{}*", r.agents),
+        (false, false) => r.agents.to_string(),
+    };
     let all: Vec<(&EvaluationRow, bool)> = rows.iter().map(|r| (r, false)).chain(oracle.map(|r| (r, true))).collect();
     let mut out = String::from("Microscopic (per agent against its expert; RMSE in m)\n");
     out += &format!("{:>7}", "agents");
     for h in RMSE_HORIZONS_S {
         out += &format!("{:>8}", format!("@{h}s"));
     }
-    out += &format!("{:>8}{:>8}{:>8}{:>8}\n", "episode", "MCE", "Fréchet", "travel");
+    out += &format!("{:>8}{:>8}{:>8}{:>8}{:>8}\n", "episode", "nRMSE", "MCE", "Fréchet", "travel");
     for &(r, is_oracle) in &all {
         out += &format!("{:>7}", label(r, is_oracle));
         for h in 0..RMSE_HORIZONS_S.len() {
             out += &cell(r.rmse_at_horizon.get(h).copied().unwrap_or(f64::NAN));
         }
-        out += &[r.rmse_episode, r.mce, r.frechet, r.travelled_distance].map(cell).concat();
+        out += &[r.rmse_episode, r.rmse_episode_normalised, r.mce, r.frechet, r.travelled_distance].map(cell).concat();
         out += "\n";
     }
     out += "\nMacroscopic (rates of controlled agents; TH in s, AFS in m/s)\n";
@@ -300,6 +344,34 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
         out += &format!("{:>7}", label(r, is_oracle));
         out += &[r.tsr, r.cr, r.off_road_rate, r.hard_brake_rate, r.th, r.afs].map(cell).concat();
         out += "\n";
+    }
+    if rows.iter().any(capped) {
+        out += "\n* Fewer agents than asked: the scenes held too few vehicles (agents driven per episode)\n";
+        for r in rows.iter().filter(|r| capped(r)) {
+            out += &format!("{:>7}  least {}, mean {:.1}\n", r.agents, r.agents_driven_min, r.agents_driven_mean);
+        }
+    }
+    if rows.iter().any(|r| r.realism.is_some()) {
+        out += "\nRealism (likelihood of the logged vehicles under the policy's rollouts; ceiling: the log as \
+                its own rollouts; experts: against other episodes' experts; floor: constant velocity)\n";
+        out += &format!(
+            "{:>7}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}\n",
+            "agents", "score", "kinem", "inter", "map", "ceiling", "experts", "constv"
+        );
+        for r in rows {
+            let values = [
+                r.realism,
+                r.realism_kinematic,
+                r.realism_interactive,
+                r.realism_map,
+                r.realism_ceiling,
+                r.realism_experts,
+                r.realism_constant_velocity,
+            ];
+            out += &format!("{:>7}", label(r, false));
+            out += &values.map(|v| cell(v.unwrap_or(f64::NAN))).concat();
+            out += "\n";
+        }
     }
     if rows.iter().any(|r| r.avoidance_trigger_rate.is_some()) {
         out += "\nCollision avoidance (share of agent-steps driven by the state library)\n";
@@ -353,6 +425,16 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
             "agents": r.agents,
             "rmse_at_horizon": r.rmse_at_horizon.iter().map(|&v| number(v)).collect::<Vec<_>>(),
             "rmse_episode": number(r.rmse_episode),
+            "rmse_episode_normalised": number(r.rmse_episode_normalised),
+            "agents_driven_min": r.agents_driven_min,
+            "agents_driven_mean": number(r.agents_driven_mean),
+            "realism": r.realism.map(number),
+            "realism_kinematic": r.realism_kinematic.map(number),
+            "realism_interactive": r.realism_interactive.map(number),
+            "realism_map": r.realism_map.map(number),
+            "realism_ceiling": r.realism_ceiling.map(number),
+            "realism_experts": r.realism_experts.map(number),
+            "realism_constant_velocity": r.realism_constant_velocity.map(number),
             "mce": number(r.mce),
             "frechet": number(r.frechet),
             "travelled_distance": number(r.travelled_distance),
@@ -386,7 +468,49 @@ mod tests {
     use crate::testing::{random_policy, scenes};
 
     fn config(agent_counts: Vec<usize>, episodes: usize) -> EvalConfig {
-        EvalConfig { agent_counts, episodes, seed: 7, horizon_steps: 100 }
+        EvalConfig { agent_counts, episodes, seed: 7, horizon_steps: 100, realism_rollouts: 0 }
+    }
+
+    #[test]
+    fn a_count_the_scenes_cannot_fill_is_reported_with_what_was_driven() {
+        let scenes = scenes();
+        let policy = random_policy(2, 0.3, 1);
+        let config = config(vec![3, 400], 2);
+        let rows = evaluate(&policy, scenes, &config, None, None).unwrap();
+        assert_eq!((rows[0].agents_driven_min, rows[0].agents_driven_mean), (3, 3.0));
+        assert!(!capped(&rows[0]));
+        let full = &rows[1];
+        assert!(capped(full) && full.agents_driven_min > 3 && full.agents_driven_min < 400, "{full:?}");
+        assert!(full.agents_driven_mean >= f64::from(full.agents_driven_min) && full.agents_driven_mean < 400.0);
+        let text = table(&rows, None);
+        assert!(text.contains("\n   400*") && !text.contains("3*"), "{text}");
+        assert!(text.contains(&format!("    400  least {}, mean", full.agents_driven_min)), "{text}");
+        let report = json(&rows, None);
+        assert_eq!(report["rows"][1]["agents_driven_min"], full.agents_driven_min);
+    }
+
+    #[test]
+    fn realism_is_scored_beside_its_ceiling_and_floor_when_asked() {
+        let scenes = scenes();
+        let policy = random_policy(2, 0.3, 1);
+        let rows = evaluate(&policy, scenes, &config(vec![2], 2), None, None).unwrap();
+        assert_eq!(rows[0].realism, None, "not asked");
+        let config = EvalConfig { realism_rollouts: 3, ..config(vec![2], 2) };
+        let rows = evaluate(&policy, scenes, &config, None, None).unwrap();
+        let r = &rows[0];
+        for value in [
+            r.realism,
+            r.realism_kinematic,
+            r.realism_interactive,
+            r.realism_map,
+            r.realism_ceiling,
+            r.realism_constant_velocity,
+        ] {
+            assert!(value.is_some_and(|v| v > 0.0 && v <= 1.0), "{r:?}");
+        }
+        let text = table(&rows, None);
+        assert!(text.contains("Realism (likelihood"), "{text}");
+        assert!(json(&rows, None)["rows"][0]["realism_ceiling"].as_f64().is_some());
     }
 
     #[test]
@@ -419,6 +543,7 @@ mod tests {
         assert_eq!(format!("{again:?}"), format!("{rows:?}"), "a seed gives the same table");
         let oracle = oracle_row(scenes, &config);
         assert_eq!((oracle.agents, oracle.rmse_episode, oracle.mce, oracle.frechet), (0, 0.0, 0.0, 0.0));
+        assert_eq!((oracle.rmse_episode_normalised, oracle.agents_driven_min), (0.0, 1));
         assert!(oracle.afs > 5.0 && oracle.th.is_finite(), "{oracle:?}");
         let text = table(&rows, Some(&oracle));
         assert_eq!(text.lines().filter(|l| l.trim_start().starts_with("oracle")).count(), 2, "{text}");

@@ -28,6 +28,7 @@ pub mod avoidance;
 pub mod env;
 pub mod evaluate;
 pub mod policy;
+pub mod realism;
 pub mod rollout;
 #[cfg(any(test, feature = "test-fixtures"))]
 pub mod testing;

@@ -30,9 +30,10 @@ pub mod foxglove {
 }
 
 /// The subset of TensorFlow's `Event` and `Summary` that TensorBoard event
-/// files hold: the learner's scalars.
+/// files hold: the learner's scalars; `records` frames them in files.
 pub mod tensorboard {
     include!(concat!(env!("OUT_DIR"), "/tensorboard.rs"));
+    pub mod records;
 }
 
 pub mod auth;

@@ -27,6 +27,7 @@ pub mod driver;
 pub mod kinematics;
 pub mod metrics;
 pub mod observation;
+pub mod realism;
 pub mod rng;
 pub mod road;
 pub mod scenario;

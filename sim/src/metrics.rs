@@ -24,6 +24,11 @@
 //! - **RMSE at horizon h**: `k = round(h / dt)`,
 //!   `RMSE_h = sqrt(mean over agents with m > k of e_k²)`, for h = 1, 2, …, 10 s.
 //! - **Episode RMSE**: `sqrt(mean of e_k²)` pooled over every agent-step `k < m`.
+//! - **Normalised episode RMSE** (dimensionless, our reading of the scale of
+//!   seed 000's Tables 3 and 5, which do not say how theirs is normalised):
+//!   `sqrt(Σ e_k² / Σ ‖p_expert[k] − p_expert[0]‖²)` over the same agent-steps,
+//!   the position error relative to how far the experts moved. 0 is a perfect
+//!   replay, and an agent that never leaves its start scores 1.
 //! - **MCE** (mean control error): for each channel c ∈ {acceleration, yaw rate},
 //!   `RMSE_c = sqrt(mean (u_agent,c − u_expert,c)²)` pooled over agent-steps, and
 //!   σ_c the population standard deviation of `u_expert,c` over the same steps;
@@ -115,6 +120,8 @@ pub struct MicroMetrics {
     pub rmse_at_horizon_s: Vec<(f64, Option<f64>)>,
     /// Position RMSE over the whole episode, m.
     pub rmse_episode: Option<f64>,
+    /// The episode RMSE relative to the experts' displacement (see the module doc).
+    pub rmse_episode_normalised: Option<f64>,
     /// Mean control error, dimensionless (see the module doc).
     pub mce: Option<f64>,
     /// Mean discrete Fréchet distance, m.
@@ -143,7 +150,11 @@ pub fn micro_metrics(runs: &[AgentRun<'_>], dt: f64) -> MicroMetrics {
         })
         .collect();
     let pooled_squared_errors =
-        runs.iter().flat_map(|run| (0..run.reference_len()).map(|k| run.squared_position_error(k)));
+        || runs.iter().flat_map(|run| (0..run.reference_len()).map(|k| run.squared_position_error(k)));
+    let pooled_squared_displacements = runs
+        .iter()
+        .flat_map(|run| (0..run.reference_len()).map(|k| squared_distance(run.expert_xy[k], run.expert_xy[0])));
+    let displacement: f64 = pooled_squared_displacements.sum();
     let spans = || {
         runs.iter().map(|run| {
             let n = run.usable_len();
@@ -152,7 +163,9 @@ pub fn micro_metrics(runs: &[AgentRun<'_>], dt: f64) -> MicroMetrics {
     };
     MicroMetrics {
         rmse_at_horizon_s,
-        rmse_episode: mean(pooled_squared_errors).map(f64::sqrt),
+        rmse_episode: mean(pooled_squared_errors()).map(f64::sqrt),
+        rmse_episode_normalised: (displacement > 0.0)
+            .then(|| (pooled_squared_errors().sum::<f64>() / displacement).sqrt()),
         mce: mean_control_error(&runs),
         frechet: mean(spans().map(|(agent, expert)| discrete_frechet(agent, expert))),
         travelled_distance_agent: mean(spans().map(|(agent, _)| travelled_distance(agent))),
@@ -429,6 +442,18 @@ mod tests {
         assert_eq!(m.rmse_at_horizon_s[5].1, None);
         // pooled over the expert spans: (0 + 25 + 25 + 25 + 0 + 100 + 89 + 80 + 73 + 68) / 10
         assert_close(m.rmse_episode, 48.5_f64.sqrt());
+        // relative to the experts' squared displacements, (0 + 1 + 4 + 9) + (0 + 1 + 4 + 9 + 16 + 25)
+        assert_close(m.rmse_episode_normalised, (485.0 / 69.0_f64).sqrt());
+    }
+
+    #[test]
+    fn an_agent_that_never_leaves_its_start_scores_one_normalised() {
+        let expert = line(50);
+        let standing = vec![expert[0]; 50];
+        let m = micro_metrics(&[run([&standing, &expert], [NO_CONTROLS; 2])], 0.1);
+        assert_close(m.rmse_episode_normalised, 1.0);
+        let m = micro_metrics(&[run([&expert, &expert], [NO_CONTROLS; 2])], 0.1);
+        assert_close(m.rmse_episode_normalised, 0.0);
     }
 
     #[test]

@@ -66,6 +66,10 @@ enum ExpCommand {
         /// The run's best policy on validation instead of the newest.
         #[arg(long)]
         best: bool,
+        /// Rollouts per episode for the realism score (default: the
+        /// experiment's `evaluation.realism_rollouts`; 0: not measured).
+        #[arg(long)]
+        realism_rollouts: Option<u32>,
     },
     /// Follow the metrics as they are logged.
     Metrics {
@@ -111,9 +115,15 @@ pub fn run(args: ExpArgs) -> Result<()> {
                 let done = control.checkpoint_now(id(which)).await?.into_inner();
                 println!("checkpoint at iteration {}: {}", done.iteration, done.path);
             }
-            ExpCommand::Evaluate { id: which, agents, episodes, best } => {
-                let request =
-                    EvaluateRequest { id: which, scenario: String::new(), agent_counts: agents, episodes, best };
+            ExpCommand::Evaluate { id: which, agents, episodes, best, realism_rollouts } => {
+                let request = EvaluateRequest {
+                    id: which,
+                    scenario: String::new(),
+                    agent_counts: agents,
+                    episodes,
+                    best,
+                    realism_rollouts,
+                };
                 print_evaluation(&control.evaluate(request).await?.into_inner());
             }
             ExpCommand::Metrics { id: which } => {

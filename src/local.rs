@@ -646,8 +646,12 @@ async fn supervise(
         Some(StopSignal::Terminate | StopSignal::Hangup) => EVALUATION_DEADLINE,
         _ => Duration::MAX,
     };
+    // In a hurry (SIGTERM, SIGHUP) the papers' metrics only: the realism
+    // score's rollouts take longer than the deadline allows.
+    let realism_rollouts = (deadline != Duration::MAX).then_some(0);
     let mut evaluate_on = async |scenario: String, stop_signal: Option<StopSignal>| {
-        let request = EvaluateRequest { id: id.id.clone(), best: true, scenario, ..Default::default() };
+        let request =
+            EvaluateRequest { id: id.id.clone(), best: true, scenario, realism_rollouts, ..Default::default() };
         let evaluate = async {
             match tokio::time::timeout(deadline, control.evaluate(request)).await {
                 Ok(answer) => Ok(Ok(answer.context("evaluating")?.into_inner())),

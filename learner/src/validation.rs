@@ -40,7 +40,7 @@ pub fn evaluate_request(
         agent_counts: counts.iter().map(|&a| a as usize).collect(),
         episodes: if request.episodes == 0 { defaults.episodes } else { request.episodes } as usize,
         seed: experiment.config.evaluation.seed,
-        realism_rollouts: defaults.realism_rollouts as usize,
+        realism_rollouts: request.realism_rollouts.unwrap_or(defaults.realism_rollouts).min(64) as usize,
         ..Default::default()
     };
     let mut avoidance = mechanism(weights, experiment.avoidance_library.get())?;

@@ -7,6 +7,14 @@
 //! ahead of the actors, and `error_buffer` is the slack either side may take.
 //! Until `min_size` items have been inserted, sampling waits and inserting
 //! is free.
+//!
+//! Items here are chunks of many samples, where Reverb's are single ones:
+//! while the excess is below its centre `spi·min_size` (the learner is
+//! short of samples), an insert goes in whatever its size. Otherwise a
+//! chunk larger than the slack left would wait for a sample that waits for
+//! it (the learner asks for a batch the table does not hold yet), and
+//! both ends would wait forever. The excess may so pass its upper bound by
+//! at most one chunk.
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RateLimiter {
@@ -30,6 +38,10 @@ impl RateLimiter {
     /// May `n` more items be inserted, given the counts so far?
     pub fn may_insert(&self, inserts: u64, samples: u64, n: u64) -> bool {
         if inserts + n <= self.min_size {
+            return true;
+        }
+        let excess = inserts as f64 * self.samples_per_insert - samples as f64;
+        if excess < self.samples_per_insert * self.min_size as f64 {
             return true;
         }
         let (_, max) = self.bounds();
@@ -61,6 +73,19 @@ mod tests {
         assert!(limiter.may_insert(11, 0, 1));
         assert!(!limiter.may_insert(12, 0, 1));
         assert!(limiter.may_insert(12, 2, 1)); // 26 − 2 = 24
+    }
+
+    #[test]
+    fn a_chunk_larger_than_the_slack_goes_in_while_the_learner_is_short() {
+        // Local mode's limiter at batch B = 2 048: min size B, buffer B. The
+        // learner took 3 batches and 1 700 samples wait: it needs 2 048 to
+        // take the next, so a chunk of 2 560 must go in, past 2B.
+        let limiter = RateLimiter { samples_per_insert: 1.0, min_size: 2048, error_buffer: 2048.0 };
+        let (inserts, samples) = (3 * 2048 + 1700, 3 * 2048);
+        assert!(limiter.may_insert(inserts, samples, 2560));
+        assert!(limiter.may_sample(inserts + 2560, samples, 2048));
+        // With the learner's batch waiting, the bound holds again.
+        assert!(!limiter.may_insert(inserts + 2560, samples, 2560));
     }
 
     #[test]

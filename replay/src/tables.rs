@@ -418,9 +418,12 @@ mod tests {
         table.insert(&chunk(3, 3, 1)).unwrap();
         assert!(table.take(4, 1).is_some()); // 6 − 4 = 2 ≥ 4 − 2
         assert!(table.take(1, 1).is_none()); // 6 − 5 = 1 < 2
-        // Inserting may run ahead of sampling by at most min_size + buffer = 6.
-        assert!(table.may_insert(4)); // 10 − 4 = 6
-        assert!(!table.may_insert(5)); // 11 − 4 = 7
+        // Short of samples (2 wait, 4 make a batch), any chunk goes in.
+        assert!(table.may_insert(5));
+        table.insert(&chunk(6, 2, 1)).unwrap();
+        // 4 wait: inserting may run ahead of sampling by min_size + buffer = 6.
+        assert!(table.may_insert(2)); // 10 − 4 = 6
+        assert!(!table.may_insert(3)); // 11 − 4 = 7
     }
 
     #[test]

@@ -19,7 +19,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
 use std::sync::Arc;
@@ -115,14 +115,10 @@ pub fn run(args: StudyArgs) -> Result<ExitCode> {
 fn prepare(plan: &Plan, out: &Path, runs_dir: &Path, pending: &[&Run]) -> Result<()> {
     let learner = sibling("cusgail-learner")?;
     for run in pending {
-        let dir = runs_dir.join(&run.id);
-        if dir.exists() {
+        if runs_dir.join(&run.id).exists() {
             eprintln!("{}: cut short or failed before; starting it over", run.id);
-            std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
         }
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let path = experiment_path(runs_dir, run);
-        std::fs::write(&path, &run.experiment).with_context(|| format!("writing {}", path.display()))?;
+        let path = reset_run(runs_dir, run)?;
         crate::local::check_experiment(&learner, &path)
             .with_context(|| format!("run {} ({})", run.id, path.display()))?;
     }
@@ -130,6 +126,18 @@ fn prepare(plan: &Plan, out: &Path, runs_dir: &Path, pending: &[&Run]) -> Result
         crate::local::prepare_default_data(&out.join("data"))?;
     }
     Ok(())
+}
+
+/// Empties a run's directory but for its experiment file; returns that file.
+fn reset_run(runs_dir: &Path, run: &Run) -> Result<PathBuf> {
+    let dir = runs_dir.join(&run.id);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = experiment_path(runs_dir, run);
+    std::fs::write(&path, &run.experiment).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 fn experiment_path(runs_dir: &Path, run: &Run) -> PathBuf {
@@ -157,77 +165,162 @@ fn execute(plan: &Plan, out: &Path, runs_dir: &Path, pending: &[&Run]) -> Result
         ProgressStyle::with_template("{bar:30} {pos}/{len} runs [{elapsed}] {msg}").expect("a valid template"),
     );
     bar.set_position((plan.runs.len() - pending.len()) as u64);
-    let mut queue = pending.iter().copied();
-    let mut running: Vec<(&Run, ChildProcess, Instant)> = Vec::new();
+    let mut queue: VecDeque<(&Run, u32)> = pending.iter().map(|&run| (run, 0)).collect();
+    let mut running: Vec<InFlight> = Vec::new();
     let mut failures = BTreeMap::new();
     loop {
         while running.len() < plan.parallel as usize && !stop.load(Ordering::SeqCst) {
-            let Some(run) = queue.next() else { break };
+            let Some((run, attempt)) = queue.pop_front() else { break };
+            if attempt > 0 {
+                reset_run(runs_dir, run)?;
+            }
             let child = start(&binary, plan, out, runs_dir, run)?;
-            bar.suspend(|| {
-                eprintln!("{}: started (log: {})", run.id, runs_dir.join(&run.id).join("local.log").display())
-            });
-            running.push((run, child, Instant::now()));
+            let log = runs_dir.join(&run.id).join("local.log");
+            bar.suspend(|| eprintln!("{}: started (log: {})", run.id, log.display()));
+            running.push(InFlight { run, child, started: Instant::now(), attempt, progress: Progress::new() });
         }
         if running.is_empty() {
             break;
         }
         if stop.load(Ordering::SeqCst) {
             bar.abandon_with_message("stopped: the runs in flight start over next time");
-            for (_, child, _) in &mut running {
-                child.stop(libc::SIGKILL, Duration::from_secs(5));
+            for flight in &mut running {
+                flight.child.stop(libc::SIGKILL, Duration::from_secs(5));
             }
             bail!("stopped by a signal; `cusgail study` with the same plan and --out goes on from the finished runs");
         }
         let mut k = 0;
         while k < running.len() {
-            let Some(status) = running[k].1.try_exited() else {
-                k += 1;
-                continue;
+            let dir = runs_dir.join(&running[k].run.id);
+            let status = match running[k].child.try_exited() {
+                Some(status) => Ok(status),
+                None if running[k].progress.stalled(&dir, plan.stall) => Err(format!(
+                    "stalled: nothing written under {} for {} (see its local.log and logs/); stopped",
+                    dir.display(),
+                    clock(plan.stall.as_secs_f64())
+                )),
+                None => {
+                    k += 1;
+                    continue;
+                }
             };
-            let (run, child, started) = running.swap_remove(k);
+            let InFlight { run, mut child, started, attempt, .. } = running.swap_remove(k);
             let wall_s = started.elapsed().as_secs_f64();
-            let dir = runs_dir.join(&run.id);
-            if status.success() && dir.join("result.json").exists() {
-                let marker = serde_json::to_vec(&Finished { wall_s }).expect("serialisable");
-                cusgail_dataset::atomic::write_file(&dir.join("finished.json"), &marker)?;
-                durations.add(run, wall_s);
-                // Read outside `suspend`, which holds the bar's lock.
-                let (done, total) = (bar.position() + 1, plan.runs.len());
-                let left = estimate(&durations, &running, queue.clone(), plan.parallel);
-                bar.suspend(|| eprintln!("{}: finished in {} ({done} of {total} done; {left})", run.id, clock(wall_s)));
-            } else {
-                let why = if status.success() {
-                    "exited 0 without a result.json (it stopped before its evaluation)".to_string()
-                } else {
-                    child.death(status)
-                };
-                bar.suspend(|| eprintln!("{}: failed: {why}", run.id));
-                failures.insert(run.id.clone(), why);
+            let why = match status {
+                Ok(status) if status.success() && dir.join("result.json").exists() => None,
+                Ok(status) if status.success() => {
+                    Some("exited 0 without a result.json (it stopped before its evaluation)".to_string())
+                }
+                Ok(status) => Some(child.death(status)),
+                Err(stalled) => {
+                    child.stop(libc::SIGKILL, Duration::from_secs(5));
+                    Some(stalled)
+                }
+            };
+            match why {
+                None => {
+                    let marker = serde_json::to_vec(&Finished { wall_s }).expect("serialisable");
+                    cusgail_dataset::atomic::write_file(&dir.join("finished.json"), &marker)?;
+                    durations.add(run, wall_s);
+                    // Read outside `suspend`, which holds the bar's lock.
+                    let (done, total) = (bar.position() + 1, plan.runs.len());
+                    let left = estimate(&durations, &running, queue.iter().map(|q| q.0), plan.parallel);
+                    bar.suspend(|| {
+                        eprintln!("{}: finished in {} ({done} of {total} done; {left})", run.id, clock(wall_s))
+                    });
+                    bar.inc(1);
+                }
+                Some(why) if attempt < plan.retries => {
+                    bar.suspend(|| eprintln!("{}: failed: {why}; it goes again at the end of the queue", run.id));
+                    queue.push_back((run, attempt + 1));
+                }
+                Some(why) => {
+                    bar.suspend(|| eprintln!("{}: failed: {why}", run.id));
+                    failures.insert(run.id.clone(), why);
+                    bar.inc(1);
+                }
             }
-            bar.inc(1);
         }
-        let now: Vec<&str> = running.iter().map(|(r, _, _)| r.id.as_str()).collect();
-        bar.set_message(format!(
-            "{} · {}",
-            now.join(", "),
-            estimate(&durations, &running, queue.clone(), plan.parallel)
-        ));
+        let now: Vec<&str> = running.iter().map(|f| f.run.id.as_str()).collect();
+        let left = estimate(&durations, &running, queue.iter().map(|q| q.0), plan.parallel);
+        bar.set_message(format!("{} · {left}", now.join(", ")));
         std::thread::sleep(Duration::from_millis(500));
     }
     bar.finish_with_message(format!("{} failed", failures.len()));
     Ok(failures)
 }
 
+/// A run being made.
+struct InFlight<'a> {
+    run: &'a Run,
+    child: ChildProcess,
+    started: Instant,
+    /// Earlier tries of this run in this study.
+    attempt: u32,
+    progress: Progress,
+}
+
+/// Whether a run still writes: the newest change under its directory but
+/// its logs, which a stuck run keeps writing (its learner logs that it
+/// waits for samples), looked at every [`PROGRESS_EVERY`].
+struct Progress {
+    newest: Option<std::time::SystemTime>,
+    changed: Instant,
+    looked: Instant,
+}
+
+const PROGRESS_EVERY: Duration = Duration::from_secs(20);
+
+impl Progress {
+    fn new() -> Self {
+        Self { newest: None, changed: Instant::now(), looked: Instant::now() }
+    }
+
+    /// True once nothing under `dir` but logs has changed for `stall`.
+    fn stalled(&mut self, dir: &Path, stall: Duration) -> bool {
+        if self.looked.elapsed() < PROGRESS_EVERY {
+            return false;
+        }
+        self.looked = Instant::now();
+        let newest = newest_change(dir);
+        if newest > self.newest {
+            self.newest = newest;
+            self.changed = Instant::now();
+        }
+        self.changed.elapsed() > stall
+    }
+}
+
+/// The newest modification time of the files under `dir`, leaving out
+/// `logs/` and `local.log`.
+fn newest_change(dir: &Path) -> Option<std::time::SystemTime> {
+    let mut newest = None;
+    let mut folders = vec![dir.to_path_buf()];
+    while let Some(folder) = folders.pop() {
+        for entry in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
+            let name = entry.file_name();
+            if folder == dir && (name == "logs" || name == "local.log") {
+                continue;
+            }
+            match entry.metadata() {
+                Ok(meta) if meta.is_dir() => folders.push(entry.path()),
+                Ok(meta) => newest = newest.max(meta.modified().ok()),
+                Err(_) => {}
+            }
+        }
+    }
+    newest
+}
+
 /// "about 1 h 05 m left", from the finished runs' times.
 fn estimate<'a>(
     durations: &Durations,
-    running: &[(&Run, ChildProcess, Instant)],
+    running: &[InFlight<'_>],
     waiting: impl Iterator<Item = &'a Run>,
     parallel: u32,
 ) -> String {
     let waiting: Vec<&Run> = waiting.collect();
-    let left = durations.left(running.iter().map(|(r, _, t)| (*r, t.elapsed().as_secs_f64())), &waiting);
+    let left = durations.left(running.iter().map(|f| (f.run, f.started.elapsed().as_secs_f64())), &waiting);
     left.map_or_else(
         || "time left: known after the first run".into(),
         |s| format!("about {} left", clock(s / f64::from(parallel))),
@@ -364,4 +457,28 @@ fn record(runs_dir: &Path, run: &Run, failure: Option<&String>) -> RunRecord {
         }
     }
     record
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn progress_is_what_a_run_writes_but_its_logs() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir_all(dir.path().join("logs")).unwrap();
+        std::fs::write(dir.path().join("logs/learner.log"), "waiting for samples").unwrap();
+        std::fs::write(dir.path().join("local.log"), "started").unwrap();
+        assert_eq!(newest_change(dir.path()), None, "logs are not progress");
+        let events = dir.path().join("experiments/x/tensorboard");
+        std::fs::create_dir_all(&events).unwrap();
+        std::fs::write(events.join("events.out.tfevents.1"), b"x").unwrap();
+        assert!(newest_change(dir.path()).is_some());
+        let mut progress = Progress::new();
+        progress.looked -= PROGRESS_EVERY;
+        assert!(!progress.stalled(dir.path(), Duration::from_secs(60)), "it just wrote");
+        progress.looked -= PROGRESS_EVERY;
+        progress.changed -= Duration::from_secs(61);
+        assert!(progress.stalled(dir.path(), Duration::from_secs(60)), "nothing new for over a minute");
+    }
 }

@@ -21,6 +21,10 @@ struct PlanFile {
     lockstep: bool,
     #[serde(default = "default_parallel")]
     parallel: u32,
+    #[serde(default = "default_retries")]
+    retries: u32,
+    #[serde(default = "default_stall_minutes")]
+    stall_minutes: f64,
     #[serde(default = "default_sims")]
     sims: u32,
     #[serde(default = "default_history_frames")]
@@ -44,6 +48,12 @@ fn default_actors() -> u32 {
 }
 fn default_parallel() -> u32 {
     1
+}
+fn default_retries() -> u32 {
+    1
+}
+fn default_stall_minutes() -> f64 {
+    15.0
 }
 fn default_sims() -> u32 {
     4
@@ -149,6 +159,11 @@ pub struct Plan {
     pub sims: u32,
     pub history_frames: u32,
     pub data: Option<Data>,
+    /// Times a failed run is made again (at the end of the queue) before
+    /// the study gives it up.
+    pub retries: u32,
+    /// A run that writes nothing but logs this long is stopped as failed.
+    pub stall: std::time::Duration,
     pub agent_counts: Vec<u32>,
     /// The agent count whose rows the report's tables show.
     pub table_agents: u32,
@@ -189,6 +204,13 @@ impl Plan {
         if !(1..=1000).contains(&file.episodes) {
             bail!("episodes = {}: must be in 1..=1000", file.episodes);
         }
+        if file.retries > 10 || !(1.0..=1440.0).contains(&file.stall_minutes) {
+            bail!(
+                "retries = {} and stall_minutes = {}: must be in 0..=10 and 1..=1440",
+                file.retries,
+                file.stall_minutes
+            );
+        }
         if !(1..=256).contains(&file.sims) || !(1..=64).contains(&file.history_frames) {
             bail!("sims = {} and history_frames = {}: must be in 1..=256 and 1..=64", file.sims, file.history_frames);
         }
@@ -227,6 +249,8 @@ impl Plan {
             sims: file.sims,
             history_frames: file.history_frames,
             data,
+            retries: file.retries,
+            stall: std::time::Duration::from_secs_f64(file.stall_minutes * 60.0),
             agent_counts: file.agent_counts,
             table_agents: file.table_agents,
             methods: Vec::new(),

@@ -117,30 +117,42 @@ fn draw_panel(area: &Area<'_>, axis: &Axis, panel: &Panel) -> std::result::Resul
         panel.lines.iter().flat_map(|l| l.points.iter().map(|p| p.1).chain(l.whiskers.iter().flat_map(|w| [w.1, w.2])));
     let (x_low, x_high) = range(xs, axis.log);
     let (y_low, y_high) = range(ys, false);
-    let mut builder = ChartBuilder::on(area);
-    builder.caption(&panel.title, (FONT, 20)).margin(10).x_label_area_size(40).y_label_area_size(60);
     if axis.log {
-        let mut chart = builder.build_cartesian_2d((x_low..x_high).log_scale(), y_low..y_high).map_err(text)?;
-        chart
-            .configure_mesh()
-            .x_desc(&axis.label)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 15))
-            .draw()
-            .map_err(text)?;
-        draw_lines(&mut chart, panel)?;
+        chart(area, (x_low..x_high).log_scale(), y_low..y_high, axis, panel)
     } else {
-        let mut chart = builder.build_cartesian_2d(x_low..x_high, y_low..y_high).map_err(text)?;
-        chart
-            .configure_mesh()
-            .x_desc(&axis.label)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 15))
-            .draw()
-            .map_err(text)?;
-        draw_lines(&mut chart, panel)?;
+        chart(area, x_low..x_high, y_low..y_high, axis, panel)
     }
-    Ok(())
+}
+
+/// One panel's chart over the x coordinate `x` (linear or logarithmic).
+fn chart<X>(
+    area: &Area<'_>,
+    x: X,
+    y: std::ops::Range<f64>,
+    axis: &Axis,
+    panel: &Panel,
+) -> std::result::Result<(), String>
+where
+    X: plotters::coord::ranged1d::AsRangedCoord<Value = f64>,
+    X::CoordDescType: ValueFormatter<f64>,
+{
+    let mut chart = ChartBuilder::on(area)
+        .caption(&panel.title, (FONT, 20))
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x, y)
+        .map_err(text)?;
+    chart
+        .configure_mesh()
+        .x_desc(&axis.label)
+        // Agent counts and iterations are whole numbers.
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .draw()
+        .map_err(text)?;
+    draw_lines(&mut chart, panel)
 }
 
 fn draw_lines<'a, X>(

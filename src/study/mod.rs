@@ -66,8 +66,11 @@ pub struct RunRecord {
     /// Local mode's result.json: the evaluations on the test and training roads.
     pub result: Option<serde_json::Value>,
     /// [`CURVES`] by tag, as (iteration, value).
-    pub curves: BTreeMap<String, Vec<(i64, f64)>>,
+    pub curves: Curves,
 }
+
+/// Scalars by tag, as (iteration, value).
+pub type Curves = BTreeMap<String, Vec<(i64, f64)>>;
 
 pub fn run(args: StudyArgs) -> Result<ExitCode> {
     let plan = Plan::load(&args.plan)?;
@@ -433,7 +436,7 @@ fn record(runs_dir: &Path, run: &Run, failure: Option<&String>) -> RunRecord {
     let Some(finished) = marker.and_then(|bytes| serde_json::from_slice::<Finished>(&bytes).ok()) else {
         return record;
     };
-    let read = || -> Result<(serde_json::Value, BTreeMap<String, Vec<(i64, f64)>>)> {
+    let read = || -> Result<(serde_json::Value, Curves)> {
         let path = dir.join("result.json");
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let result: serde_json::Value =

@@ -278,7 +278,7 @@ impl Plan {
                 }
                 for &seed in &file.seeds {
                     let experiment = common.apply(&base, &entry.set).with_context(|| format!("{at}.set"))?;
-                    plan.add(group, &entry.label, seed, None, experiment, actors, file.lockstep);
+                    plan.add(group, &entry.label, seed, None, experiment, actors);
                 }
             }
         }
@@ -302,7 +302,7 @@ impl Plan {
                 for &seed in seeds {
                     let experiment = common.apply(&base, &set).with_context(|| format!("{at}.set"))?;
                     let label = gamma_label(gamma);
-                    plan.add(Group::BalancePenalty, &label, seed, Some(gamma), experiment, file.actors, file.lockstep);
+                    plan.add(Group::BalancePenalty, &label, seed, Some(gamma), experiment, file.actors);
                 }
             }
         }
@@ -310,16 +310,8 @@ impl Plan {
     }
 
     /// Adds a run, or a row to the identical run already planned.
-    fn add(
-        &mut self,
-        group: Group,
-        label: &str,
-        seed: u64,
-        gamma: Option<f64>,
-        experiment: toml::Table,
-        actors: u32,
-        lockstep: bool,
-    ) {
+    fn add(&mut self, group: Group, label: &str, seed: u64, gamma: Option<f64>, experiment: toml::Table, actors: u32) {
+        let lockstep = self.lockstep;
         // What decides the run's outcome, without the name it is filed under.
         let mut identity = experiment.clone();
         identity.remove("name");
@@ -496,7 +488,7 @@ mod tests {
     #[test]
     fn a_bad_plan_is_refused_naming_the_key() {
         let cases = [
-            (format!("{BASE}"), "nothing to run"),
+            (BASE.to_string(), "nothing to run"),
             (
                 BASE.replace("table_agents = 5", "table_agents = 7")
                     + "[[method]]\nlabel = \"a\"\nexperiment = \"gail.toml\"\n",

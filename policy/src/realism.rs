@@ -103,17 +103,18 @@ fn held_out(logged: &[Track], episode_of: &[usize], k: usize) -> Vec<Vec<Track>>
 /// The logged tracks of `start`'s agents over the horizon, in its order.
 fn logged_tracks(scenes: &ExpertScenes, start: &EpisodeStart, horizon_steps: usize) -> Vec<Track> {
     let last = (start.frame + horizon_steps).min(scenes.frame_count() - 1);
-    let frames: Vec<Vec<(u32, VehicleState)>> = (start.frame..=last).map(|f| scenes.states(f)).collect();
+    // Each frame's ids and vehicles, split once for all the agents.
+    let frames: Vec<(Vec<u32>, Vec<VehicleState>)> =
+        (start.frame..=last).map(|f| scenes.states(f).into_iter().unzip()).collect();
     let road = &scenes.scenario().road;
     start
         .agents
         .iter()
         .map(|&id| {
             let expert = scenes.expert_window(id, start.frame, horizon_steps);
-            let steps = frames.iter().map_while(|states| Some((states, states.iter().position(|(v, _)| *v == id)?)));
-            let states: Vec<(Vec<VehicleState>, usize)> =
-                steps.map(|(states, me)| (states.iter().map(|(_, s)| *s).collect(), me)).collect();
-            track(road, states.iter().map(|(v, me)| (v.as_slice(), *me)), DT, expert.collided, expert.off_road)
+            let steps =
+                frames.iter().map_while(|(ids, states)| Some((states.as_slice(), ids.iter().position(|&v| v == id)?)));
+            track(road, steps, DT, expert.collided, expert.off_road)
         })
         .collect()
 }

@@ -6,7 +6,7 @@
 mod common;
 
 use common::FEATURES;
-use cusgail_actor::{GrpcSink, SampleSink, Sent, ShmSink};
+use cusgail_actor::{GrpcSink, SampleSink, Sent, ShmSink, SinkError};
 use cusgail_proto::cusgail::v1::{
     InfoRequest, InfoResponse, SampleRequest, StreamHeader, TrajectoryChunk, replay_client::ReplayClient,
 };
@@ -242,4 +242,91 @@ fn mismatched_streams_and_nan_chunks_over_shared_memory_are_refused_and_store_no
     assert_eq!(probe.info().refused, 4, "refusals over both transports are counted");
     drop((good, mismatched));
     interrupt(&mut server);
+}
+
+/// `cusgail-replay` on `service` whose rate limiter holds inserts back
+/// until the learner samples: one sample drawn per sample inserted, at
+/// most 20 ahead.
+fn held_back_replay(dir: &std::path::Path, service: &str) -> common::Service {
+    let config = dir.join("replay.toml");
+    let toml = format!(
+        "[shm]\nenabled = true\nservice = \"{service}\"\n\
+         [rollout]\nsamples_per_insert = 1.0\nmin_size = 10\nerror_buffer = 10.0\n"
+    );
+    std::fs::write(&config, toml).unwrap();
+    common::start(common::binary("cusgail-replay"), &["--config", config.to_str().unwrap()], TOKEN)
+}
+
+/// Publishes `chunks` chunks of 10 samples, the first numbered `first`,
+/// from a thread of its own (ports are not `Send`).
+fn publish_in_background(service: &str, first: u32, chunks: u32) -> std::thread::JoinHandle<Result<Sent, SinkError>> {
+    let service = service.to_string();
+    std::thread::spawn(move || {
+        let mut sink = ShmSink::new(&service)?;
+        sink.open(&header(42))?;
+        for k in 0..chunks {
+            sink.send(&chunk(first + 10 * k, 10))?;
+        }
+        sink.finish()
+    })
+}
+
+/// The learner evaluating for minutes holds replay's inserts back: the
+/// actors' queues fill and they wait, as long as replay lives, rather than
+/// give up, reconnect and lose what sat in replay's queue. An actor that
+/// gave up after 30 s reconnected into a replay too busy waiting to connect
+/// to its new publisher, whose queue then filled and took nothing: deaf
+/// for the rest of the run. A publisher made during the hold (an actor
+/// started or reconnected then) waits too.
+#[test]
+fn publishers_wait_out_a_replay_that_holds_inserts_back_and_nothing_is_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = unique_service("held-back");
+    let mut server = held_back_replay(dir.path(), &service);
+    let probe = Probe::new(&server.address);
+    let first = publish_in_background(&service, 0, 40);
+    probe.wait_for("the first samples", |i| i.tables.iter().any(|t| t.name == "rollout" && t.size >= 10));
+    std::thread::sleep(Duration::from_millis(500));
+    let second = publish_in_background(&service, 400, 40);
+    // Several liveness looks (one a second) pass while both wait.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(!first.is_finished() && !second.is_finished(), "replay holds back all but 20 of 800 samples");
+    let mut agents = Vec::new();
+    while agents.len() < 800 {
+        agents.extend(probe.take(10).agent_id);
+    }
+    for publisher in [first, second] {
+        let sent = publisher.join().unwrap().expect("every send went through");
+        assert_eq!(sent, Sent { chunks: 40, samples: 400 });
+    }
+    let ordered: Vec<u32> = agents.iter().copied().filter(|&a| a < 400).collect();
+    assert_eq!(ordered, (0..400).collect::<Vec<u32>>(), "the first publisher's samples arrived, once, in order");
+    agents.sort_unstable();
+    assert_eq!(agents, (0..800).collect::<Vec<u32>>(), "every sample of both arrived once");
+    assert_eq!(probe.info().refused, 0);
+    interrupt(&mut server);
+}
+
+/// A replay killed outright stays subscribed until iceoryx2's dead-node
+/// cleanup; a publisher waiting on it must notice its node died.
+#[test]
+fn a_publisher_waiting_on_a_replay_killed_with_sigkill_fails_within_seconds() {
+    let dir = tempfile::tempdir().unwrap();
+    let service = unique_service("killed");
+    let mut server = held_back_replay(dir.path(), &service);
+    let probe = Probe::new(&server.address);
+    let publisher = publish_in_background(&service, 0, 1000);
+    probe.wait_for("the first samples", |i| i.tables.iter().any(|t| t.name == "rollout" && t.size >= 10));
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(!publisher.is_finished(), "the publisher must be waiting on the held-back replay");
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    let killed = Instant::now();
+    while !publisher.is_finished() {
+        assert!(killed.elapsed() < Duration::from_secs(10), "the publisher still waits 10 s after replay was killed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let error = publisher.join().unwrap().expect_err("replay is gone");
+    assert!(matches!(error, SinkError::ReplayDied { .. }), "{error}");
+    assert!(killed.elapsed() < Duration::from_secs(5), "noticed {:?} after the kill", killed.elapsed());
 }

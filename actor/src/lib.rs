@@ -92,6 +92,10 @@ pub enum SinkError {
     Shm(String),
     #[error("no replay subscribes to the shared-memory service {service:?}; the message was not delivered")]
     NoSubscriber { service: String },
+    #[error(
+        "replay on the shared-memory service {service:?} died while this actor waited for room; the message was not delivered"
+    )]
+    ReplayDied { service: String },
     #[error("replay did not take the stream's last messages in before the actor's stop deadline; they were dropped")]
     Hurried,
 }

@@ -15,7 +15,6 @@
 //! because a peer is away: only bad configuration (a peer that refuses the
 //! bearer token among it) or incompatible weights stop it.
 
-use crate::shm::DELIVERY_DEADLINE;
 use crate::{GrpcSink, SampleSink, ShmSink, SinkError};
 use anyhow::{Context, Result, bail};
 use cusgail_policy::Policy;
@@ -339,7 +338,7 @@ impl ReconnectingSink<'_> {
             ),
             Transport::Shm { service } => {
                 let stop = self.stop.clone();
-                Box::new(ShmSink::with_delivery_deadline(service, DELIVERY_DEADLINE, move || *stop.borrow())?)
+                Box::new(ShmSink::giving_up_when(service, move || *stop.borrow())?)
             }
         };
         sink.open(&self.header)?;

@@ -4,17 +4,24 @@ use crate::{SampleSink, Sent, SinkError};
 use cusgail_proto::cusgail::v1::{StreamHeader, TrajectoryChunk};
 use cusgail_proto::shm::{self, ShmError};
 use cusgail_proto::shm_service::IngestServices;
+use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo, SendError};
 use iceoryx2::prelude::*;
-use std::time::Duration;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as SampleService;
+use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 /// Bytes a publisher's memory is first sized for; larger messages make it
 /// grow (in powers of two), so this only saves early reallocations.
 const INITIAL_MESSAGE_BYTES: usize = 64 << 10;
-/// How long `send` waits for replay to make room before it fails, by default.
-pub const DELIVERY_DEADLINE: Duration = Duration::from_secs(30);
+/// How often a publisher waiting for room looks whether replay still lives.
+const LIVENESS_EVERY: Duration = Duration::from_secs(1);
+/// How often a message that replay is not connected for yet is sent again.
+const UNCONNECTED_RETRY: Duration = Duration::from_millis(10);
 /// Where iceoryx2 keeps its segments (POSIX shared memory on Linux).
 const SHARED_MEMORY: &str = "/dev/shm";
 /// Less free space there than this is warned about when a sink opens: an
@@ -45,14 +52,25 @@ struct Open {
 /// transport bench's flooders write invalid ones on purpose).
 ///
 /// Not `Send` (iceoryx2 ports are not): create it on the thread that uses it.
-/// A full queue at replay (replay waiting on its rate limiter) makes
-/// `publish` wait, up to a deadline ([`DELIVERY_DEADLINE`] by default)
-/// after which it fails; a message that reaches no subscriber is an error,
-/// never a silent loss.
+/// A full queue at replay (replay waiting on its rate limiter while the
+/// learner evaluates, say) makes `publish` wait as long as replay lives,
+/// as a gRPC insert waits: a deadline would drop the publisher while its
+/// messages sit in replay's queue, and iceoryx2 then loses them. It fails
+/// once replay's node has died (kill -9: iceoryx2 cannot tell it from a
+/// slow one otherwise) or `give_up` says so; a message that reaches no
+/// subscriber is an error, never a silent loss.
 pub struct ShmPublisher {
     service: String,
     publisher: Publisher<ipc::Service, [u8], ()>,
     notifier: Notifier<ipc::Service>,
+    messages: SampleService<ipc::Service, [u8], ()>,
+    give_up: Arc<dyn Fn() -> bool + Send + Sync>,
+    /// The nodes subscribed (replay's) when the message being sent was
+    /// loaned, for the backpressure handler, which cannot reach the service.
+    replay_nodes: Arc<Mutex<Vec<UniqueNodeId>>>,
+    /// Set by the backpressure handler when it failed a message because
+    /// every subscriber's node had died.
+    replay_died: Arc<AtomicBool>,
     // Declared last so that it is dropped after the ports it made.
     _node: Node<ipc::Service>,
 }
@@ -61,17 +79,39 @@ fn failed(what: &str, service: &str, e: impl std::fmt::Display) -> SinkError {
     SinkError::Shm(format!("{what} on {service:?}: {e}"))
 }
 
+/// Whether any of `nodes` may still be alive: a node that is listed and not
+/// dead (one whose state cannot be read, for lack of permissions say, may
+/// be). A node list that cannot be read at all tells nothing: yes.
+fn any_alive(nodes: &[UniqueNodeId]) -> bool {
+    let mut alive = false;
+    let listed = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if nodes.contains(state.node_id()) && !matches!(state, NodeState::Dead(_)) {
+            alive = true;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    alive || listed.is_err()
+}
+
+/// The nodes of the service's subscribers (replay's) now.
+fn subscriber_nodes(messages: &SampleService<ipc::Service, [u8], ()>) -> Vec<UniqueNodeId> {
+    let mut nodes = Vec::new();
+    messages.dynamic_config().list_subscribers(|subscriber| {
+        nodes.push(subscriber.node_id);
+        CallbackProgression::Continue
+    });
+    nodes
+}
+
 impl ShmPublisher {
     /// Opens (or creates) replay's ingest services named `service` (replay's
     /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher
-    /// that fails a message replay has not made room for within `deadline`,
-    /// or as soon as `give_up` says so (a stopping actor does not wait for a
+    /// that waits for room as long as a subscriber of the service when it
+    /// was made (replay) lives, and fails the message once none does or as
+    /// soon as `give_up` says so (a stopping actor does not wait for a
     /// replay that no longer makes room).
-    pub fn new(
-        service: &str,
-        deadline: Duration,
-        give_up: impl Fn() -> bool + Send + 'static,
-    ) -> Result<Self, SinkError> {
+    pub fn new(service: &str, give_up: impl Fn() -> bool + Send + Sync + 'static) -> Result<Self, SinkError> {
         if let Ok(space) = rustix::fs::statvfs(SHARED_MEMORY)
             && let Some(warning) = shortage(space.f_bavail * space.f_frsize)
         {
@@ -79,42 +119,97 @@ impl ShmPublisher {
         }
         let IngestServices { messages, events, node } =
             cusgail_proto::shm_service::open(service).map_err(SinkError::Shm)?;
+        let give_up: Arc<dyn Fn() -> bool + Send + Sync> = Arc::new(give_up);
+        let replay_nodes = Arc::new(Mutex::new(Vec::new()));
+        let subscribed = Arc::clone(&replay_nodes);
+        let handler_gives_up = Arc::clone(&give_up);
+        let replay_died = Arc::new(AtomicBool::new(false));
+        let died = Arc::clone(&replay_died);
+        let next_look = Cell::new(Duration::ZERO);
         let publisher = messages
             .publisher_builder()
             .initial_max_slice_len(INITIAL_MESSAGE_BYTES)
             // Chunks vary in size; the default (static) strategy would refuse
             // any larger than the initial slice.
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            // Wait for room in a full queue rather than drop, but not
-            // forever: a replay that was killed is only noticed at iceoryx2's
-            // dead-node cleanup, and the actor must get an error to act on.
+            // Wait for room in a full queue rather than drop, while replay
+            // lives: a killed replay stays subscribed until iceoryx2's
+            // dead-node cleanup, so its node's liveness is looked at.
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .set_backpressure_handler(move |info: &BackpressureInfo| {
-                if info.elapsed_time > deadline || give_up() {
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
+                if handler_gives_up() {
+                    return BackpressureAction::DiscardDataAndFail;
                 }
+                if info.elapsed_time >= next_look.get() {
+                    next_look.set(info.elapsed_time + LIVENESS_EVERY);
+                    if !any_alive(&subscribed.lock().expect("never poisoned: nothing panics under it")) {
+                        died.store(true, Ordering::Relaxed);
+                        return BackpressureAction::DiscardDataAndFail;
+                    }
+                }
+                BackpressureAction::Retry
             })
             .create()
             .map_err(|e| failed("cannot create a publisher", service, e))?;
         let notifier =
             events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
-        Ok(Self { service: service.to_string(), publisher, notifier, _node: node })
+        Ok(Self {
+            service: service.to_string(),
+            publisher,
+            notifier,
+            messages,
+            give_up,
+            replay_nodes,
+            replay_died,
+            _node: node,
+        })
     }
 
     /// Publishes one message of `len` bytes that `write` lays out in the
     /// loaned memory, then wakes replay.
-    pub fn publish(&self, len: usize, write: impl FnOnce(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
-        let mut sample =
-            self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
-        write(sample.payload_mut())?;
-        let delivered = sample.send().map_err(|e| failed("cannot send a message", &self.service, e))?;
-        if delivered == 0 {
-            return Err(SinkError::NoSubscriber { service: self.service.clone() });
+    ///
+    /// Replay connects to a new publisher only when it next receives, which
+    /// waits while it holds an insert back; until then iceoryx2 queues this
+    /// publisher's messages for it and, once that queue is full, delivers
+    /// none. Such a message is laid out again and sent once more, as long
+    /// as replay (a subscriber of the service) lives.
+    pub fn publish(&self, len: usize, write: impl Fn(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
+        let mut next_look = Instant::now();
+        loop {
+            *self.replay_nodes.lock().expect("never poisoned: nothing panics under it") =
+                subscriber_nodes(&self.messages);
+            let mut sample =
+                self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
+            write(sample.payload_mut())?;
+            let delivered = sample.send().map_err(|e| match e {
+                SendError::UnableToDeliver if self.replay_died.swap(false, Ordering::Relaxed) => {
+                    SinkError::ReplayDied { service: self.service.clone() }
+                }
+                e => failed("cannot send a message", &self.service, e),
+            })?;
+            // Wakes replay to take the message, or to connect.
+            self.notifier.notify().map_err(|e| failed("cannot notify replay", &self.service, e))?;
+            if delivered > 0 {
+                return Ok(());
+            }
+            if Instant::now() >= next_look {
+                next_look = Instant::now() + LIVENESS_EVERY;
+                let replay = subscriber_nodes(&self.messages);
+                if replay.is_empty() {
+                    return Err(SinkError::NoSubscriber { service: self.service.clone() });
+                }
+                if !any_alive(&replay) {
+                    return Err(SinkError::ReplayDied { service: self.service.clone() });
+                }
+            }
+            if (self.give_up)() {
+                return Err(SinkError::Shm(format!(
+                    "the actor stopped before replay on {:?} connected to take the message",
+                    self.service
+                )));
+            }
+            std::thread::sleep(UNCONNECTED_RETRY);
         }
-        self.notifier.notify().map_err(|e| failed("cannot notify replay", &self.service, e))?;
-        Ok(())
     }
 }
 
@@ -128,19 +223,17 @@ pub struct ShmSink {
 }
 
 impl ShmSink {
-    /// A sink on replay's ingest services named `service`, with the
-    /// default [`DELIVERY_DEADLINE`].
+    /// A sink on replay's ingest services named `service`.
     pub fn new(service: &str) -> Result<Self, SinkError> {
-        Self::with_delivery_deadline(service, DELIVERY_DEADLINE, || false)
+        Self::giving_up_when(service, || false)
     }
 
-    /// Like [`Self::new`], with the deadline and the `give_up` of [`ShmPublisher::new`].
-    pub fn with_delivery_deadline(
+    /// Like [`Self::new`], with the `give_up` of [`ShmPublisher::new`].
+    pub fn giving_up_when(
         service: &str,
-        deadline: Duration,
-        give_up: impl Fn() -> bool + Send + 'static,
+        give_up: impl Fn() -> bool + Send + Sync + 'static,
     ) -> Result<Self, SinkError> {
-        Ok(Self { port: ShmPublisher::new(service, deadline, give_up)?, open: None })
+        Ok(Self { port: ShmPublisher::new(service, give_up)?, open: None })
     }
 }
 
@@ -202,10 +295,11 @@ mod tests {
     }
 
     #[test]
-    fn a_replay_that_stops_taking_messages_makes_send_fail_after_the_deadline() {
+    fn a_full_queue_makes_send_wait_until_told_to_give_up() {
         let service = unique_service("stalled");
-        let deadline = Duration::from_millis(200);
-        let mut sink = ShmSink::with_delivery_deadline(&service, deadline, || false).unwrap();
+        let patience = Duration::from_millis(1500);
+        let give_up_at = Instant::now() + patience;
+        let mut sink = ShmSink::giving_up_when(&service, move || Instant::now() >= give_up_at).unwrap();
         let node =
             NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
         let pubsub =
@@ -213,11 +307,10 @@ mod tests {
         let _never_reads = pubsub.subscriber_builder().create().unwrap();
         sink.open(&header()).unwrap();
         let chunk = TrajectoryChunk { samples: 1, observation: vec![], action: vec![0.0, 0.0], ..Default::default() };
-        let started = std::time::Instant::now();
         let failed = (0..4 * shm::SUBSCRIBER_BUFFER).find_map(|_| sink.send(&chunk).err());
-        let failed = failed.expect("a full queue that never drains must end in an error");
-        assert!(!matches!(failed, SinkError::Layout(_)), "the chunk itself is fine: {failed}");
-        assert!(started.elapsed() >= deadline, "it waited for the deadline first");
+        let failed = failed.expect("a full queue that never drains must end in an error once told to give up");
+        assert!(matches!(failed, SinkError::Shm(_)), "the chunk is fine and its replay alive: {failed}");
+        assert!(Instant::now() >= give_up_at, "it waited, past a liveness look, until told to give up");
     }
 
     #[test]

@@ -184,7 +184,7 @@ impl Port {
     fn open(args: &FlooderArgs, header: &StreamHeader) -> Result<Self> {
         Ok(match args.transport {
             Transport::Shm => {
-                let publisher = ShmPublisher::new(&args.service, Duration::from_secs(30), || false)?;
+                let publisher = ShmPublisher::new(&args.service, || false)?;
                 publisher.publish(shm::stream_header_len(header), |out| shm::encode_stream_header_into(header, out))?;
                 Self::Shm(publisher)
             }

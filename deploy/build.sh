@@ -8,7 +8,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-cargo build --release --locked --workspace --bins
+# CUSGAIL_BUILD_WITH_TESTS=1 (.ci/run, after scripts/test.sh) builds as
+# scripts/test.sh does, with the tests: cargo then resolves the features as
+# that build did and reuses its binaries instead of compiling the workspace
+# again without the dev-dependencies' features.
+case "${CUSGAIL_BUILD_WITH_TESTS:-}" in
+    "") cargo build --release --locked --workspace --bins ;;
+    1) cargo build --release --locked --workspace --bins --tests ;;
+    *) echo "CUSGAIL_BUILD_WITH_TESTS=$CUSGAIL_BUILD_WITH_TESTS: must be 1 or unset" >&2; exit 1 ;;
+esac
 stage=target/deploy
 rm -rf "$stage" && mkdir -p "$stage/bin" "$stage/libtorch"
 cp target/release/cusgail target/release/cusgail-replay target/release/cusgail-actor target/release/cusgail-learner "$stage/bin/"

@@ -483,6 +483,8 @@ pub struct Env<'s> {
     observed: Vec<usize>,
     frame: Vec<f32>,
     actions: Vec<(usize, Action)>,
+    /// The agents' own drivers drive them; the actions are ignored.
+    drivers_drive: bool,
 }
 
 impl<'s> Env<'s> {
@@ -504,7 +506,16 @@ impl<'s> Env<'s> {
             observed: Vec::new(),
             frame: vec![0.0; OBSERVATION_LEN],
             actions: Vec::new(),
+            drivers_drive: false,
         }
+    }
+
+    /// Lets each agent's own expert driver (IDM and MOBIL, with its style's
+    /// parameters) drive it from now on: [`Self::step`] then ignores the
+    /// actions it is given. The classic microsimulator in a policy's place.
+    pub fn let_drivers_drive_agents(&mut self) {
+        self.sim.let_drivers_drive_controlled();
+        self.drivers_drive = true;
     }
 
     pub fn simulation(&self) -> &Simulation {
@@ -643,9 +654,11 @@ impl<'s> Env<'s> {
     pub fn step(&mut self, actions: &[f32], results: &mut Vec<StepResult>) {
         assert_eq!(actions.len(), 2 * self.observed.len(), "one action per observed agent");
         self.actions.clear();
-        for (&a, action) in self.observed.iter().zip(actions.chunks_exact(2)) {
-            let index = self.agents[a].index.expect("observed agents drive");
-            self.actions.push((index, Action { acceleration: action[0] as f64, yaw_rate: action[1] as f64 }));
+        if !self.drivers_drive {
+            for (&a, action) in self.observed.iter().zip(actions.chunks_exact(2)) {
+                let index = self.agents[a].index.expect("observed agents drive");
+                self.actions.push((index, Action { acceleration: action[0] as f64, yaw_rate: action[1] as f64 }));
+            }
         }
         if self.scenes.log_replay {
             // The recording's next frame (none past its end), but for the agents' own records.

@@ -197,6 +197,7 @@ pub fn evaluate(
             row.realism_ceiling = realism.ceiling.map(|s| s.meta);
             row.realism_experts = realism.experts.map(|s| s.meta);
             row.realism_constant_velocity = realism.constant_velocity.map(|s| s.meta);
+            row.realism_idm_mobil = realism.idm_mobil.map(|s| s.meta);
         }
         row.by_command = (by_command.into_iter())
             .map(|(command, outcomes)| pb::CommandOutcomes {
@@ -353,10 +354,11 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
     }
     if rows.iter().any(|r| r.realism.is_some()) {
         out += "\nRealism (likelihood of the logged vehicles under the policy's rollouts; ceiling: the log as \
-                its own rollouts; experts: against other episodes' experts; floor: constant velocity)\n";
+                its own rollouts; experts: against other episodes' experts; floors: constant velocity, and IDM+MOBIL \
+                drivers in the agents' place)\n";
         out += &format!(
-            "{:>7}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}\n",
-            "agents", "score", "kinem", "inter", "map", "ceiling", "experts", "constv"
+            "{:>7}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}\n",
+            "agents", "score", "kinem", "inter", "map", "ceiling", "experts", "constv", "idm"
         );
         for r in rows {
             let values = [
@@ -367,6 +369,7 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
                 r.realism_ceiling,
                 r.realism_experts,
                 r.realism_constant_velocity,
+                r.realism_idm_mobil,
             ];
             out += &format!("{:>7}", label(r, false));
             out += &values.map(|v| cell(v.unwrap_or(f64::NAN))).concat();
@@ -435,6 +438,7 @@ pub fn json(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> serde_jso
             "realism_ceiling": r.realism_ceiling.map(number),
             "realism_experts": r.realism_experts.map(number),
             "realism_constant_velocity": r.realism_constant_velocity.map(number),
+            "realism_idm_mobil": r.realism_idm_mobil.map(number),
             "mce": number(r.mce),
             "frechet": number(r.frechet),
             "travelled_distance": number(r.travelled_distance),
@@ -505,6 +509,7 @@ mod tests {
             r.realism_map,
             r.realism_ceiling,
             r.realism_constant_velocity,
+            r.realism_idm_mobil,
         ] {
             assert!(value.is_some_and(|v| v > 0.0 && v <= 1.0), "{r:?}");
         }

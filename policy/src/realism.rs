@@ -8,7 +8,10 @@
 //! the experts, each logged vehicle scored against K logged vehicles of
 //! the row's other episodes (how alike experts are to each other); and a
 //! floor, constant velocity (every agent's actions 0: it keeps its speed
-//! and its heading to the lane).
+//! and its heading to the lane); and the classic microsimulator's score,
+//! each agent driven by its own expert driver model (IDM and MOBIL with its
+//! style's parameters, the family the generated experts come from, but
+//! not each expert's own varied parameters or rare behaviours).
 
 use crate::avoidance::CollisionAvoidance;
 use crate::env::{AgentEnd, Batch, Env, EnvConfig, EpisodeStart, ExpertScenes};
@@ -25,6 +28,7 @@ pub struct RealismRow {
     pub ceiling: Option<Score>,
     pub experts: Option<Score>,
     pub constant_velocity: Option<Score>,
+    pub idm_mobil: Option<Score>,
 }
 
 /// What drives the agents of a rollout.
@@ -33,6 +37,8 @@ enum Driver<'p> {
     Policy(&'p Policy, Option<&'p mut CollisionAvoidance>),
     /// Actions (0, 0).
     ConstantVelocity,
+    /// Each agent's own IDM and MOBIL driver.
+    IdmMobil,
 }
 
 /// The scores of `agents` agents over `episodes` episodes of the stream
@@ -54,6 +60,7 @@ pub fn realism_row(
     let mut episode_of = Vec::new();
     let mut simulated = Vec::new();
     let mut constant = Vec::new();
+    let mut idm_mobil = Vec::new();
     for episode in 0..episodes {
         let (_, mut rng) = episode_stream(seed, agents, episode);
         let start = scenes.pick(agents, env_config.horizon_steps, &mut rng);
@@ -70,6 +77,9 @@ pub fn realism_row(
         }
         let still = rollout(Driver::ConstantVelocity, scenes, env_config, seed, agents, episode, &mut Rng::new(0))?;
         constant.extend(still.into_iter().map(|t| vec![t; rollouts.max(1)]));
+        // Deterministic too: the drivers draw nothing as they drive.
+        let microsimulated = rollout(Driver::IdmMobil, scenes, env_config, seed, agents, episode, &mut Rng::new(0))?;
+        idm_mobil.extend(microsimulated.into_iter().map(|t| vec![t; rollouts.max(1)]));
         simulated.extend(by_agent);
         episode_of.extend(std::iter::repeat_n(episode, log.len()));
         logged.extend(log);
@@ -81,6 +91,7 @@ pub fn realism_row(
         ceiling: score(&logged, &itself),
         experts: score(&logged, &held_out),
         constant_velocity: score(&logged, &constant),
+        idm_mobil: score(&logged, &idm_mobil),
     })
 }
 
@@ -133,6 +144,9 @@ fn rollout(
     let (env_seed, mut rng) = episode_stream(seed, agents, episode);
     let mut env = Env::new(scenes, env_config, env_seed);
     env.reset(agents, &mut rng);
+    if matches!(driver, Driver::IdmMobil) {
+        env.let_drivers_drive_agents();
+    }
     let ids: Vec<u32> = env.agents().iter().map(|a| a.id).collect();
     // Every step's vehicles, and each agent's index among them while it drives.
     let mut steps: Vec<Vec<VehicleState>> = Vec::new();
@@ -198,7 +212,7 @@ mod tests {
         let scenes = scenes();
         let policy = random_policy(2, 0.3, 1);
         let row = realism_row(&policy, None, scenes, env_config(), 7, 3, 3, 4).unwrap();
-        for score in [&row.policy, &row.ceiling, &row.experts, &row.constant_velocity] {
+        for score in [&row.policy, &row.ceiling, &row.experts, &row.constant_velocity, &row.idm_mobil] {
             let score = score.as_ref().expect("scored");
             assert!(score.meta > 0.0 && score.meta <= 1.0, "{score:?}");
             assert_eq!(score.vehicles, 9);
@@ -209,6 +223,8 @@ mod tests {
         // more than a random policy resembles them.
         let meta = |s: &Option<Score>| s.as_ref().unwrap().meta;
         assert!(meta(&row.ceiling) > meta(&row.experts) && meta(&row.experts) > meta(&row.policy), "{row:?}");
+        // The experts' own model family in their place beats standing still.
+        assert!(meta(&row.idm_mobil) > meta(&row.constant_velocity), "{row:?}");
     }
 
     #[test]

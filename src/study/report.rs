@@ -51,10 +51,11 @@ const REALISM_MAP: Metric = metric!("map", "realism_map");
 const REALISM_CEILING: Metric = metric!("ceiling", "realism_ceiling");
 const REALISM_EXPERTS: Metric = metric!("experts", "realism_experts");
 const REALISM_FLOOR: Metric = metric!("const. velocity", "realism_constant_velocity");
+const REALISM_MICROSIMULATOR: Metric = metric!("IDM+MOBIL", "realism_idm_mobil");
 
 const MICRO: [&Metric; 3] = [&RMSE, &NORMALISED_RMSE, &MCE];
 const MACRO: [&Metric; 7] = [&TSR, &CR, &OFF_ROAD, &HARD_BRAKE, &TH, &AFS, &TRIGGER];
-const REALISM_PARTS: [&Metric; 7] = [
+const REALISM_PARTS: [&Metric; 8] = [
     &REALISM,
     &REALISM_KINEMATIC,
     &REALISM_INTERACTIVE,
@@ -62,6 +63,7 @@ const REALISM_PARTS: [&Metric; 7] = [
     &REALISM_CEILING,
     &REALISM_EXPERTS,
     &REALISM_FLOOR,
+    &REALISM_MICROSIMULATOR,
 ];
 const FIGURE: [&Metric; 12] =
     [&NORMALISED_RMSE, &RMSE_10S, &MCE, &FRECHET, &TRAVEL, &TSR, &CR, &OFF_ROAD, &HARD_BRAKE, &TH, &AFS, &REALISM];

@@ -44,10 +44,11 @@ pub(crate) struct Decision {
 
 impl Simulation {
     /// What the driver of vehicle `i` does this step; a controlled vehicle
-    /// has no driver, and waits for its action.
+    /// has no driver, and waits for its action, unless drivers drive
+    /// controlled vehicles too.
     pub(crate) fn decide(&self, i: usize) -> Decision {
         let v = &self.vehicles[i];
-        if v.controlled {
+        if v.controlled && !self.drivers_drive_controlled {
             return Decision { action: Action::default(), lane_change: None };
         }
         let desired_speed = self.desired_speed(i);

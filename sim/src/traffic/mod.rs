@@ -164,6 +164,8 @@ pub struct Simulation {
     next_id: VehicleId,
     /// Reused buffer for removing departed vehicles without reallocating.
     spare: Vec<Vehicle>,
+    /// Controlled vehicles are driven by their own drivers, not by actions.
+    pub(crate) drivers_drive_controlled: bool,
 }
 
 impl Simulation {
@@ -190,7 +192,18 @@ impl Simulation {
             departures: Vec::new(),
             next_id: 1,
             spare: Vec::new(),
+            drivers_drive_controlled: false,
         }
+    }
+
+    /// Lets every controlled vehicle's own driver (IDM and MOBIL with its
+    /// style's parameters) drive it, in place of the actions the steps are
+    /// given, which must then be none: the classic microsimulator as a
+    /// baseline in a policy's place. Controlled vehicles stay controlled in
+    /// all else (kept out of a replayed recording, colliding, departures
+    /// reported).
+    pub fn let_drivers_drive_controlled(&mut self) {
+        self.drivers_drive_controlled = true;
     }
 
     pub fn road(&self) -> &Road {
@@ -317,7 +330,15 @@ impl Simulation {
     /// If an index is out of range or its vehicle is not controlled.
     pub fn step_replayed(&mut self, actions: &[(usize, Action)], recorded: impl IntoIterator<Item = RecordedVehicle>) {
         self.decisions.clear();
-        self.decisions.resize(self.vehicles.len(), Decision { action: Action::default(), lane_change: None });
+        // The recording moves the others: only controlled vehicles decide.
+        for i in 0..self.vehicles.len() {
+            let decision = if self.vehicles[i].controlled {
+                self.decide(i)
+            } else {
+                Decision { action: Action::default(), lane_change: None }
+            };
+            self.decisions.push(decision);
+        }
         self.move_with(actions);
         // The controlled vehicles stay in their order; the recording replaces the rest.
         let mut kept = 0;
@@ -369,6 +390,7 @@ impl Simulation {
     /// Moves every vehicle by this step's decisions, the controlled ones at
     /// `actions`' indices by those actions, and advances the clock.
     fn move_with(&mut self, actions: &[(usize, Action)]) {
+        assert!(actions.is_empty() || !self.drivers_drive_controlled, "actions for vehicles their drivers drive");
         for &(i, action) in actions {
             assert!(self.vehicles[i].controlled, "an action for vehicle {i}, which is not policy-controlled");
             self.decisions[i].action = action;
@@ -424,6 +446,41 @@ mod tests {
             departures.extend(sim.drain_departures());
         }
         (sim, departures)
+    }
+
+    #[test]
+    fn a_controlled_vehicle_its_driver_drives_moves_as_if_it_were_not_controlled() {
+        let (free, _) = run("merge", 2, 600);
+        let mut driven = free.clone();
+        // The hindmost vehicle keeping its lane at speed: it stays on the road.
+        let lane_keeping = |v: &Vehicle| v.target_lane.is_none() && v.lane.is_some() && v.motion.speed > 5.0;
+        let (index, id) = (free.vehicles().iter().enumerate())
+            .filter(|(_, v)| lane_keeping(v) && v.motion.s > 20.0)
+            .min_by(|(_, a), (_, b)| a.motion.s.total_cmp(&b.motion.s))
+            .map(|(i, v)| (i, v.id))
+            .unwrap();
+        driven.set_controlled(index, true);
+        driven.let_drivers_drive_controlled();
+        let (mut free, mut driven_departures) = (free, Vec::new());
+        for _ in 0..100 {
+            free.step();
+            driven.step_with(&[]);
+            driven_departures.extend(driven.drain_departures());
+        }
+        let motion = |sim: &Simulation| sim.vehicles().iter().find(|v| v.id == id).map(|v| v.motion);
+        assert!(motion(&free).is_some(), "the vehicle is still on the road after 10 s");
+        assert_eq!(motion(&driven), motion(&free), "its driver drove it as before");
+        assert!(driven.vehicles().iter().find(|v| v.id == id).unwrap().controlled, "and it stays controlled");
+        assert!(driven_departures.iter().all(|d| d.vehicle.id != id));
+    }
+
+    #[test]
+    #[should_panic(expected = "actions for vehicles their drivers drive")]
+    fn actions_are_refused_once_drivers_drive_the_controlled_vehicles() {
+        let (mut sim, _) = run("merge", 2, 300);
+        sim.set_controlled(0, true);
+        sim.let_drivers_drive_controlled();
+        sim.step_with(&[(0, Action::default())]);
     }
 
     #[test]

@@ -354,8 +354,8 @@ pub fn table(rows: &[EvaluationRow], oracle: Option<&EvaluationRow>) -> String {
     }
     if rows.iter().any(|r| r.realism.is_some()) {
         out += "\nRealism (likelihood of the logged vehicles under the policy's rollouts; ceiling: the log as \
-                its own rollouts; experts: against other episodes' experts; floors: constant velocity, and IDM+MOBIL \
-                drivers in the agents' place)\n";
+                its own rollouts; experts: against other episodes' experts; constv: the constant-velocity floor; idm: \
+                IDM+MOBIL drivers in the agents' place)\n";
         out += &format!(
             "{:>7}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}{:>8}\n",
             "agents", "score", "kinem", "inter", "map", "ceiling", "experts", "constv", "idm"

@@ -10,8 +10,10 @@
 //! floor, constant velocity (every agent's actions 0: it keeps its speed
 //! and its heading to the lane); and the classic microsimulator's score,
 //! each agent driven by its own expert driver model (IDM and MOBIL with its
-//! style's parameters, the family the generated experts come from, but
-//! not each expert's own varied parameters or rare behaviours).
+//! style's parameters: the family the generated experts come from, though
+//! not each expert's own varied parameters or rare behaviours, so on
+//! generated data it scores near the ceiling; on real data it is the
+//! baseline a learned policy has to beat).
 
 use crate::avoidance::CollisionAvoidance;
 use crate::env::{AgentEnd, Batch, Env, EnvConfig, EpisodeStart, ExpertScenes};

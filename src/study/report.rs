@@ -175,7 +175,9 @@ pub fn write(plan: &Plan, records: &[RunRecord], out: &Path, command: &str) -> R
            in (0, 1], of the logged vehicles under the policy's stochastic rollouts of the same \
            episodes, with its kinematic, interactive and map parts; its ceiling scores the log as its \
            own rollouts (the most a policy can score), \"experts\" the log against other episodes' \
-           experts, its floor a constant-velocity driver.\n\n";
+           experts, its floor a constant-velocity driver; \"IDM+MOBIL\" is the classic \
+           microsimulator (each agent driven by its own IDM and MOBIL driver: on generated data the \
+           family that made the data, so near the ceiling).\n\n";
     if !plan.methods.is_empty() {
         md += "## Methods (seed 000, Tables 3 and 4)\n\n";
         md += &tables(plan, records, Group::Method, &plan.methods);
@@ -238,7 +240,7 @@ fn tables(plan: &Plan, records: &[RunRecord], group: Group, labels: &[String]) -
     for road in ROADS {
         let _ = write!(
             md,
-            "\nDistributional realism on the {} (beside its ceiling and floor on the same episodes):\n\n",
+            "\nDistributional realism on the {} (beside its ceiling, floor and the microsimulator on the same episodes):\n\n",
             road.1
         );
         md += &body(&REALISM_PARTS, &[road]);

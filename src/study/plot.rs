@@ -143,16 +143,27 @@ where
         .y_label_area_size(60)
         .build_cartesian_2d(x, y)
         .map_err(text)?;
-    chart
-        .configure_mesh()
-        .x_desc(&axis.label)
-        // Agent counts and iterations are whole numbers.
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 15))
-        .draw()
-        .map_err(text)?;
+    // Agent counts and iterations are whole numbers. On a log axis plotters
+    // puts a key point at every whole number, whose labels run into each
+    // other towards the end of a decade: only 1, 2 and 5 of each are labelled.
+    let label = |x: &f64| if axis.log && !one_two_or_five(*x) { String::new() } else { format!("{x:.0}") };
+    let mut mesh = chart.configure_mesh();
+    mesh.x_desc(&axis.label).x_label_formatter(&label).label_style((FONT, 14)).axis_desc_style((FONT, 15));
+    if axis.log {
+        // Nor the light lines between those key points, which blacken the decade's end.
+        mesh.x_max_light_lines(0);
+    }
+    mesh.draw().map_err(text)?;
     draw_lines(&mut chart, panel)
+}
+
+/// Whether `x` is 1, 2 or 5 times a power of ten.
+fn one_two_or_five(x: f64) -> bool {
+    if x <= 0.0 {
+        return false;
+    }
+    let mantissa = x / 10f64.powf(x.log10().floor());
+    [1.0, 2.0, 5.0].iter().any(|m| (mantissa - m).abs() < 1e-6)
 }
 
 fn draw_lines<'a, X>(
@@ -213,6 +224,12 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_log_axis_labels_one_two_and_five_of_each_decade() {
+        let labelled: Vec<u32> = (1..=100).filter(|&x| one_two_or_five(x as f64)).collect();
+        assert_eq!(labelled, vec![1, 2, 5, 10, 20, 50, 100]);
+    }
 
     #[test]
     fn a_figure_of_two_panels_is_a_png_of_their_size() {

@@ -23,8 +23,13 @@ fn unique_service(test: &str) -> String {
 
 /// `cusgail-replay` with shared-memory ingest on `service`.
 fn replay(dir: &std::path::Path, service: &str) -> common::Service {
+    replay_configured(dir, service, "")
+}
+
+/// [`replay`] with more of its configuration (TOML tables) after `[shm]`.
+fn replay_configured(dir: &std::path::Path, service: &str, more: &str) -> common::Service {
     let config = dir.join("replay.toml");
-    std::fs::write(&config, format!("[shm]\nenabled = true\nservice = \"{service}\"\n")).unwrap();
+    std::fs::write(&config, format!("[shm]\nenabled = true\nservice = \"{service}\"\n{more}")).unwrap();
     common::start(common::binary("cusgail-replay"), &["--config", config.to_str().unwrap()], TOKEN)
 }
 
@@ -248,13 +253,7 @@ fn mismatched_streams_and_nan_chunks_over_shared_memory_are_refused_and_store_no
 /// until the learner samples: one sample drawn per sample inserted, at
 /// most 20 ahead.
 fn held_back_replay(dir: &std::path::Path, service: &str) -> common::Service {
-    let config = dir.join("replay.toml");
-    let toml = format!(
-        "[shm]\nenabled = true\nservice = \"{service}\"\n\
-         [rollout]\nsamples_per_insert = 1.0\nmin_size = 10\nerror_buffer = 10.0\n"
-    );
-    std::fs::write(&config, toml).unwrap();
-    common::start(common::binary("cusgail-replay"), &["--config", config.to_str().unwrap()], TOKEN)
+    replay_configured(dir, service, "[rollout]\nsamples_per_insert = 1.0\nmin_size = 10\nerror_buffer = 10.0\n")
 }
 
 /// Publishes `chunks` chunks of 10 samples, the first numbered `first`,

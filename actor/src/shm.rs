@@ -11,8 +11,7 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo, SendError};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as SampleService;
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 /// Bytes a publisher's memory is first sized for; larger messages make it
@@ -68,9 +67,6 @@ pub struct ShmPublisher {
     /// The nodes subscribed (replay's) when the message being sent was
     /// loaned, for the backpressure handler, which cannot reach the service.
     replay_nodes: Arc<Mutex<Vec<UniqueNodeId>>>,
-    /// Set by the backpressure handler when it failed a message because
-    /// every subscriber's node had died.
-    replay_died: Arc<AtomicBool>,
     // Declared last so that it is dropped after the ports it made.
     _node: Node<ipc::Service>,
 }
@@ -94,22 +90,17 @@ fn any_alive(nodes: &[UniqueNodeId]) -> bool {
     alive || listed.is_err()
 }
 
-/// The nodes of the service's subscribers (replay's) now.
-fn subscriber_nodes(messages: &SampleService<ipc::Service, [u8], ()>) -> Vec<UniqueNodeId> {
-    let mut nodes = Vec::new();
-    messages.dynamic_config().list_subscribers(|subscriber| {
-        nodes.push(subscriber.node_id);
-        CallbackProgression::Continue
-    });
-    nodes
+/// The nodes of `nodes`, locked (nothing panics while they are).
+fn locked(nodes: &Mutex<Vec<UniqueNodeId>>) -> MutexGuard<'_, Vec<UniqueNodeId>> {
+    nodes.lock().expect("never poisoned: nothing panics under it")
 }
 
 impl ShmPublisher {
     /// Opens (or creates) replay's ingest services named `service` (replay's
     /// `shm.service`, by default [`shm::DEFAULT_SERVICE`]) and a publisher
-    /// that waits for room as long as a subscriber of the service when it
-    /// was made (replay) lives, and fails the message once none does or as
-    /// soon as `give_up` says so (a stopping actor does not wait for a
+    /// that waits for room as long as a subscriber of the service (replay)
+    /// lives, and fails the message once none does or as soon as `give_up`
+    /// says so (a stopping actor does not wait for a
     /// replay that no longer makes room).
     pub fn new(service: &str, give_up: impl Fn() -> bool + Send + Sync + 'static) -> Result<Self, SinkError> {
         if let Ok(space) = rustix::fs::statvfs(SHARED_MEMORY)
@@ -123,8 +114,6 @@ impl ShmPublisher {
         let replay_nodes = Arc::new(Mutex::new(Vec::new()));
         let subscribed = Arc::clone(&replay_nodes);
         let handler_gives_up = Arc::clone(&give_up);
-        let replay_died = Arc::new(AtomicBool::new(false));
-        let died = Arc::clone(&replay_died);
         let next_look = Cell::new(Duration::ZERO);
         let publisher = messages
             .publisher_builder()
@@ -136,14 +125,15 @@ impl ShmPublisher {
             // lives: a killed replay stays subscribed until iceoryx2's
             // dead-node cleanup, so its node's liveness is looked at.
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // It fails a message for these two reasons only, which `publish`
+            // tells apart by asking `give_up` again.
             .set_backpressure_handler(move |info: &BackpressureInfo| {
                 if handler_gives_up() {
                     return BackpressureAction::DiscardDataAndFail;
                 }
                 if info.elapsed_time >= next_look.get() {
                     next_look.set(info.elapsed_time + LIVENESS_EVERY);
-                    if !any_alive(&subscribed.lock().expect("never poisoned: nothing panics under it")) {
-                        died.store(true, Ordering::Relaxed);
+                    if !any_alive(&locked(&subscribed)) {
                         return BackpressureAction::DiscardDataAndFail;
                     }
                 }
@@ -153,16 +143,7 @@ impl ShmPublisher {
             .map_err(|e| failed("cannot create a publisher", service, e))?;
         let notifier =
             events.notifier_builder().create().map_err(|e| failed("cannot create a notifier", service, e))?;
-        Ok(Self {
-            service: service.to_string(),
-            publisher,
-            notifier,
-            messages,
-            give_up,
-            replay_nodes,
-            replay_died,
-            _node: node,
-        })
+        Ok(Self { service: service.to_string(), publisher, notifier, messages, give_up, replay_nodes, _node: node })
     }
 
     /// Publishes one message of `len` bytes that `write` lays out in the
@@ -176,13 +157,12 @@ impl ShmPublisher {
     pub fn publish(&self, len: usize, write: impl Fn(&mut [u8]) -> Result<(), ShmError>) -> Result<(), SinkError> {
         let mut next_look = Instant::now();
         loop {
-            *self.replay_nodes.lock().expect("never poisoned: nothing panics under it") =
-                subscriber_nodes(&self.messages);
+            self.note_subscribers();
             let mut sample =
                 self.publisher.loan_slice(len).map_err(|e| failed("cannot loan a message", &self.service, e))?;
             write(sample.payload_mut())?;
             let delivered = sample.send().map_err(|e| match e {
-                SendError::UnableToDeliver if self.replay_died.swap(false, Ordering::Relaxed) => {
+                SendError::UnableToDeliver if !(self.give_up)() => {
                     SinkError::ReplayDied { service: self.service.clone() }
                 }
                 e => failed("cannot send a message", &self.service, e),
@@ -194,7 +174,7 @@ impl ShmPublisher {
             }
             if Instant::now() >= next_look {
                 next_look = Instant::now() + LIVENESS_EVERY;
-                let replay = subscriber_nodes(&self.messages);
+                let replay = locked(&self.replay_nodes);
                 if replay.is_empty() {
                     return Err(SinkError::NoSubscriber { service: self.service.clone() });
                 }
@@ -210,6 +190,16 @@ impl ShmPublisher {
             }
             std::thread::sleep(UNCONNECTED_RETRY);
         }
+    }
+
+    /// Notes the nodes of the service's subscribers (replay's) now.
+    fn note_subscribers(&self) {
+        let mut nodes = locked(&self.replay_nodes);
+        nodes.clear();
+        self.messages.dynamic_config().list_subscribers(|subscriber| {
+            nodes.push(subscriber.node_id);
+            CallbackProgression::Continue
+        });
     }
 }
 

@@ -483,8 +483,6 @@ pub struct Env<'s> {
     observed: Vec<usize>,
     frame: Vec<f32>,
     actions: Vec<(usize, Action)>,
-    /// The agents' own drivers drive them; the actions are ignored.
-    drivers_drive: bool,
 }
 
 impl<'s> Env<'s> {
@@ -506,7 +504,6 @@ impl<'s> Env<'s> {
             observed: Vec::new(),
             frame: vec![0.0; OBSERVATION_LEN],
             actions: Vec::new(),
-            drivers_drive: false,
         }
     }
 
@@ -515,7 +512,6 @@ impl<'s> Env<'s> {
     /// actions it is given. The classic microsimulator in a policy's place.
     pub fn let_drivers_drive_agents(&mut self) {
         self.sim.let_drivers_drive_controlled();
-        self.drivers_drive = true;
     }
 
     pub fn simulation(&self) -> &Simulation {
@@ -654,7 +650,7 @@ impl<'s> Env<'s> {
     pub fn step(&mut self, actions: &[f32], results: &mut Vec<StepResult>) {
         assert_eq!(actions.len(), 2 * self.observed.len(), "one action per observed agent");
         self.actions.clear();
-        if !self.drivers_drive {
+        if !self.sim.drivers_drive_controlled() {
             for (&a, action) in self.observed.iter().zip(actions.chunks_exact(2)) {
                 let index = self.agents[a].index.expect("observed agents drive");
                 self.actions.push((index, Action { acceleration: action[0] as f64, yaw_rate: action[1] as f64 }));

@@ -77,11 +77,11 @@ pub fn realism_row(
                 by_agent[agent].push(t);
             }
         }
-        let still = rollout(Driver::ConstantVelocity, scenes, env_config, seed, agents, episode, &mut Rng::new(0))?;
-        constant.extend(still.into_iter().map(|t| vec![t; rollouts.max(1)]));
-        // Deterministic too: the drivers draw nothing as they drive.
-        let microsimulated = rollout(Driver::IdmMobil, scenes, env_config, seed, agents, episode, &mut Rng::new(0))?;
-        idm_mobil.extend(microsimulated.into_iter().map(|t| vec![t; rollouts.max(1)]));
+        // Deterministic drivers: one rollout stands for all K.
+        for (driver, tracks) in [(Driver::ConstantVelocity, &mut constant), (Driver::IdmMobil, &mut idm_mobil)] {
+            let once = rollout(driver, scenes, env_config, seed, agents, episode, &mut Rng::new(0))?;
+            tracks.extend(once.into_iter().map(|t| vec![t; rollouts.max(1)]));
+        }
         simulated.extend(by_agent);
         episode_of.extend(std::iter::repeat_n(episode, log.len()));
         logged.extend(log);

@@ -206,6 +206,11 @@ impl Simulation {
         self.drivers_drive_controlled = true;
     }
 
+    /// Whether [`Self::let_drivers_drive_controlled`] was called.
+    pub fn drivers_drive_controlled(&self) -> bool {
+        self.drivers_drive_controlled
+    }
+
     pub fn road(&self) -> &Road {
         &self.road
     }

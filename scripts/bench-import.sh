@@ -8,7 +8,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-cargo build --release --locked --bins --workspace
+# The test suite's build (scripts/test.sh): one build serves both.
+cargo build --workspace --release --locked --bins --tests
 cli=target/release/cusgail
 out=out/bench-import
 mkdir -p "$out"
@@ -45,3 +46,21 @@ for _ in range(3):
     start = time.perf_counter(); pandas.read_csv(sys.argv[1]); runs.append(time.perf_counter() - start)
 print(statistics.median(runs))' "$out/merge.csv")
 report "pandas $(.venv/bin/python -c 'import pandas; print(pandas.__version__)') read_csv (parsing only)" "$pandas_s"
+# The FCD's peer: Python's streamed XML parser (expat, in C) keeping each
+# vehicle's x, y and angle, as the import's parsing stage does.
+iterparse_s=$(.venv/bin/python -c '
+import statistics, sys, time
+import xml.etree.ElementTree as ET
+runs = []
+for _ in range(3):
+    start = time.perf_counter()
+    tracks = {}
+    for _, element in ET.iterparse(sys.argv[1]):
+        if element.tag == "vehicle":
+            a = element.attrib
+            tracks.setdefault(a["id"], []).append((float(a["x"]), float(a["y"]), float(a["angle"])))
+        elif element.tag == "timestep":
+            element.clear()
+    runs.append(time.perf_counter() - start)
+print(statistics.median(runs))' "$out/merge.fcd.xml")
+report "Python xml.etree iterparse of the FCD (x, y, angle)" "$iterparse_s"

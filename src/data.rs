@@ -335,7 +335,8 @@ fn import(args: &ImportArgs) -> Result<ImportReport> {
             if data.duplicate_rows > 0 {
                 eprintln!("dropped {} rows repeated exactly", data.duplicate_rows);
             }
-            (data.parsed, "ngsim", Some(data.road_toml))
+            let fitted = if args.road.is_none() { Some(data.fitted_road(&paths)) } else { None };
+            (data.parsed, "ngsim", fitted)
         }
         ImportFormat::Highd => {
             let [tracks] = paths[..] else { bail!("--format highd reads one recording: give its XX_tracks.csv") };

@@ -272,7 +272,9 @@ proptest! {
         let path = write(dir.path(), "trajectories.csv", &mangled(NGSIM.as_bytes(), m.0, m.1, m.2, &m.3));
         // Not bounded yet: a mangled file made it allocate 3.9 GB once
         // (RELIABILITY.md, "Not yet proved").
-        let _ = ngsim::parse(&[&path], None);
+        if let Ok(data) = ngsim::parse(&[&path], None) {
+            let _ = data.fitted_road(&[&path]);
+        }
     }
 
     #[test]

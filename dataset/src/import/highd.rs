@@ -19,10 +19,9 @@
 //!   flow of vehicles that appear there in the first 50 m, and the range of
 //!   recorded vehicle sizes: a scenario TOML a person can read and fix.
 
-use super::csv_table::CsvTable;
+use super::csv_table::{CsvTable, Record};
 use super::fit::{FittedLane, road_length, write_entry, write_lanes, write_vehicle_sizes};
 use super::{ImportError, Parsed, Point, Track, time_span};
-use csv::ByteRecord;
 use std::collections::HashMap;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
@@ -86,7 +85,7 @@ pub fn parse(tracks: &Path, direction: Direction) -> Result<Recording, ImportErr
     let [frame, id, x, y, width, height] =
         ["frame", "id", "x", "y", "width", "height"].map(|name| table.column(&[name]));
     let (frame, id, x, y, width, height) = (frame?, id?, x?, y?, width?, height?);
-    let mut record = ByteRecord::new();
+    let mut record = Record::new();
     let mut tracks_by_id: HashMap<u32, usize> = HashMap::new();
     let mut found: Vec<Track> = Vec::new();
     let (mut rows, mut far_end) = (0, 0.0f64);
@@ -172,7 +171,7 @@ impl RecordingMeta {
             table.column(&["lowerLaneMarkings"])?,
         ];
         let (id, duration) = (table.optional_column(&["id"]), table.optional_column(&["duration"]));
-        let mut record = ByteRecord::new();
+        let mut record = Record::new();
         if !table.next(&mut record)? {
             return Err(ImportError::io(path, "no recording row under the header"));
         }
@@ -212,7 +211,7 @@ fn vehicle_classes(path: &Path, direction: Direction) -> Result<HashMap<u32, Str
     let mut table = CsvTable::open(path)?;
     let (id, class, driving) =
         (table.column(&["id"])?, table.column(&["class"])?, table.column(&["drivingDirection"])?);
-    let mut record = ByteRecord::new();
+    let mut record = Record::new();
     let mut classes = HashMap::new();
     while table.next(&mut record)? {
         let code = table.number(&record, driving)?;

@@ -38,6 +38,7 @@ mod fit;
 pub mod highd;
 pub mod ngsim;
 pub mod sumo_fcd;
+mod xml_blocks;
 
 use crate::samples::{FrameVehicle, frame_on_scene};
 use crate::{Dataset, FORMAT_VERSION};

@@ -25,10 +25,9 @@
 //!   (a Gaussian of σ ≈ 0.45 s, about ±1.3 s of support) precede the actions
 //!   and give the data set's positions.
 
-use super::csv_table::CsvTable;
+use super::csv_table::{CsvTable, Record};
 use super::fit::{RecordedLane, fit_lanes, road_length, road_tracks, write_entry, write_lanes};
 use super::{ImportError, Parsed, Point, Track, time_span};
-use csv::ByteRecord;
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
 use std::path::Path;
@@ -62,8 +61,20 @@ pub struct NgsimData {
     pub parsed: Parsed,
     /// Exactly repeated rows that were dropped.
     pub duplicate_rows: usize,
-    /// The road fitted to the tracks' lanes, as a scenario TOML.
-    pub road_toml: String,
+    /// Per Lane_ID, the box centres recorded on it ([`Self::fitted_road`]).
+    lanes: BTreeMap<i32, Vec<(f64, f64)>>,
+    /// The fitted road's speed limit, m/s (freeway or arterial by location).
+    limit: f64,
+}
+
+impl NgsimData {
+    /// A straight road fitted to the recorded lanes (`super::fit::fit_lanes`:
+    /// each Lane_ID a lane, 12 ft wide alone), the reference line on the left
+    /// edge (Local_X = 0), so the local frame is the road frame: a scenario
+    /// TOML. Only imports without `--road` need it.
+    pub fn fitted_road(&self, paths: &[&Path]) -> String {
+        fitted_road(paths, &self.lanes, &self.parsed.tracks, self.limit)
+    }
 }
 
 struct Sample {
@@ -118,11 +129,10 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         {
             return Err(ImportError::io(path, format!("--location {wanted}: the file has no Location column")));
         }
-        let cut = tables.len() > 1;
         let mut read = read_in(tables);
-        if cut && read.iter().any(|(_, quotes)| *quotes) {
-            // A quoted field may hold a line end: the cuts may be wrong,
-            // and so may any error a part met.
+        if read.iter().any(|(_, quotes)| *quotes) {
+            // A part stops at a quote (a quoted field may hold a comma or a
+            // line end): its rows and errors may be wrong.
             read = read_in(vec![CsvTable::open(path)?]);
         }
         // The first error in the file, whichever thread met it first.
@@ -168,8 +178,7 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         }
         _ => FREEWAY_LIMIT,
     };
-    let road_toml = fitted_road(paths, lanes, &tracks, limit);
-    Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, road_toml })
+    Ok(NgsimData { parsed: Parsed { tracks, rows, source_dt: FRAME_S }, duplicate_rows, lanes, limit })
 }
 
 /// The error of a file holding locations `first` and then `here`.
@@ -182,10 +191,14 @@ fn two_locations(first: &str, here: &str) -> String {
 fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Result<PartRows, ImportError> {
     let columns = Columns::of(table)?;
     let mut part = PartRows::default();
-    let mut index: HashMap<String, usize> = HashMap::new();
-    // Rows of one vehicle mostly come together: the last one's slot.
-    let mut last: Option<(String, usize)> = None;
-    let mut record = ByteRecord::new();
+    // Looked up on every row whose vehicle is not the last one's (every
+    // row of a file in frame order): a fast hash.
+    let mut index: rustc_hash::FxHashMap<String, usize> = Default::default();
+    // Rows of one vehicle often come together: the last one's slot.
+    let mut last: Option<usize> = None;
+    // Per slot, the v_Length and v_Width fields of its first row.
+    let mut sizes_read: Vec<[Vec<u8>; 2]> = Vec::new();
+    let mut record = Record::new();
     while table.next(&mut record)? {
         part.rows += 1;
         if let Some(column) = columns.location {
@@ -201,39 +214,51 @@ fn read_part(table: &mut CsvTable, file: usize, location: Option<&str>) -> Resul
             }
         }
         let number = |column: usize| table.number(&record, column);
-        let frame = number(columns.frame)?;
+        let frame = table.whole_number(&record, columns.frame)?;
         if frame < 0.0 || frame.fract() != 0.0 {
             return Err(table.bad(&record, format!("Frame_ID {frame} is not a frame number")));
         }
         let id = table.text(&record, columns.vehicle)?;
-        let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
-        if !(length > 0.0 && width > 0.0) {
-            return Err(table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0")));
-        }
-        let slot = match &last {
-            Some((last_id, slot)) if last_id == id => *slot,
-            _ => {
-                let slot = match index.get(id) {
-                    Some(&slot) => slot,
-                    None => {
-                        let class = match table.text(&record, columns.class)? {
-                            "1" => "motorcycle".to_string(),
-                            "2" => "auto".to_string(),
-                            "3" => "truck".to_string(),
-                            other => other.to_string(),
-                        };
-                        let vehicle = VehicleRows { id: id.to_string(), class, length, width, samples: Vec::new() };
-                        part.vehicles.push(vehicle);
-                        index.insert(id.to_string(), part.vehicles.len() - 1);
-                        part.vehicles.len() - 1
-                    }
-                };
-                last = Some((id.to_string(), slot));
+        let size = || -> Result<(f64, f64), ImportError> {
+            let (length, width) = (number(columns.length)? * FOOT, number(columns.width)? * FOOT);
+            if !(length > 0.0 && width > 0.0) {
+                return Err(
+                    table.bad(&record, format!("vehicle {id}: size {length:.2} × {width:.2} m must be above 0"))
+                );
+            }
+            Ok((length, width))
+        };
+        let known = match last {
+            Some(slot) if part.vehicles[slot].id == id => Some(slot),
+            _ => index.get(id).copied(),
+        };
+        let size_fields = [table.field(&record, columns.length), table.field(&record, columns.width)];
+        let slot = match known {
+            Some(slot) => {
+                // A vehicle's size is its first row's: a row that writes
+                // another is checked, not used (most repeat the first).
+                if size_fields != [&sizes_read[slot][0][..], &sizes_read[slot][1][..]] {
+                    size()?;
+                }
                 slot
             }
+            None => {
+                let (length, width) = size()?;
+                let class = match table.text(&record, columns.class)? {
+                    "1" => "motorcycle".to_string(),
+                    "2" => "auto".to_string(),
+                    "3" => "truck".to_string(),
+                    other => other.to_string(),
+                };
+                part.vehicles.push(VehicleRows { id: id.to_string(), class, length, width, samples: Vec::new() });
+                sizes_read.push(size_fields.map(<[u8]>::to_vec));
+                index.insert(id.to_string(), part.vehicles.len() - 1);
+                part.vehicles.len() - 1
+            }
         };
+        last = Some(slot);
         let lane = match columns.lane {
-            Some(column) => number(column)? as i32,
+            Some(column) => table.whole_number(&record, column)? as i32,
             None => 0,
         };
         let sample = Sample {
@@ -342,14 +367,13 @@ fn centres_behind_bumper(samples: &[Sample], length: f64) -> Vec<Point> {
         .collect()
 }
 
-/// A straight road fitted to the recorded lanes (`super::fit::fit_lanes`:
-/// each Lane_ID a lane, 12 ft wide alone), the reference line on the left
-/// edge (Local_X = 0), so the local frame is the road frame.
-fn fitted_road(paths: &[&Path], lanes: BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
+/// [`NgsimData::fitted_road`] of `lanes` and `tracks`.
+fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: &[Track], limit: f64) -> String {
     let stretch = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.x)).fold(0.0f64, f64::max);
     let length = road_length(stretch);
-    let recorded =
-        (lanes.into_iter()).map(|(id, points)| RecordedLane { name: format!("lane_{id}"), points }).collect();
+    let recorded = (lanes.iter())
+        .map(|(id, points)| RecordedLane { name: format!("lane_{id}"), points: points.clone() })
+        .collect();
     let on_road = tracks.iter().map(|t| t.points.iter().map(|p| (p.x, p.y)).collect()).collect();
     let (fitted, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, 12.0 * FOOT);
     let mut toml = String::new();
@@ -459,7 +483,7 @@ mod tests {
             let id = [(1, through), (2, merging), (3, leaving)].iter().find(|l| l.1 == p.y).unwrap().0;
             lanes.entry(id).or_default().push((p.x, p.y));
         }
-        let toml = fitted_road(&[Path::new("t.csv")], lanes, &tracks, 25.0);
+        let toml = fitted_road(&[Path::new("t.csv")], &lanes, &tracks, 25.0);
         let road = Scenario::from_toml(&toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{toml}")).road;
         let kind = |centre: f64| road.lanes.iter().find(|l| (l.center - centre).abs() < 0.1).unwrap().kind;
         use cusgail_sim::road::LaneKind;
@@ -511,7 +535,7 @@ mod tests {
         }
         std::fs::write(&path, text).unwrap();
         let ngsim = parse(&[&path], None).unwrap();
-        let road = Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap();
+        let road = Scenario::from_toml(&ngsim.fitted_road(&[&path]), "fitted").unwrap();
         let options = ImportOptions {
             smoothing_passes: DEFAULT_SMOOTHING_PASSES,
             standing_speed: STANDING_SPEED,
@@ -546,13 +570,13 @@ mod tests {
 
         let ngsim = parse(&[&csv], None).unwrap();
         assert!(ngsim.duplicate_rows > 100, "{}", ngsim.duplicate_rows);
-        let road =
-            Scenario::from_toml(&ngsim.road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{}", ngsim.road_toml));
+        let road_toml = ngsim.fitted_road(&[&csv]);
+        let road = Scenario::from_toml(&road_toml, "fitted").unwrap_or_else(|e| panic!("{e}\n{road_toml}"));
         // merge's ramp (from 300 m) and its three main lanes.
         let mut centres: Vec<f64> = road.road.lanes.iter().map(|l| l.center).collect();
         centres.sort_by(f64::total_cmp);
         for (fitted, true_centre) in centres.iter().zip([-1.875, 1.875, 5.625, 9.375]) {
-            assert!((fitted - true_centre).abs() < 0.3, "{centres:?}\n{}", ngsim.road_toml);
+            assert!((fitted - true_centre).abs() < 0.3, "{centres:?}\n{road_toml}");
         }
         let ramp = road.road.lanes.iter().find(|l| (l.center + 1.875).abs() < 0.3).unwrap();
         assert!((ramp.from - 300.0).abs() < 20.0, "ramp from {}", ramp.from);
@@ -560,8 +584,8 @@ mod tests {
         let style = |lane: &cusgail_sim::road::Lane, left: bool| lane.line_at(left, 400.0).map(|l| l.style);
         let leftmost = road.road.lanes.iter().max_by(|a, b| a.center.total_cmp(&b.center)).unwrap();
         use cusgail_sim::road::LineStyle::{Dashed, Solid};
-        assert_eq!((style(ramp, false), style(ramp, true)), (Some(Solid), Some(Dashed)), "{}", ngsim.road_toml);
-        assert_eq!((style(leftmost, false), style(leftmost, true)), (Some(Dashed), Some(Solid)), "{}", ngsim.road_toml);
+        assert_eq!((style(ramp, false), style(ramp, true)), (Some(Solid), Some(Dashed)), "{road_toml}");
+        assert_eq!((style(leftmost, false), style(leftmost, true)), (Some(Dashed), Some(Solid)), "{road_toml}");
 
         // Unsmoothed: the conversion alone (the smoothing of noisy NGSIM
         // positions would round off these exact ones by up to ~0.5 m where

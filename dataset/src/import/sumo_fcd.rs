@@ -1,8 +1,10 @@
 //! SUMO floating car data (`sumo --fcd-output`):
 //! `<fcd-export><timestep time="T"><vehicle id x y angle type speed .../>`.
 //!
-//! Read element by element from a buffered stream, so a file of hundreds of
-//! MB never sits in memory whole (only the tracks it holds do). SUMO's x, y
+//! Streamed: the file is read in blocks of a few MB cut after a
+//! `</timestep>` (`super::xml_blocks`), a few blocks at a time parsed in
+//! parallel and joined in order, so a file of hundreds of MB never sits in
+//! memory whole (only the tracks it holds do). SUMO's x, y
 //! are the middle of the front bumper and its angle is in navigation
 //! degrees (0 north, clockwise): the centre of the box, our reference point,
 //! is half a length behind the bumper along the heading 90° − angle.
@@ -27,6 +29,7 @@ use super::fit::{
     RecordedLane, fit_lanes, median_d, quantile, reference_along, road_length, road_tracks, traffic_headings,
     write_entry, write_lanes, write_reference, write_vehicle_sizes,
 };
+use super::xml_blocks::{Block, Blocks};
 use super::{ImportError, Parsed, Point, Track, time_span};
 use crate::Dataset;
 use crate::atomic::AtomicFile;
@@ -37,7 +40,7 @@ use quick_xml::events::{BytesStart, Event};
 use std::borrow::Cow;
 use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::io::{BufReader, BufWriter, Write};
+use std::io::{BufWriter, Write};
 use std::path::Path;
 
 /// Vehicle sizes where the file gives none.
@@ -246,85 +249,140 @@ struct State {
     /// Times of the first two timesteps (the source's sample period).
     first_times: Vec<f64>,
     last_time: Option<f64>,
+    /// The elements open where the blocks joined so far end, outermost first.
+    open: Vec<String>,
+    /// Whether the file being read had its `<fcd-export>`.
+    root: bool,
+}
+
+/// What one block of an FCD file holds, parsed on its own
+/// ([`parse_block`]); [`State::join`] adds blocks to the tracks in order.
+#[derive(Default)]
+struct BlockRows {
+    /// The timesteps begun in the block, in order.
+    steps: Vec<StepRow>,
+    /// Its vehicles, in order: those of `steps[k]` from its `first_vehicle`
+    /// to the next one's.
+    vehicles: Vec<VehicleRow>,
+    /// The vehicles' ids, types and lanes, one after another.
+    text: String,
+    /// End tags of elements opened before the block, in order, and where.
+    closes: Vec<(String, u64)>,
+    /// Elements the block leaves open, outermost first.
+    opens: Vec<String>,
+    root: bool,
+    /// The block's first error. Its rows up to there are kept: an earlier
+    /// problem that only the whole file shows (time going backwards, a
+    /// vehicle twice in a timestep) is found first.
+    error: Option<ImportError>,
+}
+
+struct StepRow {
+    time: f64,
+    offset: u64,
+    first_vehicle: usize,
+}
+
+/// A `<vehicle>`: its box centre and heading, its texts as ranges of [`BlockRows::text`].
+struct VehicleRow {
+    id: std::ops::Range<usize>,
+    class: std::ops::Range<usize>,
+    lane: Option<std::ops::Range<usize>>,
+    x: f64,
+    y: f64,
+    heading: f64,
+    length: f64,
+    width: f64,
+    offset: u64,
 }
 
 impl State {
+    /// Reads `path` as blocks cut after `</timestep>` (`super::xml_blocks`),
+    /// parsed on all cores a few at a time while the blocks before them are
+    /// joined to the tracks.
     fn file(&mut self, path: &Path, options: &FcdOptions) -> Result<(), ImportError> {
-        let file = std::fs::File::open(path).map_err(|e| ImportError::io(path, e))?;
-        let mut reader = Reader::from_reader(BufReader::with_capacity(1 << 20, file));
-        let mut buf = Vec::new();
-        // Inside the root element; the time of the open timestep, if any.
-        let (mut root, mut step): (bool, Option<f64>) = (false, None);
+        use rayon::prelude::*;
+        (self.open, self.root) = (Vec::new(), false);
+        let mut blocks = Blocks::open(path, b"</timestep>")?;
+        let batch = 2 * rayon::current_num_threads();
+        let mut parsed: Vec<BlockRows> = Vec::new();
         loop {
-            let at = reader.buffer_position();
-            let event = match reader.read_event_into(&mut buf) {
-                Ok(event) => event,
-                Err(e) => {
-                    return Err(ImportError::at(path, reader.error_position(), format!("not well-formed XML: {e}")));
-                }
-            };
-            let here = |message: String| ImportError::at(path, at, message);
-            match event {
-                Event::Eof => break,
-                Event::Start(ref element) | Event::Empty(ref element) => {
-                    let empty = matches!(event, Event::Empty(_));
-                    match element.name().as_ref() {
-                        "fcd-export" => root = true,
-                        "timestep" => {
-                            let attributes = Attributes::of(element).map_err(here)?;
-                            let time = attributes.number("time").map_err(here)?;
-                            if let Some(previous) = self.last_time
-                                && time <= previous
-                            {
-                                return Err(here(format!(
-                                    "<timestep time=\"{time}\"> does not come after the previous one (time {previous}): time goes backwards"
-                                )));
-                            }
-                            self.last_time = Some(time);
-                            if self.first_times.len() < 2 {
-                                self.first_times.push(time);
-                            }
-                            self.steps += 1;
-                            step = (!empty).then_some(time);
-                        }
-                        "vehicle" => {
-                            let Some(time) = step else {
-                                return Err(here("<vehicle> outside a <timestep>".into()));
-                            };
-                            self.vehicle(element, time, options).map_err(here)?;
-                        }
-                        _ => {}
-                    }
-                }
-                Event::End(ref element) if element.name().as_ref() == "timestep" => step = None,
-                _ => {}
+            let mut next = Vec::with_capacity(batch);
+            while next.len() < batch
+                && let Some(block) = blocks.next_block()?
+            {
+                next.push(block);
             }
-            buf.clear();
+            let last = next.is_empty();
+            let (joined, now) = rayon::join(
+                || parsed.drain(..).try_for_each(|rows| self.join(path, rows)),
+                || next.par_iter().map(|block| parse_block(path, block, options)).collect::<Vec<_>>(),
+            );
+            joined?;
+            next.into_iter().for_each(|block| blocks.recycle(block));
+            if last {
+                break;
+            }
+            parsed = now;
         }
-        if !root {
+        if !self.root {
             return Err(ImportError::io(path, "no <fcd-export> element: not a SUMO FCD file"));
         }
         Ok(())
     }
 
-    fn vehicle(&mut self, element: &BytesStart<'_>, time: f64, options: &FcdOptions) -> Result<(), String> {
-        let attributes = Attributes::of(element)?;
-        let id = attributes.text("id").ok_or("<vehicle> without an id")?;
-        let (x, y) = (attributes.number("x")?, attributes.number("y")?);
-        let angle = attributes.number("angle")?;
-        let length = attributes.optional_number("length")?.unwrap_or(options.default_length);
-        let width = attributes.optional_number("width")?.unwrap_or(options.default_width);
-        if !(length > 0.0 && width > 0.0) {
-            return Err(format!("vehicle {id:?}: length {length} and width {width} must be above 0 m"));
+    /// Adds a block's rows to the tracks, checking what spans blocks: time
+    /// goes forwards, a vehicle is once in a timestep, end tags match.
+    fn join(&mut self, path: &Path, rows: BlockRows) -> Result<(), ImportError> {
+        let BlockRows { steps, vehicles, text, closes, opens, root, error } = rows;
+        for (k, step) in steps.iter().enumerate() {
+            let here = |message: String| ImportError::at(path, step.offset, message);
+            if let Some(previous) = self.last_time
+                && step.time <= previous
+            {
+                return Err(here(format!(
+                    "<timestep time=\"{}\"> does not come after the previous one (time {previous}): time goes backwards",
+                    step.time
+                )));
+            }
+            self.last_time = Some(step.time);
+            if self.first_times.len() < 2 {
+                self.first_times.push(step.time);
+            }
+            self.steps += 1;
+            let end = steps.get(k + 1).map_or(vehicles.len(), |next| next.first_vehicle);
+            for vehicle in &vehicles[step.first_vehicle..end] {
+                self.vehicle(vehicle, &text, step.time).map_err(|m| ImportError::at(path, vehicle.offset, m))?;
+            }
         }
+        for (name, at) in closes {
+            match self.open.pop() {
+                Some(open) if open == name => {}
+                open => {
+                    let expected = open.map_or("no end tag".to_string(), |open| format!("</{open}>"));
+                    return Err(ImportError::at(
+                        path,
+                        at,
+                        format!("not well-formed XML: </{name}> where {expected} was expected"),
+                    ));
+                }
+            }
+        }
+        self.open.extend(opens);
+        self.root |= root;
+        error.map_or(Ok(()), Err)
+    }
+
+    fn vehicle(&mut self, row: &VehicleRow, text: &str, time: f64) -> Result<(), String> {
+        let id = &text[row.id.clone()];
         let track = match self.by_id.get(id) {
             Some(&track) => track,
             None => {
                 self.tracks.push(Track {
                     source_id: id.to_string(),
-                    class: attributes.text("type").unwrap_or_default().to_string(),
-                    length,
-                    width,
+                    class: text[row.class.clone()].to_string(),
+                    length: row.length,
+                    width: row.width,
                     points: Vec::new(),
                 });
                 self.last_step.push(0);
@@ -338,21 +396,22 @@ impl State {
             return Err(format!("vehicle {id:?} appears twice in the timestep at time {time}"));
         }
         self.last_step[track] = self.steps;
-        let heading = (90.0 - angle).to_radians();
-        let point = Point { time, x: x - length / 2.0 * heading.cos(), y: y - length / 2.0 * heading.sin() };
-        self.tracks[track].points.push(point);
-        self.headings[track].push(heading);
-        let lane = match attributes.text("lane") {
+        self.tracks[track].points.push(Point { time, x: row.x, y: row.y });
+        self.headings[track].push(row.heading);
+        let lane = match &row.lane {
             None => NO_LANE,
-            Some(name) => match self.lane_index.get(name) {
-                Some(&lane) => lane,
-                None => {
-                    let lane = self.lane_names.len() as u32;
-                    self.lane_names.push(name.to_string());
-                    self.lane_index.insert(name.to_string(), lane);
-                    lane
+            Some(name) => {
+                let name = &text[name.clone()];
+                match self.lane_index.get(name) {
+                    Some(&lane) => lane,
+                    None => {
+                        let lane = self.lane_names.len() as u32;
+                        self.lane_names.push(name.to_string());
+                        self.lane_index.insert(name.to_string(), lane);
+                        lane
+                    }
                 }
-            },
+            }
         };
         self.lanes[track].push(lane);
         self.rows += 1;
@@ -360,42 +419,169 @@ impl State {
     }
 }
 
-/// An element's attributes, unescaped (borrowed where nothing needs it).
-struct Attributes<'a> {
-    element: &'a str,
-    all: Vec<(&'a str, Cow<'a, str>)>,
+/// The rows of one block of the FCD file `path` (a stretch that begins and
+/// ends outside every element but those enclosing the timesteps).
+fn parse_block(path: &Path, block: &Block, options: &FcdOptions) -> BlockRows {
+    let mut rows = BlockRows::default();
+    let mut reader = Reader::from_reader(block.bytes.as_slice());
+    // End tags are matched here across blocks ([`State::join`]), not by the reader.
+    (reader.config_mut().check_end_names, reader.config_mut().allow_unmatched_ends) = (false, true);
+    let mut open: Vec<String> = Vec::new();
+    // The time of the open timestep, if any.
+    let mut step: Option<f64> = None;
+    loop {
+        let at = block.offset + reader.buffer_position();
+        let fail = |message: String| Some(ImportError::at(path, at, message));
+        let event = match reader.read_event() {
+            Ok(event) => event,
+            Err(e) => {
+                let at = block.offset + reader.error_position();
+                rows.error = Some(ImportError::at(path, at, format!("not well-formed XML: {e}")));
+                break;
+            }
+        };
+        match event {
+            Event::Eof => break,
+            Event::Start(ref element) | Event::Empty(ref element) => {
+                let name = element.name().into_inner();
+                match name {
+                    "fcd-export" => rows.root = true,
+                    "timestep" => match number_of(element, "time") {
+                        Ok(time) => {
+                            rows.steps.push(StepRow { time, offset: at, first_vehicle: rows.vehicles.len() });
+                            step = matches!(event, Event::Start(_)).then_some(time);
+                        }
+                        Err(message) => {
+                            rows.error = fail(message);
+                            break;
+                        }
+                    },
+                    "vehicle" => {
+                        let row = match step {
+                            None => Err("<vehicle> outside a <timestep>".to_string()),
+                            Some(_) => vehicle_row(element, at, options, &mut rows.text),
+                        };
+                        match row {
+                            Ok(row) => rows.vehicles.push(row),
+                            Err(message) => {
+                                rows.error = fail(message);
+                                break;
+                            }
+                        }
+                    }
+                    _ => {}
+                }
+                if matches!(event, Event::Start(_)) {
+                    open.push(name.to_string());
+                }
+            }
+            Event::End(ref element) => {
+                let name = element.name().into_inner();
+                if name == "timestep" {
+                    step = None;
+                }
+                match open.pop() {
+                    Some(opened) if opened == name => {}
+                    Some(opened) => {
+                        rows.error = fail(format!("not well-formed XML: </{name}> where </{opened}> was expected"));
+                        break;
+                    }
+                    None => rows.closes.push((name.to_string(), at)),
+                }
+            }
+            _ => {}
+        }
+    }
+    rows.opens = open;
+    rows
 }
 
-impl<'a> Attributes<'a> {
-    fn of(element: &'a BytesStart<'a>) -> Result<Self, String> {
-        let name = element.name().into_inner();
-        let mut all = Vec::with_capacity(12);
-        for attribute in element.attributes() {
-            let attribute = attribute.map_err(|e| format!("<{name}>: bad attribute: {e}"))?;
-            let key = attribute.key.into_inner();
-            let value = (attribute.normalized_value(quick_xml::XmlVersion::Implicit1_0))
-                .map_err(|e| format!("<{name}> attribute {key}: {e}"))?;
-            all.push((key, value));
+/// An attribute's value, normalised as XML says (entities replaced, line
+/// ends and tabs made spaces): borrowed where nothing needs it, the rule
+/// for numbers and ids.
+fn value_of<'a>(attribute: &quick_xml::events::attributes::Attribute<'a>) -> Result<Cow<'a, str>, quick_xml::Error> {
+    let raw = &attribute.value;
+    if raw.bytes().any(|b| matches!(b, b'&' | b'\t' | b'\n' | b'\r')) {
+        attribute.normalized_value(quick_xml::XmlVersion::Implicit1_0)
+    } else {
+        Ok(raw.clone())
+    }
+}
+
+/// Attribute `key` of `element` as a finite number.
+fn number_of(element: &BytesStart<'_>, key: &str) -> Result<f64, String> {
+    for attribute in element.attributes() {
+        let attribute = attribute.map_err(|e| format!("<{}>: bad attribute: {e}", element.name().into_inner()))?;
+        if attribute.key.into_inner() == key {
+            let value =
+                value_of(&attribute).map_err(|e| format!("<{}> attribute {key}: {e}", element.name().into_inner()))?;
+            return number(key, &value);
         }
-        Ok(Self { element: name, all })
     }
+    Err(format!("<{}> without its {key} attribute", element.name().into_inner()))
+}
 
-    fn text(&self, key: &str) -> Option<&str> {
-        self.all.iter().find(|(k, _)| *k == key).map(|(_, v)| v.as_ref())
+fn number(key: &str, value: &str) -> Result<f64, String> {
+    match value.trim().parse::<f64>() {
+        Ok(number) if number.is_finite() => Ok(number),
+        _ => Err(format!("attribute {key}=\"{value}\" is not a finite number")),
     }
+}
 
-    fn optional_number(&self, key: &str) -> Result<Option<f64>, String> {
-        self.text(key)
-            .map(|value| match value.trim().parse::<f64>() {
-                Ok(number) if number.is_finite() => Ok(number),
-                _ => Err(format!("attribute {key}=\"{value}\" is not a finite number")),
-            })
-            .transpose()
+/// A `<vehicle>` element at byte `offset`, its texts appended to `text`:
+/// the box centre half a length behind SUMO's front bumper, the heading
+/// counterclockwise from +x.
+fn vehicle_row(
+    element: &BytesStart<'_>,
+    offset: u64,
+    options: &FcdOptions,
+    text: &mut String,
+) -> Result<VehicleRow, String> {
+    let mut keep = |value: &str| {
+        text.push_str(value);
+        text.len() - value.len()..text.len()
+    };
+    let (mut id, mut class, mut lane) = (None, None, None);
+    let (mut x, mut y, mut angle, mut length, mut width) = (None, None, None, None, None);
+    // The attributes read, one bit each: a vehicle's elements are many and
+    // short, so these are checked for repeats, not all of them (quick-xml's
+    // check allocates per element).
+    let mut seen = 0u8;
+    for attribute in element.attributes().with_checks(false) {
+        let attribute = attribute.map_err(|e| format!("<vehicle>: bad attribute: {e}"))?;
+        let key = attribute.key.into_inner();
+        let Some(bit) = ["id", "type", "lane", "x", "y", "angle", "length", "width"].iter().position(|k| *k == key)
+        else {
+            continue;
+        };
+        if seen & 1 << bit != 0 {
+            return Err(format!("<vehicle> attribute {key} given twice"));
+        }
+        seen |= 1 << bit;
+        let value = value_of(&attribute).map_err(|e| format!("<vehicle> attribute {key}: {e}"))?;
+        match key {
+            "id" => id = Some(keep(&value)),
+            "type" => class = Some(keep(&value)),
+            "lane" => lane = Some(keep(&value)),
+            "x" => x = Some(number(key, &value)?),
+            "y" => y = Some(number(key, &value)?),
+            "angle" => angle = Some(number(key, &value)?),
+            "length" => length = Some(number(key, &value)?),
+            _ => width = Some(number(key, &value)?),
+        }
     }
-
-    fn number(&self, key: &str) -> Result<f64, String> {
-        self.optional_number(key)?.ok_or_else(|| format!("<{}> without its {key} attribute", self.element))
+    let id = id.ok_or("<vehicle> without an id")?;
+    let needed = |value: Option<f64>, key: &str| value.ok_or_else(|| format!("<vehicle> without its {key} attribute"));
+    let (x, y, angle) = (needed(x, "x")?, needed(y, "y")?, needed(angle, "angle")?);
+    let length = length.unwrap_or(options.default_length);
+    let width = width.unwrap_or(options.default_width);
+    if !(length > 0.0 && width > 0.0) {
+        return Err(format!("vehicle {:?}: length {length} and width {width} must be above 0 m", &text[id]));
     }
+    let heading = (90.0 - angle).to_radians();
+    let (x, y) = (x - length / 2.0 * heading.cos(), y - length / 2.0 * heading.sin());
+    let class = class.unwrap_or(0..0);
+    Ok(VehicleRow { id, class, lane, x, y, heading, length, width, offset })
 }
 
 /// Writes `data`'s frames as SUMO FCD XML at `out` (atomically): every
@@ -511,6 +697,58 @@ mod tests {
         }
         let missing = parse(&[Path::new("/nonexistent/fcd.xml")], &FcdOptions::default()).unwrap_err().to_string();
         assert!(missing.contains("/nonexistent/fcd.xml"), "{missing}");
+    }
+
+    #[test]
+    fn a_file_of_many_blocks_names_the_line_of_a_problem_in_a_later_block() {
+        // About 15 MB: several blocks of `xml_blocks`.
+        let mut text = String::from("<?xml version=\"1.0\"?>\n<fcd-export>\n");
+        for step in 0..15_000 {
+            let _ = writeln!(text, "  <timestep time=\"{:.1}\">", step as f64 * 0.1);
+            for v in 0..10 {
+                let _ = writeln!(
+                    text,
+                    r#"    <vehicle id="v{v}" x="{}.5" y="{v}" angle="90" speed="10" lane="e_{v}"/>"#,
+                    step
+                );
+            }
+            text.push_str("  </timestep>\n");
+        }
+        text.push_str("</fcd-export>\n");
+        let lines = text.lines().count();
+        let (_dir, path) = fcd(&text);
+        let data = parse(&[&path], &FcdOptions::default()).unwrap();
+        assert_eq!((data.parsed.rows, data.parsed.tracks.len()), (150_000, 10));
+        assert!(
+            data.parsed
+                .tracks
+                .iter()
+                .all(|t| t.points.len() == 15_000 && t.points.windows(2).all(|w| w[1].time > w[0].time))
+        );
+        let line_of = |text: &str, needle: &str| text.lines().position(|l| l.contains(needle)).unwrap() + 1;
+        let cases = [
+            (
+                text.replacen(r#"<vehicle id="v3" x="14000.5""#, r#"<vehicle id="v3" x="abc""#, 1),
+                r#"id="v3" x="abc""#,
+                "is not a finite number",
+            ),
+            (
+                text.replacen(r#"<timestep time="1300.0">"#, r#"<timestep time="1.05">"#, 1),
+                r#"time="1.05">"#,
+                "time goes backwards",
+            ),
+            (
+                text.replacen("</fcd-export>", "</timestep>\n</fcd-export>", 1),
+                "</timestep>\n</fcd-export>",
+                "not well-formed XML",
+            ),
+        ];
+        for (bad, needle, problem) in cases {
+            let (_dir, path) = fcd(&bad);
+            let line = if needle.contains('\n') { lines } else { line_of(&bad, needle) };
+            let error = parse(&[&path], &FcdOptions::default()).unwrap_err().to_string();
+            assert!(error.contains(&format!("line {line}")) && error.contains(problem), "{problem}: {error}");
+        }
     }
 
     /// Two lanes on two edges joined by a junction, as SUMO writes them:

@@ -114,28 +114,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     config.discriminator.minibatch = args.minibatch;
     tch::set_num_threads(args.threads);
     let mut trainer = Trainer::new(config, schema.clone(), &devices[..1]);
-    let n = args.batch as i64;
     let device = trainer.device();
-    let options = (Kind::Float, device);
-    tch::manual_seed(0);
-    let rollout = RolloutBatch {
-        observation: Tensor::randn([n, shape.len()], options),
-        action: Tensor::randn([n, 2], options),
-        old_log_prob: Tensor::full([n], -1.0, options),
-        advantage: Tensor::randn([n], options),
-        returns: Tensor::randn([n], options),
-        policy_mask: Tensor::ones([n], options),
-        style: Tensor::zeros([n], (Kind::Int64, device)),
-        latent: Tensor::zeros([n], (Kind::Int64, device)),
-        command: Tensor::zeros([n], (Kind::Int64, device)),
-    };
-    let pairs = PairBatch {
-        expert_observation: Tensor::randn([n, shape.len()], options),
-        expert_action: Tensor::rand([n, 2], options) * 2.0 - 1.0,
-        expert_style: Tensor::ones([n], (Kind::Int64, device)),
-        generated_observation: Tensor::randn([n, shape.len()], options),
-        generated_action: Tensor::rand([n, 2], options) * 2.0 - 1.0,
-    };
+    let (rollout, pairs) = synthetic_batches(args.batch as i64, shape, device);
     let ppo_s = median_seconds(args.repeats, || {
         trainer.ppo_epoch(&rollout);
     });
@@ -204,6 +184,33 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         print_table(&report);
     }
     Ok(())
+}
+
+/// A rollout batch and a batch of expert/generated pairs of `n` random
+/// samples of `shape`, drawn on the CPU (the same for one torch seed on any
+/// device) and put on `device`.
+pub(crate) fn synthetic_batches(n: i64, shape: ObservationShape, device: Device) -> (RolloutBatch, PairBatch) {
+    let options = (Kind::Float, Device::Cpu);
+    let on = |t: Tensor| t.to_device(device);
+    let rollout = RolloutBatch {
+        observation: on(Tensor::randn([n, shape.len()], options)),
+        action: on(Tensor::randn([n, 2], options)),
+        old_log_prob: on(Tensor::full([n], -1.0, options)),
+        advantage: on(Tensor::randn([n], options)),
+        returns: on(Tensor::randn([n], options)),
+        policy_mask: on(Tensor::ones([n], options)),
+        style: Tensor::zeros([n], (Kind::Int64, device)),
+        latent: Tensor::zeros([n], (Kind::Int64, device)),
+        command: Tensor::zeros([n], (Kind::Int64, device)),
+    };
+    let pairs = PairBatch {
+        expert_observation: on(Tensor::randn([n, shape.len()], options)),
+        expert_action: on(Tensor::rand([n, 2], options) * 2.0 - 1.0),
+        expert_style: Tensor::ones([n], (Kind::Int64, device)),
+        generated_observation: on(Tensor::randn([n, shape.len()], options)),
+        generated_action: on(Tensor::rand([n, 2], options) * 2.0 - 1.0),
+    };
+    (rollout, pairs)
 }
 
 /// Part 3: rollouts of `trainer`'s policy with the mechanism off and on

@@ -38,6 +38,7 @@ pub mod nets;
 pub mod normalizer;
 pub mod optim;
 pub mod parallel;
+pub mod parallel_check;
 pub mod posterior;
 pub mod ppo;
 pub mod replay;

@@ -51,6 +51,9 @@ enum Command {
     /// Samples/s of the PPO and discriminator updates beside Python PyTorch,
     /// and of the actors' pure-Rust inference beside libtorch.
     Bench(cusgail_learner::bench::BenchArgs),
+    /// The data-parallel update on --devices against the same update on one
+    /// CPU replica (default networks, synthetic batch); fails where they differ.
+    ParallelCheck(cusgail_learner::parallel_check::ParallelCheckArgs),
 }
 
 #[derive(clap::Args)]
@@ -92,6 +95,7 @@ fn main() -> std::process::ExitCode {
     cusgail_proto::logging::init();
     let result = match Cli::parse().command {
         Command::Bench(args) => cusgail_learner::bench::run(&args),
+        Command::ParallelCheck(args) => cusgail_learner::parallel_check::run(&args),
         Command::Check { experiment } => load_experiment(&experiment, None).map(|config| {
             println!("experiment {}: {} is valid", experiment.display(), config.algorithm.name());
         }),

@@ -1,5 +1,6 @@
 """SUMO traffic on the built-in "merge" segment as floating car data (FCD), for
-`cusgail data import --format sumo-fcd ... --road merge`.
+`cusgail data import --format sumo-fcd ... --road merge`, or without `--road`
+to fit a road to it (each vehicle's `lane` is recorded).
 
 Runs SUMO on sumo_peer.py's network of the segment, laid over
 sim/scenarios/merge.toml exactly (the main lanes' left border 11.25 m left of the
@@ -70,7 +71,7 @@ def main():
                                  "--seed", str(args.seed), "--no-step-log", "true", "--precision", "4",
                                  # Lane changes over 3 s, not SUMO's default jump of a lane in one step.
                                  "--lanechange.duration", "3",
-                                 "--fcd-output", str(partial), "--fcd-output.attributes", "x,y,angle,type,speed",
+                                 "--fcd-output", str(partial), "--fcd-output.attributes", "x,y,angle,type,speed,lane",
                                  "--device.fcd.begin", f"{args.warmup_s}"],
                                 cwd=workdir, capture_output=True, text=True)
         if result.returncode != 0:

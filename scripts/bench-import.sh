@@ -2,7 +2,8 @@
 # Import throughput: rows per second of `cusgail data import` (parse, resample,
 # derive, map onto the road, write the data set) and of its parsing stage alone,
 # beside pandas' read_csv of the same NGSIM CSV (parsing alone, timed inside
-# Python), and of the SUMO FCD import. The files are
+# Python), and of the SUMO FCD import beside Python's streamed XML parser
+# (xml.etree.iterparse) reading the same FCD. The files are
 # local mode's default training data (10 minutes of the merge segment)
 # exported by `cusgail data export`. Usage: scripts/bench-import.sh
 set -euo pipefail

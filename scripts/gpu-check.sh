@@ -14,10 +14,11 @@
 # exit 0 only if every step succeeded and the update on the devices agrees
 # with the CPU's.
 #
-#   scripts/gpu-check.sh [--device cuda:0 | cuda:0,cuda:1 | cpu] [--local-seconds 180] [--out out/gpu-check]
+#   scripts/gpu-check.sh [--device cuda:0 | cuda:0,cuda:1 | cpu] [--local-seconds 180] [--out out/gpu-check] [--prebuilt]
 #
-# Uses target/release's binaries where they are (built before, or carried to
-# the machine), else sets up and builds them. `--device cpu` runs the same
+# Sets up and builds first (the build of scripts/test.sh, nothing when the
+# binaries are up to date); `--prebuilt` takes target/release's binaries as
+# they are (carried to a machine without a toolchain). `--device cpu` runs the same
 # steps on the CPU; tests/gpu_check.rs does, so that the script cannot fail
 # on a typo the day it runs on a GPU.
 set -euo pipefail
@@ -25,40 +26,46 @@ cd "$(dirname "$0")/.."
 device=cuda:0
 seconds=180
 out=out/gpu-check
+prebuilt=false
 while [ $# -gt 0 ]; do
     case "$1" in
         --device) device=${2:?--device takes a device list}; shift 2 ;;
         --local-seconds) seconds=${2:?--local-seconds takes seconds}; shift 2 ;;
         --out) out=${2:?--out takes a directory}; shift 2 ;;
-        *) echo "gpu-check: unknown argument $1 (use --device, --local-seconds, --out)" >&2; exit 2 ;;
+        --prebuilt) prebuilt=true; shift ;;
+        *) echo "gpu-check: unknown argument $1 (use --device, --local-seconds, --out, --prebuilt)" >&2; exit 2 ;;
     esac
 done
-if ! [[ $seconds =~ ^[0-9]+$ ]] || [ "$seconds" -lt 10 ]; then
+if ! [[ $seconds =~ ^[1-9][0-9]*$ ]] || [ "$seconds" -lt 10 ]; then
     echo "gpu-check: --local-seconds takes a whole number of seconds, at least 10 (got $seconds)" >&2
     exit 2
 fi
 first=${device%%,*}
 bins=target/release
-if [ ! -x "$bins/cusgail" ] || [ ! -x "$bins/cusgail-learner" ]; then
+if [ "$prebuilt" = false ]; then
     scripts/setup.sh >&2
-    cargo build --workspace --release --locked --bins >&2
+    cargo build --workspace --release --locked --bins --tests >&2
+elif [ ! -x "$bins/cusgail" ] || [ ! -x "$bins/cusgail-learner" ]; then
+    echo "gpu-check: --prebuilt, but $bins/cusgail and $bins/cusgail-learner are not both there" >&2
+    exit 2
 fi
 mkdir -p "$out"
 rm -rf "$out/local"
-# Step durations, s.
-started=$(date +%s)
-step_end=$started
-elapsed() { local now; now=$(date +%s); echo $((now - step_end)); step_end=$now; }
+# Step durations, s: `lap` sets $lap_s to the seconds since the last lap.
+step_end=$(date +%s)
+lap() { local now; now=$(date +%s); lap_s=$((now - step_end)); step_end=$now; }
 
 ok_bench=true
 "$bins/cusgail-learner" bench --device "$first" --json --no-python --rollout-steps 500 > "$out/bench.json" \
     2> "$out/bench.log" || ok_bench=false
-bench_s=$(elapsed)
+lap
+bench_s=$lap_s
 
 ok_parallel=true
 "$bins/cusgail-learner" parallel-check --devices "$device" --json > "$out/parallel.json" \
     2> "$out/parallel.log" || ok_parallel=false
-parallel_s=$(elapsed)
+lap
+parallel_s=$lap_s
 
 # The default experiment, cut to the time given; a shorter evaluation.
 config="$out/ps-gail.toml"
@@ -71,7 +78,8 @@ done
 ok_local=true
 timeout $((seconds + 300)) "$bins/cusgail" local --config "$config" --devices "$device" --out "$out/local" \
     > "$out/local.log" 2>&1 || ok_local=false
-local_s=$(elapsed)
+lap
+local_s=$lap_s
 
 python3 - "$out" "$device" "$ok_bench" "$ok_parallel" "$ok_local" "$bench_s" "$parallel_s" "$local_s" "$seconds" <<'EOF'
 import json, pathlib, sys

@@ -1,7 +1,10 @@
 //! `scripts/gpu-check.sh --device cpu`: every step of the GPU check (the
 //! learner's bench, the data-parallel check, a short local-mode run and the
 //! JSON summary) on the CPU, so that the script runs the day a GPU machine
-//! runs it.
+//! runs it. With `--prebuilt`: the binaries of `target/release` as the
+//! build before the tests made them (scripts/test.sh builds every package's
+//! first; a cargo build from inside `cargo test` would build the workspace
+//! again under the test's environment).
 
 use std::process::Command;
 
@@ -9,7 +12,7 @@ use std::process::Command;
 fn the_gpu_check_runs_every_step_on_the_cpu_and_sums_them_up_in_one_json() {
     let dir = tempfile::tempdir().unwrap();
     let output = Command::new("scripts/gpu-check.sh")
-        .args(["--device", "cpu", "--local-seconds", "20", "--out"])
+        .args(["--prebuilt", "--device", "cpu", "--local-seconds", "20", "--out"])
         .arg(dir.path())
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()

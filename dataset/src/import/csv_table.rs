@@ -56,8 +56,9 @@ impl Record {
     }
 
     fn get(&self, field: usize) -> Option<&[u8]> {
+        let end = *self.ends.get(field)?;
         let start = if field == 0 { 0 } else { self.ends[field - 1] + 1 };
-        self.ends.get(field).map(|&end| &self.bytes[start..end])
+        Some(&self.bytes[start..end])
     }
 
     /// `line`'s fields (split at every comma), as the record at `position`.
@@ -154,7 +155,7 @@ impl CsvTable {
         starts.windows(2).map(|w| part((w[0], w[1]))).collect()
     }
 
-    /// Whether a part met a quote character (and stopped there).
+    /// Whether a part met a quote character or a lone `\r` (and stopped there).
     pub(super) fn saw_quotes(&self) -> bool {
         matches!(&self.source, Source::Plain(lines) if lines.saw_quote)
     }
@@ -238,7 +239,8 @@ impl CsvTable {
 
 /// The lines of a part of a file, as records split at commas; blank lines
 /// are skipped, a line's `\r` before its `\n` dropped (as the `csv` crate
-/// does). Stops at the first quote character it reads.
+/// does). Stops at the first quote character it reads, or `\r` not followed
+/// by `\n` (a line end to the `csv` crate), leaving those to the `csv` crate.
 struct PlainLines {
     part: Take<File>,
     buffer: Vec<u8>,
@@ -286,7 +288,13 @@ impl PlainLines {
         let limit = BUFFER as u64;
         let read = (&mut self.part).take(limit).read_to_end(&mut self.buffer)?;
         self.at_end = (read as u64) < limit;
-        if memchr::memchr(b'"', &self.buffer[kept..]).is_some() {
+        // A `\r` last in the buffer is looked at with the next read's bytes.
+        let lone_cr = |buffer: &[u8]| {
+            let checked = kept.saturating_sub(1);
+            memchr::memchr_iter(b'\r', &buffer[checked..])
+                .any(|k| buffer.get(checked + k + 1).is_some_and(|&next| next != b'\n'))
+        };
+        if memchr::memchr(b'"', &self.buffer[kept..]).is_some() || lone_cr(&self.buffer) {
             self.saw_quote = true;
             self.at_end = true;
             self.buffer.clear();
@@ -415,5 +423,12 @@ mod tests {
         let plain = records(CsvTable::parts(&path, 2).unwrap());
         assert_eq!(plain, ["1,2", "3,", ",4", "5,6"]);
         assert_eq!(plain, records(vec![CsvTable::open(&path).unwrap()]));
+        // A `\r` alone ends a line to the `csv` crate: such a part stops.
+        std::fs::write(&path, "a,b\r1,2\r3,4\r").unwrap();
+        let mut parts = CsvTable::parts(&path, 2).unwrap();
+        let mut record = Record::new();
+        while parts[0].next(&mut record).unwrap() {}
+        assert!(parts[0].saw_quotes());
+        assert_eq!(records(vec![CsvTable::open(&path).unwrap()]), ["1,2", "3,4"]);
     }
 }

@@ -508,17 +508,19 @@ fn value_of<'a>(attribute: &quick_xml::events::attributes::Attribute<'a>) -> Res
     }
 }
 
-/// Attribute `key` of `element` as a finite number.
+/// Attribute `key` of `element` as a finite number (every attribute read,
+/// so that a repeated or malformed one is refused).
 fn number_of(element: &BytesStart<'_>, key: &str) -> Result<f64, String> {
+    let name = element.name().into_inner();
+    let mut found = None;
     for attribute in element.attributes() {
-        let attribute = attribute.map_err(|e| format!("<{}>: bad attribute: {e}", element.name().into_inner()))?;
+        let attribute = attribute.map_err(|e| format!("<{name}>: bad attribute: {e}"))?;
         if attribute.key.into_inner() == key {
-            let value =
-                value_of(&attribute).map_err(|e| format!("<{}> attribute {key}: {e}", element.name().into_inner()))?;
-            return number(key, &value);
+            let value = value_of(&attribute).map_err(|e| format!("<{name}> attribute {key}: {e}"))?;
+            found = Some(number(key, &value)?);
         }
     }
-    Err(format!("<{}> without its {key} attribute", element.name().into_inner()))
+    found.ok_or_else(|| format!("<{name}> without its {key} attribute"))
 }
 
 fn number(key: &str, value: &str) -> Result<f64, String> {

@@ -92,36 +92,41 @@ impl Blocks {
 }
 
 /// Just after the last `end_tag` of `bytes` (which begin outside any
-/// markup), if that is outside every comment, CDATA section and processing
-/// instruction: a place where the stream can be cut.
+/// markup), if that is outside every comment, CDATA section, processing
+/// instruction and document type declaration: a place where the stream can
+/// be cut.
 fn clean_cut(bytes: &[u8], end_tag: &[u8]) -> Option<usize> {
     let at = memmem::rfind(bytes, end_tag)?;
     let before = &bytes[..at];
-    // Only the last opener of each kind can be open at `at`. They are found
-    // from their `!` or `?`, bytes rare in data, so the scan is fast.
-    let (mut comment, mut cdata, mut instruction) = (None, None, None);
-    for mark in memchr::memrchr2_iter(b'!', b'?', before) {
+    // Each construct from its opener (found by its `!` or `?`, bytes rare in
+    // data, so the scan is fast) to its closer; openers inside one are
+    // passed over with it.
+    let mut from = 0;
+    while let Some(mark) = memchr::memchr2(b'!', b'?', &before[from..]).map(|m| from + m) {
+        from = mark + 1;
         if mark == 0 || before[mark - 1] != b'<' {
             continue;
         }
-        let opener = &before[mark - 1..];
-        if opener.starts_with(b"<!--") {
-            comment = comment.or(Some(mark - 1));
-        } else if opener.starts_with(b"<![CDATA[") {
-            cdata = cdata.or(Some(mark - 1));
-        } else if opener.starts_with(b"<?") {
-            instruction = instruction.or(Some(mark - 1));
-        }
-        if comment.is_some() && cdata.is_some() && instruction.is_some() {
-            break;
-        }
+        let construct = &before[mark - 1..];
+        let (opener, closer): (&[u8], &[u8]) = if construct.starts_with(b"<!--") {
+            (b"<!--", b"-->")
+        } else if construct.starts_with(b"<![CDATA[") {
+            (b"<![CDATA[", b"]]>")
+        } else if construct.starts_with(b"<?") {
+            (b"<?", b"?>")
+        } else if construct.starts_with(b"<!DOCTYPE") {
+            // With an internal subset (`[ ... ]>`) or without (`>`).
+            match memchr::memchr2(b'[', b'>', construct) {
+                Some(k) if construct[k] == b'[' => (b"<!DOCTYPE", b"]>"),
+                _ => (b"<!DOCTYPE", b">"),
+            }
+        } else {
+            continue;
+        };
+        let end = memmem::find(&construct[opener.len()..], closer)?;
+        from = mark - 1 + opener.len() + end + closer.len();
     }
-    let closed = |start: Option<usize>, open: &[u8], close: &[u8]| {
-        start.is_none_or(|start| memmem::find(&before[start + open.len()..], close).is_some())
-    };
-    let clean =
-        closed(comment, b"<!--", b"-->") && closed(cdata, b"<![CDATA[", b"]]>") && closed(instruction, b"<?", b"?>");
-    clean.then_some(at + end_tag.len())
+    Some(at + end_tag.len())
 }
 
 #[cfg(test)]
@@ -138,6 +143,11 @@ mod tests {
         assert_eq!(clean_cut(b"<?pi </t>", tag), None);
         assert_eq!(clean_cut(b"<?xml version=\"1.0\"?><t></t>", tag), Some(28));
         assert_eq!(clean_cut(b"no tag here", tag), None);
+        // Openers inside another construct are passed over with it.
+        assert_eq!(clean_cut(b"<!-- <? <![CDATA[ --><t></t>", tag), Some(28));
+        assert_eq!(clean_cut(b"<![CDATA[ <!-- ]]><t></t>", tag), Some(25));
+        assert_eq!(clean_cut(b"<!DOCTYPE t [ <!ENTITY e \"</t>\"> ]><t></t>", tag), Some(42));
+        assert_eq!(clean_cut(b"<!DOCTYPE t [ <!ENTITY e \"</t>\">", tag), None);
     }
 
     #[test]

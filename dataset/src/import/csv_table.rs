@@ -2,8 +2,8 @@
 //! the file, the line and the column: any CSV by the `csv` crate
 //! ([`CsvTable::open`]), or split into parts at line ends to be read in
 //! parallel ([`CsvTable::parts`]) by splitting lines at commas, which is
-//! several times faster and right for a file without quotes (a part that
-//! meets one stops: read such a file with `open`).
+//! several times faster and right for a file without quotes or lone `\r`
+//! line ends (a part that meets one stops: read such a file with `open`).
 
 use super::ImportError;
 use csv::{ByteRecord, Reader};
@@ -124,8 +124,9 @@ impl CsvTable {
     /// ranges, each beginning at a line's start and knowing the header: read
     /// one per thread, they give the file's records in order. A small file
     /// is one part. Lines are split at commas: after reading, check
-    /// [`Self::saw_quotes`] and read the file with [`Self::open`] where any
-    /// part did (a quoted field may hold a comma or a line end).
+    /// [`Self::needs_csv_crate`] and read the file with [`Self::open`] where
+    /// any part does (a quoted field may hold a comma or a line end; a lone
+    /// `\r` ends a line).
     pub(super) fn parts(path: &Path, count: usize) -> Result<Vec<Self>, ImportError> {
         let whole = Self::open(path)?;
         let Source::Csv(reader, _) = &whole.source else { unreachable!("open reads with the csv crate") };
@@ -156,8 +157,8 @@ impl CsvTable {
     }
 
     /// Whether a part met a quote character or a lone `\r` (and stopped there).
-    pub(super) fn saw_quotes(&self) -> bool {
-        matches!(&self.source, Source::Plain(lines) if lines.saw_quote)
+    pub(super) fn needs_csv_crate(&self) -> bool {
+        matches!(&self.source, Source::Plain(lines) if lines.needs_csv_crate)
     }
 
     /// The column of the first of `names` (any case) the header has.
@@ -249,12 +250,13 @@ struct PlainLines {
     /// Bytes of the part before `buffer`.
     before: u64,
     at_end: bool,
-    saw_quote: bool,
+    /// It met a quote or a lone `\r`, and stopped there.
+    needs_csv_crate: bool,
 }
 
 impl PlainLines {
     fn new(part: Take<File>) -> Self {
-        Self { part, buffer: Vec::with_capacity(BUFFER), next: 0, before: 0, at_end: false, saw_quote: false }
+        Self { part, buffer: Vec::with_capacity(BUFFER), next: 0, before: 0, at_end: false, needs_csv_crate: false }
     }
 
     fn next(&mut self, record: &mut Record) -> std::io::Result<bool> {
@@ -295,7 +297,7 @@ impl PlainLines {
                 .any(|k| buffer.get(checked + k + 1).is_some_and(|&next| next != b'\n'))
         };
         if memchr::memchr(b'"', &self.buffer[kept..]).is_some() || lone_cr(&self.buffer) {
-            self.saw_quote = true;
+            self.needs_csv_crate = true;
             self.at_end = true;
             self.buffer.clear();
         }
@@ -411,7 +413,7 @@ mod tests {
         let mut parts = CsvTable::parts(&path, 2).unwrap();
         let mut record = Record::new();
         while parts[0].next(&mut record).unwrap() {}
-        assert!(parts[0].saw_quotes());
+        assert!(parts[0].needs_csv_crate());
         assert_eq!(records(vec![CsvTable::open(&path).unwrap()]), ["x\ny,2"]);
     }
 
@@ -428,7 +430,7 @@ mod tests {
         let mut parts = CsvTable::parts(&path, 2).unwrap();
         let mut record = Record::new();
         while parts[0].next(&mut record).unwrap() {}
-        assert!(parts[0].saw_quotes());
+        assert!(parts[0].needs_csv_crate());
         assert_eq!(records(vec![CsvTable::open(&path).unwrap()]), ["1,2", "3,4"]);
     }
 }

@@ -114,12 +114,12 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
     let mut vehicles: BTreeMap<String, VehicleRows> = BTreeMap::new();
     let (mut rows, mut seen_location) = (0, None::<String>);
     for (file, path) in paths.iter().enumerate() {
-        // Each part's rows (or its error) and whether it saw a quote.
+        // Each part's rows (or its error) and whether it needs the csv crate.
         let read_in = |parts: Vec<CsvTable>| -> Vec<(Result<PartRows, ImportError>, bool)> {
             (parts.into_par_iter())
                 .map(|mut table| {
                     let rows = read_part(&mut table, file, location);
-                    (rows, table.saw_quotes())
+                    (rows, table.needs_csv_crate())
                 })
                 .collect()
         };
@@ -130,9 +130,9 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
             return Err(ImportError::io(path, format!("--location {wanted}: the file has no Location column")));
         }
         let mut read = read_in(tables);
-        if read.iter().any(|(_, quotes)| *quotes) {
+        if read.iter().any(|(_, needs_csv_crate)| *needs_csv_crate) {
             // A part stops at a quote (a quoted field may hold a comma or a
-            // line end): its rows and errors may be wrong.
+            // line end) or a lone `\r`: its rows and errors may be wrong.
             read = read_in(vec![CsvTable::open(path)?]);
         }
         // The first error in the file, whichever thread met it first.

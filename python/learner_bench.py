@@ -9,7 +9,8 @@ action) with one logit. Losses: PPO clipped surrogate + 0.5 value loss,
 advantages normalised per minibatch; BCE + balance penalty 1.5. Adam with
 global gradient-norm clipping (0.5 for PPO, 1.0 for the discriminator).
 
-Prints one JSON object: samples/s of each epoch (median of --repeats).
+Prints one JSON object: samples/s of each epoch (median of --repeats), or
+with --count-flops the matrix-product FLOPs per sample of each pass.
 """
 
 import argparse
@@ -74,23 +75,71 @@ def ppo_epoch(model, opt, batch, minibatch, clip=0.2):
         opt.step()
 
 
-def discriminator_epoch(disc, opt, batch, minibatch, gamma=1.5):
+def discriminator_epoch(disc, opt, batch, minibatch, gradient_penalty, gamma=1.5):
     eo, ea, go, ga = batch
     n = eo.shape[0]
     order = torch.randperm(n)
     for start in range(0, n, minibatch):
         idx = order[start : start + minibatch]
-        le = disc(torch.cat([eo[idx], ea[idx]], 1)).squeeze(-1)
-        lg = disc(torch.cat([go[idx], ga[idx]], 1)).squeeze(-1)
+        expert, generated = torch.cat([eo[idx], ea[idx]], 1), torch.cat([go[idx], ga[idx]], 1)
+        le = disc(expert).squeeze(-1)
+        lg = disc(generated).squeeze(-1)
         bce = F.binary_cross_entropy_with_logits(le, torch.ones_like(le)) + F.binary_cross_entropy_with_logits(
             lg, torch.zeros_like(lg)
         )
         penalty = gamma * (torch.sigmoid(le) - torch.sigmoid(lg)).square().mean()
         loss = bce + penalty
+        if gradient_penalty > 0:
+            # WGAN-GP on points between the pairs, as cusgail-learner's.
+            mix = torch.rand(len(idx), 1)
+            between = (mix * expert + (1 - mix) * generated).detach().requires_grad_(True)
+            (gradient,) = torch.autograd.grad(disc(between).sum(), between, create_graph=True)
+            norm = (gradient.square().sum(1) + 1e-12).sqrt()
+            loss = loss + gradient_penalty * (norm - 1).square().mean()
         opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(disc.parameters(), 1.0)
         opt.step()
+
+
+def count_flops(n, model, disc, rollout, pairs, ppo, discriminator):
+    """FLOPs per sample of each pass of an iteration, as PyTorch counts them."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import flop_registry
+
+    # FlopCounterMode's own formulas, without its module hooks (they refuse
+    # the gradient penalty's autograd.grad on a leaf).
+    class Counter(TorchDispatchMode):
+        total = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            out = func(*args, **kwargs)
+            formula = flop_registry.get(func._overloadpacket)
+            if formula is not None:
+                self.total += formula(*args, **kwargs, out_val=out)
+            return out
+
+    def flops(fn):
+        counter = Counter()
+        with counter:
+            fn()
+        return counter.total / n
+
+    def reward_pass():
+        with torch.no_grad():
+            disc(torch.cat([pairs[2], pairs[3]], 1))
+
+    def value_pass():
+        with torch.no_grad():
+            model.value(rollout[0])
+
+    return {
+        "reward": flops(reward_pass),
+        "value": flops(value_pass),
+        "ppo_epoch": flops(ppo),
+        "discriminator_epoch": flops(discriminator),
+    }
 
 
 def timed(fn, repeats):
@@ -111,6 +160,12 @@ def main():
     p.add_argument("--hidden", default="256,256")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--gradient-penalty", type=float, default=0.0, help="WGAN-GP's λ (0: off)")
+    p.add_argument(
+        "--count-flops",
+        action="store_true",
+        help="print the matrix-product FLOPs per sample of each pass, counted by FlopCounterMode, and time nothing",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -130,8 +185,13 @@ def main():
     dopt = torch.optim.Adam(disc.parameters(), lr=1e-4, betas=(0.9, 0.999), eps=1e-8)
     pairs = (torch.randn(n, length), torch.rand(n, 2) * 2 - 1, torch.randn(n, length), torch.rand(n, 2) * 2 - 1)
 
-    ppo_s = timed(lambda: ppo_epoch(model, opt, rollout, args.minibatch), args.repeats)
-    disc_s = timed(lambda: discriminator_epoch(disc, dopt, pairs, args.minibatch), args.repeats)
+    ppo = lambda: ppo_epoch(model, opt, rollout, args.minibatch)
+    discriminator = lambda: discriminator_epoch(disc, dopt, pairs, args.minibatch, args.gradient_penalty)
+    if args.count_flops:
+        print(json.dumps(count_flops(n, model, disc, rollout, pairs, ppo, discriminator)))
+        return
+    ppo_s = timed(ppo, args.repeats)
+    disc_s = timed(discriminator, args.repeats)
     print(
         json.dumps(
             {

@@ -1,6 +1,10 @@
 //! `cusgail-learner bench`: the learner's update and the actors' inference,
 //! each beside its peer in the same run.
 //!
+//! 0. The roofline ([`roofline`]): one iteration of the default experiment
+//!    (or `--experiment FILE`), its FLOPs and the machine's measured
+//!    matrix-product peak per thread count, libtorch's and the actors'
+//!    `gemm`'s; the FLOPs counted again by PyTorch beside ours.
 //! 1. Samples/s of one PPO epoch and one discriminator epoch for the default
 //!    network and batch on the CPU (or the first `--devices` entry), and the
 //!    same network, batch and thread count in Python PyTorch
@@ -22,7 +26,10 @@ use cusgail_policy::policy::{Policy, PolicyInput as ActorInput, PolicyOutput, Sc
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
+mod roofline;
+
 use crate::discriminator::{DiscriminatorKind, PairBatch};
+use crate::experiment::ExperimentConfig;
 use crate::nets::{ObservationShape, PolicyInput};
 use crate::ppo::RolloutBatch;
 use crate::trainer::{Trainer, TrainerConfig};
@@ -32,6 +39,10 @@ pub struct BenchArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// The experiment whose iteration the roofline part times (default:
+    /// experiments/ps-gail.toml, embedded).
+    #[arg(long)]
+    pub experiment: Option<PathBuf>,
     /// Samples in the rollout batch (and expert/generated pairs).
     #[arg(long, default_value_t = 8192)]
     pub batch: usize,
@@ -65,8 +76,15 @@ pub struct BenchArgs {
     pub rollout_steps: usize,
 }
 
+/// The experiment `cusgail local` runs by default.
+const DEFAULT_EXPERIMENT: &str = include_str!("../../experiments/ps-gail.toml");
+
 #[derive(Debug, Serialize)]
 struct Report {
+    roofline: roofline::Roofline,
+    /// FLOPs per sample of each pass as PyTorch counts them (the experiment's
+    /// networks where `python/learner_bench.py` models them).
+    python_flops_per_sample: Option<serde_json::Value>,
     device: String,
     threads: i32,
     batch: usize,
@@ -112,6 +130,18 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let mut config = TrainerConfig { discriminator_kind: Some(DiscriminatorKind::Binary), ..Default::default() };
     config.ppo.minibatch = args.minibatch;
     config.discriminator.minibatch = args.minibatch;
+    let experiment = match &args.experiment {
+        None => ExperimentConfig::from_toml(DEFAULT_EXPERIMENT, "experiments/ps-gail.toml (embedded)"),
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            ExperimentConfig::from_toml(&text, &path.display().to_string())
+        }
+    }
+    .map_err(anyhow::Error::msg)?;
+    let threads = usize::try_from(args.threads).ok().filter(|&t| t >= 1).context("--threads must be at least 1")?;
+    let roofline = roofline::measure(&experiment, shape, devices[0], threads, args.repeats)?;
+    let python_flops_per_sample = if args.no_python { None } else { python_flops(&experiment, shape)? };
+
     tch::set_num_threads(args.threads);
     let mut trainer = Trainer::new(config, schema.clone(), &devices[..1]);
     let device = trainer.device();
@@ -159,6 +189,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let rollouts = rollout_speeds(args, &cpu_trainer)?;
     let dc_moments = dc_moment_micros()?;
     let report = Report {
+        roofline,
+        python_flops_per_sample,
         device: format!("{device:?}"),
         threads: args.threads,
         batch: args.batch,
@@ -369,6 +401,56 @@ fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
 }
 
 fn python_peer(args: &BenchArgs, shape: ObservationShape) -> anyhow::Result<serde_json::Value> {
+    run_python(&[
+        "--batch",
+        &args.batch.to_string(),
+        "--minibatch",
+        &args.minibatch.to_string(),
+        "--observation-len",
+        &shape.len().to_string(),
+        "--threads",
+        &args.threads.to_string(),
+        "--repeats",
+        &args.repeats.to_string(),
+    ])
+}
+
+/// PyTorch's count of `experiment`'s passes, per sample; None where the
+/// Python script does not model its networks (it has PS-GAIL's: one hidden
+/// list for all three, no GRU, branches, style or latent inputs).
+fn python_flops(experiment: &ExperimentConfig, shape: ObservationShape) -> anyhow::Result<Option<serde_json::Value>> {
+    let config = experiment.trainer();
+    let net = &config.network;
+    let modelled = net.gru_hidden == 0
+        && net.branches() == 1
+        && net.style_classes() == 0
+        && net.latent_codes == 0
+        && net.value_hidden == net.hidden
+        && net.discriminator_hidden == net.hidden
+        && config.discriminator_kind == Some(DiscriminatorKind::Binary)
+        && config.discriminator.max_accuracy >= 1.0;
+    if !modelled {
+        return Ok(None);
+    }
+    let hidden: Vec<String> = net.hidden.iter().map(i64::to_string).collect();
+    let counted = run_python(&[
+        "--count-flops",
+        "--batch",
+        &experiment.rollout.batch.to_string(),
+        "--minibatch",
+        &config.ppo.minibatch.to_string(),
+        "--observation-len",
+        &shape.len().to_string(),
+        "--hidden",
+        &hidden.join(","),
+        "--gradient-penalty",
+        &config.discriminator.gradient_penalty.to_string(),
+    ])?;
+    Ok(Some(counted))
+}
+
+/// Runs `python/learner_bench.py` with `args` in the project's `.venv`; its JSON.
+fn run_python(args: &[&str]) -> anyhow::Result<serde_json::Value> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = root.join(".venv/bin/python");
     let script = root.join("python/learner_bench.py");
@@ -377,9 +459,7 @@ fn python_peer(args: &BenchArgs, shape: ObservationShape) -> anyhow::Result<serd
     }
     let output = std::process::Command::new(&python)
         .arg(&script)
-        .args(["--batch", &args.batch.to_string(), "--minibatch", &args.minibatch.to_string()])
-        .args(["--observation-len", &shape.len().to_string(), "--threads", &args.threads.to_string()])
-        .args(["--repeats", &args.repeats.to_string()])
+        .args(args)
         .output()
         .with_context(|| format!("running {}", script.display()))?;
     if !output.status.success() {
@@ -389,6 +469,38 @@ fn python_peer(args: &BenchArgs, shape: ObservationShape) -> anyhow::Result<serd
 }
 
 fn print_table(r: &Report) {
+    let roof = &r.roofline;
+    let f = &roof.flops_per_sample;
+    println!("roofline ({}: one iteration of batch {}):", roof.experiment, roof.batch);
+    println!(
+        "  FLOPs per sample {:.2} M (reward {:.2} M, value {:.2} M, PPO {:.2} M, discriminator {:.2} M)",
+        f.total / 1e6,
+        f.reward / 1e6,
+        f.value / 1e6,
+        f.ppo / 1e6,
+        f.discriminator / 1e6
+    );
+    if let Some(p) = &r.python_flops_per_sample {
+        println!(
+            "  PyTorch counts: reward {:.2} M, value {:.2} M, a PPO epoch {:.2} M, a discriminator epoch {:.2} M",
+            p["reward"].as_f64().unwrap_or(f64::NAN) / 1e6,
+            p["value"].as_f64().unwrap_or(f64::NAN) / 1e6,
+            p["ppo_epoch"].as_f64().unwrap_or(f64::NAN) / 1e6,
+            p["discriminator_epoch"].as_f64().unwrap_or(f64::NAN) / 1e6
+        );
+    }
+    for p in &roof.peaks {
+        println!("  {:<8} {}² products, {} thread(s): {:>7.1} GFLOP/s", p.library, p.size, p.threads, p.gflops);
+    }
+    println!(
+        "  peak {:.1} GFLOP/s → roofline {:.0} samples/s; the iteration: {:.3} s, {:.0} samples/s, {:.1} GFLOP/s = {:.0} % of the roofline",
+        roof.peak_gflops,
+        roof.roofline_samples_per_s,
+        roof.iteration_s,
+        roof.achieved_samples_per_s,
+        roof.achieved_gflops,
+        100.0 * roof.fraction_of_roofline
+    );
     println!(
         "learner update ({}, {} threads, batch {}, minibatch {}, observation {}):",
         r.device, r.threads, r.batch, r.minibatch, r.observation_len

@@ -9,6 +9,7 @@
 //!   epoch of each update, on the shared skeleton of [`epoch`].
 //! - [`parallel`]: data parallelism over devices; [`optim`]: Adam with
 //!   clipping; [`normalizer`]: running observation statistics.
+//! - [`flops`]: what one iteration costs in FLOPs (the bench's roofline).
 //! - [`trainer`]: the learner's whole state, its weights export
 //!   ([`export`]) and checkpoints ([`checkpoint`]).
 //! - [`experiment`]: the TOML experiment config; [`handle`]: a running
@@ -31,6 +32,7 @@ pub mod discriminator;
 pub mod epoch;
 pub mod experiment;
 pub mod export;
+pub mod flops;
 pub mod handle;
 pub mod lockstep;
 pub mod losses;

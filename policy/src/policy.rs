@@ -684,8 +684,10 @@ fn buffer(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut v[..len]
 }
 
-/// `y[rows × outputs] += x[rows × inputs] · w_t[inputs × outputs]`, all dense row-major.
-fn matmul_add(x: &[f32], w_t: &[f32], y: &mut [f32], inputs: usize, outputs: usize) {
+/// `y[rows × outputs] += x[rows × inputs] · w_t[inputs × outputs]`, all
+/// dense row-major, on the calling thread (`cusgail-learner bench` measures
+/// the machine's peak with it).
+pub fn matmul_add(x: &[f32], w_t: &[f32], y: &mut [f32], inputs: usize, outputs: usize) {
     let rows = y.len() / outputs;
     assert!(x.len() == rows * inputs && w_t.len() == inputs * outputs && y.len() == rows * outputs);
     // SAFETY: the assertion makes every element gemm addresses (rows × inputs,

@@ -188,6 +188,12 @@ async fn collision_avoidance_in_the_actors_flags_the_samples_it_drove_for_the_le
     let rate = latest["avoidance/trigger_rate"];
     assert!(rate > 0.0 && rate <= 1.0, "the mechanism's samples reach the learner flagged: {latest:?}");
     assert!(latest["ppo/policy_loss"].is_finite(), "{latest:?}");
+    // Where an iteration's time went, and its own rate: the time since the
+    // previous report holds at least the sampling and the update.
+    let (sample_s, update_s) = (latest["perf/sample_s"], latest["perf/update_s"]);
+    assert!(sample_s >= 0.0 && update_s > 0.0 && latest["perf/publish_s"] >= 0.0, "{latest:?}");
+    let own_rate = latest["perf/iteration_env_steps_per_s"];
+    assert!(own_rate > 0.0 && own_rate <= 256.0 / (sample_s + update_s), "256 samples an iteration: {latest:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

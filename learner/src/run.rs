@@ -85,6 +85,9 @@ struct Loop<'a> {
     started: Instant,
     /// Environment steps already counted when this run started (a resume).
     env_steps_at_start: u64,
+    /// When the previous iteration was reported, and the steps counted
+    /// then: the per-iteration rate counts everything in between.
+    last_report: (Instant, u64),
 }
 
 /// Refuses a rollout batch whose optional column (of `len` values) does
@@ -183,8 +186,10 @@ impl<'a> Loop<'a> {
             avoidance: None,
             started: Instant::now(),
             env_steps_at_start: 0,
+            last_report: (Instant::now(), 0),
         };
         this.env_steps_at_start = this.trainer.counters.env_steps;
+        this.last_report.1 = this.trainer.counters.env_steps;
         if this.trainer.normalizer().count() == 0.0 {
             // Start the normaliser from the experts, so the first rollouts are
             // already seen on a sensible scale.
@@ -291,9 +296,13 @@ impl<'a> Loop<'a> {
                 }
             };
             self.trainer.counters.iteration += 1;
+            let publishing = Instant::now();
             let weights = self.publish()?;
+            scalars.push(("perf/publish_s".into(), publishing.elapsed().as_secs_f64()));
             if self.validation_due() {
+                let validating = Instant::now();
                 scalars.extend(self.validate(&weights)?);
+                scalars.push(("perf/validation_s".into(), validating.elapsed().as_secs_f64()));
             }
             self.report(scalars, started.elapsed().as_secs_f64());
             let every = self.config.checkpoint_every_iterations;
@@ -417,6 +426,7 @@ impl<'a> Loop<'a> {
     }
 
     fn adversarial_iteration(&mut self) -> anyhow::Result<Option<Vec<(String, f64)>>> {
+        let sampling = Instant::now();
         let Some(batch) = self.try_sample("rollout", self.config.rollout.batch, None)? else { return Ok(None) };
         // Replay measured the batch's lag against the version asked with.
         let (mut rollout, lag) = (batch.samples, batch.policy_lag_mean);
@@ -424,6 +434,7 @@ impl<'a> Loop<'a> {
             rollout = crate::lockstep::in_actor_order(rollout, self.trainer.counters.policy_version, &lockstep)?;
         }
         let expert = self.sample("expert", rollout.samples)?;
+        let (sample_s, updating) = (sampling.elapsed().as_secs_f64(), Instant::now());
         self.trainer.update_normalizer(&rollout.observation);
         let n = rollout.samples as i64;
         let device = self.trainer.device();
@@ -568,6 +579,9 @@ impl<'a> Loop<'a> {
         let reward_std =
             (rewards.iter().map(|&r| (r as f64 - reward_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
         let mut scalars = vec![
+            // Waiting for and receiving the batches, and the update after it.
+            ("perf/sample_s".to_string(), sample_s),
+            ("perf/update_s".to_string(), updating.elapsed().as_secs_f64()),
             ("avoidance/trigger_rate".to_string(), avoided_share),
             ("dsd/synthesized_share".to_string(), synthesized_share(&expert)),
         ];
@@ -700,6 +714,15 @@ impl<'a> Loop<'a> {
         // This run's rate: a resumed experiment's earlier steps do not count.
         let steps_per_s = (counters.env_steps - self.env_steps_at_start) as f64 / elapsed.max(1e-9);
         scalars.push(("perf/env_steps_per_s".into(), steps_per_s));
+        // This iteration's own rate: its steps over the time since the
+        // previous report (sampling, update, publishing, validation, and the
+        // previous iteration's checkpoint).
+        let (last_at, last_steps) = std::mem::replace(&mut self.last_report, (Instant::now(), counters.env_steps));
+        let since = last_at.elapsed().as_secs_f64();
+        scalars.push((
+            "perf/iteration_env_steps_per_s".into(),
+            (counters.env_steps - last_steps) as f64 / since.max(1e-9),
+        ));
         scalars.push(("perf/iteration_s".into(), iteration_s));
         let status = self.experiment.status();
         scalars.push(("curriculum/controlled_agents".into(), status.controlled_agents as f64));

@@ -337,6 +337,11 @@ trait Scalar: Copy {
     fn put(self, out: &mut [u8]);
     /// None where the bytes are not a value of the type.
     fn get(bytes: &[u8]) -> Option<Self>;
+    /// A whole column of `bytes` (a multiple of SIZE long), or the index of
+    /// its first value that is not one.
+    fn column(bytes: &[u8]) -> Result<Vec<Self>, usize> {
+        bytes.chunks_exact(Self::SIZE).enumerate().map(|(i, b)| Self::get(b).ok_or(i)).collect()
+    }
 }
 
 macro_rules! le_scalar {
@@ -348,6 +353,14 @@ macro_rules! le_scalar {
             }
             fn get(bytes: &[u8]) -> Option<Self> {
                 bytes.try_into().ok().map(<$t>::from_le_bytes)
+            }
+            // Every bit pattern is a value: one pass with nothing to check,
+            // which the compiler turns into a copy of the whole column.
+            fn column(bytes: &[u8]) -> Result<Vec<Self>, usize> {
+                Ok(bytes
+                    .chunks_exact(Self::SIZE)
+                    .map(|b| <$t>::from_le_bytes(b.try_into().expect("chunks_exact gives SIZE bytes")))
+                    .collect())
             }
         }
     )*};
@@ -565,11 +578,7 @@ impl Reader<'_> {
         let end = start + count * T::SIZE;
         self.at = end;
         let bytes = &self.message[start..end];
-        bytes
-            .chunks_exact(T::SIZE)
-            .enumerate()
-            .map(|(sample, b)| T::get(b).ok_or(ShmError::BadBool { column: name, sample, value: b[0] }))
-            .collect()
+        T::column(bytes).map_err(|sample| ShmError::BadBool { column: name, sample, value: bytes[sample * T::SIZE] })
     }
 
     fn optional<T: Scalar>(&mut self) -> Result<Vec<T>, ShmError> {

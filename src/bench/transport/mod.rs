@@ -31,6 +31,10 @@
 //! returns once replay stored it) and how long the consumer took after the
 //! last producer was done; a long tail means the way out is the limit.
 //!
+//! After the runs, each codec on the way is timed alone on one thread
+//! ([`codecs`]): shared memory's encode and decode, prost's encode and
+//! decode of a sample batch.
+//!
 //! With `--flooders K`, each transport runs a second time on a fresh replay
 //! with K flooder processes beside the producers, sending replay only
 //! messages it must refuse (a wrong layout, corrupt bytes, oversized; see
@@ -48,6 +52,7 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+mod codecs;
 mod consumer;
 mod flooder;
 mod producer;
@@ -129,6 +134,8 @@ struct Report {
     /// Bytes of one sample's columns as an actor sends them.
     sample_bytes: f64,
     runs: Vec<Run>,
+    /// Each codec alone on one thread, samples/s.
+    codecs: codecs::CodecSpeeds,
 }
 
 #[derive(Serialize)]
@@ -186,6 +193,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         observation_len: OBSERVATION_LEN,
         sample_bytes,
         runs,
+        codecs: codecs::measure(args.chunk, args.batch)?,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -237,6 +245,12 @@ fn print_table(r: &Report) {
             run.flood_messages_per_s
         );
     }
+    let c = &r.codecs;
+    println!(
+        "each codec alone on one thread, samples/s: shared memory encode {:.0} / decode {:.0} (chunks of {}); \
+         prost SampleBatch encode {:.0} / decode {:.0} (batches of {})",
+        c.shm_encode, c.shm_decode, r.chunk_samples, c.batch_encode, c.batch_decode, r.batch_samples
+    );
     for flooded in r.runs.iter().filter(|run| run.flooders > 0) {
         let Some(alone) = r.runs.iter().find(|run| run.transport == flooded.transport && run.flooders == 0) else {
             continue;

@@ -122,7 +122,7 @@ pub fn produce(args: &ProducerArgs) -> Result<()> {
 /// observed step after step (one frame each), with their actions, style, CIL
 /// command and ids, and the log-probability a Gaussian policy centred on zero
 /// would give their actions.
-fn realistic_chunk(n: u32, actor_id: u32) -> Result<TrajectoryChunk> {
+pub(super) fn realistic_chunk(n: u32, actor_id: u32) -> Result<TrajectoryChunk> {
     let scenario = Scenario::load("merge")?;
     let mut sim = Simulation::new(&scenario, actor_id.into());
     for _ in 0..(WARMUP_S / DT).round() as u64 {

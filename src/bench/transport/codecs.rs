@@ -1,0 +1,59 @@
+//! Each codec on the way from an actor to the learner, alone on one
+//! thread and on the producers' realistic samples: shared memory's encode
+//! (the actor's `ShmSink`) and decode (replay's intake), then prost's
+//! encode of a `SampleBatch` (replay's gRPC `Sample` server) and its decode
+//! from one contiguous buffer (the consumer's and the learner's side). The
+//! end-to-end run shares the cores among all of them; these say what each
+//! costs by itself.
+
+use anyhow::Result;
+use cusgail_proto::cusgail::v1::SampleBatch;
+use cusgail_proto::shm;
+use prost::Message as _;
+use serde::Serialize;
+use std::time::Instant;
+
+use super::producer::realistic_chunk;
+
+/// Samples/s of each codec on one thread.
+#[derive(Serialize)]
+pub(super) struct CodecSpeeds {
+    pub(super) shm_encode: f64,
+    pub(super) shm_decode: f64,
+    pub(super) batch_encode: f64,
+    pub(super) batch_decode: f64,
+}
+
+/// How long each codec is timed, at least.
+const TIMED_S: f64 = 0.5;
+
+pub(super) fn measure(chunk_samples: u32, batch_samples: u32) -> Result<CodecSpeeds> {
+    let chunk = realistic_chunk(chunk_samples, 1)?;
+    let mut message = vec![0u8; shm::chunk_len(&chunk)?];
+    let shm_encode = rate(chunk_samples, || shm::encode_chunk_into(&chunk, 1, &mut message).expect("it fits"));
+    let shm_decode = rate(chunk_samples, || {
+        std::hint::black_box(shm::decode_chunk(&message).expect("a chunk it encoded"));
+    });
+    let batch = SampleBatch { samples: Some(realistic_chunk(batch_samples, 1)?), ..Default::default() };
+    let mut bytes = Vec::with_capacity(batch.encoded_len());
+    let batch_encode = rate(batch_samples, || {
+        bytes.clear();
+        batch.encode(&mut bytes).expect("the buffer grows");
+    });
+    let batch_decode = rate(batch_samples, || {
+        std::hint::black_box(SampleBatch::decode(bytes.as_slice()).expect("a batch it encoded"));
+    });
+    Ok(CodecSpeeds { shm_encode, shm_decode, batch_encode, batch_decode })
+}
+
+/// Samples/s of `work` on `samples` samples, run for at least [`TIMED_S`]
+/// after one warm-up call.
+fn rate(samples: u32, mut work: impl FnMut()) -> f64 {
+    work();
+    let (start, mut calls) = (Instant::now(), 0u64);
+    while calls == 0 || start.elapsed().as_secs_f64() < TIMED_S {
+        work();
+        calls += 1;
+    }
+    (calls * u64::from(samples)) as f64 / start.elapsed().as_secs_f64()
+}

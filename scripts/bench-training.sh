@@ -6,7 +6,9 @@
 #
 #   scripts/bench-training.sh [RUN...]
 #
-# RUN is local:N (local mode, N actors on shared memory), lockstep:N (the
+# RUN is local:N (local mode, N actors on shared memory; local:N:S with S
+# simulations per actor instead of 4, local:N:S:B also with a rollout batch
+# of B samples instead of 4096), lockstep:N (the
 # same in lock-step mode, `cusgail local --lockstep`, over 200 iterations:
 # lock-step needs an iteration count instead of a duration), compose:N (the
 # compose cluster, deploy/docker-compose.yml, with N shared-memory actor
@@ -21,7 +23,8 @@ cargo build --release --locked --bins --workspace
 out=out/bench-training
 mkdir -p "$out"
 duration=150
-# The experiment, named $1; $2 is a line of [evaluation] data for the cluster.
+# The experiment, named $1; $2 is a line of [evaluation] data for the
+# cluster; $3 the rollout batch (default 4096).
 experiment() {
     cat <<TOML
 name = "$1"
@@ -30,6 +33,8 @@ iterations = 0
 max_duration_s = $duration.0
 [curriculum]
 agents = [10]
+[rollout]
+batch = ${3:-4096}
 [evaluation]
 agent_counts = [10]
 episodes = 1
@@ -52,18 +57,22 @@ if len(points) < 5:
 print(f"{(s1 - s0) / (t1 - t0):.0f} env agent-steps/s over {len(points) - 3} iterations ({t1 - t0:.0f} s)")'
 }
 
-# local_run N [lockstep]
+# local_run N[:SIMS[:BATCH]] [lockstep]
 local_run() {
-    local n=$1 lockstep=${2:-} dir="$out/local-$1${2:+-lockstep}" flags=()
+    local n sims batch lockstep=${2:-} flags=()
+    IFS=: read -r n sims batch <<< "$1"
+    sims=${sims:-4} batch=${batch:-4096}
+    [[ "$n$sims$batch" =~ ^[0-9]+$ ]] || { echo "bad run '$1': N[:SIMS[:BATCH]], whole numbers" >&2; exit 2; }
+    local dir="$out/local-$n-$sims-$batch${lockstep:+-lockstep}"
     rm -rf "$dir"
-    experiment "throughput" "" > "$out/throughput.toml"
+    experiment "throughput" "" "$batch" > "$out/throughput.toml"
     if [ -n "$lockstep" ]; then
         sed -i 's/^iterations = 0$/iterations = 200/' "$out/throughput.toml"
         flags=(--lockstep)
     fi
-    target/release/cusgail local --config "$out/throughput.toml" --actors "$n" "${flags[@]}" --out "$dir" \
-        --data-dir out/local/data > /dev/null
-    echo "local mode${lockstep:+ in lock-step}, $n actor(s): $(steady_rate < "$dir/logs/learner.log")"
+    target/release/cusgail local --config "$out/throughput.toml" --actors "$n" --sims "$sims" "${flags[@]}" \
+        --out "$dir" --data-dir out/local/data > /dev/null
+    echo "local mode${lockstep:+ in lock-step}, $n actor(s) × $sims simulations, batch $batch: $(steady_rate < "$dir/logs/learner.log")"
 }
 
 project=cusgail-bench

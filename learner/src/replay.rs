@@ -15,6 +15,9 @@ type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 pub struct ReplayConnection {
     runtime: Handle,
     client: Client,
+    /// `Sample` through the whole-column codec (the generated client's
+    /// prost codec decodes a float at a time from a segmented buffer).
+    sampler: tonic::client::Grpc<InterceptedService<Channel, Bearer>>,
 }
 
 /// Largest message the learner accepts from replay (a batch of samples).
@@ -38,10 +41,13 @@ impl ReplayConnection {
                     anyhow::anyhow!("cannot connect to replay at {uri}: {}", cusgail_proto::tls::chain(&e))
                 })
             })?;
+        let sampler = tonic::client::Grpc::new(InterceptedService::new(channel.clone(), bearer.clone()))
+            .max_decoding_message_size(MAX_MESSAGE_BYTES)
+            .max_encoding_message_size(MAX_MESSAGE_BYTES);
         let client = ReplayClient::with_interceptor(channel, bearer)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        Ok(Self { runtime, client })
+        Ok(Self { runtime, client, sampler })
     }
 
     /// The layout replay's tables hold (None while replay holds no data yet).
@@ -69,10 +75,19 @@ impl ReplayConnection {
             policy_version,
             synthesized_share,
         };
-        let mut client = self.client.clone();
+        let mut sampler = self.sampler.clone();
         self.runtime
             .block_on(async move {
-                let mut stream = client.sample(request).await?.into_inner();
+                sampler.ready().await.map_err(|e| tonic::Status::unavailable(format!("replay: {e}")))?;
+                let path = tonic::codegen::http::uri::PathAndQuery::from_static("/cusgail.v1.Replay/Sample");
+                let mut stream = sampler
+                    .server_streaming(
+                        tonic::Request::new(request),
+                        path,
+                        cusgail_proto::sample_codec::SampleClientCodec,
+                    )
+                    .await?
+                    .into_inner();
                 let batch =
                     stream.message().await?.ok_or_else(|| tonic::Status::unavailable("replay ended the stream"))?;
                 Ok(Batch { samples: batch.samples.unwrap_or_default(), policy_lag_mean: batch.policy_lag_mean })

@@ -41,6 +41,7 @@ pub mod chunk;
 pub mod connections;
 pub mod lockstep;
 pub mod logging;
+pub mod sample_codec;
 pub mod shm;
 #[cfg(feature = "iceoryx2")]
 pub mod shm_service;

@@ -19,6 +19,7 @@ use cusgail_proto::connections::Connections;
 use cusgail_proto::cusgail::v1::replay_server::ReplayServer;
 use cusgail_replay::checkpoint;
 use cusgail_replay::config::Config;
+use cusgail_replay::routes::ReplayRoutes;
 use cusgail_replay::service::ReplayService;
 use cusgail_replay::shm::ShmIngest;
 use cusgail_replay::state::State;
@@ -158,9 +159,7 @@ async fn serve(args: Args) -> Result<()> {
     let address = listener.local_addr()?;
     let stopping = service.clone();
     let final_checkpoint = config.checkpoint_dir.is_some().then(|| service.clone());
-    let replay = ReplayServer::new(service)
-        .max_decoding_message_size(config.max_message_bytes)
-        .max_encoding_message_size(config.max_message_bytes);
+    let replay = ReplayRoutes::new(service, config.max_message_bytes);
     let incoming = connections.incoming(listener);
     let signals = cusgail_proto::signal::StopSignals::install().context("installing the signal handlers")?;
     println!("listening on {address}");

@@ -6,11 +6,9 @@ use crate::process::{ChildProcess, random_token};
 use anyhow::{Context, Result, ensure};
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{InfoRequest, SampleBatch, SampleRequest, replay_client::ReplayClient};
-use prost::Message as _;
-use prost::bytes::Buf as _;
+use cusgail_proto::sample_codec::SampleClientCodec;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 use tonic::codegen::http::uri::PathAndQuery;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Channel, Endpoint};
@@ -101,46 +99,6 @@ pub(super) async fn client(replay: &ReplayProcess) -> Result<Client> {
     Ok(ReplayClient::new(connect(replay).await?))
 }
 
-/// `Replay/Sample` with prost, decoding each batch from one contiguous
-/// slice: tonic's own decoder reads from a segmented buffer through a call
-/// per float, which made decoding the consumer's largest cost.
-#[derive(Clone, Copy)]
-struct SampleCodec;
-
-impl Codec for SampleCodec {
-    type Encode = SampleRequest;
-    type Decode = SampleBatch;
-    type Encoder = SampleCodec;
-    type Decoder = SampleCodec;
-
-    fn encoder(&mut self) -> Self {
-        *self
-    }
-
-    fn decoder(&mut self) -> Self {
-        *self
-    }
-}
-
-impl Encoder for SampleCodec {
-    type Item = SampleRequest;
-    type Error = tonic::Status;
-
-    fn encode(&mut self, request: SampleRequest, buf: &mut EncodeBuf<'_>) -> Result<(), tonic::Status> {
-        request.encode(buf).map_err(|e| tonic::Status::internal(e.to_string()))
-    }
-}
-
-impl Decoder for SampleCodec {
-    type Item = SampleBatch;
-    type Error = tonic::Status;
-
-    fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<SampleBatch>, tonic::Status> {
-        let bytes = buf.copy_to_bytes(buf.remaining());
-        SampleBatch::decode(bytes.as_ref()).map(Some).map_err(|e| tonic::Status::internal(e.to_string()))
-    }
-}
-
 /// Waits until replay has taken a producer's stream header: only then can
 /// its tables be sampled.
 pub(super) async fn wait_for_layout(mut client: Client) -> Result<()> {
@@ -194,7 +152,7 @@ pub(super) async fn open_streams(
         grpc.ready().await.context("connecting a sample stream")?;
         let path = PathAndQuery::from_static("/cusgail.v1.Replay/Sample");
         opened.push(
-            grpc.server_streaming(tonic::Request::new(request), path, SampleCodec)
+            grpc.server_streaming(tonic::Request::new(request), path, SampleClientCodec)
                 .await
                 .context("opening a sample stream")?
                 .into_inner(),

@@ -17,8 +17,7 @@
 //! samples back through gRPC `Sample` streams on the rollout table (one by
 //! default, more in parallel on request, each on its own connection, in
 //! large batches) until it has every sample the producers sent, decoding
-//! every batch with prost as a learner would (from one contiguous buffer:
-//! see `consumer::SampleCodec`).
+//! every batch as a learner does (`cusgail_proto::sample_codec`).
 //!
 //! The clock starts once every producer has opened its stream and every
 //! sample stream is open, when the producers are told to go, and stops at
@@ -32,8 +31,8 @@
 //! last producer was done; a long tail means the way out is the limit.
 //!
 //! After the runs, each codec on the way is timed alone on one thread
-//! ([`codecs`]): shared memory's encode and decode, prost's encode and
-//! decode of a sample batch.
+//! ([`codecs`]): shared memory's encode and decode, and a sample batch's
+//! encode and decode by prost and by `cusgail_proto::sample_codec`.
 //!
 //! With `--flooders K`, each transport runs a second time on a fresh replay
 //! with K flooder processes beside the producers, sending replay only
@@ -248,8 +247,15 @@ fn print_table(r: &Report) {
     let c = &r.codecs;
     println!(
         "each codec alone on one thread, samples/s: shared memory encode {:.0} / decode {:.0} (chunks of {}); \
-         prost SampleBatch encode {:.0} / decode {:.0} (batches of {})",
-        c.shm_encode, c.shm_decode, r.chunk_samples, c.batch_encode, c.batch_decode, r.batch_samples
+         SampleBatch (batches of {}) encode {:.0} / decode {:.0} (prost {:.0} / {:.0})",
+        c.shm_encode,
+        c.shm_decode,
+        r.chunk_samples,
+        r.batch_samples,
+        c.batch_encode,
+        c.batch_decode,
+        c.prost_batch_encode,
+        c.prost_batch_decode
     );
     for flooded in r.runs.iter().filter(|run| run.flooders > 0) {
         let Some(alone) = r.runs.iter().find(|run| run.transport == flooded.transport && run.flooders == 0) else {

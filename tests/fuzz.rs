@@ -270,11 +270,10 @@ proptest! {
     fn ngsim_imports_or_is_refused(m in mutation()) {
         let dir = tempfile::tempdir().unwrap();
         let path = write(dir.path(), "trajectories.csv", &mangled(NGSIM.as_bytes(), m.0, m.1, m.2, &m.3));
-        // Not bounded yet: a mangled file made it allocate 3.9 GB once
-        // (RELIABILITY.md, "Not yet proved").
         if let Ok(data) = ngsim::parse(&[&path], None) {
             let _ = data.fitted_road(&[&path]);
         }
+        assert_allocations_bounded("ngsim::parse");
     }
 
     #[test]

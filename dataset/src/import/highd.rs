@@ -21,7 +21,7 @@
 
 use super::csv_table::{CsvTable, Record};
 use super::fit::{FittedLane, road_length, write_entry, write_lanes, write_vehicle_sizes};
-use super::{ImportError, Parsed, Point, Track, time_span};
+use super::{ImportError, Parsed, Point, Track, check_recording_span, time_span};
 use std::collections::HashMap;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
@@ -131,6 +131,7 @@ pub fn parse(tracks: &Path, direction: Direction) -> Result<Recording, ImportErr
             Direction::Upper => (far_end - point.x, point.y - outer),
         };
     }
+    check_recording_span(&found, &tracks.display().to_string())?;
     let road_toml = road_toml(tracks, &recording, direction, markings, far_end, &found);
     Ok(Recording { parsed: Parsed { tracks: found, rows, source_dt: 1.0 / recording.frame_rate }, road_toml })
 }

@@ -130,6 +130,40 @@ impl<'a> ExportedVehicles<'a> {
     }
 }
 
+/// The longest recording an import takes: a day. Every frame between the
+/// first sample and the last is built, so a wrong time or frame number
+/// (a year's worth of frames between two vehicles) must be refused before
+/// anything is allocated for them.
+pub const MAX_RECORDING_S: f64 = 86_400.0;
+
+/// `tracks` (read from `source`) within [`MAX_RECORDING_S`], or the error
+/// naming the two vehicles at its ends.
+pub(super) fn check_recording_span(tracks: &[Track], source: &str) -> Result<(), ImportError> {
+    let ends = tracks.iter().flat_map(|t| t.points.iter().map(move |p| (p.time, t)));
+    let Some(((low, first), (high, last))) = ends.fold(None, |span: Option<((f64, &Track), (f64, &Track))>, end| {
+        Some(match span {
+            None => (end, end),
+            Some((low, high)) => (if end.0 < low.0 { end } else { low }, if end.0 > high.0 { end } else { high }),
+        })
+    }) else {
+        return Ok(());
+    };
+    if high - low <= MAX_RECORDING_S {
+        return Ok(());
+    }
+    Err(ImportError::File {
+        file: source.to_string(),
+        message: format!(
+            "its samples span {:.1} h, from vehicle {} at t = {low} s to vehicle {} at t = {high} s; \
+             an import takes at most {} h: a time or frame number is likely wrong",
+            (high - low) / 3600.0,
+            first.source_id,
+            last.source_id,
+            MAX_RECORDING_S / 3600.0
+        ),
+    })
+}
+
 /// Seconds from the first sample of `tracks` to the last (at least 1).
 pub(super) fn time_span(tracks: &[Track]) -> f64 {
     let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));

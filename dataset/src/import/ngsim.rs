@@ -27,7 +27,7 @@
 
 use super::csv_table::{CsvTable, Record};
 use super::fit::{RecordedLane, fit_lanes, road_length, road_tracks, write_entry, write_lanes};
-use super::{ImportError, Parsed, Point, Track, time_span};
+use super::{ImportError, Parsed, Point, Track, check_recording_span, time_span};
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
 use std::path::Path;
@@ -172,6 +172,8 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         }
     }
     let tracks: Vec<Track> = read.into_iter().map(|(track, ..)| track).collect();
+    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+    check_recording_span(&tracks, &files.join(", "))?;
     let limit = match seen_location.as_deref().or(location) {
         Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => {
             ARTERIAL_LIMIT
@@ -513,6 +515,28 @@ mod tests {
             rows.swap(i, (i * 7919 + 13) % n);
         }
         format!("{header}\n{}\n", rows.join("\n"))
+    }
+
+    #[test]
+    fn a_recording_over_a_day_long_is_refused_before_its_frames_are_built() {
+        // Two vehicles of 10 s each, the second 10⁸ frames (116 days) after
+        // the first: building every frame in between took 2.4 GB.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("far.csv");
+        let mut text = format!("{HEADER}\n");
+        for (id, first) in [(1u64, 1u64), (2, 100_000_001)] {
+            for k in 0..100 {
+                let (frame, y) = (first + k, 100.0 + 4.0 * k as f64);
+                text.push_str(&format!("{id},{frame},100,{},6,{y},6,{y},15,6,2,0,0,1,0,0,0,0\n", frame * 100));
+            }
+        }
+        std::fs::write(&path, text).unwrap();
+        let error = parse(&[&path], None).err().expect("refused").to_string();
+        assert!(
+            error.contains("far.csv") && error.contains("vehicle 1 at") && error.contains("vehicle 2 at"),
+            "{error}"
+        );
+        assert!(error.contains("at most 24 h"), "{error}");
     }
 
     #[test]

@@ -30,7 +30,7 @@ use super::fit::{
     write_entry, write_lanes, write_reference, write_vehicle_sizes,
 };
 use super::xml_blocks::{Block, Blocks};
-use super::{ImportError, Parsed, Point, Track, time_span};
+use super::{ImportError, Parsed, Point, Track, check_recording_span, time_span};
 use crate::Dataset;
 use crate::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1 as pb;
@@ -84,6 +84,8 @@ pub fn parse(paths: &[&Path], options: &FcdOptions) -> Result<FcdData, ImportErr
         state.file(path, options)?;
     }
     let State { tracks, rows, first_times, headings, lanes, lane_names, .. } = state;
+    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+    check_recording_span(&tracks, &files.join(", "))?;
     let source_dt = match first_times.as_slice() {
         [a, b] => b - a,
         _ => 0.0,

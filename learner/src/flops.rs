@@ -41,13 +41,15 @@ impl Layers {
     /// gradient): the forward; ∇_x̂ with its graph (every layer's input
     /// product); then the loss's backward through both graphs: two products
     /// for each input-gradient product of a hidden layer (to its input and
-    /// its weights) and two for its forward (the same), one for the output
-    /// layer (its weights: its forward is not in the loss).
-    fn gradient_penalty(&self) -> f64 {
+    /// its weights) and two for its forward (the same). The output layer's
+    /// forward is in the loss only where the score is not linear in the
+    /// logits (`output_in_loss`: DC's logit of 1 − p_fake): then it costs
+    /// the same four, else one (its weights' gradient).
+    fn gradient_penalty(&self, output_in_loss: bool) -> f64 {
         let Some((&(i, o), hidden)) = self.0.split_last() else { return 0.0 };
         let output = 2.0 * i * o;
         let hidden: f64 = hidden.iter().map(|&(i, o)| 2.0 * i * o).sum();
-        2.0 * self.forward() + 4.0 * hidden + output
+        2.0 * self.forward() + 4.0 * hidden + if output_in_loss { 4.0 * output } else { output }
     }
 }
 
@@ -82,7 +84,11 @@ pub fn iteration_flops(config: &TrainerConfig, shape: ObservationShape) -> Itera
         let frames = shape.frames as f64;
         let forward = frames * 3.0 * 2.0 * (shape.frame_len as f64 + h) * h;
         let input_side = frames * 3.0 * 2.0 * shape.frame_len as f64 * h;
-        (net.gru_hidden + conditioned, 3.0 * forward - input_side)
+        // The trunk's first layer then passes its gradient on to the GRU
+        // (one product over its whole input), which `training` leaves out.
+        let trunk_input = net.gru_hidden + conditioned;
+        let to_encoder = 2.0 * trunk_input as f64 * net.hidden[0] as f64;
+        (trunk_input, 3.0 * forward - input_side + to_encoder)
     } else {
         (shape.len() + conditioned, 0.0)
     };
@@ -98,7 +104,7 @@ pub fn iteration_flops(config: &TrainerConfig, shape: ObservationShape) -> Itera
     let value_pass = value.forward();
     let ppo = config.ppo.epochs as f64 * (encoder_training + policy.training() + value.training());
     let check = if d.max_accuracy < 1.0 { 2.0 * discriminator.forward() } else { 0.0 };
-    let penalty = if d.gradient_penalty > 0.0 { discriminator.gradient_penalty() } else { 0.0 };
+    let penalty = if d.gradient_penalty > 0.0 { discriminator.gradient_penalty(classes > 1) } else { 0.0 };
     let per_epoch = 2.0 * discriminator.training() + penalty + posterior.as_ref().map_or(0.0, Layers::training);
     let discriminator_total = check + d.epochs as f64 * per_epoch;
     IterationFlops {
@@ -140,6 +146,8 @@ mod tests {
         assert_eq!(layers.forward(), 32.0);
         assert_eq!(layers.training(), 72.0);
         // 2·32 + 4·24 (the hidden layer) + 8 (the output layer's weights).
-        assert_eq!(layers.gradient_penalty(), 168.0);
+        assert_eq!(layers.gradient_penalty(false), 168.0);
+        // DC: the output layer's forward is in the loss too: 3 × 8 more.
+        assert_eq!(layers.gradient_penalty(true), 192.0);
     }
 }

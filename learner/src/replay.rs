@@ -16,7 +16,7 @@ pub struct ReplayConnection {
     runtime: Handle,
     client: Client,
     /// `Sample` through the whole-column codec (the generated client's
-    /// prost codec decodes a float at a time from a segmented buffer).
+    /// prost codec decodes a float at a time).
     sampler: tonic::client::Grpc<InterceptedService<Channel, Bearer>>,
 }
 

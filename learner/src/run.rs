@@ -204,6 +204,7 @@ impl<'a> Loop<'a> {
             this.avoidance = Some(this.prepare_avoidance(settings)?);
             // The generator's budget (`max_duration_s`, the steps per second) starts now.
             this.started = Instant::now();
+            this.last_report.0 = this.started;
         }
         // After the mechanism's state library is built: validation drives with it.
         this.validation = Validation::load(experiment)?;

@@ -208,7 +208,8 @@ pub fn decode_batch(bytes: &[u8]) -> Result<SampleBatch, prost::DecodeError> {
 pub struct SampleServerCodec;
 
 /// The client's side: requests by prost, batches by [`decode_batch`] from
-/// one contiguous copy of the message (tonic's buffer is segmented).
+/// the message's bytes as one slice (prost would read them through the
+/// `Buf` trait, a call per value).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct SampleClientCodec;
 

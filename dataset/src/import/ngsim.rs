@@ -520,7 +520,8 @@ mod tests {
     #[test]
     fn a_recording_over_a_day_long_is_refused_before_its_frames_are_built() {
         // Two vehicles of 10 s each, the second 10⁸ frames (116 days) after
-        // the first: building every frame in between took 2.4 GB.
+        // the first: building every frame in between would take 2.4 GB for
+        // the frames' index alone.
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("far.csv");
         let mut text = format!("{HEADER}\n");

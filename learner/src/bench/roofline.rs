@@ -15,10 +15,11 @@ use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
 use super::{median_seconds, synthetic_batches};
-use crate::discriminator::generator_reward;
+use crate::discriminator::{discriminator_check, generator_reward};
 use crate::experiment::ExperimentConfig;
 use crate::flops::{IterationFlops, iteration_flops};
 use crate::nets::{ObservationShape, PolicyInput};
+use crate::posterior::{LatentBatch, mutual_information_bonus};
 use crate::trainer::Trainer;
 
 /// Side of the square products that measure the peak: large enough for
@@ -72,8 +73,13 @@ pub fn measure(
     let mut trainer = Trainer::new(config, schema, &[device]);
     let (rollout, pairs) = synthetic_batches(batch as i64, shape, device);
     let distance = Tensor::zeros([batch as i64], (Kind::Float, device));
+    let latent_pairs = LatentBatch {
+        observation: rollout.observation.shallow_clone(),
+        action: rollout.action.shallow_clone(),
+        latent: rollout.latent.shallow_clone(),
+    };
+    // Every pass [`iteration_flops`] counts, as `run` asks them of libtorch.
     let iteration_s = median_seconds(repeats, || {
-        // What `run`'s adversarial iteration asks of libtorch, in its order.
         let reward = generator_reward(
             trainer.discriminator(),
             &rollout.observation,
@@ -92,11 +98,22 @@ pub fn measure(
             trainer.actor_critic().value.forward(&input)
         });
         let _ = (reward.sum(Kind::Float).double_value(&[]), value.sum(Kind::Float).double_value(&[]));
+        if let Some(posterior) = trainer.posterior() {
+            let bonus = mutual_information_bonus(posterior, &latent_pairs, 1.0);
+            let _ = bonus.sum(Kind::Float).double_value(&[]);
+        }
         for _ in 0..experiment.ppo.epochs {
             trainer.ppo_epoch(&rollout);
         }
+        let settings = &trainer.config.discriminator;
+        if settings.max_accuracy < 1.0 {
+            let _ = discriminator_check(trainer.discriminator(), &pairs, settings);
+        }
         for _ in 0..experiment.discriminator.epochs {
             trainer.discriminator_epoch(&pairs);
+            if trainer.posterior().is_some() {
+                trainer.posterior_epoch(&latent_pairs);
+            }
         }
     });
     let mut peaks = Vec::new();

@@ -50,7 +50,10 @@ pub(super) fn measure(chunk_samples: u32, batch_samples: u32) -> Result<CodecSpe
     });
     // Replay's server hands the codec batches it owns: copies made before
     // the clock starts.
+    bytes.clear();
+    sample_codec::encode_batch(batch.clone(), &mut bytes).expect("the buffer grows"); // warm-up
     let owned: Vec<SampleBatch> = (0..OWNED_BATCHES).map(|_| batch.clone()).collect();
+    // Each batch is freed once written, as on the server: that is timed too.
     let start = Instant::now();
     for owned in owned {
         bytes.clear();

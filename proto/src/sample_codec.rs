@@ -285,7 +285,7 @@ mod tests {
                 observation: f(n * 7),
                 action: f(n * 2),
                 behaviour_log_prob: f(n),
-                reward: if seed % 2 == 0 { f(n) } else { Vec::new() },
+                reward: if seed.is_multiple_of(2) { f(n) } else { Vec::new() },
                 done: (0..n).map(|i| i % 3 == 0).collect(),
                 agent_id: (0..n as u32).map(|i| i * 1000 + seed).collect(),
                 episode_id: (0..n as u64).map(|i| i << 40).collect(),

@@ -139,13 +139,9 @@ pub const MAX_RECORDING_S: f64 = 86_400.0;
 /// `tracks` (read from `source`) within [`MAX_RECORDING_S`], or the error
 /// naming the two vehicles at its ends.
 pub(super) fn check_recording_span(tracks: &[Track], source: &str) -> Result<(), ImportError> {
-    let ends = tracks.iter().flat_map(|t| t.points.iter().map(move |p| (p.time, t)));
-    let Some(((low, first), (high, last))) = ends.fold(None, |span: Option<((f64, &Track), (f64, &Track))>, end| {
-        Some(match span {
-            None => (end, end),
-            Some((low, high)) => (if end.0 < low.0 { end } else { low }, if end.0 > high.0 { end } else { high }),
-        })
-    }) else {
+    let ends = || tracks.iter().flat_map(|t| t.points.iter().map(move |p| (p.time, t)));
+    let earliest = ends().min_by(|a, b| a.0.total_cmp(&b.0));
+    let (Some((low, first)), Some((high, last))) = (earliest, ends().max_by(|a, b| a.0.total_cmp(&b.0))) else {
         return Ok(());
     };
     if high - low <= MAX_RECORDING_S {

@@ -131,7 +131,7 @@ pub fn parse(tracks: &Path, direction: Direction) -> Result<Recording, ImportErr
             Direction::Upper => (far_end - point.x, point.y - outer),
         };
     }
-    check_recording_span(&found, &tracks.display().to_string())?;
+    check_recording_span(&found, &[tracks])?;
     let road_toml = road_toml(tracks, &recording, direction, markings, far_end, &found);
     Ok(Recording { parsed: Parsed { tracks: found, rows, source_dt: 1.0 / recording.frame_rate }, road_toml })
 }

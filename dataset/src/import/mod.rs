@@ -136,19 +136,29 @@ impl<'a> ExportedVehicles<'a> {
 /// anything is allocated for them.
 pub const MAX_RECORDING_S: f64 = 86_400.0;
 
-/// `tracks` (read from `source`) within [`MAX_RECORDING_S`], or the error
-/// naming the two vehicles at its ends.
-pub(super) fn check_recording_span(tracks: &[Track], source: &str) -> Result<(), ImportError> {
+/// `paths` as one name: `a.csv, b.csv`.
+pub(super) fn file_names(paths: &[&Path]) -> String {
+    paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+}
+
+/// A sample's time and the track it belongs to.
+type TimeOf<'a> = (f64, &'a Track);
+
+/// The earliest and the latest sample of `tracks`, each with its track.
+fn recording_ends(tracks: &[Track]) -> Option<(TimeOf<'_>, TimeOf<'_>)> {
     let ends = || tracks.iter().flat_map(|t| t.points.iter().map(move |p| (p.time, t)));
-    let earliest = ends().min_by(|a, b| a.0.total_cmp(&b.0));
-    let (Some((low, first)), Some((high, last))) = (earliest, ends().max_by(|a, b| a.0.total_cmp(&b.0))) else {
-        return Ok(());
-    };
+    Some((ends().min_by(|a, b| a.0.total_cmp(&b.0))?, ends().max_by(|a, b| a.0.total_cmp(&b.0))?))
+}
+
+/// `tracks` (read from `paths`) within [`MAX_RECORDING_S`], or the error
+/// naming the two vehicles at its ends.
+pub(super) fn check_recording_span(tracks: &[Track], paths: &[&Path]) -> Result<(), ImportError> {
+    let Some(((low, first), (high, last))) = recording_ends(tracks) else { return Ok(()) };
     if high - low <= MAX_RECORDING_S {
         return Ok(());
     }
     Err(ImportError::File {
-        file: source.to_string(),
+        file: file_names(paths),
         message: format!(
             "its samples span {:.1} h, from vehicle {} at t = {low} s to vehicle {} at t = {high} s; \
              an import takes at most {} h: a time or frame number is likely wrong",
@@ -162,9 +172,7 @@ pub(super) fn check_recording_span(tracks: &[Track], source: &str) -> Result<(),
 
 /// Seconds from the first sample of `tracks` to the last (at least 1).
 pub(super) fn time_span(tracks: &[Track]) -> f64 {
-    let times = tracks.iter().flat_map(|t| t.points.iter().map(|p| p.time));
-    let (low, high) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), t| (l.min(t), h.max(t)));
-    (high - low).max(1.0)
+    recording_ends(tracks).map_or(0.0, |((low, _), (high, _))| high - low).max(1.0)
 }
 
 /// One vehicle's recorded positions, as a parser hands them over.

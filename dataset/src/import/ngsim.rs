@@ -27,7 +27,7 @@
 
 use super::csv_table::{CsvTable, Record};
 use super::fit::{RecordedLane, fit_lanes, road_length, road_tracks, write_entry, write_lanes};
-use super::{ImportError, Parsed, Point, Track, check_recording_span, time_span};
+use super::{ImportError, Parsed, Point, Track, check_recording_span, file_names, time_span};
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write;
 use std::path::Path;
@@ -172,8 +172,7 @@ pub fn parse(paths: &[&Path], location: Option<&str>) -> Result<NgsimData, Impor
         }
     }
     let tracks: Vec<Track> = read.into_iter().map(|(track, ..)| track).collect();
-    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-    check_recording_span(&tracks, &files.join(", "))?;
+    check_recording_span(&tracks, paths)?;
     let limit = match seen_location.as_deref().or(location) {
         Some(place) if ["lankershim", "peachtree"].iter().any(|a| place.to_ascii_lowercase().contains(a)) => {
             ARTERIAL_LIMIT
@@ -379,11 +378,10 @@ fn fitted_road(paths: &[&Path], lanes: &BTreeMap<i32, Vec<(f64, f64)>>, tracks: 
     let on_road = tracks.iter().map(|t| t.points.iter().map(|p| (p.x, p.y)).collect()).collect();
     let (fitted, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, 12.0 * FOOT);
     let mut toml = String::new();
-    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
     let _ = writeln!(
         toml,
         "# Road fitted to the NGSIM lanes of {} by `cusgail data import --format ngsim`:",
-        files.join(", ")
+        file_names(paths)
     );
     let _ = writeln!(toml, "# straight, the reference line on the left edge (Local_X = 0), lanes to its right.");
     let _ = writeln!(

@@ -30,7 +30,7 @@ use super::fit::{
     write_entry, write_lanes, write_reference, write_vehicle_sizes,
 };
 use super::xml_blocks::{Block, Blocks};
-use super::{ImportError, Parsed, Point, Track, check_recording_span, time_span};
+use super::{ImportError, Parsed, Point, Track, check_recording_span, file_names, time_span};
 use crate::Dataset;
 use crate::atomic::AtomicFile;
 use cusgail_proto::cusgail::v1 as pb;
@@ -84,8 +84,7 @@ pub fn parse(paths: &[&Path], options: &FcdOptions) -> Result<FcdData, ImportErr
         state.file(path, options)?;
     }
     let State { tracks, rows, first_times, headings, lanes, lane_names, .. } = state;
-    let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-    check_recording_span(&tracks, &files.join(", "))?;
+    check_recording_span(&tracks, paths)?;
     let source_dt = match first_times.as_slice() {
         [a, b] => b - a,
         _ => 0.0,
@@ -140,12 +139,11 @@ impl FcdData {
         }
         let recorded = self.join_continuing(recorded);
         let (lanes, entering) = fit_lanes(recorded, &road_tracks(tracks, on_road), length, SUMO_LANE_WIDTH);
-        let files: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
         let mut toml = String::new();
         let _ = writeln!(
             toml,
             "# Road fitted to the SUMO FCD {} by `cusgail data import --format sumo-fcd`:",
-            files.join(", ")
+            file_names(paths)
         );
         let _ = writeln!(
             toml,

@@ -33,13 +33,16 @@ const TIMED_S: f64 = 0.5;
 const OWNED_BATCHES: usize = 16;
 
 pub(super) fn measure(chunk_samples: u32, batch_samples: u32) -> Result<CodecSpeeds> {
-    let chunk = realistic_chunk(chunk_samples, 1)?;
+    // One simulation's samples: the batch, and its first samples as the chunk.
+    let samples = realistic_chunk(chunk_samples.max(batch_samples), 1)?;
+    let first = |n: u32| cusgail_proto::chunk::select(&samples, &(0..n as usize).collect::<Vec<_>>());
+    let chunk = first(chunk_samples);
     let mut message = vec![0u8; shm::chunk_len(&chunk)?];
     let shm_encode = rate(chunk_samples, || shm::encode_chunk_into(&chunk, 1, &mut message).expect("it fits"));
     let shm_decode = rate(chunk_samples, || {
         std::hint::black_box(shm::decode_chunk(&message).expect("a chunk it encoded"));
     });
-    let batch = SampleBatch { samples: Some(realistic_chunk(batch_samples, 1)?), ..Default::default() };
+    let batch = SampleBatch { samples: Some(first(batch_samples)), ..Default::default() };
     let mut bytes = Vec::with_capacity(batch.encoded_len());
     let prost_batch_encode = rate(batch_samples, || {
         bytes.clear();

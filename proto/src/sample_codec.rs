@@ -1,14 +1,13 @@
-//! `Replay/Sample`'s batches on the wire, with their float columns
-//! written and read as whole slices. A batch is mostly floats (72 of a
-//! sample's ~86 values); prost encodes and decodes a packed float one value
-//! at a time, which made the gRPC way out of replay the transport's limit
-//! (BENCHMARKS.md). The bytes are ordinary protobuf: prost decodes what
-//! [`encode_batch`] writes (the float fields come after the chunk's other
-//! fields rather than in field order, which protobuf allows), and
+//! `Replay/Sample`'s batches on the wire, every column of the chunk written
+//! and read a block at a time. A batch is thousands of samples of ~86
+//! values each; prost encodes and decodes a packed field a value at a time
+//! through the buffer's trait, which made the gRPC way out of replay the
+//! transport's limit (BENCHMARKS.md). The bytes are prost's own, byte for
+//! byte (fields in number order, every repeated field packed), and
 //! [`decode_batch`] reads any encoding of a `SampleBatch`, falling back to
-//! prost's decoder for everything but the layout [`encode_batch`] and prost
-//! write (one occurrence of each packed float field), so every input gets
-//! prost's answer.
+//! prost's decoder for everything but that layout (one packed occurrence
+//! of each column, its varints well formed), so every input gets prost's
+//! answer.
 //!
 //! The tonic codecs: [`SampleServerCodec`] for replay's `Sample` server
 //! and [`SampleClientCodec`] for the learner's and the bench's client.
@@ -25,28 +24,69 @@ const FIXED64: u8 = 1;
 const LENGTH_DELIMITED: u8 = 2;
 const FIXED32: u8 = 5;
 
-/// `SampleBatch.samples`.
+/// `SampleBatch.samples`, and `TrajectoryChunk.samples`.
 const SAMPLES_FIELD: u64 = 1;
 
-/// The chunk's float columns by field number (samples.proto).
-fn float_column(chunk: &mut TrajectoryChunk, field: u64) -> Option<&mut Vec<f32>> {
-    match field {
-        2 => Some(&mut chunk.observation),
-        3 => Some(&mut chunk.action),
-        4 => Some(&mut chunk.behaviour_log_prob),
-        5 => Some(&mut chunk.reward),
-        14 => Some(&mut chunk.style_distance),
-        _ => None,
-    }
+/// One repeated field of a chunk: its values, packed on the wire.
+#[derive(Clone, Copy)]
+enum Column<'a> {
+    Floats(&'a [f32]),
+    Bools(&'a [bool]),
+    U32s(&'a [u32]),
+    U64s(&'a [u64]),
 }
-const FLOAT_FIELDS: [u64; 5] = [2, 3, 4, 5, 14];
 
-fn put_varint(mut value: u64, out: &mut impl BufMut) {
-    while value >= 0x80 {
-        out.put_u8(value as u8 | 0x80);
-        value >>= 7;
-    }
-    out.put_u8(value as u8);
+/// The same, to fill.
+enum ColumnMut<'a> {
+    Floats(&'a mut Vec<f32>),
+    Bools(&'a mut Vec<bool>),
+    U32s(&'a mut Vec<u32>),
+    U64s(&'a mut Vec<u64>),
+}
+
+/// The chunk's columns by field number (samples.proto), from one list:
+/// [`columns`] in field order, [`is_column`] and [`column_mut`] by number. The list must
+/// name every field of the message but `samples`, or nothing compiles.
+macro_rules! chunk_columns {
+    ($($field:literal => $name:ident: $kind:ident),* $(,)?) => {
+        const FIELDS: [u64; COLUMNS] = [$($field),*];
+        const COLUMNS: usize = [$($field),*].len();
+
+        fn columns(chunk: &TrajectoryChunk) -> [(u64, Column<'_>); COLUMNS] {
+            let TrajectoryChunk { samples: _, $($name: _),* } = chunk;
+            [$(($field, Column::$kind(&chunk.$name))),*]
+        }
+
+        fn is_column(field: u64) -> bool {
+            FIELDS.contains(&field)
+        }
+
+        fn column_mut(chunk: &mut TrajectoryChunk, field: u64) -> Option<ColumnMut<'_>> {
+            match field {
+                $($field => Some(ColumnMut::$kind(&mut chunk.$name)),)*
+                _ => None,
+            }
+        }
+    };
+}
+
+chunk_columns! {
+    2 => observation: Floats,
+    3 => action: Floats,
+    4 => behaviour_log_prob: Floats,
+    5 => reward: Floats,
+    6 => done: Bools,
+    7 => truncated: Bools,
+    8 => agent_id: U32s,
+    9 => episode_id: U64s,
+    10 => style: U32s,
+    11 => command: U32s,
+    12 => policy_version: U64s,
+    13 => actor_id: U32s,
+    14 => style_distance: Floats,
+    15 => latent: U32s,
+    16 => avoided: Bools,
+    17 => synthesized: Bools,
 }
 
 fn varint_len(value: u64) -> usize {
@@ -71,54 +111,169 @@ fn take_varint(bytes: &mut &[u8]) -> Option<u64> {
     None
 }
 
-/// Bytes of a packed float field of `n` values, key and length included.
-fn float_field_len(field: u64, n: usize) -> usize {
-    if n == 0 { 0 } else { varint_len(field << 3) + varint_len(4 * n as u64) + 4 * n }
-}
-
-fn put_float_field(field: u64, values: &[f32], out: &mut impl BufMut) {
-    if values.is_empty() {
-        return;
-    }
-    put_varint(field << 3 | u64::from(LENGTH_DELIMITED), out);
-    put_varint(4 * values.len() as u64, out);
-    // Little-endian bytes a block at a time: one loop the compiler
-    // vectorises, one copy into the buffer per block.
-    let mut block = [0u8; 4096];
-    for values in values.chunks(block.len() / 4) {
-        let bytes = &mut block[..4 * values.len()];
-        for (value, out) in values.iter().zip(bytes.chunks_exact_mut(4)) {
-            out.copy_from_slice(&value.to_le_bytes());
+impl Column<'_> {
+    /// Bytes of the packed values, key and length not included: 0 for
+    /// none, which protobuf leaves out (every value takes a byte at least).
+    fn payload_len(self) -> usize {
+        match self {
+            Column::Floats(v) => 4 * v.len(),
+            Column::Bools(v) => v.len(),
+            Column::U32s(v) => v.iter().map(|&x| varint_len(u64::from(x))).sum(),
+            Column::U64s(v) => v.iter().map(|&x| varint_len(x)).sum(),
         }
-        out.put_slice(bytes);
+    }
+
+    fn put_payload(self, out: &mut Blocks<'_, impl BufMut>) {
+        match self {
+            Column::Floats(v) => out.put_each(v, |x, bytes: &mut [u8; 4]| *bytes = x.to_le_bytes()),
+            Column::Bools(v) => out.put_each(v, |&x, byte: &mut [u8; 1]| byte[0] = u8::from(x)),
+            Column::U32s(v) => v.iter().for_each(|&x| out.put_varint(u64::from(x))),
+            Column::U64s(v) => v.iter().for_each(|&x| out.put_varint(x)),
+        }
     }
 }
 
-/// Writes `batch` as protobuf into `out`; as many bytes as
-/// `batch.encoded_len()`. Fails only where `out` has no room for them.
-pub fn encode_batch(mut batch: SampleBatch, out: &mut impl BufMut) -> Result<(), prost::EncodeError> {
-    let Some(mut chunk) = batch.samples.take() else { return batch.encode(out) };
-    let floats: Vec<(u64, Vec<f32>)> = FLOAT_FIELDS
-        .iter()
-        .map(|&field| (field, std::mem::take(float_column(&mut chunk, field).expect("a float field"))))
-        .collect();
-    let chunk_len = chunk.encoded_len() + floats.iter().map(|(f, v)| float_field_len(*f, v.len())).sum::<usize>();
-    let head = varint_len(SAMPLES_FIELD << 3) + varint_len(chunk_len as u64);
-    if out.remaining_mut() < head + chunk_len + batch.encoded_len() {
+/// Bytes gathered into a block and handed to the buffer a block at a time:
+/// one call of the buffer's trait per 4 KiB instead of one per value.
+struct Blocks<'o, B: BufMut> {
+    block: [u8; 4096],
+    len: usize,
+    out: &'o mut B,
+}
+
+impl<'o, B: BufMut> Blocks<'o, B> {
+    /// Room left in a block before it is handed on: a varint's most.
+    const MARGIN: usize = 10;
+
+    fn new(out: &'o mut B) -> Self {
+        Self { block: [0; 4096], len: 0, out }
+    }
+
+    fn make_room(&mut self) {
+        if self.len + Self::MARGIN > self.block.len() {
+            self.out.put_slice(&self.block[..self.len]);
+            self.len = 0;
+        }
+    }
+
+    /// Fixed-width values, a block's worth per loop (which the compiler
+    /// vectorises).
+    fn put_each<T, const W: usize>(&mut self, values: &[T], write: impl Fn(&T, &mut [u8; W])) {
+        let mut values = values;
+        while !values.is_empty() {
+            self.make_room();
+            let n = values.len().min((self.block.len() - self.len) / W);
+            let (now, later) = values.split_at(n);
+            let bytes = &mut self.block[self.len..self.len + W * n];
+            for (value, bytes) in now.iter().zip(bytes.chunks_exact_mut(W)) {
+                write(value, bytes.try_into().expect("W bytes"));
+            }
+            self.len += W * n;
+            values = later;
+        }
+    }
+
+    #[inline]
+    fn put_varint(&mut self, mut value: u64) {
+        self.make_room();
+        while value >= 0x80 {
+            self.block[self.len] = value as u8 | 0x80;
+            self.len += 1;
+            value >>= 7;
+        }
+        self.block[self.len] = value as u8;
+        self.len += 1;
+    }
+
+    fn finish(self) {
+        self.out.put_slice(&self.block[..self.len]);
+    }
+}
+
+/// Bytes of a length-delimited field whose payload is `payload` bytes.
+fn field_len(field: u64, payload: usize) -> usize {
+    varint_len(field << 3) + varint_len(payload as u64) + payload
+}
+
+/// Each column's payload length, and the chunk's encoded length.
+fn measure(chunk: &TrajectoryChunk) -> ([usize; COLUMNS], usize) {
+    let columns = columns(chunk);
+    let payloads = columns.map(|(_, column)| column.payload_len());
+    let samples =
+        if chunk.samples == 0 { 0 } else { varint_len(SAMPLES_FIELD << 3) + varint_len(chunk.samples.into()) };
+    let fields = columns.iter().zip(payloads).filter(|&(_, p)| p > 0).map(|((field, _), p)| field_len(*field, p));
+    (payloads, samples + fields.sum::<usize>())
+}
+
+/// `batch.encoded_len()`, measured a column at a time.
+pub fn encoded_len(batch: &SampleBatch) -> usize {
+    let rest = SampleBatch { samples: None, ..*batch };
+    rest.encoded_len() + batch.samples.as_ref().map_or(0, |chunk| field_len(SAMPLES_FIELD, measure(chunk).1))
+}
+
+/// Writes `batch` as prost would, byte for byte, into `out`. Fails only
+/// where `out` has no room for `batch.encoded_len()` bytes.
+pub fn encode_batch(batch: &SampleBatch, out: &mut impl BufMut) -> Result<(), prost::EncodeError> {
+    let Some(chunk) = &batch.samples else { return batch.encode(out) };
+    let (payloads, chunk_len) = measure(chunk);
+    let rest = SampleBatch { samples: None, ..*batch };
+    if out.remaining_mut() < field_len(SAMPLES_FIELD, chunk_len) + rest.encoded_len() {
         // No room: prost's own encode says so, with its error.
-        for (field, values) in floats {
-            *float_column(&mut chunk, field).expect("a float field") = values;
-        }
-        batch.samples = Some(chunk);
         return batch.encode(out);
     }
-    put_varint(SAMPLES_FIELD << 3 | u64::from(LENGTH_DELIMITED), out);
-    put_varint(chunk_len as u64, out);
-    chunk.encode(out)?;
-    for (field, values) in &floats {
-        put_float_field(*field, values, out);
+    let mut blocks = Blocks::new(out);
+    blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(LENGTH_DELIMITED));
+    blocks.put_varint(chunk_len as u64);
+    if chunk.samples != 0 {
+        blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(VARINT));
+        blocks.put_varint(chunk.samples.into());
     }
-    batch.encode(out)
+    for ((field, column), payload) in columns(chunk).into_iter().zip(payloads) {
+        if payload > 0 {
+            blocks.put_varint(field << 3 | u64::from(LENGTH_DELIMITED));
+            blocks.put_varint(payload as u64);
+            column.put_payload(&mut blocks);
+        }
+    }
+    blocks.finish();
+    rest.encode(out)
+}
+
+/// Values of a packed varint field, `from` each; None where a varint is
+/// cut or malformed (prost then gives the error).
+fn read_varints<T>(payload: &[u8], from: impl Fn(u64) -> T) -> Option<Vec<T>> {
+    // Every value ends in the one byte of it under 0x80.
+    let count = payload.iter().filter(|&&b| b < 0x80).count();
+    if count == payload.len() {
+        // One byte a value: one loop the compiler vectorises.
+        return Some(payload.iter().map(|&b| from(u64::from(b))).collect());
+    }
+    let mut values = Vec::with_capacity(count);
+    let mut bytes = payload;
+    while !bytes.is_empty() {
+        values.push(from(take_varint(&mut bytes)?));
+    }
+    Some(values)
+}
+
+impl ColumnMut<'_> {
+    /// Fills the column from a packed payload as prost reads it (a u32 keeps
+    /// a varint's low 32 bits, a bool is any varint but 0); None where
+    /// prost must decide.
+    fn read(self, payload: &[u8]) -> Option<()> {
+        match self {
+            ColumnMut::Floats(values) => {
+                if !payload.len().is_multiple_of(4) {
+                    return None;
+                }
+                *values = payload.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
+            }
+            ColumnMut::Bools(values) => *values = read_varints(payload, |v| v != 0)?,
+            ColumnMut::U32s(values) => *values = read_varints(payload, |v| v as u32)?,
+            ColumnMut::U64s(values) => *values = read_varints(payload, |v| v)?,
+        }
+        Some(())
+    }
 }
 
 /// The extent of the field at the front of `bytes` (key included) and its
@@ -150,27 +305,26 @@ fn take_field<'a>(bytes: &mut &'a [u8]) -> Option<(&'a [u8], u64, u8, &'a [u8])>
     Some((&start[..start.len() - bytes.len()], field, wire_type, payload))
 }
 
-/// The chunk in `bytes` with its float columns copied whole, or None
+/// The chunk in `bytes` with its columns read a block at a time, or None
 /// where prost must decide (something but the usual layout).
 fn fast_chunk(mut bytes: &[u8]) -> Option<TrajectoryChunk> {
-    let mut rest = Vec::with_capacity(bytes.len() / 4);
-    let mut floats: Vec<(u64, &[u8])> = Vec::with_capacity(FLOAT_FIELDS.len());
+    let mut rest = Vec::new();
+    let mut packed: Vec<(u64, &[u8])> = Vec::with_capacity(COLUMNS);
     while !bytes.is_empty() {
         let (whole, field, wire_type, payload) = take_field(&mut bytes)?;
-        if FLOAT_FIELDS.contains(&field) {
-            let once = !floats.iter().any(|&(f, _)| f == field);
-            if wire_type != LENGTH_DELIMITED || payload.len() % 4 != 0 || !once {
+        if is_column(field) {
+            // Unpacked values, or a field twice (prost concatenates): prost's business.
+            if wire_type != LENGTH_DELIMITED || packed.iter().any(|&(f, _)| f == field) {
                 return None;
             }
-            floats.push((field, payload));
+            packed.push((field, payload));
         } else {
             rest.extend_from_slice(whole);
         }
     }
     let mut chunk = TrajectoryChunk::decode(rest.as_slice()).ok()?;
-    for (field, payload) in floats {
-        let values = payload.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect();
-        *float_column(&mut chunk, field).expect("a float field") = values;
+    for (field, payload) in packed {
+        column_mut(&mut chunk, field).expect("a column").read(payload)?;
     }
     Some(chunk)
 }
@@ -230,7 +384,10 @@ impl Encoder for SampleServerCodec {
     type Item = SampleBatch;
     type Error = tonic::Status;
     fn encode(&mut self, batch: SampleBatch, buf: &mut EncodeBuf<'_>) -> Result<(), tonic::Status> {
-        encode_batch(batch, buf).map_err(|e| tonic::Status::internal(e.to_string()))
+        // Room for the whole batch at once: grown a block at a time, the
+        // buffer would be reallocated and copied a dozen times.
+        buf.reserve(encoded_len(&batch));
+        encode_batch(&batch, buf).map_err(|e| tonic::Status::internal(e.to_string()))
     }
 }
 
@@ -277,6 +434,12 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    fn put_varint(value: u64, out: &mut Vec<u8>) {
+        let mut blocks = Blocks::new(out);
+        blocks.put_varint(value);
+        blocks.finish();
+    }
+
     fn batch(n: usize, seed: u32) -> SampleBatch {
         let f = |k: usize| (0..k).map(|i| (i as f32 * 0.37 + seed as f32).sin() * 1e3).collect::<Vec<f32>>();
         SampleBatch {
@@ -287,12 +450,17 @@ mod tests {
                 behaviour_log_prob: f(n),
                 reward: if seed.is_multiple_of(2) { f(n) } else { Vec::new() },
                 done: (0..n).map(|i| i % 3 == 0).collect(),
+                truncated: (0..n).map(|i| i % 5 == 1).collect(),
                 agent_id: (0..n as u32).map(|i| i * 1000 + seed).collect(),
                 episode_id: (0..n as u64).map(|i| i << 40).collect(),
+                style: (0..n as u32).map(|i| i % 4).collect(),
+                command: (0..n as u32).map(|i| (i % 3) << (7 * (i % 5))).collect(),
                 policy_version: vec![u64::MAX; n],
+                actor_id: vec![seed; n],
                 style_distance: f(n),
+                latent: if seed.is_multiple_of(2) { Vec::new() } else { vec![u32::MAX; n] },
                 avoided: vec![true; n],
-                ..Default::default()
+                synthesized: (0..n).map(|i| i % 2 == 0).collect(),
             }),
             policy_lag_min: u64::from(seed),
             policy_lag_max: 7,
@@ -302,16 +470,17 @@ mod tests {
 
     fn encoded(b: &SampleBatch) -> Vec<u8> {
         let mut out = Vec::new();
-        encode_batch(b.clone(), &mut out).unwrap();
+        encode_batch(b, &mut out).unwrap();
         out
     }
 
     #[test]
-    fn what_it_writes_prost_reads_and_its_length_is_prosts() {
+    fn what_it_writes_is_prosts_bytes_and_it_reads_them_back() {
         for (n, seed) in [(0, 0), (1, 1), (5, 2), (3000, 3)] {
             let b = batch(n, seed);
             let bytes = encoded(&b);
-            assert_eq!(bytes.len(), b.encoded_len());
+            assert_eq!(bytes, b.encode_to_vec());
+            assert_eq!(encoded_len(&b), b.encoded_len());
             assert_eq!(SampleBatch::decode(bytes.as_slice()).unwrap(), b);
             assert_eq!(decode_batch(&bytes).unwrap(), b);
             assert_eq!(decode_batch(&b.encode_to_vec()).unwrap(), b);
@@ -332,6 +501,23 @@ mod tests {
         put_varint(doubled.len() as u64, &mut message);
         message.extend_from_slice(&doubled);
         assert_eq!(decode_batch(&message).unwrap().samples.unwrap().action, vec![1.0, 2.0, 1.0, 2.0]);
+    }
+
+    #[test]
+    fn varints_longer_than_they_need_and_u64s_in_u32_columns_read_as_prost_reads_them() {
+        // style = [1 in two bytes, 2^33 + 5 (a u32 keeps 5)], done = [3 in two bytes, 0].
+        let mut chunk = vec![0x08, 0x02];
+        chunk.extend([0x52, 2 + varint_len((1 << 33) + 5) as u8, 0x81, 0x00]);
+        put_varint((1 << 33) + 5, &mut chunk);
+        chunk.extend([0x32, 0x03, 0x83, 0x00, 0x00]);
+        let mut message = vec![0x0a];
+        put_varint(chunk.len() as u64, &mut message);
+        message.extend_from_slice(&chunk);
+        let prosts = SampleBatch::decode(message.as_slice()).unwrap();
+        let ours = decode_batch(&message).unwrap();
+        assert_eq!(ours, prosts);
+        let samples = ours.samples.unwrap();
+        assert_eq!((samples.style, samples.done), (vec![1, 5], vec![true, false]));
     }
 
     proptest! {

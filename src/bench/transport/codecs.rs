@@ -54,13 +54,14 @@ pub(super) fn measure(chunk_samples: u32, batch_samples: u32) -> Result<CodecSpe
     // Replay's server hands the codec batches it owns: copies made before
     // the clock starts.
     bytes.clear();
-    sample_codec::encode_batch(batch.clone(), &mut bytes).expect("the buffer grows"); // warm-up
+    sample_codec::encode_batch(&batch, &mut bytes).expect("the buffer grows"); // warm-up
     let owned: Vec<SampleBatch> = (0..OWNED_BATCHES).map(|_| batch.clone()).collect();
     // Each batch is freed once written, as on the server: that is timed too.
     let start = Instant::now();
     for owned in owned {
         bytes.clear();
-        sample_codec::encode_batch(owned, &mut bytes).expect("the buffer grows");
+        sample_codec::encode_batch(&owned, &mut bytes).expect("the buffer grows");
+        drop(owned);
     }
     let batch_encode = (OWNED_BATCHES * batch_samples as usize) as f64 / start.elapsed().as_secs_f64();
     let batch_decode = rate(batch_samples, || {

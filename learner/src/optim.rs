@@ -67,33 +67,35 @@ impl Adam {
     }
 
     /// Clips the gradients of `variables` to the global norm and updates
-    /// them in place; returns the norm before clipping.
+    /// them in place; returns the norm before clipping. Every step but the
+    /// square and the root is in place: a step is a few passes over each
+    /// variable, and at PPO's minibatches of 512 it is a large share of the
+    /// update (BENCHMARKS.md).
     pub fn step(&mut self, variables: &BTreeMap<String, Tensor>) -> f64 {
         let c = self.config;
         tch::no_grad(|| {
-            let grads: Vec<(&String, Tensor)> = variables.iter().map(|(name, v)| (name, v.grad())).collect();
-            let norm = grads
-                .iter()
-                .filter(|(_, g)| g.defined())
-                .map(|(_, g)| g.square().sum(tch::Kind::Double).double_value(&[]))
-                .sum::<f64>()
-                .sqrt();
+            let grads: Vec<(&String, Tensor)> =
+                variables.iter().map(|(name, v)| (name, v.grad())).filter(|(_, g)| g.defined()).collect();
+            let norms: Vec<Tensor> = grads.iter().map(|(_, g)| g.norm()).collect();
+            let norm = if norms.is_empty() { 0.0 } else { Tensor::stack(&norms, 0).norm().double_value(&[]) };
             let scale =
                 if c.max_grad_norm > 0.0 && norm > c.max_grad_norm { c.max_grad_norm / (norm + 1e-6) } else { 1.0 };
             self.step += 1;
             let bias1 = 1.0 - c.beta1.powi(self.step as i32);
             let bias2_sqrt = (1.0 - c.beta2.powi(self.step as i32)).sqrt();
-            for (name, grad) in grads {
-                if !grad.defined() {
-                    continue;
+            // θ ← θ − lr/bias1 · m / (√v/bias2_sqrt + ε)
+            //   = θ + m / ((√v + ε·bias2_sqrt) · −bias1/(lr·bias2_sqrt))
+            let denominator_scale = -bias1 / (c.learning_rate * bias2_sqrt);
+            for (name, mut grad) in grads {
+                if scale < 1.0 {
+                    let _ = grad.g_mul_scalar_(scale);
                 }
-                let grad = if scale < 1.0 { grad * scale } else { grad };
                 let (m, v) = self.moments.get_mut(name).expect("Adam was built for these variables");
-                let _ = m.g_mul_scalar_(c.beta1).g_add_(&(&grad * (1.0 - c.beta1)));
-                let _ = v.g_mul_scalar_(c.beta2).g_add_(&(grad.square() * (1.0 - c.beta2)));
-                let denominator = v.sqrt() / bias2_sqrt + c.epsilon;
-                let mut variable = variables[name].shallow_clone();
-                let _ = variable.g_sub_(&(&*m / &denominator * (c.learning_rate / bias1)));
+                let _ = m.lerp_(&grad, 1.0 - c.beta1);
+                let _ = v.lerp_(&grad.square(), 1.0 - c.beta2);
+                let mut denominator = v.sqrt();
+                let _ = denominator.g_add_scalar_(c.epsilon * bias2_sqrt).g_mul_scalar_(denominator_scale);
+                let _ = variables[name].shallow_clone().addcdiv_(m, &denominator);
             }
             norm
         })
@@ -140,5 +142,49 @@ mod tests {
         assert!((norm - 5.0).abs() < 1e-6);
         let after: Vec<f32> = Vec::try_from(&x.detach()).unwrap();
         assert!((after[0] - 0.9).abs() < 1e-5 && (after[1] + 1.9).abs() < 1e-5, "{after:?}");
+    }
+
+    #[test]
+    fn steps_follow_adams_equations_with_and_without_clipping() {
+        // Twelve steps on two variables, the gradients large enough that
+        // some steps clip, against the equations in f64.
+        let config = AdamConfig { max_grad_norm: 3.0, ..AdamConfig::with_learning_rate(0.05) };
+        let start = [[0.5f64, -1.0, 2.0], [0.25, 3.0, -0.75]];
+        let xs: Vec<Tensor> =
+            start.iter().map(|values| Tensor::from_slice(&values.map(|x| x as f32)).set_requires_grad(true)).collect();
+        let variables: BTreeMap<String, Tensor> =
+            xs.iter().enumerate().map(|(i, x)| (format!("x{i}"), x.shallow_clone())).collect();
+        let mut adam = Adam::new(config, &variables);
+        let (mut theta, mut m, mut v) = (start, [[0.0f64; 3]; 2], [[0.0f64; 3]; 2]);
+        for t in 1..=12 {
+            // loss = Σ k·x³ with k = t (so the gradient 3·t·x² grows, and clips).
+            let loss = xs.iter().map(|x| x.pow_tensor_scalar(3).sum(tch::Kind::Float) * t as f64).sum::<Tensor>();
+            loss.backward();
+            let grads = theta.map(|row| row.map(|x| 3.0 * t as f64 * x * x));
+            let norm = grads.iter().flatten().map(|g| g * g).sum::<f64>().sqrt();
+            let scale = if norm > config.max_grad_norm { config.max_grad_norm / (norm + 1e-6) } else { 1.0 };
+            let reported = adam.step(&variables);
+            assert!((reported - norm).abs() < 1e-4 * norm, "step {t}: norm {reported} against {norm}");
+            let (bias1, bias2) = (1.0 - config.beta1.powi(t), 1.0 - config.beta2.powi(t));
+            for i in 0..2 {
+                for j in 0..3 {
+                    let g = grads[i][j] * scale;
+                    m[i][j] = config.beta1 * m[i][j] + (1.0 - config.beta1) * g;
+                    v[i][j] = config.beta2 * v[i][j] + (1.0 - config.beta2) * g * g;
+                    let denominator = v[i][j].sqrt() / bias2.sqrt() + config.epsilon;
+                    theta[i][j] -= config.learning_rate / bias1 * m[i][j] / denominator;
+                }
+                let ours: Vec<f32> = Vec::try_from(&xs[i].detach()).unwrap();
+                for (ours, expected) in ours.iter().zip(theta[i]) {
+                    assert!((f64::from(*ours) - expected).abs() < 1e-4, "step {t}: {ours} against {expected}");
+                }
+                // The equations use their own θ; keep the two on one path.
+                theta[i] = ours.iter().map(|&x| f64::from(x)).collect::<Vec<_>>().try_into().unwrap();
+            }
+            for x in &xs {
+                let mut grad = x.grad();
+                let _ = grad.zero_();
+            }
+        }
     }
 }

@@ -71,6 +71,19 @@ pub struct ShmPublisher {
     _node: Node<ipc::Service>,
 }
 
+/// Retries of a full queue that only yield, then sleeps doubling from
+/// [`FIRST_PAUSE`] to [`LONGEST_PAUSE`]: a queue of
+/// `shm::SUBSCRIBER_BUFFER` chunks drains in more than a millisecond.
+const YIELDING_RETRIES: u64 = 64;
+const FIRST_PAUSE: Duration = Duration::from_micros(10);
+const LONGEST_PAUSE: Duration = Duration::from_millis(1);
+
+/// How long to sleep before the retry after `retries` of a full queue.
+fn backoff(retries: u64) -> Option<Duration> {
+    let doublings = retries.checked_sub(YIELDING_RETRIES)?.min(16) as u32;
+    Some((FIRST_PAUSE * 2u32.pow(doublings)).min(LONGEST_PAUSE))
+}
+
 fn failed(what: &str, service: &str, e: impl std::fmt::Display) -> SinkError {
     SinkError::Shm(format!("{what} on {service:?}: {e}"))
 }
@@ -136,6 +149,13 @@ impl ShmPublisher {
                     if !any_alive(&locked(&subscribed)) {
                         return BackpressureAction::DiscardDataAndFail;
                     }
+                }
+                // Still full after a few retries: replay's intake (or its
+                // rate limiter) is holding back. Sleep rather than let
+                // iceoryx2 yield in a loop, which on a small host takes the
+                // CPU replay needs to make room.
+                if let Some(pause) = backoff(info.retries) {
+                    std::thread::sleep(pause);
                 }
                 BackpressureAction::Retry
             })
@@ -297,10 +317,29 @@ mod tests {
         let _never_reads = pubsub.subscriber_builder().create().unwrap();
         sink.open(&header()).unwrap();
         let chunk = TrajectoryChunk { samples: 1, observation: vec![], action: vec![0.0, 0.0], ..Default::default() };
+        let (wall, cpu) = (Instant::now(), thread_cpu_time());
         let failed = (0..4 * shm::SUBSCRIBER_BUFFER).find_map(|_| sink.send(&chunk).err());
         let failed = failed.expect("a full queue that never drains must end in an error once told to give up");
         assert!(matches!(failed, SinkError::Shm(_)), "the chunk is fine and its replay alive: {failed}");
         assert!(Instant::now() >= give_up_at, "it waited, past a liveness look, until told to give up");
+        // Waiting sleeps: a spinning wait would take a whole core.
+        let (wall, cpu) = (wall.elapsed(), thread_cpu_time() - cpu);
+        assert!(cpu < wall / 5, "waiting {wall:?} for room took {cpu:?} of CPU");
+    }
+
+    fn thread_cpu_time() -> Duration {
+        let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+        Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+    }
+
+    #[test]
+    fn the_backoff_yields_first_then_sleeps_doubling_to_a_millisecond() {
+        assert_eq!(backoff(0), None);
+        assert_eq!(backoff(YIELDING_RETRIES - 1), None);
+        assert_eq!(backoff(YIELDING_RETRIES), Some(FIRST_PAUSE));
+        assert_eq!(backoff(YIELDING_RETRIES + 3), Some(FIRST_PAUSE * 8));
+        assert_eq!(backoff(YIELDING_RETRIES + 40), Some(LONGEST_PAUSE));
+        assert_eq!(backoff(u64::MAX), Some(LONGEST_PAUSE));
     }
 
     #[test]

@@ -67,38 +67,79 @@ impl ReplayConnection {
         timeout: std::time::Duration,
         policy_version: u64,
     ) -> Result<Batch, tonic::Status> {
-        let request = SampleRequest {
-            header: Some(StreamHeader { table: table.to_string(), sender: 0, ..layout.clone() }),
-            batch_size: samples,
-            batches: 1,
-            timeout_ms: timeout.as_millis().min(u32::MAX as u128) as u32,
-            policy_version,
-            synthesized_share,
-        };
+        let request = sample_request(layout, table, samples, synthesized_share, timeout, policy_version);
+        self.runtime.block_on(self.fetch(request))
+    }
+
+    /// The same batch fetched on the runtime while the caller goes on (the
+    /// learner's update): [`PendingBatch::wait`] takes it.
+    pub fn sample_ahead(
+        &self,
+        layout: &StreamHeader,
+        table: &str,
+        samples: u32,
+        synthesized_share: Option<f64>,
+        timeout: std::time::Duration,
+        policy_version: u64,
+    ) -> PendingBatch {
+        let request = sample_request(layout, table, samples, synthesized_share, timeout, policy_version);
+        PendingBatch { runtime: self.runtime.clone(), task: self.runtime.spawn(self.fetch(request)) }
+    }
+
+    fn fetch(&self, request: SampleRequest) -> impl Future<Output = Result<Batch, tonic::Status>> + Send + 'static {
         let mut sampler = self.sampler.clone();
-        self.runtime
-            .block_on(async move {
-                sampler.ready().await.map_err(|e| tonic::Status::unavailable(format!("replay: {e}")))?;
-                let path = tonic::codegen::http::uri::PathAndQuery::from_static("/cusgail.v1.Replay/Sample");
-                let mut stream = sampler
-                    .server_streaming(
-                        tonic::Request::new(request),
-                        path,
-                        cusgail_proto::sample_codec::SampleClientCodec,
-                    )
-                    .await?
-                    .into_inner();
-                let batch =
-                    stream.message().await?.ok_or_else(|| tonic::Status::unavailable("replay ended the stream"))?;
-                Ok(Batch { samples: batch.samples.unwrap_or_default(), policy_lag_mean: batch.policy_lag_mean })
-            })
-            .map_err(|status| {
-                if connection_lost(&status) {
-                    tonic::Status::unavailable(format!("the connection to replay broke: {}", status.message()))
-                } else {
-                    status
-                }
-            })
+        let fetch = async move {
+            sampler.ready().await.map_err(|e| tonic::Status::unavailable(format!("replay: {e}")))?;
+            let path = tonic::codegen::http::uri::PathAndQuery::from_static("/cusgail.v1.Replay/Sample");
+            let mut stream = sampler
+                .server_streaming(tonic::Request::new(request), path, cusgail_proto::sample_codec::SampleClientCodec)
+                .await?
+                .into_inner();
+            let batch = stream.message().await?.ok_or_else(|| tonic::Status::unavailable("replay ended the stream"))?;
+            Ok(Batch { samples: batch.samples.unwrap_or_default(), policy_lag_mean: batch.policy_lag_mean })
+        };
+        async move { fetch.await.map_err(connection_status) }
+    }
+}
+
+fn sample_request(
+    layout: &StreamHeader,
+    table: &str,
+    samples: u32,
+    synthesized_share: Option<f64>,
+    timeout: std::time::Duration,
+    policy_version: u64,
+) -> SampleRequest {
+    SampleRequest {
+        header: Some(StreamHeader { table: table.to_string(), sender: 0, ..layout.clone() }),
+        batch_size: samples,
+        batches: 1,
+        timeout_ms: timeout.as_millis().min(u32::MAX as u128) as u32,
+        policy_version,
+        synthesized_share,
+    }
+}
+
+/// A batch on its way ([`ReplayConnection::sample_ahead`]).
+pub struct PendingBatch {
+    runtime: Handle,
+    task: tokio::task::JoinHandle<Result<Batch, tonic::Status>>,
+}
+
+impl PendingBatch {
+    /// Waits for the batch; errors as [`ReplayConnection::sample`] gives them.
+    pub fn wait(self) -> Result<Batch, tonic::Status> {
+        let fetched = self.runtime.block_on(self.task);
+        fetched.map_err(|e| tonic::Status::internal(format!("fetching a batch ahead: {e}")))?
+    }
+}
+
+/// `status`, as Unavailable where the connection to replay broke.
+fn connection_status(status: tonic::Status) -> tonic::Status {
+    if connection_lost(&status) {
+        tonic::Status::unavailable(format!("the connection to replay broke: {}", status.message()))
+    } else {
+        status
     }
 }
 

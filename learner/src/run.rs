@@ -41,7 +41,7 @@ use crate::losses::{Discount, augmented_reward};
 use crate::nets::PolicyInput;
 use crate::posterior::{LatentBatch, mutual_information_bonus};
 use crate::ppo::{RolloutBatch, advantages_by_agent};
-use crate::replay::ReplayConnection;
+use crate::replay::{PendingBatch, ReplayConnection};
 use crate::tensorboard::EventWriter;
 use crate::trainer::Trainer;
 use crate::validation::Validation;
@@ -88,6 +88,9 @@ struct Loop<'a> {
     /// When the previous iteration was reported, and the steps counted
     /// then: the per-iteration rate counts everything in between.
     last_report: (Instant, u64),
+    /// The next expert batch (of this many samples), fetched from replay
+    /// while the current one trains.
+    expert_ahead: Option<(u32, PendingBatch)>,
 }
 
 /// Refuses a rollout batch whose optional column (of `len` values) does
@@ -187,6 +190,7 @@ impl<'a> Loop<'a> {
             started: Instant::now(),
             env_steps_at_start: 0,
             last_report: (Instant::now(), 0),
+            expert_ahead: None,
         };
         this.env_steps_at_start = this.trainer.counters.env_steps;
         this.last_report.1 = this.trainer.counters.env_steps;
@@ -258,6 +262,7 @@ impl<'a> Loop<'a> {
             Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
         };
         let mechanism = settings.mechanism();
+        self.drop_expert_ahead();
         let mut states = Vec::new();
         let mut drawn = 0;
         while drawn < mechanism.library_size {
@@ -391,6 +396,41 @@ impl<'a> Loop<'a> {
         }
     }
 
+    /// The next expert batch of `samples`: the one fetched ahead while the
+    /// last batch trained, where it is that size and came, else one fetched
+    /// now; then the one after it is fetched ahead.
+    fn next_expert_batch(&mut self, samples: u32) -> anyhow::Result<TrajectoryChunk> {
+        let ahead = match self.expert_ahead.take() {
+            // Waited for whatever its size, so that it never races the next.
+            Some((asked, pending)) => match pending.wait() {
+                Ok(batch) if asked == samples => Some(batch.samples),
+                Ok(_) => None,
+                Err(status) => {
+                    tracing::info!(%status, "the expert batch fetched ahead did not come; fetching it again");
+                    None
+                }
+            },
+            None => None,
+        };
+        let expert = match ahead {
+            Some(expert) => expert,
+            None => self.sample("expert", samples)?,
+        };
+        let (share, version) = (self.config.dsd.as_ref().map(|d| d.weight), self.trainer.counters.policy_version);
+        let pending = self.replay.sample_ahead(&self.layout, "expert", samples, share, SAMPLE_WAIT, version);
+        self.expert_ahead = Some((samples, pending));
+        Ok(expert)
+    }
+
+    /// Waits out the expert batch fetched ahead, if any, and drops it:
+    /// replay draws every expert batch from one stream of random numbers,
+    /// so a batch asked for anything else must not race it.
+    fn drop_expert_ahead(&mut self) {
+        if let Some((_, pending)) = self.expert_ahead.take() {
+            let _ = pending.wait();
+        }
+    }
+
     fn expert_batch(&self, samples: &TrajectoryChunk) -> ExpertBatch {
         let n = samples.samples as i64;
         let device = self.trainer.device();
@@ -406,7 +446,7 @@ impl<'a> Loop<'a> {
     /// `bc_epochs` maximum-likelihood epochs over one expert batch, on the
     /// BC net (BC, π_exp) or, for the warm start, on the generator.
     fn fit_expert_batch(&mut self, warm_start: bool) -> anyhow::Result<(TrajectoryChunk, BcStats)> {
-        let expert = self.sample("expert", self.config.rollout.batch)?;
+        let expert = self.next_expert_batch(self.config.rollout.batch)?;
         let batch = self.expert_batch(&expert);
         let mut stats = Default::default();
         for _ in 0..self.config.bc_epochs {
@@ -434,7 +474,7 @@ impl<'a> Loop<'a> {
         if let Some(lockstep) = crate::lockstep::announcement(self.config, self.trainer.counters.iteration) {
             rollout = crate::lockstep::in_actor_order(rollout, self.trainer.counters.policy_version, &lockstep)?;
         }
-        let expert = self.sample("expert", rollout.samples)?;
+        let expert = self.next_expert_batch(rollout.samples)?;
         let (sample_s, updating) = (sampling.elapsed().as_secs_f64(), Instant::now());
         self.trainer.update_normalizer(&rollout.observation);
         let n = rollout.samples as i64;

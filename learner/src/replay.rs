@@ -57,22 +57,9 @@ impl ReplayConnection {
         Ok(info.layout)
     }
 
-    /// One batch of `samples` from `table`, waiting up to `timeout` for it.
-    pub fn sample(
-        &self,
-        layout: &StreamHeader,
-        table: &str,
-        samples: u32,
-        synthesized_share: Option<f64>,
-        timeout: std::time::Duration,
-        policy_version: u64,
-    ) -> Result<Batch, tonic::Status> {
-        let request = sample_request(layout, table, samples, synthesized_share, timeout, policy_version);
-        self.runtime.block_on(self.fetch(request))
-    }
-
-    /// The same batch fetched on the runtime while the caller goes on (the
-    /// learner's update): [`PendingBatch::wait`] takes it.
+    /// One batch of `samples` from `table`, replay waiting up to `timeout`
+    /// for it, fetched on the runtime while the caller goes on (the
+    /// learner's update); [`PendingBatch::wait`] takes it.
     pub fn sample_ahead(
         &self,
         layout: &StreamHeader,
@@ -82,7 +69,14 @@ impl ReplayConnection {
         timeout: std::time::Duration,
         policy_version: u64,
     ) -> PendingBatch {
-        let request = sample_request(layout, table, samples, synthesized_share, timeout, policy_version);
+        let request = SampleRequest {
+            header: Some(StreamHeader { table: table.to_string(), sender: 0, ..layout.clone() }),
+            batch_size: samples,
+            batches: 1,
+            timeout_ms: timeout.as_millis().min(u32::MAX as u128) as u32,
+            policy_version,
+            synthesized_share,
+        };
         PendingBatch { runtime: self.runtime.clone(), task: self.runtime.spawn(self.fetch(request)) }
     }
 
@@ -102,24 +96,6 @@ impl ReplayConnection {
     }
 }
 
-fn sample_request(
-    layout: &StreamHeader,
-    table: &str,
-    samples: u32,
-    synthesized_share: Option<f64>,
-    timeout: std::time::Duration,
-    policy_version: u64,
-) -> SampleRequest {
-    SampleRequest {
-        header: Some(StreamHeader { table: table.to_string(), sender: 0, ..layout.clone() }),
-        batch_size: samples,
-        batches: 1,
-        timeout_ms: timeout.as_millis().min(u32::MAX as u128) as u32,
-        policy_version,
-        synthesized_share,
-    }
-}
-
 /// A batch on its way ([`ReplayConnection::sample_ahead`]).
 pub struct PendingBatch {
     runtime: Handle,
@@ -127,7 +103,7 @@ pub struct PendingBatch {
 }
 
 impl PendingBatch {
-    /// Waits for the batch; errors as [`ReplayConnection::sample`] gives them.
+    /// Waits for the batch; errors as replay or the connection gave them.
     pub fn wait(self) -> Result<Batch, tonic::Status> {
         let fetched = self.runtime.block_on(self.task);
         fetched.map_err(|e| tonic::Status::internal(format!("fetching a batch ahead: {e}")))?

@@ -379,7 +379,7 @@ impl<'a> Loop<'a> {
     ) -> anyhow::Result<Option<crate::replay::Batch>> {
         let timeout = SAMPLE_WAIT;
         let version = self.trainer.counters.policy_version;
-        match self.replay.sample(&self.layout, table, samples, share, timeout, version) {
+        match self.replay.sample_ahead(&self.layout, table, samples, share, timeout, version).wait() {
             Ok(batch) => Ok(Some(batch)),
             Err(status) if status.code() == tonic::Code::DeadlineExceeded => {
                 tracing::info!(table, samples, "waiting for samples from replay");

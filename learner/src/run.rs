@@ -352,9 +352,13 @@ impl<'a> Loop<'a> {
     }
 
     fn sample(&self, table: &str, samples: u32) -> anyhow::Result<TrajectoryChunk> {
-        // The expert batch's share of DSD samples, as `[dsd] weight` says.
-        let share = if table == "expert" { self.config.dsd.as_ref().map(|d| d.weight) } else { None };
+        let share = if table == "expert" { self.expert_share() } else { None };
         self.sample_share(table, samples, share)
+    }
+
+    /// The expert batch's share of DSD samples, as `[dsd] weight` says.
+    fn expert_share(&self) -> Option<f64> {
+        self.config.dsd.as_ref().map(|d| d.weight)
     }
 
     /// A batch of `samples`, `share` of them synthesized by DSD when given,
@@ -416,7 +420,7 @@ impl<'a> Loop<'a> {
             Some(expert) => expert,
             None => self.sample("expert", samples)?,
         };
-        let (share, version) = (self.config.dsd.as_ref().map(|d| d.weight), self.trainer.counters.policy_version);
+        let (share, version) = (self.expert_share(), self.trainer.counters.policy_version);
         let pending = self.replay.sample_ahead(&self.layout, "expert", samples, share, SAMPLE_WAIT, version);
         self.expert_ahead = Some((samples, pending));
         Ok(expert)

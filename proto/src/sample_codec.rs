@@ -195,48 +195,72 @@ fn field_len(field: u64, payload: usize) -> usize {
     varint_len(field << 3) + varint_len(payload as u64) + payload
 }
 
-/// Each column's payload length, and the chunk's encoded length.
-fn measure(chunk: &TrajectoryChunk) -> ([usize; COLUMNS], usize) {
-    let columns = columns(chunk);
-    let payloads = columns.map(|(_, column)| column.payload_len());
-    let samples =
-        if chunk.samples == 0 { 0 } else { varint_len(SAMPLES_FIELD << 3) + varint_len(chunk.samples.into()) };
-    let fields = columns.iter().zip(payloads).filter(|&(_, p)| p > 0).map(|((field, _), p)| field_len(*field, p));
-    (payloads, samples + fields.sum::<usize>())
+/// A batch measured for writing: each column's payload length and the
+/// chunk's, so that replay's server can reserve the message and write it
+/// on one pass over the columns' lengths.
+struct Measured<'a> {
+    batch: &'a SampleBatch,
+    /// The chunk, its columns' payload lengths and its own encoded length.
+    chunk: Option<(&'a TrajectoryChunk, [usize; COLUMNS], usize)>,
+    /// The batch's other fields alone.
+    rest: SampleBatch,
+}
+
+impl<'a> Measured<'a> {
+    fn new(batch: &'a SampleBatch) -> Self {
+        let chunk = batch.samples.as_ref().map(|chunk| {
+            let columns = columns(chunk);
+            let payloads = columns.map(|(_, column)| column.payload_len());
+            let samples =
+                if chunk.samples == 0 { 0 } else { varint_len(SAMPLES_FIELD << 3) + varint_len(chunk.samples.into()) };
+            let fields =
+                columns.iter().zip(payloads).filter(|&(_, p)| p > 0).map(|((field, _), p)| field_len(*field, p));
+            (chunk, payloads, samples + fields.sum::<usize>())
+        });
+        Self { batch, chunk, rest: SampleBatch { samples: None, ..*batch } }
+    }
+
+    /// `batch.encoded_len()`.
+    fn len(&self) -> usize {
+        self.rest.encoded_len() + self.chunk.map_or(0, |(_, _, chunk_len)| field_len(SAMPLES_FIELD, chunk_len))
+    }
+
+    /// Writes the batch as prost would, byte for byte. Fails only where
+    /// `out` has no room for [`Self::len`] bytes.
+    fn write(&self, out: &mut impl BufMut) -> Result<(), prost::EncodeError> {
+        let Some((chunk, payloads, chunk_len)) = self.chunk else { return self.batch.encode(out) };
+        if out.remaining_mut() < self.len() {
+            // No room: prost's own encode says so, with its error.
+            return self.batch.encode(out);
+        }
+        let mut blocks = Blocks::new(out);
+        blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(LENGTH_DELIMITED));
+        blocks.put_varint(chunk_len as u64);
+        if chunk.samples != 0 {
+            blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(VARINT));
+            blocks.put_varint(chunk.samples.into());
+        }
+        for ((field, column), payload) in columns(chunk).into_iter().zip(payloads) {
+            if payload > 0 {
+                blocks.put_varint(field << 3 | u64::from(LENGTH_DELIMITED));
+                blocks.put_varint(payload as u64);
+                column.put_payload(&mut blocks);
+            }
+        }
+        blocks.finish();
+        self.rest.encode(out)
+    }
 }
 
 /// `batch.encoded_len()`, measured a column at a time.
 pub fn encoded_len(batch: &SampleBatch) -> usize {
-    let rest = SampleBatch { samples: None, ..*batch };
-    rest.encoded_len() + batch.samples.as_ref().map_or(0, |chunk| field_len(SAMPLES_FIELD, measure(chunk).1))
+    Measured::new(batch).len()
 }
 
 /// Writes `batch` as prost would, byte for byte, into `out`. Fails only
 /// where `out` has no room for `batch.encoded_len()` bytes.
 pub fn encode_batch(batch: &SampleBatch, out: &mut impl BufMut) -> Result<(), prost::EncodeError> {
-    let Some(chunk) = &batch.samples else { return batch.encode(out) };
-    let (payloads, chunk_len) = measure(chunk);
-    let rest = SampleBatch { samples: None, ..*batch };
-    if out.remaining_mut() < field_len(SAMPLES_FIELD, chunk_len) + rest.encoded_len() {
-        // No room: prost's own encode says so, with its error.
-        return batch.encode(out);
-    }
-    let mut blocks = Blocks::new(out);
-    blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(LENGTH_DELIMITED));
-    blocks.put_varint(chunk_len as u64);
-    if chunk.samples != 0 {
-        blocks.put_varint(SAMPLES_FIELD << 3 | u64::from(VARINT));
-        blocks.put_varint(chunk.samples.into());
-    }
-    for ((field, column), payload) in columns(chunk).into_iter().zip(payloads) {
-        if payload > 0 {
-            blocks.put_varint(field << 3 | u64::from(LENGTH_DELIMITED));
-            blocks.put_varint(payload as u64);
-            column.put_payload(&mut blocks);
-        }
-    }
-    blocks.finish();
-    rest.encode(out)
+    Measured::new(batch).write(out)
 }
 
 /// Values of a packed varint field, `from` each; None where a varint is
@@ -386,8 +410,9 @@ impl Encoder for SampleServerCodec {
     fn encode(&mut self, batch: SampleBatch, buf: &mut EncodeBuf<'_>) -> Result<(), tonic::Status> {
         // Room for the whole batch at once: grown a block at a time, the
         // buffer would be reallocated and copied a dozen times.
-        buf.reserve(encoded_len(&batch));
-        encode_batch(&batch, buf).map_err(|e| tonic::Status::internal(e.to_string()))
+        let measured = Measured::new(&batch);
+        buf.reserve(measured.len());
+        measured.write(buf).map_err(|e| tonic::Status::internal(e.to_string()))
     }
 }
 

@@ -203,6 +203,56 @@ async fn hostile_layouts_and_messages_are_refused_counted_and_replay_serves_on()
     assert_eq!(table_size(&mut c, "rollout").await, 3, "only the valid chunk is stored");
 }
 
+/// `cusgail_replay::backoff`: the waits before the 2nd..=nth stream of a
+/// client refused n − 1 times in a row (1 ms, doubling).
+fn backoff_waits(n: u32) -> std::time::Duration {
+    std::time::Duration::from_millis((1u64 << (n - 1)) - 1)
+}
+
+#[tokio::test]
+async fn a_client_that_keeps_being_refused_is_slowed_and_a_valid_producer_is_not() {
+    let server = replay();
+    let mut producer = client(&server.address, Some(TOKEN)).await;
+    insert(&mut producer, header("rollout", 42), vec![chunk(0, 3, 1)]).await.expect("the layout is taken");
+    let wrong_layout = || {
+        let mut h = header("rollout", 42);
+        h.action_width = 3;
+        h
+    };
+    // One connection, refused again and again: each stream waits longer.
+    let mut offender = client(&server.address, Some(TOKEN)).await;
+    let started = std::time::Instant::now();
+    for _ in 0..8 {
+        let err = insert(&mut offender, wrong_layout(), vec![]).await.unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition, "{err}");
+    }
+    assert!(started.elapsed() >= backoff_waits(8), "8 refusals in {:?}", started.elapsed());
+    // A new connection for each message shares the count of connections
+    // never accepted, so reconnecting does not escape it.
+    let started = std::time::Instant::now();
+    for _ in 0..3 {
+        let mut fresh = client(&server.address, Some(TOKEN)).await;
+        assert_eq!(insert(&mut fresh, wrong_layout(), vec![]).await.unwrap_err().code(), Code::FailedPrecondition);
+    }
+    assert!(started.elapsed() >= backoff_waits(11) - backoff_waits(8), "3 more in {:?}", started.elapsed());
+    // Now the offender's streams take turns of about a second, three opened
+    // at once one after another; the producer, whose stream was accepted
+    // before, is not held up by them.
+    let mut waiting = Vec::new();
+    for _ in 0..3 {
+        let mut fresh = client(&server.address, Some(TOKEN)).await;
+        waiting.push(tokio::spawn(async move { insert(&mut fresh, wrong_layout(), vec![]).await }));
+    }
+    insert(&mut producer, header("rollout", 42), vec![chunk(3, 2, 1)]).await.expect("the producer inserts");
+    assert!(!waiting[2].is_finished(), "the offender's last stream still waits its turn");
+    for refused in waiting {
+        assert_eq!(refused.await.unwrap().unwrap_err().code(), Code::FailedPrecondition);
+    }
+    let info = producer.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!(info.refused, 14, "every refusal is still answered and counted");
+    assert_eq!(table_size(&mut producer, "rollout").await, 5, "only the producer's samples are stored");
+}
+
 #[tokio::test]
 async fn a_missing_or_wrong_token_is_refused_on_every_service() {
     let server = replay();

@@ -91,6 +91,13 @@ fn load_expert(state: &mut State, files: &[PathBuf], history_frames: usize) -> R
 /// finishing, the shared-memory ingest closing and the final checkpoint.
 const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
 
+/// What a client may send on one stream before replay reads it (HTTP/2
+/// flow control; hyper's default is 1 MiB): also the most of a message
+/// replay takes in before it refuses it for its size, which made refusing
+/// an oversized message cost replay 1.0 ms instead of 0.4 ms. A chunk of
+/// 1 024 samples (~340 KB) streams in as fast (RELIABILITY.md).
+const STREAM_WINDOW_BYTES: u32 = 256 << 10;
+
 async fn serve(args: Args) -> Result<()> {
     let mut config = match &args.config {
         Some(path) => Config::load(path)?,
@@ -103,8 +110,9 @@ async fn serve(args: Args) -> Result<()> {
         config.checkpoint_dir = Some(dir);
     }
     let token = load_token(args.token_file.as_deref().or(config.token_file.as_deref())).map_err(anyhow::Error::msg)?;
-    let mut server =
-        cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref()).map_err(anyhow::Error::msg)?;
+    let mut server = cusgail_proto::tls::server(args.tls_cert.as_deref(), args.tls_key.as_deref())
+        .map_err(anyhow::Error::msg)?
+        .initial_stream_window_size(STREAM_WINDOW_BYTES);
     cusgail_proto::signal::survive_file_size_limit().context("installing the SIGXFSZ handler")?;
     let mut state = State::new(config.tables()?);
     if let Some(dir) = &config.checkpoint_dir {

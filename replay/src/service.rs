@@ -6,6 +6,7 @@
 //! `Insert` and the shared-memory subscriber ([`crate::shm`]) both call
 //! them, so both transports check, refuse, count and wait identically.
 
+use crate::backoff::RefusalBackoff;
 use crate::state::{LayoutError, State, Table};
 use crate::store::ChunkError;
 use crate::tables::Lag;
@@ -23,8 +24,13 @@ use tonic::{Request, Response, Status, Streaming};
 
 /// Refuses a stream whose layout differs from the table's.
 fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Status> {
+    static NO_SCHEMA: pb::ObservationSchema =
+        pb::ObservationSchema { hash: 0, history_frames: 0, features: Vec::new() };
+    fn schema(h: &StreamHeader) -> &pb::ObservationSchema {
+        h.schema.as_ref().unwrap_or(&NO_SCHEMA)
+    }
     let describe = |h: &StreamHeader| {
-        let s = h.schema.clone().unwrap_or_default();
+        let s = schema(h);
         format!(
             "schema {:016x} ({} features × {} frames), action width {}",
             s.hash,
@@ -33,7 +39,7 @@ fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Statu
             h.action_width
         )
     };
-    let (e, g) = (expected.schema.clone().unwrap_or_default(), got.schema.clone().unwrap_or_default());
+    let (e, g) = (schema(expected), schema(got));
     let same = e.hash == g.hash
         && e.history_frames == g.history_frames
         && e.features.len() == g.features.len()
@@ -47,6 +53,16 @@ fn check_header(expected: &StreamHeader, got: &StreamHeader) -> Result<(), Statu
             describe(got)
         )))
     }
+}
+
+/// Whether an insert stream ended in a refusal: `replay.proto` answers each
+/// with one of these codes (a wrong layout, a malformed or an oversized
+/// message); the others are a stream broken off or replay stopping.
+fn is_refusal(status: &Status) -> bool {
+    matches!(
+        status.code(),
+        tonic::Code::FailedPrecondition | tonic::Code::InvalidArgument | tonic::Code::ResourceExhausted
+    )
 }
 
 fn chunk_status(index: u64, e: ChunkError) -> Status {
@@ -73,6 +89,8 @@ pub struct ReplayService {
     snapshot: Arc<Mutex<Snapshot>>,
     /// Messages refused since start, any transport (`InfoResponse.refused`).
     refused: Arc<AtomicU64>,
+    /// gRPC connections whose insert streams were refused, slowed.
+    backoff: RefusalBackoff,
     /// Failed checkpoints since start, and the last one's error.
     checkpoint_failures: Arc<Mutex<(u64, String)>>,
     /// Set when the process stops: open insert and sample streams end, so
@@ -89,6 +107,7 @@ impl ReplayService {
             sampled: Arc::new(Notify::new()),
             snapshot: Arc::new(Mutex::new(Snapshot { at: Instant::now(), counts: [(0, 0); 3] })),
             refused: Arc::new(AtomicU64::new(0)),
+            backoff: RefusalBackoff::default(),
             checkpoint_failures: Arc::default(),
             closing: tokio::sync::watch::Sender::new(false),
         }
@@ -311,10 +330,23 @@ fn table_of(header: &StreamHeader, allowed: &[Table]) -> Result<Table, Status> {
 #[tonic::async_trait]
 impl Replay for ReplayService {
     async fn insert(&self, request: Request<Streaming<InsertRequest>>) -> Result<Response<InsertResponse>, Status> {
-        tokio::select! {
-            inserted = self.insert_stream(request.into_inner()) => inserted.map(Response::new),
+        let peer = request.remote_addr();
+        let turn = peer.map_or(Duration::ZERO, |peer| self.backoff.turn(peer, Instant::now()));
+        let inserted = tokio::select! {
+            inserted = async {
+                tokio::time::sleep(turn).await;
+                self.insert_stream(request.into_inner()).await
+            } => inserted,
             closed = self.closed() => Err(closed),
+        };
+        if let Some(peer) = peer {
+            match &inserted {
+                Ok(_) => self.backoff.accepted(peer),
+                Err(status) if is_refusal(status) => self.backoff.refused(peer, Instant::now()),
+                Err(_) => {}
+            }
         }
+        inserted.map(Response::new)
     }
 
     type SampleStream = ReceiverStream<Result<SampleBatch, Status>>;

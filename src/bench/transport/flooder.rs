@@ -14,7 +14,9 @@
 //! store nothing of it. Over gRPC a refusal ends the insert stream, so each
 //! flood message rides a stream of its own (header, then the message);
 //! over shared memory the stream stays open and the refusals follow one
-//! another on it.
+//! another on it. Replay slows a gRPC connection whose streams it keeps
+//! refusing (`cusgail_replay::backoff`); with `--reconnect` each message
+//! goes out on a new connection, which that back-off does not see.
 
 use super::Transport;
 use super::worker::{self, Worker};
@@ -55,6 +57,9 @@ pub struct FlooderArgs {
     /// Flood messages per second (0: as fast as it can).
     #[arg(long)]
     rate: f64,
+    /// gRPC: a new connection for every message.
+    #[arg(long)]
+    reconnect: bool,
     /// This flooder's stream sender id.
     #[arg(long)]
     actor_id: u32,
@@ -78,6 +83,7 @@ pub(super) fn start_flooder(
     replay: &super::consumer::ReplayProcess,
     transport: Transport,
     rate: f64,
+    reconnect: bool,
     actor_id: u32,
 ) -> Result<Worker> {
     let mut command = worker::command(binary, "transport-flooder", transport, replay);
@@ -87,6 +93,9 @@ pub(super) fn start_flooder(
         "--actor-id",
         &actor_id.to_string(),
     ]);
+    if reconnect {
+        command.arg("--reconnect");
+    }
     Worker::spawn(format!("flooder {actor_id}"), command, replay)
 }
 
@@ -175,9 +184,20 @@ enum Port {
     Shm(ShmPublisher),
     Grpc {
         runtime: tokio::runtime::Runtime,
-        grpc: tonic::client::Grpc<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>>,
+        endpoint: tonic::transport::Endpoint,
+        bearer: Bearer,
+        /// The connection, or `None` when each message opens its own.
+        grpc: Option<GrpcClient>,
         header: Bytes,
     },
+}
+
+type GrpcClient =
+    tonic::client::Grpc<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>>;
+
+async fn connect(endpoint: &tonic::transport::Endpoint, bearer: &Bearer) -> Result<GrpcClient> {
+    let channel = endpoint.connect().await.context("connecting to replay")?;
+    Ok(tonic::client::Grpc::new(tonic::service::interceptor::InterceptedService::new(channel, bearer.clone())))
 }
 
 impl Port {
@@ -190,13 +210,11 @@ impl Port {
             }
             Transport::Grpc => {
                 let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-                let channel = runtime
-                    .block_on(tonic::transport::Endpoint::from_shared(format!("http://{}", args.address))?.connect())?;
+                let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{}", args.address))?;
                 let bearer = Bearer::new(&args.token).map_err(anyhow::Error::msg)?;
-                let grpc =
-                    tonic::client::Grpc::new(tonic::service::interceptor::InterceptedService::new(channel, bearer));
+                let grpc = if args.reconnect { None } else { Some(runtime.block_on(connect(&endpoint, &bearer))?) };
                 let header = InsertRequest { item: Some(Item::Header(header.clone())) }.encode_to_vec().into();
-                Self::Grpc { runtime, grpc, header }
+                Self::Grpc { runtime, endpoint, bearer, grpc, header }
             }
         })
     }
@@ -211,7 +229,15 @@ impl Port {
                 })?;
                 Ok(false)
             }
-            Self::Grpc { runtime, grpc, header } => runtime.block_on(async {
+            Self::Grpc { runtime, endpoint, bearer, grpc, header } => runtime.block_on(async {
+                let mut own;
+                let grpc = match grpc {
+                    Some(grpc) => grpc,
+                    None => {
+                        own = connect(endpoint, bearer).await?;
+                        &mut own
+                    }
+                };
                 grpc.ready().await.context("replay's connection")?;
                 let stream = tokio_stream::iter([header.clone(), message.clone()]);
                 let path = PathAndQuery::from_static("/cusgail.v1.Replay/Insert");

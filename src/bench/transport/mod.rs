@@ -115,6 +115,14 @@ pub struct TransportArgs {
     /// Flood messages per second of each flooder (0: as fast as it can).
     #[arg(long, default_value_t = 1000.0)]
     flood_rate: f64,
+    /// gRPC flooders open a new connection for every flood message, as a
+    /// client evading replay's back-off on a refused connection would.
+    #[arg(long)]
+    flood_reconnect: bool,
+    /// Runs of each transport (alone, then flooded with `--flooders`),
+    /// taken in turn, so that the machine's drift falls on both alike.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -129,6 +137,8 @@ struct Report {
     batch_samples: u32,
     consumer_streams: usize,
     flood_rate: f64,
+    /// gRPC flooders opened a connection per message.
+    flood_reconnect: bool,
     observation_len: usize,
     /// Bytes of one sample's columns as an actor sends them.
     sample_bytes: f64,
@@ -140,6 +150,8 @@ struct Report {
 #[derive(Serialize)]
 struct Run {
     transport: Transport,
+    /// Which of the `--rounds` this run belongs to, from 0.
+    round: usize,
     samples: u64,
     seconds: f64,
     samples_per_s: f64,
@@ -167,6 +179,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     );
     ensure!(args.shm_samples >= 1 && args.grpc_samples >= 1, "--shm-samples and --grpc-samples must be at least 1");
     ensure!(args.timeout_s >= 1, "--timeout-s must be at least 1");
+    ensure!(args.rounds >= 1, "--rounds must be at least 1");
     ensure!(args.flood_rate >= 0.0 && args.flood_rate.is_finite(), "--flood-rate must be 0 or more");
     let binaries = Binaries::find()?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the consumer's tokio runtime")?;
@@ -174,12 +187,14 @@ pub fn run(args: &TransportArgs) -> Result<()> {
     let mut sample_bytes = 0.0;
     let floods = if args.flooders > 0 { vec![0, args.flooders] } else { vec![0] };
     for (transport, per_producer) in [(Transport::Shm, args.shm_samples), (Transport::Grpc, args.grpc_samples)] {
-        for &flooders in &floods {
-            let chunks = per_producer.div_ceil(args.chunk.into());
-            let (run, bytes) = measure(&runtime, &binaries, args, transport, chunks, flooders)
-                .with_context(|| format!("{} run with {flooders} flooders", name(transport)))?;
-            runs.push(run);
-            sample_bytes = bytes;
+        for round in 0..args.rounds {
+            for &flooders in &floods {
+                let chunks = per_producer.div_ceil(args.chunk.into());
+                let (run, bytes) = measure(&runtime, &binaries, args, transport, chunks, flooders, round)
+                    .with_context(|| format!("{} run with {flooders} flooders", name(transport)))?;
+                runs.push(run);
+                sample_bytes = bytes;
+            }
         }
     }
     let report = Report {
@@ -189,6 +204,7 @@ pub fn run(args: &TransportArgs) -> Result<()> {
         batch_samples: args.batch,
         consumer_streams: args.streams,
         flood_rate: args.flood_rate,
+        flood_reconnect: args.flood_reconnect,
         observation_len: OBSERVATION_LEN,
         sample_bytes,
         runs,
@@ -258,21 +274,58 @@ fn print_table(r: &Report) {
         c.prost_batch_decode
     );
     for flooded in r.runs.iter().filter(|run| run.flooders > 0) {
-        let Some(alone) = r.runs.iter().find(|run| run.transport == flooded.transport && run.flooders == 0) else {
+        let Some(alone) = r
+            .runs
+            .iter()
+            .find(|run| run.transport == flooded.transport && run.round == flooded.round && run.flooders == 0)
+        else {
             continue;
         };
+        print!("round {}: ", flooded.round + 1);
         println!(
-            "{} under a flood of {} × {} messages/s (all refused and counted): valid samples/s {:+.1} %, producers' send/s {:+.1} %; \
+            "{} under a flood of {} × {} messages/s{} (all refused and counted): valid samples/s {:+.1} %, producers' send/s {:+.1} %; \
              CPU per second of the run: replay {:.2} (alone {:.2}), the flooders {:.2}",
             name(flooded.transport),
             flooded.flooders,
             r.flood_rate,
+            if r.flood_reconnect && flooded.transport == Transport::Grpc { ", a connection each" } else { "" },
             100.0 * (flooded.samples_per_s / alone.samples_per_s - 1.0),
             100.0 * (flooded.producer_samples_per_s / alone.producer_samples_per_s - 1.0),
             flooded.replay_cpu_s / flooded.seconds,
             alone.replay_cpu_s / alone.seconds,
             flooded.flooders_cpu_s / flooded.seconds
         );
+    }
+    if r.runs.iter().any(|run| run.round > 0) {
+        for transport in [Transport::Shm, Transport::Grpc] {
+            let median_of = |flooded: bool| {
+                median(
+                    r.runs
+                        .iter()
+                        .filter(|run| run.transport == transport && (run.flooders > 0) == flooded)
+                        .map(|run| run.samples_per_s),
+                )
+            };
+            let (alone, flooded) = (median_of(false), median_of(true));
+            print!("{}: median samples/s alone {alone:.0}", name(transport));
+            if flooded.is_nan() {
+                println!();
+            } else {
+                println!(", flooded {flooded:.0} ({:+.1} %)", 100.0 * (flooded / alone - 1.0));
+            }
+        }
+    }
+}
+
+/// The median of `values` (the mean of the middle two for an even count);
+/// NaN for none.
+fn median(values: impl Iterator<Item = f64>) -> f64 {
+    let mut values: Vec<f64> = values.collect();
+    values.sort_by(f64::total_cmp);
+    match values.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => values[n / 2],
+        n => (values[n / 2 - 1] + values[n / 2]) / 2.0,
     }
 }
 
@@ -303,6 +356,7 @@ fn measure(
     transport: Transport,
     chunks: u64,
     flooders: usize,
+    round: usize,
 ) -> Result<(Run, f64)> {
     let total = args.producers as u64 * chunks * u64::from(args.chunk);
     eprintln!(
@@ -322,7 +376,7 @@ fn measure(
     let mut flood = Vec::with_capacity(flooders);
     for k in 0..flooders {
         let id = (args.producers + k) as u32 + 1;
-        flood.push(start_flooder(&binaries.cusgail, &replay, transport, args.flood_rate, id)?);
+        flood.push(start_flooder(&binaries.cusgail, &replay, transport, args.flood_rate, args.flood_reconnect, id)?);
     }
     for flooder in &mut flood {
         flooder.ready()?;
@@ -374,6 +428,7 @@ fn measure(
     let sample_bytes = sent.bytes as f64 / sent.samples as f64;
     let samples_per_s = total as f64 / seconds;
     let run = Run {
+        round,
         transport,
         samples: total,
         seconds,
@@ -444,5 +499,12 @@ mod tests {
         assert_eq!(utc_date(951_782_400), "2000-02-29");
         assert_eq!(utc_date(1_709_164_800 + 86_399), "2024-02-29");
         assert_eq!(utc_date(1_735_689_600), "2025-01-01");
+    }
+
+    #[test]
+    fn medians_of_odd_and_even_counts() {
+        assert_eq!(median([3.0, 1.0, 2.0].into_iter()), 2.0);
+        assert_eq!(median([4.0, 1.0, 3.0, 2.0].into_iter()), 2.5);
+        assert!(median(std::iter::empty()).is_nan());
     }
 }

@@ -66,20 +66,9 @@ static ALLOCATOR: Largest = Largest;
 /// next case starts counting afresh (so that proptest shrinks to the input
 /// that allocated, not to any input after it).
 fn assert_allocations_bounded(target: &str) {
-    assert_allocations_within(target, MAX_ALLOCATION);
-}
-
-fn assert_allocations_within(target: &str, bound: usize) {
     let largest = LARGEST.with(|largest| largest.replace(0));
-    assert!(largest <= bound, "{target}: an allocation of {largest} bytes (bound {bound})");
+    assert!(largest <= MAX_ALLOCATION, "{target}: an allocation of {largest} bytes (bound {MAX_ALLOCATION})");
 }
-
-/// What reading an MCAP file may allocate: mcap (through binrw) takes a
-/// string's or a byte field's u32 length from the file and reserves it
-/// before it finds the record too short, so a mangled length costs up to
-/// 4 GiB of address space (never touched: the read then fails). Every
-/// record's own length is bounded (`cusgail_dataset::RECORD_LENGTH_LIMIT`).
-const MAX_MCAP_ALLOCATION: usize = u32::MAX as usize;
 
 /// `bytes` with one byte replaced, a span of up to 16 cut out and `insert`
 /// put in: the mutations of the importers' property tests.
@@ -293,14 +282,15 @@ proptest! {
 
     // Found by this target: a data set whose chunk record claimed a huge
     // uncompressed size aborted reading (mcap's MessageStream allocated
-    // 7.6e18 bytes); the reader now bounds every record, and what is left
-    // is mcap's trust in string lengths (MAX_MCAP_ALLOCATION).
+    // 7.6e18 bytes), and a string length up to 4 GiB was reserved before
+    // the record was found too short; the reader now bounds every record
+    // and checks every string's length against its record.
     #[test]
     fn data_sets_read_or_are_refused(m in mutation()) {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("fuzzed.mcap");
         std::fs::write(&path, mangled(dataset(), m.0, m.1, m.2, &m.3)).unwrap();
         let _ = cusgail_dataset::read(&path);
-        assert_allocations_within("cusgail_dataset::read", MAX_MCAP_ALLOCATION);
+        assert_allocations_bounded("cusgail_dataset::read");
     }
 }

@@ -12,7 +12,8 @@
 //! | [`topics::STYLES`] | `cusgail.v1.StyleClassification` | once, last, after `cusgail data classify` |
 //!
 //! [`generate()`] records the built-in expert drivers on a scenario;
-//! [`read()`] loads and checks a file; [`Summary`] describes one;
+//! [`read()`] loads and checks a file ([`mcap_messages`]: any MCAP file's
+//! messages, every size it states bounded); [`Summary`] describes one;
 //! [`expert_samples()`] turns one into (observation, action, style, command)
 //! samples by observing every recorded scene; [`SceneRecorder`] writes the
 //! Foxglove scene alone, for recordings of simulated traffic; [`styles`] is
@@ -27,6 +28,7 @@
 pub mod atomic;
 mod generate;
 pub mod import;
+mod mcap_stream;
 mod read;
 mod samples;
 mod scene;
@@ -36,7 +38,8 @@ pub mod synthesis;
 mod write;
 
 pub use generate::{GenerateOptions, generate};
-pub use read::{Dataset, RECORD_LENGTH_LIMIT, mcap_messages, read};
+pub use mcap_stream::{McapMessages, McapReadError, RECORD_LENGTH_LIMIT, mcap_messages};
+pub use read::{Dataset, read};
 pub use samples::{ACTION_WIDTH, expert_samples, recorded_vehicle, stream_header};
 pub use scene::{SceneRecorder, VehicleBox};
 pub use summary::{Distribution, Summary};

@@ -1,5 +1,6 @@
 //! Loading and checking a data set file.
 
+use crate::mcap_stream::mcap_messages;
 use crate::{DatasetError, FORMAT_VERSION, topics};
 use cusgail_proto::cusgail::v1 as pb;
 use prost::Message;
@@ -22,20 +23,6 @@ impl Dataset {
         let styles = self.styles.as_ref()?;
         Some(styles.vehicle_id.iter().zip(&styles.style).map(|(&id, &s)| (id, s as u32)).collect())
     }
-}
-
-/// The longest record (a message, or one inside a chunk) read from an MCAP
-/// file: a mangled length beyond it is refused before anything is allocated
-/// for it. Cusgail's data sets and checkpoints hold records of a few MB.
-pub const RECORD_LENGTH_LIMIT: usize = 64 << 20;
-
-/// The messages of the MCAP file at `path`, read as they come (the file is
-/// not held in memory whole), each record at most [`RECORD_LENGTH_LIMIT`]
-/// long. The error is opening's.
-pub fn mcap_messages(path: &Path) -> std::io::Result<mcap::io::MessageReader<std::io::BufReader<std::fs::File>>> {
-    let file = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(path)?);
-    let options = mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(RECORD_LENGTH_LIMIT);
-    Ok(mcap::io::MessageReader::new_with_options(file, options))
 }
 
 /// Reads and validates a data set. Errors name the file and what is wrong:

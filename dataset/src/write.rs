@@ -157,7 +157,7 @@ pub(crate) fn rewrite_with(
     schema: &str,
     message: &impl prost::Message,
 ) -> Result<(), DatasetError> {
-    let stream = crate::read::mcap_messages(path).map_err(|e| DatasetError::io(path, format!("cannot read: {e}")))?;
+    let stream = crate::mcap_messages(path).map_err(|e| DatasetError::io(path, format!("cannot read: {e}")))?;
     let mut writer = McapWriter::create(path)?;
     let mut channels: BTreeMap<u16, u16> = BTreeMap::new();
     let mut last = 0;

@@ -9,7 +9,11 @@
 //! one count, so that a client opening a new connection for each bad message
 //! is slowed too. After `k` refusals in a row, an offender starts at most one
 //! insert stream per [`penalty`]`(k)` (1 ms, doubling, at most 1 s); streams
-//! opened meanwhile wait their turn, without CPU. An accepted stream clears
+//! opened meanwhile wait their turn, without CPU, but none longer than
+//! [`LONGEST_WAIT`], so that a flood of streams opened together cannot lock a
+//! new producer out for minutes. While a stream waits, HTTP/2 flow control
+//! bounds what its sender can have buffered in replay (replay's 256 KiB
+//! stream window). An accepted stream clears
 //! its connection's own count, and [`FORGET_AFTER`] without a refusal
 //! clears any. Connections with accepted streams never wait for others'
 //! refusals, so valid producers keep their pace through a flood; a new one
@@ -26,6 +30,8 @@ use std::time::{Duration, Instant};
 const FIRST_PENALTY: Duration = Duration::from_millis(1);
 /// The longest wait between two streams of an offender.
 const MAX_PENALTY: Duration = Duration::from_secs(1);
+/// The longest any stream waits for its turn.
+pub const LONGEST_WAIT: Duration = Duration::from_secs(2);
 /// An offender without a refusal for this long starts afresh.
 pub const FORGET_AFTER: Duration = Duration::from_secs(10);
 /// Entries kept before the forgotten ones are swept out, and connections
@@ -94,7 +100,7 @@ impl RefusalBackoff {
             ledger.strikes.remove(&offender);
             return Duration::ZERO;
         }
-        let start = s.next_start.max(now);
+        let start = s.next_start.max(now).min(now + LONGEST_WAIT);
         s.next_start = start + penalty(s.count);
         start - now
     }
@@ -184,6 +190,18 @@ mod tests {
         backoff.accepted(peer(200));
         assert_eq!(backoff.turn(peer(200), t0), Duration::ZERO);
         assert_eq!(backoff.turn(peer(202), t0), 3 * penalty(5), "the flood's count is not cleared by it");
+    }
+
+    #[test]
+    fn streams_opened_together_take_turns_of_at_most_the_longest_wait() {
+        let backoff = RefusalBackoff::default();
+        let t0 = Instant::now();
+        for port in 0..20 {
+            backoff.refused(peer(port), t0);
+        }
+        let waits: Vec<Duration> = (100..105).map(|port| backoff.turn(peer(port), t0)).collect();
+        let second = Duration::from_secs(1);
+        assert_eq!(waits, [second, 2 * second, LONGEST_WAIT, LONGEST_WAIT, LONGEST_WAIT]);
     }
 
     #[test]

@@ -61,6 +61,9 @@ fn bench_reports_every_part() {
     for figure in ["episode_moment_us", "cold_20s_moment_us"] {
         assert!(report["dc_moments"][figure].as_f64().is_some_and(|us| us > 0.0), "the DC moment part: {report}");
     }
+    let copies = &report["column_copies"];
+    assert!(copies["seconds"].as_f64().is_some_and(|s| s > 0.0), "the column-copies part: {report}");
+    assert!(copies["share_of_iteration"].as_f64().is_some_and(|f| f > 0.0 && f < 1.0), "{report}");
 }
 
 #[test]

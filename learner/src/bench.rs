@@ -107,6 +107,19 @@ struct Report {
     /// A DC moment's cost; actors take one per agent a second in
     /// style-conditioned runs.
     dc_moments: DcMoments,
+    /// Copying an iteration's decoded batches into tensors, column by column.
+    column_copies: ColumnCopies,
+}
+
+/// What the learner spends turning the columns of an iteration's decoded
+/// batches (a rollout batch and an expert batch of the roofline's batch
+/// size) into tensors, one copy per column: the most that keeping a batch as
+/// one tensor from replay's wire to libtorch could save.
+#[derive(Debug, Serialize)]
+struct ColumnCopies {
+    seconds: f64,
+    /// Of the roofline's timed iteration.
+    share_of_iteration: f64,
 }
 
 /// Actor rollouts in one setting of the collision-avoidance mechanism.
@@ -188,6 +201,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let flops = policy.flops_per_sample() as f64 * b as f64;
     let rollouts = rollout_speeds(args, &cpu_trainer)?;
     let dc_moments = dc_moment_micros()?;
+    let copies_s = column_copies_seconds(roofline.batch, shape, args.repeats);
+    let column_copies = ColumnCopies { seconds: copies_s, share_of_iteration: copies_s / roofline.iteration_s };
     let report = Report {
         roofline,
         python_flops_per_sample,
@@ -209,6 +224,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         inference_ratio: torch_s / rust_s,
         rollouts,
         dc_moments,
+        column_copies,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -387,6 +403,26 @@ struct DcMoments {
     cold_20s_moment_us: f64,
 }
 
+/// [`ColumnCopies`]: the copies `run.rs` makes of a decoded rollout batch
+/// (observation, action, style, command, and behaviour log-probability,
+/// advantage, return and policy mask per sample) and expert batch
+/// (observation, action, style, command) of `batch` samples.
+fn column_copies_seconds(batch: usize, shape: ObservationShape, repeats: usize) -> f64 {
+    let n = batch as i64;
+    let observation = vec![0.5f32; batch * shape.len() as usize];
+    let (action, per_sample, labels) = (vec![0.5f32; 2 * batch], vec![0.5f32; batch], vec![1u32; batch]);
+    median_seconds(repeats.max(5), || {
+        for per_sample_columns in [4, 0] {
+            let _ = Tensor::from_slice(&observation).view([n, shape.len()]);
+            let _ = Tensor::from_slice(&action).view([n, 2]);
+            let _ = (crate::run::ids(&labels, Device::Cpu), crate::run::ids(&labels, Device::Cpu));
+            for _ in 0..per_sample_columns {
+                let _ = Tensor::from_slice(&per_sample);
+            }
+        }
+    })
+}
+
 fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
     work(); // warm-up
     let mut times: Vec<f64> = (0..repeats.max(1))
@@ -527,6 +563,12 @@ fn print_table(r: &Report) {
         r.libtorch_inference_samples_per_s,
         r.libtorch_gflops,
         r.inference_ratio
+    );
+    println!(
+        "decoded batches to tensors, a copy per column (a rollout and an expert batch of {}): {:.2} ms = {:.2} % of the iteration",
+        r.roofline.batch,
+        1e3 * r.column_copies.seconds,
+        100.0 * r.column_copies.share_of_iteration
     );
     println!("actor rollouts (one thread, merge, agents per simulation as --rollout-agents):");
     for s in &r.rollouts {

@@ -837,7 +837,8 @@ fn synthesized_share(expert: &TrajectoryChunk) -> f64 {
     expert.synthesized.iter().filter(|&&s| s).count() as f64 / expert.samples.max(1) as f64
 }
 
-fn ids(values: &[u32], device: tch::Device) -> Tensor {
+/// Labels (style, command, latent code) as the int64 tensor the networks index with.
+pub(crate) fn ids(values: &[u32], device: tch::Device) -> Tensor {
     Tensor::from_slice(&values.iter().map(|&v| v as i64).collect::<Vec<_>>()).to_device(device)
 }
 

@@ -14,9 +14,10 @@
 //! store nothing of it. Over gRPC a refusal ends the insert stream, so each
 //! flood message rides a stream of its own (header, then the message);
 //! over shared memory the stream stays open and the refusals follow one
-//! another on it. Replay slows a gRPC connection whose streams it keeps
+//! another on it. Replay slows a gRPC client whose streams it keeps
 //! refusing (`cusgail_replay::backoff`); with `--reconnect` each message
-//! goes out on a new connection, which that back-off does not see.
+//! goes out on a new connection, as a client trying to escape that would
+//! (the back-off counts it with every connection never accepted).
 
 use super::Transport;
 use super::worker::{self, Worker};

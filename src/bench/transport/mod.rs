@@ -116,7 +116,7 @@ pub struct TransportArgs {
     #[arg(long, default_value_t = 1000.0)]
     flood_rate: f64,
     /// gRPC flooders open a new connection for every flood message, as a
-    /// client evading replay's back-off on a refused connection would.
+    /// client trying to escape replay's back-off would.
     #[arg(long)]
     flood_reconnect: bool,
     /// Runs of each transport (alone, then flooded with `--flooders`),

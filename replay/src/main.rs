@@ -94,8 +94,8 @@ const STOP_DEADLINE: std::time::Duration = std::time::Duration::from_secs(60);
 /// What a client may send on one stream before replay reads it (HTTP/2
 /// flow control; hyper's default is 1 MiB): also the most of a message
 /// replay takes in before it refuses it for its size, which made refusing
-/// an oversized message cost replay 1.0 ms instead of 0.4 ms. A chunk of
-/// 1 024 samples (~340 KB) streams in as fast (RELIABILITY.md).
+/// an oversized message cost replay 1.0 ms instead of 0.4 ms. Loopback
+/// ingest at full speed pays about 2 % for it (RELIABILITY.md).
 const STREAM_WINDOW_BYTES: u32 = 256 << 10;
 
 async fn serve(args: Args) -> Result<()> {

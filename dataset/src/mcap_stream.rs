@@ -86,7 +86,7 @@ impl<R: Read> McapMessages<R> {
             }
             let added = match mcap::parse_record(opcode, data) {
                 Err(e) => Err(e),
-                Ok(Record::Schema { header, data }) => self.channels.add_schema(header, Cow::Owned(data.into_owned())),
+                Ok(Record::Schema { header, data }) => self.channels.add_schema_from_slice(header, &data),
                 Ok(Record::Channel(channel)) => self.channels.add_channel(channel),
                 Ok(Record::Message { header, data }) => {
                     return Some(match self.channels.get(header.channel_id) {

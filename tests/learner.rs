@@ -61,6 +61,14 @@ fn bench_reports_every_part() {
     for figure in ["episode_moment_us", "cold_20s_moment_us"] {
         assert!(report["dc_moments"][figure].as_f64().is_some_and(|us| us > 0.0), "the DC moment part: {report}");
     }
+    // The roofline's iteration in the learner's schedule (on a CPU with the
+    // bench's two threads, the discriminator beside two PPO epochs), and
+    // sequentially, in turn.
+    let roofline = &report["roofline"];
+    assert_eq!(roofline["schedule"], serde_json::json!({"overlapped": {"ppo_epochs": 2}}), "{report}");
+    for figure in ["iteration_s", "sequential_iteration_s"] {
+        assert!(roofline[figure].as_f64().is_some_and(|s| s > 0.0), "{figure}: {report}");
+    }
     let copies = &report["column_copies"];
     assert!(copies["seconds"].as_f64().is_some_and(|s| s > 0.0), "the column-copies part: {report}");
     assert!(copies["share_of_iteration"].as_f64().is_some_and(|f| f > 0.0 && f < 1.0), "{report}");

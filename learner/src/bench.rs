@@ -432,8 +432,13 @@ fn median_seconds(repeats: usize, mut work: impl FnMut()) -> f64 {
             start.elapsed().as_secs_f64()
         })
         .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    median(&mut times)
+}
+
+/// The median of `values` (the upper one of an even count); sorts them.
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
 }
 
 fn python_peer(args: &BenchArgs, shape: ObservationShape) -> anyhow::Result<serde_json::Value> {
@@ -536,6 +541,10 @@ fn print_table(r: &Report) {
         roof.achieved_samples_per_s,
         roof.achieved_gflops,
         100.0 * roof.fraction_of_roofline
+    );
+    println!(
+        "  update schedule {:?}; the same iteration with its update sequential: {:.3} s",
+        roof.schedule, roof.sequential_iteration_s
     );
     println!(
         "learner update ({}, {} threads, batch {}, minibatch {}, observation {}):",

@@ -10,7 +10,8 @@
 //! - [`parallel`]: data parallelism over devices; [`optim`]: Adam with
 //!   clipping; [`normalizer`]: running observation statistics.
 //! - [`flops`]: what one iteration costs in FLOPs (the bench's roofline).
-//! - [`trainer`]: the learner's whole state, its weights export
+//! - [`trainer`]: the learner's whole state, its adversarial update (whose
+//!   two parts [`overlap`] runs side by side on a CPU), its weights export
 //!   ([`export`]) and checkpoints ([`checkpoint`]).
 //! - [`experiment`]: the TOML experiment config; [`handle`]: a running
 //!   experiment as the control service steers it; [`run`]: the training
@@ -39,6 +40,7 @@ pub mod losses;
 pub mod nets;
 pub mod normalizer;
 pub mod optim;
+pub mod overlap;
 pub mod parallel;
 pub mod parallel_check;
 pub mod posterior;

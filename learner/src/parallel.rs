@@ -67,6 +67,11 @@ pub trait Shard: Send {
 macro_rules! shard_by_rows {
     ($batch:ident { $first:ident $(, $field:ident)* $(,)? }) => {
         impl $batch {
+            /// A second handle on the same tensors.
+            pub fn shallow_clone(&self) -> Self {
+                Self { $first: self.$first.shallow_clone(), $($field: self.$field.shallow_clone(),)* }
+            }
+
             pub fn select_rows(&self, index: &tch::Tensor) -> Self {
                 Self {
                     $first: self.$first.index_select(0, index),
@@ -306,6 +311,8 @@ mod tests {
         tch::manual_seed(5);
         let mut two = Replicated::new(&[Device::Cpu, Device::Cpu], adam, mlp);
         assert_eq!(snapshot(&one), snapshot(&two));
+        let handle = batch.shallow_clone();
+        assert_eq!((handle.x.data_ptr(), handle.y.data_ptr()), (batch.x.data_ptr(), batch.y.data_ptr()));
         let epoch = batch.shuffled_minibatches(16, &mut crate::shuffle::Shuffler::new(1));
         assert_eq!(epoch.iter().map(|b| b.rows()).collect::<Vec<_>>(), [16, 16, 5]);
         for _ in 0..3 {

@@ -6,8 +6,9 @@
 //! 2. fold the rollouts into the observation normaliser;
 //! 3. reward each generated pair with the discriminator (−log(1 − D), or
 //!    DC's class-aware reward), value it with the critic, GAE per agent;
-//! 4. PPO epochs on the generator, then discriminator epochs (balance
-//!    penalty) on expert vs generated pairs;
+//! 4. PPO epochs on the generator and discriminator epochs (balance
+//!    penalty) on expert vs generated pairs (on a CPU side by side:
+//!    [`crate::overlap`]);
 //! 5. publish the new weights (version + 1, with the curriculum's agent
 //!    count), log the diagnostics, checkpoint now and then;
 //! 6. every `evaluation.every_iterations`, validate the policy on the
@@ -34,7 +35,7 @@ use prost::Message;
 use tch::{Kind, Tensor};
 
 use crate::bc::{BcStats, ExpertBatch};
-use crate::discriminator::{PairBatch, discriminator_check, generator_reward};
+use crate::discriminator::{PairBatch, generator_reward};
 use crate::experiment::{Algorithm, CollisionAvoidanceConfig, ExperimentConfig};
 use crate::handle::{ExperimentHandle, WeightsHub, unix_now};
 use crate::losses::{Discount, augmented_reward};
@@ -508,6 +509,13 @@ impl<'a> Loop<'a> {
                         (measured on classified expert scenes)";
             require_per_sample(&rollout, rollout.style_distance.len(), what)?;
         }
+        if driver_classes && let Some(i) = expert.style.iter().position(|s| !(1..=3).contains(s)) {
+            bail!(
+                "DC's discriminator needs every expert sample's driver style, but expert sample {i} has style {}: \
+                 classify the training data (`cusgail data classify FILE`) and restart replay",
+                expert.style[i]
+            );
+        }
         let distance = if driver_classes {
             Tensor::from_slice(&rollout.style_distance).to_device(device)
         } else {
@@ -571,22 +579,6 @@ impl<'a> Loop<'a> {
             latent,
             command,
         };
-        let (mut ppo, mut epochs) = (crate::ppo::PpoStats::default(), 0);
-        while epochs < self.config.ppo.epochs {
-            ppo = self.trainer.ppo_epoch(&generator);
-            epochs += 1;
-            let target_kl = self.config.ppo.target_kl;
-            if target_kl > 0.0 && ppo.approx_kl > target_kl {
-                break;
-            }
-        }
-        if driver_classes && let Some(i) = expert.style.iter().position(|s| !(1..=3).contains(s)) {
-            bail!(
-                "DC's discriminator needs every expert sample's driver style, but expert sample {i} has style {}: \
-                 classify the training data (`cusgail data classify FILE`) and restart replay",
-                expert.style[i]
-            );
-        }
         let expert_batch = self.expert_batch(&expert);
         let pairs = PairBatch {
             expert_observation: expert_batch.observation,
@@ -595,24 +587,9 @@ impl<'a> Loop<'a> {
             generated_observation: observation,
             generated_action: action,
         };
-        // The update schedule: no step for a discriminator already ahead.
-        let settings = &self.config.discriminator;
-        let (mut discriminator, mut skipped) = (Default::default(), false);
-        if settings.max_accuracy < 1.0 {
-            discriminator = discriminator_check(self.trainer.discriminator(), &pairs, settings);
-            skipped = discriminator.accuracy > settings.max_accuracy;
-        }
-        if !skipped {
-            for _ in 0..settings.epochs {
-                discriminator = self.trainer.discriminator_epoch(&pairs);
-            }
-        }
-        let mut posterior = None;
-        if let Some(pairs) = &latent_pairs {
-            for _ in 0..self.config.discriminator.epochs {
-                posterior = Some(self.trainer.posterior_epoch(pairs));
-            }
-        }
+        let schedule = self.trainer.update_schedule();
+        let update = self.trainer.adversarial_update(&generator, pairs, latent_pairs, schedule);
+        let (ppo, discriminator, skipped) = (&update.ppo, &update.discriminator, update.discriminator_skipped);
         self.trainer.counters.env_steps += rollout.samples as u64;
         self.trainer.count_branch_samples(&rollout.command);
 
@@ -633,7 +610,7 @@ impl<'a> Loop<'a> {
         if let Some(divisor) = reward_scale {
             scalars.push(("rollout/reward_scale".into(), divisor as f64));
         }
-        if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, posterior) {
+        if let (Some(bonus_mean), Some(posterior)) = (bonus_mean, update.posterior) {
             scalars.push(("infogail/posterior_loss".into(), posterior.loss));
             scalars.push(("infogail/posterior_accuracy".into(), posterior.accuracy));
             scalars.push(("infogail/mutual_information_bonus".into(), bonus_mean));
@@ -671,7 +648,7 @@ impl<'a> Loop<'a> {
                 ("ppo/std_acceleration".into(), ppo.std[0]),
                 ("ppo/std_yaw_rate".into(), ppo.std[1]),
                 ("ppo/approx_kl".into(), ppo.approx_kl),
-                ("ppo/epochs".into(), epochs as f64),
+                ("ppo/epochs".into(), update.ppo_epochs as f64),
                 ("ppo/clip_fraction".into(), ppo.clip_fraction),
                 ("ppo/explained_variance".into(), explained_variance(&values, &returns)),
                 ("rollout/reward_mean".into(), reward_mean),

@@ -21,6 +21,13 @@ impl Shuffler {
         z ^ (z >> 31)
     }
 
+    /// A second stream, seeded from this one's next draw: for work that runs
+    /// beside this stream's, so that neither's draws depend on when the
+    /// other takes them.
+    pub fn fork(&mut self) -> Self {
+        Self::new(self.next())
+    }
+
     /// `n` draws from U[0, 1) as f32 (24 random bits each).
     pub fn uniform(&mut self, n: usize, device: Device) -> Tensor {
         let draws: Vec<f32> = (0..n).map(|_| (self.next() >> 40) as f32 / (1u64 << 24) as f32).collect();

@@ -13,11 +13,12 @@ use tch::{Device, Tensor};
 use crate::bc::{BcConfig, BcStats, ExpertBatch, bc_epoch};
 use crate::checkpoint::{self, CheckpointError};
 use crate::discriminator::{
-    DiscriminatorConfig, DiscriminatorKind, DiscriminatorStats, PairBatch, discriminator_epoch,
+    DiscriminatorConfig, DiscriminatorKind, DiscriminatorStats, PairBatch, discriminator_check, discriminator_epoch,
 };
 use crate::export::policy_weights;
 use crate::nets::{ActorCritic, Discriminator, GaussianPolicy, NetworkConfig, ObservationShape, Posterior};
 use crate::normalizer::{Normalizer, NormalizerTensors, RewardScale};
+use crate::overlap::{UpdateSchedule, run_beside};
 use crate::parallel::Replicated;
 use crate::posterior::{LatentBatch, PosteriorStats, posterior_epoch};
 use crate::ppo::{PpoConfig, PpoStats, RolloutBatch, ppo_epoch};
@@ -124,6 +125,46 @@ impl From<SavedSchema> for ObservationSchema {
     }
 }
 
+/// What one [`Trainer::adversarial_update`] did: each network's last epoch.
+#[derive(Debug, Default)]
+pub struct AdversarialUpdate {
+    pub ppo: PpoStats,
+    pub ppo_epochs: usize,
+    pub discriminator: DiscriminatorStats,
+    /// No discriminator epoch ran: it already told the pairs apart better
+    /// than `discriminator.max_accuracy`.
+    pub discriminator_skipped: bool,
+    /// InfoGAIL's posterior, where the update had latent pairs.
+    pub posterior: Option<PosteriorStats>,
+}
+
+/// PPO's epochs over one batch, stopped for good once an epoch's mean
+/// approximate KL passes `ppo.target_kl` (when above 0).
+#[derive(Default)]
+struct PpoEpochs {
+    stats: PpoStats,
+    done: usize,
+    stopped: bool,
+}
+
+impl PpoEpochs {
+    /// Epochs until `done` reaches `until` (or the KL stops them).
+    fn run(
+        &mut self,
+        until: usize,
+        actor_critic: &mut Replicated<ActorCritic>,
+        batch: &RolloutBatch,
+        config: &PpoConfig,
+        shuffler: &mut Shuffler,
+    ) {
+        while self.done < until && !self.stopped {
+            self.stats = ppo_epoch(actor_critic, batch, config, shuffler);
+            self.done += 1;
+            self.stopped = config.target_kl > 0.0 && self.stats.approx_kl > config.target_kl;
+        }
+    }
+}
+
 impl Trainer {
     /// Builds every network for observations laid out as `schema`, on
     /// `devices` (the first is the master), initialised from `config.seed`.
@@ -200,6 +241,65 @@ impl Trainer {
     /// Raw observations [N, L] → normalised, on the master device.
     pub fn normalize_tensor(&self, observations: &Tensor) -> Tensor {
         self.normalizer_tensors.apply(&observations.to_device(self.device()))
+    }
+
+    /// How [`Self::adversarial_update`] shares this thread's intra-op threads.
+    pub fn update_schedule(&self) -> UpdateSchedule {
+        UpdateSchedule::for_config(&self.config, self.shape, self.device(), tch::get_num_threads())
+    }
+
+    /// The networks' update of one adversarial iteration: `ppo.epochs` PPO
+    /// epochs on the generator (fewer once an epoch passes `target_kl`),
+    /// `discriminator.epochs` on the pairs (none when, before them, it tells
+    /// them apart better than `max_accuracy`) and as many of InfoGAIL's
+    /// posterior on `latent`, in `schedule`'s order. The discriminator and
+    /// posterior draw from a stream forked off the shuffler, so either
+    /// schedule draws the same numbers.
+    pub fn adversarial_update(
+        &mut self,
+        generator: &RolloutBatch,
+        pairs: PairBatch,
+        latent: Option<LatentBatch>,
+        schedule: UpdateSchedule,
+    ) -> AdversarialUpdate {
+        let Self { actor_critic, discriminator, posterior, shuffler, config, .. } = self;
+        let config = &*config;
+        let mut discriminator_shuffler = shuffler.fork();
+        let adversary = move || {
+            let d = &config.discriminator;
+            let (mut stats, mut skipped) = (DiscriminatorStats::default(), false);
+            if d.max_accuracy < 1.0 {
+                stats = discriminator_check(discriminator.model(), &pairs, d);
+                skipped = stats.accuracy > d.max_accuracy;
+            }
+            if !skipped {
+                for _ in 0..d.epochs {
+                    stats = discriminator_epoch(discriminator, &pairs, d, &mut discriminator_shuffler);
+                }
+            }
+            let posterior = latent.zip(posterior.as_mut()).and_then(|(latent, posterior)| {
+                (0..d.epochs)
+                    .map(|_| posterior_epoch(posterior, &latent, d.minibatch, &mut discriminator_shuffler))
+                    .last()
+            });
+            (stats, skipped, posterior)
+        };
+        let mut ppo = PpoEpochs::default();
+        let ppo_config = &config.ppo;
+        let (discriminator, discriminator_skipped, posterior) = match schedule {
+            UpdateSchedule::Sequential => {
+                ppo.run(ppo_config.epochs, actor_critic, generator, ppo_config, shuffler);
+                adversary()
+            }
+            UpdateSchedule::Overlapped { ppo_epochs } => {
+                let (adversary, ()) = run_beside(tch::get_num_threads(), adversary, || {
+                    ppo.run(ppo_epochs, actor_critic, generator, ppo_config, shuffler)
+                });
+                ppo.run(ppo_config.epochs, actor_critic, generator, ppo_config, shuffler);
+                adversary
+            }
+        };
+        AdversarialUpdate { ppo: ppo.stats, ppo_epochs: ppo.done, discriminator, discriminator_skipped, posterior }
     }
 
     pub fn ppo_epoch(&mut self, batch: &RolloutBatch) -> PpoStats {
@@ -523,12 +623,69 @@ mod tests {
             let expert = expert_batch(trainer, data);
             tch::manual_seed(trainer.counters.iteration as i64);
             let pairs = random_pairs(trainer, data, &expert);
-            trainer.ppo_epoch(&rollout(&expert));
-            trainer.discriminator_epoch(&pairs);
+            let overlapped = UpdateSchedule::Overlapped { ppo_epochs: 2 };
+            trainer.adversarial_update(&rollout(&expert), pairs, None, overlapped);
             trainer.bc_epoch(&expert);
             let mut rewards: Vec<f32> = (0..8).map(|i| (i * (trainer.counters.iteration + 1)) as f32).collect();
             trainer.reward_scale.apply(&mut rewards);
             trainer.counters.iteration += 1;
+        }
+    }
+
+    /// One adversarial update of a fresh trainer in `schedule`, and every
+    /// variable after it.
+    fn one_update(
+        config: TrainerConfig,
+        data: &Synthetic,
+        batches: &(RolloutBatch, PairBatch),
+        schedule: UpdateSchedule,
+    ) -> (AdversarialUpdate, Vec<(String, Vec<f32>)>) {
+        let mut trainer = Trainer::new(config, schema(), &[Device::Cpu]);
+        trainer.update_normalizer(&data.observation);
+        let update = trainer.adversarial_update(&batches.0, batches.1.shallow_clone(), None, schedule);
+        (update, all_variables(&trainer))
+    }
+
+    fn update_batches(config: &TrainerConfig, data: &Synthetic) -> (RolloutBatch, PairBatch) {
+        let mut trainer = Trainer::new(config.clone(), schema(), &[Device::Cpu]);
+        trainer.update_normalizer(&data.observation);
+        let expert = expert_batch(&trainer, data);
+        (rollout(&expert), random_pairs(&trainer, data, &expert))
+    }
+
+    #[test]
+    fn the_overlapped_update_is_the_sequential_one_up_to_float_summation() {
+        let data = synthetic(256, 4);
+        let mut config = small_config();
+        config.discriminator.gradient_penalty = 10.0;
+        let batches = update_batches(&config, &data);
+        tch::set_num_threads(2);
+        let overlapped = UpdateSchedule::Overlapped { ppo_epochs: 2 };
+        let (sequential, a) = one_update(config.clone(), &data, &batches, UpdateSchedule::Sequential);
+        let (update, b) = one_update(config.clone(), &data, &batches, overlapped);
+        let (_, again) = one_update(config, &data, &batches, overlapped);
+        assert_eq!((sequential.ppo_epochs, update.ppo_epochs), (4, 4));
+        assert!(!update.discriminator_skipped && update.discriminator.gradient_penalty > 0.0);
+        for (((name, x), (_, y)), (_, z)) in a.iter().zip(&b).zip(&again) {
+            assert!(y == z, "{name}: the overlapped update is not reproducible");
+            let largest = x.iter().zip(y).map(|(x, y)| (x - y).abs() / (x.abs() + 1e-3)).fold(0.0, f32::max);
+            assert!(largest < 1e-3, "{name}: relative difference {largest} between the schedules");
+        }
+        let (d, e) = (sequential.discriminator, update.discriminator);
+        assert!((d.loss - e.loss).abs() < 1e-4 * d.loss.abs().max(1.0), "{} against {}", d.loss, e.loss);
+    }
+
+    #[test]
+    fn the_update_stops_ppo_past_its_kl_and_skips_a_discriminator_already_ahead() {
+        let data = synthetic(128, 5);
+        let mut config = small_config();
+        config.ppo.target_kl = 1e-12;
+        config.discriminator.max_accuracy = 0.0;
+        let batches = update_batches(&config, &data);
+        for schedule in [UpdateSchedule::Sequential, UpdateSchedule::Overlapped { ppo_epochs: 2 }] {
+            let (update, _) = one_update(config.clone(), &data, &batches, schedule);
+            assert_eq!(update.ppo_epochs, 1, "{schedule:?}");
+            assert!(update.discriminator_skipped && update.discriminator.accuracy > 0.0, "{schedule:?}");
         }
     }
 

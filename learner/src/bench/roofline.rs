@@ -11,14 +11,17 @@
 //! the machine's peak; peak ÷ FLOPs per sample is the most samples a
 //! second training could consume at these shapes.
 
+use std::time::Instant;
+
 use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-use super::{median_seconds, synthetic_batches};
-use crate::discriminator::{discriminator_check, generator_reward};
+use super::{median, median_seconds, synthetic_batches};
+use crate::discriminator::generator_reward;
 use crate::experiment::ExperimentConfig;
 use crate::flops::{IterationFlops, iteration_flops};
 use crate::nets::{ObservationShape, PolicyInput};
+use crate::overlap::UpdateSchedule;
 use crate::posterior::{LatentBatch, mutual_information_bonus};
 use crate::trainer::Trainer;
 
@@ -47,8 +50,13 @@ pub struct Roofline {
     pub peak_gflops: f64,
     /// peak ÷ FLOPs per sample.
     pub roofline_samples_per_s: f64,
+    /// How the iteration's update shares the threads (the learner's).
+    pub schedule: UpdateSchedule,
     /// The timed iteration (median).
     pub iteration_s: f64,
+    /// The same iteration with the update's parts one after the other
+    /// (median; timed in turn with `iteration_s`).
+    pub sequential_iteration_s: f64,
     pub achieved_samples_per_s: f64,
     pub achieved_gflops: f64,
     /// achieved ÷ roofline.
@@ -78,8 +86,11 @@ pub fn measure(
         action: rollout.action.shallow_clone(),
         latent: rollout.latent.shallow_clone(),
     };
-    // Every pass [`iteration_flops`] counts, as `run` asks them of libtorch.
-    let iteration_s = median_seconds(repeats, || {
+    // Every pass [`iteration_flops`] counts, as `run` asks them of libtorch,
+    // in the learner's schedule and sequentially, taken in turn.
+    let schedule = trainer.update_schedule();
+    let mut iteration = |schedule: UpdateSchedule| {
+        let started = Instant::now();
         let reward = generator_reward(
             trainer.discriminator(),
             &rollout.observation,
@@ -98,24 +109,22 @@ pub fn measure(
             trainer.actor_critic().value.forward(&input)
         });
         let _ = (reward.sum(Kind::Float).double_value(&[]), value.sum(Kind::Float).double_value(&[]));
-        if let Some(posterior) = trainer.posterior() {
+        let latent = trainer.posterior().map(|posterior| {
             let bonus = mutual_information_bonus(posterior, &latent_pairs, 1.0);
             let _ = bonus.sum(Kind::Float).double_value(&[]);
-        }
-        for _ in 0..experiment.ppo.epochs {
-            trainer.ppo_epoch(&rollout);
-        }
-        let settings = &trainer.config.discriminator;
-        if settings.max_accuracy < 1.0 {
-            let _ = discriminator_check(trainer.discriminator(), &pairs, settings);
-        }
-        for _ in 0..experiment.discriminator.epochs {
-            trainer.discriminator_epoch(&pairs);
-            if trainer.posterior().is_some() {
-                trainer.posterior_epoch(&latent_pairs);
-            }
-        }
-    });
+            latent_pairs.shallow_clone()
+        });
+        trainer.adversarial_update(&rollout, pairs.shallow_clone(), latent, schedule);
+        started.elapsed().as_secs_f64()
+    };
+    iteration(schedule); // warm-ups
+    iteration(UpdateSchedule::Sequential);
+    let (mut in_schedule, mut sequential) = (Vec::new(), Vec::new());
+    for _ in 0..repeats.max(1) {
+        in_schedule.push(iteration(schedule));
+        sequential.push(iteration(UpdateSchedule::Sequential));
+    }
+    let (iteration_s, sequential_iteration_s) = (median(&mut in_schedule), median(&mut sequential));
     let mut peaks = Vec::new();
     if device == Device::Cpu {
         for t in 1..=threads {
@@ -143,7 +152,9 @@ pub fn measure(
         peaks,
         peak_gflops,
         roofline_samples_per_s,
+        schedule,
         iteration_s,
+        sequential_iteration_s,
         achieved_samples_per_s,
         fraction_of_roofline: achieved_samples_per_s / roofline_samples_per_s,
     })

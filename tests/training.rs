@@ -14,8 +14,8 @@ use std::time::{Duration, Instant};
 
 use cusgail_proto::auth::Bearer;
 use cusgail_proto::cusgail::v1::{
-    EvaluateRequest, ExperimentRef, ExperimentState, ExperimentStatus, ListExperimentsRequest,
-    control_client::ControlClient,
+    EvaluateRequest, ExperimentRef, ExperimentState, ExperimentStatus, InfoRequest, ListExperimentsRequest,
+    control_client::ControlClient, replay_client::ReplayClient,
 };
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
@@ -114,11 +114,22 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
     assert_eq!(refused.code(), tonic::Code::Unauthenticated);
 
     let mut control = control(&learner.address, TOKEN).await;
+    let started = Instant::now();
     // Several weight versions reach the actors: the iterations advance only on
     // rollouts no more than 2 versions old, and each iteration publishes one.
     let running = wait_for(&mut control, "5 iterations", Duration::from_secs(240), |s| s.iteration >= 5).await;
     assert!(running.policy_version >= 5, "{running:?}");
     assert_eq!(running.controlled_agents, 2, "the curriculum moved to its second stage: {running:?}");
+    // Each actor makes at most a batch (256) with each version that trains
+    // on rollouts (those after the 3 of BC), and once more when a version
+    // is late (its patience, at least a second), a step's samples beyond.
+    let inserted = rollouts_inserted(&replay.address).await;
+    let versions = status(&mut control).await.policy_version.saturating_sub(2);
+    let late = started.elapsed().as_secs() + 1;
+    assert!(
+        inserted <= 2 * (256 + 8) * (versions + late),
+        "{inserted} rollout samples in for {versions} versions in {late} s"
+    );
 
     // kill -9 one actor: training goes on with the other.
     actors[0].kill().unwrap();
@@ -165,6 +176,15 @@ async fn ps_gail_trains_end_to_end_and_obeys_control() {
         let _ = actor.kill();
         let _ = actor.wait();
     }
+}
+
+/// Rollout samples replay has taken in so far.
+async fn rollouts_inserted(address: &str) -> u64 {
+    let channel =
+        tonic::transport::Endpoint::from_shared(format!("http://{address}")).unwrap().connect().await.unwrap();
+    let mut replay = ReplayClient::with_interceptor(channel, Bearer::new(TOKEN).unwrap());
+    let info = replay.info(InfoRequest {}).await.unwrap().into_inner();
+    info.tables.iter().find(|t| t.name == "rollout").map_or(0, |t| t.inserted)
 }
 
 fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {

@@ -6,7 +6,11 @@
 //! The step loop, on the calling thread, waits for the first version, then
 //! steps its [`Rollouts`], swaps in a newer policy between steps when one has
 //! arrived (never waiting on the network for it), and sends a chunk every
-//! `chunk_steps` steps. A sink that fails (replay gone, deadline) is reopened
+//! `chunk_steps` steps. Once it has made as many samples with one version
+//! as the learner's next iteration trains on (`PolicyWeights.rollout_samples`)
+//! it sends them and waits for the next version (at most twice the time
+//! between the last two, in case replay lost them): more would go stale in
+//! replay while taking the cores the learner trains on. A sink that fails (replay gone, deadline) is reopened
 //! with backoff and the chunk sent again; when `stop` turns true (the binary
 //! ties it to SIGTERM and Ctrl-C) the loop ends after flushing what was
 //! gathered.
@@ -188,6 +192,9 @@ pub fn run(
     // Lock-step: the version whose share this actor has sent, and whether
     // waiting for the next one saw it arrive (which marks it seen).
     let (mut lockstep_done, mut arrived) = (None, false);
+    // Free-running: samples produced with the current version, when it
+    // came, and the time between it and the one before.
+    let (mut produced_with_version, mut version_at, mut between_versions) = (0u64, Instant::now(), Duration::ZERO);
     while !*stop.borrow() {
         let Ok(changed) = weights.has_changed() else {
             return Err(refusal(runtime, watcher));
@@ -210,6 +217,8 @@ pub fn run(
                 Ok(()) => {
                     tracing::debug!(version, controlled = next.controlled_agents, "new weights");
                     current = next;
+                    produced_with_version = 0;
+                    (between_versions, version_at) = (version_at.elapsed(), Instant::now());
                 }
             }
         }
@@ -229,14 +238,27 @@ pub fn run(
                     replay.send(&chunk)?;
                 }
                 (samples, steps, lockstep_done) = (samples + produced, steps + stepped, Some(version));
-            } else if wait_for_newer_weights(runtime, &mut weights, &stop) {
-                arrived = true;
             } else {
-                break;
+                match wait_for_newer_weights(runtime, &mut weights, &stop, None) {
+                    Wait::Arrived => arrived = true,
+                    Wait::OutOfPatience | Wait::Stopped => break,
+                }
+            }
+        } else if produced_with_version >= current.rollout_samples {
+            // The learner's next iteration takes no more than this, so
+            // anything more made with this version would go stale in replay
+            // while taking the cores the learner trains on.
+            if rollouts.take_chunk(&mut chunk) {
+                replay.send(&chunk)?;
+            }
+            match wait_for_newer_weights(runtime, &mut weights, &stop, Some(patience(between_versions))) {
+                Wait::Arrived => arrived = true,
+                Wait::OutOfPatience => produced_with_version = 0,
+                Wait::Stopped => break,
             }
         } else {
-            samples += rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
-            steps += 1;
+            let produced = rollouts.step(policy, current.controlled_agents).context("stepping the simulations")? as u64;
+            (samples, produced_with_version, steps) = (samples + produced, produced_with_version + produced, steps + 1);
             if steps.is_multiple_of(config.chunk_steps as u64) && rollouts.take_chunk(&mut chunk) {
                 replay.send(&chunk)?;
             }
@@ -287,22 +309,50 @@ fn produce_share(
     Ok((u64::from(share), steps))
 }
 
-/// Lock-step: waits until the learner publishes weights newer than the
-/// ones taken (and marks them seen); false when the actor stops (or the
-/// watcher ended) first.
+/// How a wait for newer weights ended.
+#[derive(Debug, PartialEq, Eq)]
+enum Wait {
+    /// They arrived (and are marked seen).
+    Arrived,
+    /// The patience given ran out first.
+    OutOfPatience,
+    /// The actor stops (or the watcher ended).
+    Stopped,
+}
+
+/// Waits until the learner publishes weights newer than the ones taken, at
+/// most `patience` when given.
 fn wait_for_newer_weights(
     runtime: &Runtime,
     weights: &mut watch::Receiver<Option<Arc<Published>>>,
     stop: &watch::Receiver<bool>,
-) -> bool {
+    patience: Option<Duration>,
+) -> Wait {
     let mut stop = stop.clone();
+    let out_of_patience = async {
+        match patience {
+            Some(patience) => tokio::time::sleep(patience).await,
+            None => std::future::pending().await,
+        }
+    };
     runtime.block_on(async {
         tokio::select! {
-            changed = weights.changed() => changed.is_ok(),
-            _ = stop.wait_for(|stopping| *stopping) => false,
+            changed = weights.changed() => if changed.is_ok() { Wait::Arrived } else { Wait::Stopped },
+            _ = stop.wait_for(|stopping| *stopping) => Wait::Stopped,
+            () = out_of_patience => Wait::OutOfPatience,
         }
     })
 }
+
+/// Free-running: how long an actor that made its version's samples waits
+/// for the next version before it makes as many again, in case the learner
+/// never got them (replay restarted and lost them): twice the time between
+/// the last two versions, at least [`MIN_PATIENCE`].
+fn patience(between_versions: Duration) -> Duration {
+    (2 * between_versions).max(MIN_PATIENCE)
+}
+
+const MIN_PATIENCE: Duration = Duration::from_secs(1);
 
 /// The sink to replay, reopened when it fails.
 struct ReconnectingSink<'a> {
@@ -413,6 +463,8 @@ struct Published {
     avoidance: Option<CollisionAvoidanceSettings>,
     /// Lock-step mode's announcement; None: free-running.
     lockstep: Option<Lockstep>,
+    /// Free-running: the most samples to produce with this version.
+    rollout_samples: u64,
 }
 
 /// The collision-avoidance mechanism `settings` publish, its library built
@@ -469,8 +521,8 @@ async fn watch_weights(
                     Ok(policy) => {
                         let controlled_agents = (next.controlled_agents as usize).max(1);
                         let avoidance = next.collision_avoidance.map(|settings| *settings);
-                        let lockstep = next.lockstep;
-                        let published = Published { policy, controlled_agents, avoidance, lockstep };
+                        let (lockstep, rollout_samples) = (next.lockstep, u64::from(next.rollout_samples));
+                        let published = Published { policy, controlled_agents, avoidance, lockstep, rollout_samples };
                         weights.send_replace(Some(Arc::new(published)));
                     }
                     Err(error) => tracing::error!(version = next.version, "refusing weights: {error}"),
@@ -635,9 +687,14 @@ mod tests {
         (stop_sender, actor)
     }
 
+    /// Weights of an adversarial iteration that trains on `rollout_samples`.
+    fn adversarial_weights(rollout_samples: u32) -> PolicyWeights {
+        PolicyWeights { rollout_samples, ..random_weights(2, 0.3, 1) }
+    }
+
     #[test]
     fn an_actor_takes_the_learners_weights_and_streams_its_samples_to_replay() {
-        let weights = random_weights(2, 0.3, 1);
+        let weights = adversarial_weights(100_000);
         let (servers, address, mut received) = serve(&weights, "s3cret", "s3cret");
         let (stop_sender, actor) = start_actor(actor_config(&address, "s3cret"));
         let (mut header, mut chunks) = (None, Vec::new());
@@ -669,12 +726,63 @@ mod tests {
         assert!(chunks.iter().all(|c| c.samples <= 40), "{:?}", chunks.iter().map(|c| c.samples).collect::<Vec<_>>());
     }
 
+    #[test]
+    fn an_actor_makes_a_versions_rollout_samples_then_waits_for_the_next_no_longer_than_its_patience() {
+        // 2 simulations × 2 agents: 4 samples a step, so 13 steps make the 50.
+        let weights = adversarial_weights(50);
+        let (servers, address, mut received) = serve(&weights, "s3cret", "s3cret");
+        let (stop_sender, actor) = start_actor(actor_config(&address, "s3cret"));
+        let mut bursts: Vec<(Instant, u32)> = Vec::new();
+        servers.block_on(async {
+            let deadline = tokio::time::sleep(Duration::from_secs(60));
+            tokio::pin!(deadline);
+            while bursts.iter().map(|&(_, samples)| samples).sum::<u32>() <= 52 {
+                tokio::select! {
+                    item = received.recv() => if let Item::Chunk(chunk) = item.expect("replay is up") {
+                        bursts.push((Instant::now(), chunk.samples));
+                    },
+                    _ = &mut deadline => panic!("no samples after the first 50: {bursts:?}"),
+                }
+            }
+        });
+        stop_sender.send(true).unwrap();
+        actor.join().unwrap().unwrap();
+        // The version's 50 samples (a step's 4 at most beyond), then nothing
+        // until the patience ran out, then as many again.
+        let pause = (1..bursts.len()).find(|&i| bursts[i].0 - bursts[i - 1].0 > Duration::from_millis(500));
+        let pause = pause.unwrap_or_else(|| panic!("no pause: {bursts:?}"));
+        let before: u32 = bursts[..pause].iter().map(|&(_, samples)| samples).sum();
+        assert!((50..54).contains(&before), "{before} samples before the pause: {bursts:?}");
+        let waited = bursts[pause].0 - bursts[pause - 1].0;
+        assert!(waited >= MIN_PATIENCE - Duration::from_millis(50), "made more after {waited:?}: {bursts:?}");
+    }
+
+    #[test]
+    fn an_actor_makes_nothing_while_the_learner_trains_on_no_rollouts() {
+        let (servers, address, mut received) = serve(&adversarial_weights(0), "s3cret", "s3cret");
+        let (stop_sender, actor) = start_actor(actor_config(&address, "s3cret"));
+        let chunks = servers.block_on(async {
+            let mut chunks = 0;
+            let quiet = tokio::time::sleep(3 * MIN_PATIENCE);
+            tokio::pin!(quiet);
+            loop {
+                tokio::select! {
+                    item = received.recv() => chunks += u32::from(matches!(item, Some(Item::Chunk(_)))),
+                    _ = &mut quiet => return chunks,
+                }
+            }
+        });
+        stop_sender.send(true).unwrap();
+        actor.join().unwrap().unwrap();
+        assert_eq!(chunks, 0, "BC trains on expert samples alone");
+    }
+
     /// A wrong token is bad configuration, not a peer that is away: the
     /// actor stops at once with an error that says which peer refused it
     /// (a container's log then says why it restarts).
     #[test]
     fn an_actor_whose_token_a_peer_refuses_stops_naming_that_peer() {
-        let weights = random_weights(2, 0.3, 1);
+        let weights = adversarial_weights(100_000);
         for (learner, replay, refused_by) in [("other", "s3cret", "the learner at"), ("s3cret", "other", "replay at")] {
             let (_servers, address, _received) = serve(&weights, learner, replay);
             let started = Instant::now();

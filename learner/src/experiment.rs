@@ -322,6 +322,16 @@ impl Default for ExperimentConfig {
 }
 
 impl ExperimentConfig {
+    /// Rollout samples the iteration after `done` iterations trains on: a
+    /// batch where it is adversarial; none where it is BC (the warm start
+    /// included) or past the last one.
+    pub fn rollout_samples_after(&self, done: u64) -> u32 {
+        let adversarial = self.algorithm != Algorithm::Bc
+            && done >= self.bc_warm_start_iterations
+            && (self.iterations == 0 || done < self.iterations);
+        if adversarial { self.rollout.batch } else { 0 }
+    }
+
     /// Parses and validates; `origin` names the text in errors (a path).
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, String> {
         Self::from_toml_on(text, origin, None)
@@ -506,6 +516,18 @@ impl ExperimentConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_run_until_stopped_asks_for_rollouts_after_its_warm_start_for_ever() {
+        let config = ExperimentConfig { iterations: 0, bc_warm_start_iterations: 3, ..Default::default() };
+        let batch = config.rollout.batch;
+        assert_eq!(
+            (config.rollout_samples_after(2), config.rollout_samples_after(3), config.rollout_samples_after(1 << 40)),
+            (0, batch, batch)
+        );
+        let bc = ExperimentConfig { algorithm: Algorithm::Bc, ..config };
+        assert_eq!(bc.rollout_samples_after(5), 0);
+    }
 
     #[test]
     fn defaults_parse_and_algorithms_imply_their_networks() {

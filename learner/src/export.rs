@@ -63,10 +63,11 @@ pub fn policy_weights(
         experiment: String::new(),
         // Counted by the trainer, which knows what each branch trained on.
         branch_samples: Vec::new(),
-        // Set by the training loop, which knows the experiment's mechanism
-        // and whether it runs in lock-step.
+        // Set by the training loop, which knows the experiment's mechanism,
+        // its next iteration's batch and whether it runs in lock-step.
         collision_avoidance: None,
         lockstep: None,
+        rollout_samples: 0,
     }
 }
 

@@ -2,7 +2,7 @@
 //! announces to the actors, and the check and order of the batch they send
 //! back. The share rule itself is the contract's (`cusgail_proto::lockstep`).
 
-use crate::experiment::{Algorithm, ExperimentConfig};
+use crate::experiment::ExperimentConfig;
 use anyhow::ensure;
 use cusgail_proto::cusgail::v1::{Lockstep, TrajectoryChunk};
 
@@ -11,10 +11,7 @@ use cusgail_proto::cusgail::v1::{Lockstep, TrajectoryChunk};
 /// BC (the warm start included) or past the last one.
 pub fn announcement(config: &ExperimentConfig, next_iteration: u64) -> Option<Lockstep> {
     let lockstep = config.lockstep.as_ref()?;
-    let adversarial = config.algorithm != Algorithm::Bc
-        && next_iteration >= config.bc_warm_start_iterations
-        && next_iteration < config.iterations;
-    Some(Lockstep { actors: lockstep.actors, rollout_samples: if adversarial { config.rollout.batch } else { 0 } })
+    Some(Lockstep { actors: lockstep.actors, rollout_samples: config.rollout_samples_after(next_iteration) })
 }
 
 /// The batch of `version` in actor order (each actor's samples in the order
@@ -103,7 +100,7 @@ mod tests {
             (asked(0), asked(2), asked(3), asked(9), asked(10)),
             (0, 0, config.rollout.batch, config.rollout.batch, 0)
         );
-        let bc = ExperimentConfig { algorithm: Algorithm::Bc, ..config.clone() };
+        let bc = ExperimentConfig { algorithm: crate::experiment::Algorithm::Bc, ..config.clone() };
         assert_eq!(announcement(&bc, 5).unwrap().rollout_samples, 0);
         assert!(announcement(&ExperimentConfig::default(), 5).is_none(), "free-running: nothing announced");
     }

@@ -710,6 +710,7 @@ impl<'a> Loop<'a> {
         weights.controlled_agents = agents;
         weights.experiment = self.experiment.id.clone();
         weights.collision_avoidance = self.avoidance.clone().map(Box::new);
+        weights.rollout_samples = self.config.rollout_samples_after(self.trainer.counters.iteration);
         weights.lockstep = crate::lockstep::announcement(self.config, self.trainer.counters.iteration);
         // The actors get the weights from the hub; the file is for people
         // and tools, so a disk that is full does not stop training.

@@ -10,10 +10,10 @@
 //! as the learner's next iteration trains on (`PolicyWeights.rollout_samples`)
 //! it sends them and waits for the next version (at most twice the time
 //! between the last two, in case replay lost them): more would go stale in
-//! replay while taking the cores the learner trains on. A sink that fails (replay gone, deadline) is reopened
-//! with backoff and the chunk sent again; when `stop` turns true (the binary
-//! ties it to SIGTERM and Ctrl-C) the loop ends after flushing what was
-//! gathered.
+//! replay while taking the cores the learner trains on. A sink that fails
+//! (replay gone, deadline) is reopened with backoff and the chunk sent
+//! again; when `stop` turns true (the binary ties it to SIGTERM and Ctrl-C)
+//! the loop ends after flushing what was gathered.
 //!
 //! What this module must not do: bind a port (actors are clients), or exit
 //! because a peer is away: only bad configuration (a peer that refuses the

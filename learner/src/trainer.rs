@@ -306,12 +306,6 @@ impl Trainer {
         ppo_epoch(&mut self.actor_critic, batch, &self.config.ppo, &mut self.shuffler)
     }
 
-    /// InfoGAIL: one epoch of the posterior Q(c | s, a) on generated pairs.
-    pub fn posterior_epoch(&mut self, batch: &LatentBatch) -> PosteriorStats {
-        let posterior = self.posterior.as_mut().expect("a posterior exists with latent codes");
-        posterior_epoch(posterior, batch, self.config.discriminator.minibatch, &mut self.shuffler)
-    }
-
     /// InfoGAIL's posterior, when the policy has latent codes.
     pub fn posterior(&self) -> Option<&Posterior> {
         self.posterior.as_ref().map(Replicated::model)
